@@ -1,0 +1,39 @@
+"""platoon-env: a PettingZoo environment of a heterogeneous vehicle platoon (CACC).
+
+The model, controller and assumptions follow ``SPEC.md`` and the paper by Arevalo-Castiblanco
+et al. The environment package needs only numpy, scipy, gymnasium, pettingzoo and matplotlib.
+"""
+
+from platoon_env import platoon_v0
+from platoon_env.config import EnvConfig
+from platoon_env.dynamics import PlantParameters
+from platoon_env.env import PlatoonParallelEnv
+from platoon_env.graph import TOPOLOGIES, CommunicationGraph
+from platoon_env.observations import ObservationLayout
+from platoon_env.scenarios import (
+    SCENARIOS,
+    RandomizationConfig,
+    ScenarioConfig,
+    VehicleTable,
+    make_scenario,
+)
+from platoon_env.simulation import KnownParameters, PlatoonBatch
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "SCENARIOS",
+    "TOPOLOGIES",
+    "CommunicationGraph",
+    "EnvConfig",
+    "KnownParameters",
+    "ObservationLayout",
+    "PlantParameters",
+    "PlatoonBatch",
+    "PlatoonParallelEnv",
+    "RandomizationConfig",
+    "ScenarioConfig",
+    "VehicleTable",
+    "make_scenario",
+    "platoon_v0",
+]

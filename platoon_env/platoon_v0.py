@@ -1,0 +1,35 @@
+"""``platoon_v0``: the PettingZoo module of the platoon environment.
+
+Follows PettingZoo's convention (``from platoon_env import platoon_v0``)::
+
+    env = platoon_v0.parallel_env(scenario="paper")      # ParallelEnv
+    aec = platoon_v0.env(scenario="paper")               # AEC, order-enforced
+    raw = platoon_v0.raw_env(scenario="paper")           # AEC without wrappers
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pettingzoo.utils import wrappers
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from platoon_env.env import PlatoonParallelEnv
+
+
+def parallel_env(**kwargs: Any) -> PlatoonParallelEnv:
+    """The ParallelEnv; keywords as :class:`~platoon_env.env.PlatoonParallelEnv`."""
+    return PlatoonParallelEnv(**kwargs)
+
+
+def raw_env(**kwargs: Any):
+    """The AEC version through PettingZoo's ``parallel_to_aec`` converter."""
+    return parallel_to_aec(parallel_env(**kwargs))
+
+
+def env(**kwargs: Any):
+    """The AEC version wrapped in PettingZoo's ``OrderEnforcingWrapper``."""
+    return wrappers.OrderEnforcingWrapper(raw_env(**kwargs))
+
+
+__all__ = ["PlatoonParallelEnv", "env", "parallel_env", "raw_env"]

@@ -1,0 +1,466 @@
+"""Scenarios: which platoon is simulated (vehicles, uncertainty, graph, reference).
+
+A scenario is a frozen :class:`ScenarioConfig`. It either fixes the vehicles (``vehicles``, a
+:class:`VehicleTable`) or draws them at every reset from documented ranges
+(``randomization``, a :class:`RandomizationConfig`) through the env's seeded generator.
+
+Named scenarios (:func:`make_scenario`):
+
+==================== ==========================================================================
+``paper``            Table I of the paper, predecessor chain, ``r = 1``, inputs communicated
+                     (Theorem 1).
+``paper-estimation`` The same with no inputs communicated (Theorem 2: input estimation).
+``paper-comm-loss``  ``paper`` where each communicated input is lost with probability 0.3 per
+                     link and control period (the baseline falls back to its estimator).
+``paper-dag``        Table I on the DAG of SPEC section 3 (vehicle 4 has two in-neighbours).
+``random``           Domain randomization (:class:`RandomizationConfig`): a1, a2, b1, initial
+                     states, uncertainty coefficients and topology drawn per episode, N = 6.
+``random-size``      ``random`` with the platoon size drawn too, N in [4, 8]
+                     (``possible_agents`` has 8; an episode has N of them).
+==================== ==========================================================================
+
+Assumptions where the paper is silent (SPEC section 3): the uncertainty is
+``f_i = c1_i sin(p_i) + c2_i tanh(v_i)`` with the coefficients :data:`PAPER_COEFFICIENTS`, the
+graph is the predecessor chain, and ``r = 1``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from platoon_env.config import from_dict
+from platoon_env.dynamics import PlantParameters
+from platoon_env.graph import TOPOLOGIES, CommunicationGraph, random_graph
+from platoon_env.reference import Constant, Reference, make_reference
+from platoon_env.uncertainty import get_uncertainty_family
+
+
+@dataclass(frozen=True)
+class VehicleTable:
+    """Fixed vehicle parameters, index 0 = the leader (as Table I of the paper).
+
+    Attributes
+    ----------
+    a1, a2, b1 : tuple of float, length N+1
+        Second row of ``A_i`` and input gain of each vehicle.
+    x0 : tuple of (p, v), length N+1
+        Initial states [m, m/s].
+    """
+
+    a1: tuple[float, ...]
+    a2: tuple[float, ...]
+    b1: tuple[float, ...]
+    x0: tuple[tuple[float, float], ...]
+
+    def __post_init__(self) -> None:
+        n = len(self.a1)
+        if n < 2:
+            raise ValueError("a VehicleTable needs the leader and at least one follower")
+        for name in ("a2", "b1", "x0"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(
+                    f"VehicleTable.{name} has {len(getattr(self, name))} entries, a1 has {n}"
+                )
+        object.__setattr__(self, "a1", tuple(float(a) for a in self.a1))
+        object.__setattr__(self, "a2", tuple(float(a) for a in self.a2))
+        object.__setattr__(self, "b1", tuple(float(b) for b in self.b1))
+        x0 = tuple(tuple(float(c) for c in x) for x in self.x0)
+        if any(len(x) != 2 for x in x0):
+            raise ValueError("every VehicleTable.x0 entry must be (position, velocity)")
+        object.__setattr__(self, "x0", x0)
+        values = [*self.a1, *self.a2, *self.b1, *(c for x in x0 for c in x)]
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError("VehicleTable entries must be finite")
+        bad = [i for i, b in enumerate(self.b1) if b <= 0]
+        if bad:
+            raise ValueError(
+                f"b1 must be > 0 (sgn k*_r = +1 is known to the controller); "
+                f"vehicle(s) {bad} have b1 <= 0"
+            )
+
+    @property
+    def n_followers(self) -> int:
+        return len(self.a1) - 1
+
+
+PAPER_TABLE = VehicleTable(
+    a1=(-0.25, -1.25, -0.5, -0.75, -1.5, -1.0, -0.75),
+    a2=(-0.5, 1.0, 2.5, 2.0, 2.5, 2.0, 1.0),
+    b1=(1.0, 0.5, 0.75, 1.5, 1.0, 1.0, 0.5),
+    x0=((1.0, -1.0), (1.0, 0.0), (-1.0, 0.5), (1.0, 0.0), (-1.0, 1.0), (-0.5, 1.0), (0.0, -1.0)),
+)
+"""Table I of the paper (row 0: the leader / reference model)."""
+
+PAPER_COEFFICIENTS: tuple[tuple[float, float], ...] = (
+    (0.5, 0.3),
+    (-0.4, 0.5),
+    (0.3, -0.4),
+    (-0.5, 0.2),
+    (0.4, -0.3),
+    (-0.3, 0.4),
+)
+"""Assumed ``(c1, c2)`` of the followers' uncertainty for the paper scenarios (SPEC section 3)."""
+
+LEADER = (PAPER_TABLE.a1[0], PAPER_TABLE.a2[0], PAPER_TABLE.b1[0], PAPER_TABLE.x0[0])
+
+
+def _check_range(name: str, value: tuple[float, float], *, integer: bool = False) -> tuple:
+    try:
+        low, high = value
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a (low, high) pair, got {value!r}") from None
+    if integer:
+        if int(low) != low or int(high) != high:
+            raise ValueError(f"{name} must be integers, got {value!r}")
+        low, high = int(low), int(high)
+    elif not (math.isfinite(low) and math.isfinite(high)):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    if low > high:
+        raise ValueError(f"{name} must have low <= high, got {value!r}")
+    return (low, high)
+
+
+@dataclass(frozen=True)
+class RandomizationConfig:
+    """Ranges of the domain randomization; every draw is uniform and independent.
+
+    The leader is the paper's reference model. Followers are open-loop unstable like the paper's:
+    with ``A_i = [[0, 1], [a1, a2]]`` a vehicle is Hurwitz only when ``a1 < 0`` and ``a2 < 0``,
+    so ranges with ``a2 > 0`` make every draw unstable (checked when ``require_unstable``).
+    Matching conditions (Assumptions 1-2) hold for every draw: every ``A_i`` is in companion form
+    and every ``b1 > 0``.
+
+    Attributes
+    ----------
+    n_followers : (int, int)
+        Inclusive range of the platoon size N.
+    a1, a2, b1 : (float, float)
+        Ranges of the plant parameters.
+    position, velocity : (float, float)
+        Ranges of the initial states of the followers.
+    coefficient : (float, float)
+        Range of each uncertainty coefficient ``c1, c2``.
+    topologies : tuple of str
+        Graphs to draw from: names of :data:`platoon_env.graph.TOPOLOGIES` and ``"random"``
+        (:func:`platoon_env.graph.random_graph`).
+    max_in_degree : int
+        Largest number of follower in-neighbours (observation slots); draws with more are
+        rejected.
+    require_unstable : bool
+        Reject ranges that can draw an open-loop stable follower.
+    """
+
+    n_followers: tuple[int, int] = (6, 6)
+    a1: tuple[float, float] = (-1.5, -0.25)
+    a2: tuple[float, float] = (0.5, 2.5)
+    b1: tuple[float, float] = (0.5, 1.5)
+    position: tuple[float, float] = (-1.0, 1.0)
+    velocity: tuple[float, float] = (-1.0, 1.0)
+    coefficient: tuple[float, float] = (-0.5, 0.5)
+    topologies: tuple[str, ...] = ("chain", "dag", "two_predecessor", "star", "tree", "random")
+    max_in_degree: int = 2
+    require_unstable: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(
+            self, "n_followers", _check_range("n_followers", self.n_followers, integer=True)
+        )
+        if self.n_followers[0] < 1:
+            raise ValueError(f"n_followers must be >= 1, got {self.n_followers}")
+        for name in ("a1", "a2", "b1", "position", "velocity", "coefficient"):
+            object.__setattr__(self, name, _check_range(name, getattr(self, name)))
+        if self.b1[0] <= 0:
+            raise ValueError(f"b1 range must be > 0 (sgn k*_r = +1 is known), got {self.b1}")
+        if self.require_unstable and not (self.a2[0] > 0 or self.a1[0] > 0):
+            raise ValueError(
+                f"ranges a1={self.a1}, a2={self.a2} can draw an open-loop stable follower; "
+                "use a2 > 0 (or a1 > 0), or set require_unstable=False"
+            )
+        object.__setattr__(self, "topologies", tuple(self.topologies))
+        unknown = [t for t in self.topologies if t not in (*TOPOLOGIES, "random")]
+        if unknown or not self.topologies:
+            raise ValueError(f"unknown topologies {unknown}; choose from {[*TOPOLOGIES, 'random']}")
+        if (
+            isinstance(self.max_in_degree, bool)
+            or not isinstance(self.max_in_degree, int)
+            or self.max_in_degree < 1
+        ):
+            raise ValueError(f"max_in_degree must be an integer >= 1, got {self.max_in_degree!r}")
+        usable = [
+            t for t in self.topologies if _topology_fits(t, self.n_followers, self.max_in_degree)
+        ]
+        if not usable:
+            raise ValueError(
+                f"no topology of {self.topologies} has follower in-degree <= {self.max_in_degree}"
+            )
+
+
+def _topology_fits(name: str, n_range: tuple[int, int], max_in_degree: int) -> bool:
+    if name == "random":
+        return True
+    return all(
+        CommunicationGraph.named(name, n).max_in_degree <= max_in_degree
+        for n in range(n_range[0], n_range[1] + 1)
+    )
+
+
+@dataclass(frozen=True)
+class PlatoonInstance:
+    """One drawn (or fixed) platoon: its true plant and its graph."""
+
+    plant: PlantParameters
+    graph: CommunicationGraph
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """A scenario: fixed vehicles or a randomization, plus graph, uncertainty and reference.
+
+    Attributes
+    ----------
+    name : str
+        Label.
+    vehicles : VehicleTable or None
+        Fixed vehicles (row 0 the leader). ``None`` requires ``randomization``.
+    randomization : RandomizationConfig or None
+        Ranges to draw the platoon from at every reset.
+    graph : str or CommunicationGraph
+        A topology name, ``"random"`` (drawn from ``randomization.topologies``), or a graph.
+    inputs_communicated : bool or None
+        For named or drawn graphs: whether every follower-to-follower link carries ``u_j``
+        (default True). Must stay ``None`` for a :class:`CommunicationGraph`, which carries its
+        own per-link flags.
+    comm_loss_prob : float
+        Probability that a communicated input is lost, per link and control period.
+    uncertainty : str
+        Uncertainty family (:mod:`platoon_env.uncertainty`).
+    coefficients : tuple of (c1, c2) or None
+        Per-follower coefficients of a fixed scenario (default :data:`PAPER_COEFFICIENTS` for
+        six followers, zeros otherwise); drawn for randomized scenarios.
+    reference : Reference
+        The leader's input r(t).
+    observation_slots : int or None
+        Observation slots for follower neighbours; default: the graph's largest follower
+        in-degree (or ``randomization.max_in_degree``).
+    """
+
+    name: str = "custom"
+    vehicles: VehicleTable | None = PAPER_TABLE
+    randomization: RandomizationConfig | None = None
+    graph: str | CommunicationGraph = "chain"
+    inputs_communicated: bool | None = None
+    comm_loss_prob: float = 0.0
+    uncertainty: str = "sin_tanh"
+    coefficients: tuple[tuple[float, float], ...] | None = None
+    reference: Reference = field(default_factory=lambda: Constant(1.0))
+    observation_slots: int | None = None
+
+    def __post_init__(self) -> None:
+        if (self.vehicles is None) == (self.randomization is None):
+            raise ValueError("a scenario needs exactly one of vehicles (fixed) or randomization")
+        if isinstance(self.vehicles, dict):
+            object.__setattr__(self, "vehicles", from_dict(VehicleTable, self.vehicles))
+        if isinstance(self.randomization, dict):
+            object.__setattr__(
+                self, "randomization", from_dict(RandomizationConfig, self.randomization)
+            )
+        object.__setattr__(self, "reference", make_reference(self.reference))
+        get_uncertainty_family(self.uncertainty)
+        if not (
+            isinstance(self.comm_loss_prob, (int, float)) and 0.0 <= self.comm_loss_prob <= 1.0
+        ):
+            raise ValueError(f"comm_loss_prob must be in [0, 1], got {self.comm_loss_prob!r}")
+        if isinstance(self.graph, CommunicationGraph):
+            if self.inputs_communicated is not None:
+                raise ValueError(
+                    "inputs_communicated applies to named graphs; a CommunicationGraph carries its "
+                    "own per-link flags (use graph.with_communication(...))"
+                )
+            if self.vehicles is None or self.graph.n_followers != self.vehicles.n_followers:
+                raise ValueError("a CommunicationGraph needs fixed vehicles with as many followers")
+        elif self.graph == "random":
+            if self.randomization is None:
+                raise ValueError('graph="random" needs a randomization (or pick a topology)')
+        elif self.graph not in TOPOLOGIES:
+            raise ValueError(
+                f"unknown graph {self.graph!r}; choose one of {[*TOPOLOGIES, 'random']}"
+            )
+        if self.vehicles is not None:
+            n = self.vehicles.n_followers
+            if self.coefficients is not None:
+                coeffs = tuple(tuple(float(c) for c in pair) for pair in self.coefficients)
+                if len(coeffs) != n or any(len(pair) != 2 for pair in coeffs):
+                    raise ValueError(f"coefficients must be {n} (c1, c2) pairs, one per follower")
+                if not all(math.isfinite(c) for pair in coeffs for c in pair):
+                    raise ValueError("coefficients must be finite")
+                object.__setattr__(self, "coefficients", coeffs)
+        elif self.coefficients is not None:
+            raise ValueError(
+                "coefficients are drawn in a randomized scenario; set randomization.coefficient"
+            )
+        slots = self.observation_slots
+        if slots is not None:
+            if isinstance(slots, bool) or not isinstance(slots, int) or slots < 0:
+                raise ValueError(f"observation_slots must be an integer >= 0, got {slots!r}")
+            if slots < self._graph_in_degree():
+                raise ValueError(
+                    f"observation_slots={slots} is smaller than the graph's largest "
+                    f"follower in-degree {self._graph_in_degree()}"
+                )
+
+    # -- derived ---------------------------------------------------------------------------------
+    @property
+    def randomized(self) -> bool:
+        return self.randomization is not None
+
+    @property
+    def n_followers_range(self) -> tuple[int, int]:
+        if self.vehicles is not None:
+            return (self.vehicles.n_followers, self.vehicles.n_followers)
+        assert self.randomization is not None
+        return self.randomization.n_followers
+
+    @property
+    def max_followers(self) -> int:
+        """The largest platoon this scenario can produce (``possible_agents``)."""
+        return self.n_followers_range[1]
+
+    def _graph_in_degree(self) -> int:
+        if self.vehicles is None:
+            assert self.randomization is not None
+            return self.randomization.max_in_degree
+        return self.fixed_graph().max_in_degree
+
+    @property
+    def neighbor_slots(self) -> int:
+        """Observation slots for follower neighbours."""
+        return self._graph_in_degree() if self.observation_slots is None else self.observation_slots
+
+    def fixed_graph(self) -> CommunicationGraph:
+        """The graph of a fixed-vehicle scenario."""
+        assert self.vehicles is not None
+        if isinstance(self.graph, CommunicationGraph):
+            return self.graph
+        comm = True if self.inputs_communicated is None else self.inputs_communicated
+        return CommunicationGraph.named(str(self.graph), self.vehicles.n_followers, comm)
+
+    # -- sampling --------------------------------------------------------------------------------
+    def sample(self, rng: np.random.Generator) -> PlatoonInstance:
+        """The platoon of the next episode (fixed scenarios use no random numbers)."""
+        family = get_uncertainty_family(self.uncertainty)
+        if self.vehicles is not None:
+            v = self.vehicles
+            n = v.n_followers
+            if self.coefficients is not None:
+                followers = np.array(self.coefficients)
+            elif n == len(PAPER_COEFFICIENTS):
+                followers = np.array(PAPER_COEFFICIENTS)
+            else:
+                followers = np.zeros((n, 2))
+            coefficients = np.vstack([np.zeros((1, 2)), followers])
+            plant = PlantParameters(
+                np.array(v.a1), np.array(v.a2), np.array(v.b1), np.array(v.x0), family, coefficients
+            )
+            return PlatoonInstance(plant, self.fixed_graph())
+        return self._sample_random(rng, family)
+
+    def _sample_random(self, rng: np.random.Generator, family) -> PlatoonInstance:
+        cfg = self.randomization
+        assert cfg is not None
+        n = int(rng.integers(cfg.n_followers[0], cfg.n_followers[1] + 1))
+        a1 = rng.uniform(*cfg.a1, size=n)
+        a2 = rng.uniform(*cfg.a2, size=n)
+        b1 = rng.uniform(*cfg.b1, size=n)
+        x0 = np.stack(
+            [rng.uniform(*cfg.position, size=n), rng.uniform(*cfg.velocity, size=n)], axis=-1
+        )
+        coefficients = rng.uniform(*cfg.coefficient, size=(n, 2))
+        usable = [
+            t
+            for t in cfg.topologies
+            if t == "random" or CommunicationGraph.named(t, n).max_in_degree <= cfg.max_in_degree
+        ]
+        topology = usable[int(rng.integers(len(usable)))]
+        comm = True if self.inputs_communicated is None else self.inputs_communicated
+        if topology == "random":
+            graph = random_graph(rng, n, cfg.max_in_degree, comm)
+        else:
+            graph = CommunicationGraph.named(topology, n, comm)
+        la1, la2, lb1, lx0 = LEADER
+        plant = PlantParameters(
+            np.concatenate([[la1], a1]),
+            np.concatenate([[la2], a2]),
+            np.concatenate([[lb1], b1]),
+            np.vstack([np.array(lx0)[None], x0]),
+            family,
+            np.vstack([np.zeros((1, 2)), coefficients]),
+        )
+        return PlatoonInstance(plant, graph)
+
+
+SCENARIOS: dict[str, ScenarioConfig] = {
+    "paper": ScenarioConfig(name="paper"),
+    "paper-estimation": ScenarioConfig(name="paper-estimation", inputs_communicated=False),
+    "paper-comm-loss": ScenarioConfig(name="paper-comm-loss", comm_loss_prob=0.3),
+    "paper-dag": ScenarioConfig(name="paper-dag", graph="dag"),
+    "random": ScenarioConfig(
+        name="random", vehicles=None, randomization=RandomizationConfig(), graph="random"
+    ),
+    "random-size": ScenarioConfig(
+        name="random-size",
+        vehicles=None,
+        randomization=RandomizationConfig(n_followers=(4, 8)),
+        graph="random",
+    ),
+}
+
+
+def make_scenario(
+    spec: str | ScenarioConfig | dict[str, Any] = "paper", **overrides: Any
+) -> ScenarioConfig:
+    """A scenario by name (:data:`SCENARIOS`), dict, or object, with field overrides.
+
+    Overrides that belong to the randomization (for example ``n_followers=6`` or
+    ``topologies=("chain",)``) are applied to ``randomization``. Unknown names or keys are a
+    ``ValueError`` that lists the valid ones.
+    """
+    if isinstance(spec, ScenarioConfig):
+        base = spec
+    elif isinstance(spec, str):
+        if spec not in SCENARIOS:
+            raise ValueError(f"unknown scenario {spec!r}; choose one of {sorted(SCENARIOS)}")
+        base = SCENARIOS[spec]
+    elif isinstance(spec, dict):
+        # {"scenario": "paper", **overrides}, or the fields of a ScenarioConfig.
+        fields_ = dict(spec)
+        if "scenario" in fields_:
+            return make_scenario(fields_.pop("scenario"), **fields_, **overrides)
+        return make_scenario(from_dict(ScenarioConfig, fields_), **overrides)
+    else:
+        raise ValueError(f"cannot make a scenario from {spec!r}")
+    if not overrides:
+        return base
+    own = {f.name for f in dataclasses.fields(ScenarioConfig)}
+    rand_keys = {f.name for f in dataclasses.fields(RandomizationConfig)}
+    scenario_changes = {k: v for k, v in overrides.items() if k in own}
+    rand_changes = {k: v for k, v in overrides.items() if k in rand_keys and k not in own}
+    unknown = sorted(set(overrides) - own - rand_keys)
+    if unknown:
+        raise ValueError(
+            f"unknown scenario key(s) {unknown}; valid keys: {sorted(own)} and, for randomized "
+            f"scenarios, {sorted(rand_keys)}"
+        )
+    if rand_changes:
+        if base.randomization is None:
+            raise ValueError(f"{sorted(rand_changes)} apply to randomized scenarios only")
+        if isinstance(rand_changes.get("n_followers"), int):
+            rand_changes["n_followers"] = (rand_changes["n_followers"],) * 2
+        scenario_changes["randomization"] = dataclasses.replace(base.randomization, **rand_changes)
+    if "reference" in scenario_changes:
+        scenario_changes["reference"] = make_reference(scenario_changes["reference"])
+    return dataclasses.replace(base, **scenario_changes)

@@ -1,0 +1,360 @@
+"""The decision process of ``B`` platoons as arrays: the engine behind every env of the package.
+
+:class:`PlatoonBatch` integrates the plant (:mod:`platoon_env.dynamics`), gathers each
+follower's local observation (:mod:`platoon_env.observations`), computes rewards and detects
+divergence, all as numpy calls over every vehicle of every platoon at once. The PettingZoo
+``ParallelEnv`` is its ``B = 1`` view with dicts; the batched env steps ``B`` platoons through it.
+Because the arithmetic is element-wise, platoon ``b`` of a batch follows exactly the trajectory it
+would follow alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from platoon_env.config import EnvConfig
+from platoon_env.dynamics import RK4Integrator, stack_plants
+from platoon_env.observations import OWN, SLOT, ObservationLayout
+from platoon_env.scenarios import PlatoonInstance, ScenarioConfig
+
+_MASK64 = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """A counter-based hash (SplitMix64): uint64 -> uint64, vectorized."""
+    with np.errstate(over="ignore"):
+        z = x + np.uint64(0x9E3779B97F4A7C15)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return z ^ (z >> np.uint64(31))
+
+
+@dataclass(frozen=True, eq=False)
+class KnownParameters:
+    """What the paper lets a controller know (everything else about the plant is unknown).
+
+    Attributes
+    ----------
+    b1 : ndarray, shape (..., N)
+        Followers' input gains ``b_i = [0, b1_i]`` (known, hence ``sgn k*_ri = +1``).
+    leader_a1, leader_a2, leader_b1 : ndarray, shape (...)
+        The reference model ``A_0 = [[0, 1], [a1_0, a2_0]]``, ``b_0 = [0, b1_0]`` (a design
+        choice, known to every follower).
+    control_period : float
+        Sampling period [s] of the controller.
+    u_max : float
+        Input bound (an action ``a`` is the input ``u_max * a``).
+    layout : ObservationLayout
+        Where each quantity sits in the observation.
+    """
+
+    b1: np.ndarray
+    leader_a1: np.ndarray
+    leader_a2: np.ndarray
+    leader_b1: np.ndarray
+    control_period: float
+    u_max: float
+    layout: ObservationLayout
+
+    def __getitem__(self, index: int) -> KnownParameters:
+        return KnownParameters(
+            self.b1[index],
+            self.leader_a1[index],
+            self.leader_a2[index],
+            self.leader_b1[index],
+            self.control_period,
+            self.u_max,
+            self.layout,
+        )
+
+
+def scenario_weight_bound(scenario: ScenarioConfig) -> float:
+    """Largest edge weight a scenario can produce (drawn graphs have unit weights)."""
+    if scenario.vehicles is None:
+        return 1.0
+    return max(1.0, float(scenario.fixed_graph().adjacency.max()))
+
+
+class PlatoonBatch:
+    """``B`` platoons of ``N`` followers stepped together.
+
+    Parameters
+    ----------
+    scenario : ScenarioConfig
+        Used for the reference, the observation slots and the communication-loss probability.
+    config : EnvConfig
+        Control period, sub-steps, action repeat, reward weights, bounds.
+    instances : list of PlatoonInstance
+        One platoon per batch entry, all with the same number of followers.
+    dtype : numpy dtype
+        Floating type of the plant state (float64 default, float32 optional).
+    """
+
+    def __init__(
+        self,
+        scenario: ScenarioConfig,
+        config: EnvConfig,
+        instances: list[PlatoonInstance],
+        dtype: np.dtype = np.float64,
+    ):
+        self.scenario = scenario
+        self.config = config
+        self.dtype = np.dtype(dtype)
+        self.layout = ObservationLayout(scenario.neighbor_slots)
+        self.batch_size = len(instances)
+        self.n_followers = instances[0].plant.n_followers
+        self.loss_prob = float(scenario.comm_loss_prob)
+        b, n, d = self.batch_size, self.n_followers, self.layout.slots
+        self.integrator = RK4Integrator(
+            stack_plants([inst.plant for inst in instances]),
+            scenario.reference,
+            config.control_period,
+            config.substeps,
+            dtype=self.dtype,
+        )
+        # Graph tables, one row per platoon. Each follower gathers D follower-neighbour slots
+        # and, last, a leader slot; empty slots point to a zero row (see ``signals``).
+        self._flat_index = np.zeros((b, n, d + 1), dtype=np.intp)
+        self._comm = np.zeros((b, n, d), dtype=bool)
+        # a_ij per slot and the in-degree, broadcast to (B, N, 2) for same-shape arithmetic.
+        self._slot_weight = np.zeros((d + 1, b, n, 2), dtype=self.dtype)
+        self._degree = np.zeros((b, n, 2), dtype=self.dtype)
+        # Observations are assembled here; the constant entries (weights) are written once.
+        self._obs_buffer = np.zeros((b, n, self.layout.size), dtype=np.float32)
+        self.loss_keys = np.zeros(b, dtype=np.uint64)
+        self.graphs = [inst.graph for inst in instances]
+        self._set_graphs(instances, np.arange(b))
+        self.received = self._comm.copy()
+        self._received_f = self.received.astype(self.dtype)
+        self._constant_r = scenario.reference.is_constant
+        # (p, v, u) of every vehicle plus one zero row that empty neighbour slots point to.
+        self.signals = np.zeros((b, n + 2, 3), dtype=self.dtype)
+        if self._constant_r:
+            self.signals[:, 0, 2] = scenario.reference.value
+        # Running-cost weights with the reward's sign and the period folded in.
+        tau = config.control_period
+        weights = np.array([-tau * config.position_weight, -tau * config.velocity_weight])
+        self._error_weights = np.broadcast_to(weights, (b, n, 2)).astype(self.dtype)
+        self._effort_weight = np.full((b, n), -tau * config.effort_weight, dtype=self.dtype)
+        self.observation_space = self.layout.space(
+            state_bound=config.divergence_bound,
+            input_bound=config.u_max,
+            reference_bound=scenario.reference.bound,
+            weight_bound=scenario_weight_bound(scenario),
+        )
+        self._make_views()
+        self.integrator.reset()
+        self._refresh()
+
+    # -- set-up ----------------------------------------------------------------------------------
+    def _set_graphs(self, instances: list[PlatoonInstance], index: np.ndarray) -> None:
+        n, d = self.n_followers, self.layout.slots
+        for b, inst in zip(index, instances):
+            graph = inst.graph
+            if graph.n_followers != n:
+                raise ValueError(
+                    f"every platoon of a batch needs {n} followers, "
+                    f"got one with {graph.n_followers}"
+                )
+            nbr, weight, comm = graph.neighbor_table(d)
+            leader_weight = graph.leader_weight
+            zero_row = n + 1
+            index = np.concatenate(
+                [
+                    np.where(weight > 0, nbr, zero_row),
+                    np.where(leader_weight > 0, 0, zero_row)[:, None],
+                ],
+                axis=1,
+            )
+            self._flat_index[b] = index + b * (n + 2)  # rows of signals.reshape(-1, 3)
+            self._comm[b] = comm
+            self.graphs[b] = graph
+            all_weights = np.concatenate([weight, leader_weight[:, None]], axis=1)
+            self._slot_weight[:, b] = all_weights.T[..., None]
+            self._degree[b] = all_weights.sum(axis=1)[:, None]
+            obs = self._obs_buffer[b]
+            obs[:, 5] = graph.leader_weight
+            slots = obs[:, OWN:].reshape(n, d, SLOT)
+            slots[..., 0] = weight
+            slots[..., 3] = comm
+        self._all_communicated = bool(
+            self._comm[self._slot_weight[:d, ..., 0].transpose(1, 2, 0) > 0].all()
+        )
+
+    def load(
+        self, instances: list[PlatoonInstance], index: np.ndarray, loss_keys: np.ndarray
+    ) -> None:
+        """Replace platoons ``index`` by ``instances`` and put them at their initial state."""
+        index = np.asarray(index)
+        plants = stack_plants([inst.plant for inst in instances])
+        if plants.n_followers != self.n_followers:
+            raise ValueError(f"every platoon of a batch needs {self.n_followers} followers")
+        self.integrator.set_plant(plants, index)
+        self._set_graphs(instances, index)
+        self.reset(index, loss_keys)
+
+    def reset(self, index: np.ndarray | None = None, loss_keys: np.ndarray | None = None) -> None:
+        """Put platoons (all, or ``index``) at their initial state, inputs zero."""
+        sel = slice(None) if index is None else index
+        self.integrator.reset(index)
+        self.received[sel] = self._comm[sel]
+        self._received_f[sel] = self.received[sel]
+        self.signals[sel, 1:-1, 2] = 0.0
+        if loss_keys is not None:
+            self.loss_keys[sel] = loss_keys
+        self._refresh()
+
+    # -- hot path --------------------------------------------------------------------------------
+    def _make_views(self) -> None:
+        """Views into the persistent buffers, made once: slicing costs as much as arithmetic
+        on arrays this small. (Rebuilt after unpickling, since views do not survive it.)"""
+        sig, obs = self.signals, self._obs_buffer
+        b, n, d = self.batch_size, self.n_followers, self.layout.slots
+        self._v_sig_p = sig[:, :-1, 0]
+        self._v_sig_v = sig[:, :-1, 1]
+        self._v_sig_r = sig[:, 0, 2]
+        self._v_sig_u = sig[:, 1:-1, 2]
+        self._v_own = sig[:, 1:-1, :]
+        self._v_own_state = sig[:, 1:-1, :2]
+        self._v_leader_state = sig[:, :1, :2]
+        self._v_sig_rows = sig.reshape(-1, 3)
+        self._v_weights = list(self._slot_weight)
+        self._v_obs_own = obs[..., 0:3]
+        self._v_obs_error = obs[..., 3:5]
+        self._v_obs_leader = obs[..., 6:9]
+        slots = obs[..., OWN:].reshape(b, n, d, SLOT)
+        self._v_obs_slot_state = slots[..., 1:3]
+        self._v_obs_slot_received = slots[..., 3]
+        self._v_obs_slot_input = slots[..., 4]
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if not k.startswith("_v_")}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._make_views()
+
+    def _refresh(self) -> None:
+        """Gather neighbours and the synchronization error from the current state.
+
+        ``signals[b, k] = (p_k, v_k, u_k)`` for every vehicle (the leader's ``u`` is ``r``);
+        ``neighbors`` holds it for every follower's slots, shape (B, N, D + 1, 3), the leader
+        slot last.
+        """
+        self._v_sig_p[...] = self.integrator.p
+        self._v_sig_v[...] = self.integrator.v
+        if not self._constant_r:
+            self._v_sig_r[...] = self.integrator.reference(self.integrator.t)
+        nb = self._v_sig_rows[self._flat_index]
+        e = self._degree * self._v_own_state
+        for k, w in enumerate(self._v_weights):
+            e -= w * nb[:, :, k, :2]
+        self.neighbors = nb
+        self.last_error = e
+
+    def sync_error(self) -> np.ndarray:
+        """``e_i = sum_j a_ij (x_i - x_j)`` (leader included) of every follower, shape (B, N, 2)."""
+        return self.last_error
+
+    def _draw_losses(self) -> None:
+        """Which communicated inputs arrive this period: a hash of (episode key, period, link)."""
+        _, n, d = self._comm.shape
+        link = np.arange(n * d, dtype=np.uint64).reshape(1, n, d)
+        steps = self.integrator.steps.astype(np.uint64)[:, None, None]
+        counter = self.loss_keys[:, None, None] ^ _splitmix64(steps * np.uint64(n * d + 1) + link)
+        uniform = (_splitmix64(counter) >> np.uint64(11)).astype(np.float64) * (1.0 / 2**53)
+        self.received = self._comm & (uniform >= self.loss_prob)
+        self._received_f = self.received.astype(self.dtype)
+
+    def step(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Hold inputs ``u`` (B, N) [physical units] for ``action_repeat`` control periods.
+
+        Returns
+        -------
+        reward : ndarray, shape (B, N)
+            ``-sum over periods of tau (w_p e_p^2 + w_v e_v^2 + w_u u^2)``.
+        largest : ndarray, shape (B,)
+            :meth:`largest_state`: the platoon diverged unless ``largest <= divergence_bound``
+            (a NaN fails the comparison too).
+        """
+        effort = u * u * self._effort_weight
+        self._v_sig_u[...] = u
+        reward = None
+        for _ in range(self.config.action_repeat):
+            self.integrator.step(u)
+            self._refresh()
+            e = self.last_error
+            sq = e * e * self._error_weights
+            period_reward = sq[..., 0] + sq[..., 1] + effort
+            reward = period_reward if reward is None else reward + period_reward
+        if self.loss_prob > 0.0:
+            self._draw_losses()
+        return reward, self.largest_state()
+
+    def largest_state(self) -> np.ndarray:
+        """``max |p|, |v|`` over the vehicles of every platoon, shape (B,) (NaN if any is NaN)."""
+        return np.maximum.reduce(np.abs(self.signals[:, :-1, :2]), axis=(1, 2))
+
+    def diverged(self) -> np.ndarray:
+        """Platoons with a state beyond ``divergence_bound`` or not finite, shape (B,)."""
+        return ~(self.largest_state() <= self.config.divergence_bound)  # NaN counts
+
+    def observe(self, clip: bool = False) -> np.ndarray:
+        """Every follower's observation, shape (B, N, 9 + 5 D), float32.
+
+        ``clip`` projects it into :attr:`observation_space` (NaN to 0); needed only after
+        divergence, when a state may have left the bounds.
+        """
+        self._v_obs_own[...] = self._v_own
+        self._v_obs_error[...] = self.last_error
+        self._v_obs_leader[...] = self.neighbors[:, :, -1, :]  # (p0, v0, r), or the zero row
+        if self.layout.slots:
+            nb = self.neighbors[:, :, :-1]  # follower slots
+            self._v_obs_slot_state[...] = nb[..., :2]  # empty slots gathered the zero row
+            if self.loss_prob > 0.0:
+                self._v_obs_slot_received[...] = self.received
+                self._v_obs_slot_input[...] = self._received_f * nb[..., 2]
+            elif self._all_communicated:
+                self._v_obs_slot_input[...] = nb[..., 2]
+            else:  # received flags are the constant link flags already in the buffer
+                self._v_obs_slot_input[...] = self._received_f * nb[..., 2]
+        obs = self._obs_buffer.copy()
+        if clip:
+            space = self.observation_space
+            np.clip(np.nan_to_num(obs, copy=False), space.low, space.high, out=obs)
+        return obs
+
+    # -- read-outs -------------------------------------------------------------------------------
+    def known_parameters(self) -> KnownParameters:
+        """Controller-known quantities of every platoon (shapes (B, N) and (B,))."""
+        plant = self.integrator.plant
+        return KnownParameters(
+            np.array(plant.b1[:, 1:], dtype=np.float64),
+            np.array(plant.a1[:, 0], dtype=np.float64),
+            np.array(plant.a2[:, 0], dtype=np.float64),
+            np.array(plant.b1[:, 0], dtype=np.float64),
+            self.config.control_period,
+            self.config.u_max,
+            self.layout,
+        )
+
+    @property
+    def state(self) -> np.ndarray:
+        """States of every vehicle, leader at index 0, shape (B, N+1, 2)."""
+        return self.integrator.state
+
+    @property
+    def last_input(self) -> np.ndarray:
+        """Inputs applied over the last control period, shape (B, N)."""
+        return self.signals[:, 1:-1, 2].copy()
+
+    @property
+    def time(self) -> np.ndarray:
+        """Time since reset [s] of every platoon, shape (B,)."""
+        return self.integrator.t
+
+    def tracking_error(self) -> np.ndarray:
+        """``x_i - x_0`` of every follower, shape (B, N, 2) (the true error, for infos/metrics)."""
+        return self._v_own_state - self._v_leader_state
