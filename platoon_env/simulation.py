@@ -58,6 +58,24 @@ class KnownParameters:
     u_max: float
     layout: ObservationLayout
 
+    @property
+    def is_batched(self) -> bool:
+        return np.ndim(self.b1) == 2
+
+    def batched(self) -> KnownParameters:
+        """The same with a leading batch axis of size 1 (unchanged if already batched)."""
+        if self.is_batched:
+            return self
+        return KnownParameters(
+            np.asarray(self.b1)[None],
+            np.asarray(self.leader_a1)[None],
+            np.asarray(self.leader_a2)[None],
+            np.asarray(self.leader_b1)[None],
+            self.control_period,
+            self.u_max,
+            self.layout,
+        )
+
     def __getitem__(self, index: int) -> KnownParameters:
         return KnownParameters(
             self.b1[index],
