@@ -1,0 +1,70 @@
+"""Environment options shared by every training script (SB3, RLlib) and by evaluation.
+
+A flat dataclass of plain types so that ``tyro`` turns it into command-line flags and RLlib can
+pass it through ``env_config`` as a dict; :meth:`EnvOptions.env_kwargs` maps it onto the typed
+configs of the env (:class:`platoon_env.config.EnvConfig` and scenario overrides), which do the
+validation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from platoon_env.config import from_dict
+from platoon_env.env import PlatoonParallelEnv
+
+
+@dataclass(frozen=True)
+class EnvOptions:
+    """Scenario, decision period and reward of the environment a policy is trained/evaluated in.
+
+    Attributes
+    ----------
+    scenario : str
+        A name of :data:`platoon_env.scenarios.SCENARIOS`.
+    action_repeat : int
+        Control periods per decision: a learning agent's decision period is
+        ``action_repeat * control_period`` (SPEC section 5: a 0.01 s decision with discount
+        0.99 looks only ~1 s ahead).
+    control_period : float
+        The plant's control period [s] (the baseline acts every period).
+    horizon : float
+        Episode length [s].
+    u_max : float
+        Input bound (actions in [-1, 1] are scaled by it).
+    position_weight, velocity_weight, effort_weight : float
+        Reward weights (see :class:`platoon_env.config.EnvConfig`).
+    n_followers : int or None
+        Platoon size of randomized scenarios (None: the scenario's default).
+    """
+
+    scenario: str = "paper"
+    action_repeat: int = 1
+    control_period: float = 0.01
+    horizon: float = 40.0
+    u_max: float = 50.0
+    position_weight: float = 1.0
+    velocity_weight: float = 1.0
+    effort_weight: float = 1e-3
+    n_followers: int | None = None
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> EnvOptions:
+        """From a plain dict (RLlib ``env_config``, JSON); an unknown key is a ``ValueError``."""
+        return from_dict(cls, values)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def env_kwargs(self, **changes: Any) -> dict[str, Any]:
+        """Keyword arguments of :class:`~platoon_env.env.PlatoonParallelEnv` (and batched env)."""
+        options = dataclasses.replace(self, **changes) if changes else self
+        kwargs = {k: v for k, v in options.to_dict().items() if v is not None}
+        return kwargs
+
+    def parallel_env(self, **changes: Any) -> PlatoonParallelEnv:
+        """A ParallelEnv with these options (``changes`` override fields, e.g. ``horizon=5``)."""
+        extra = {k: changes.pop(k) for k in ("render_mode", "max_cycles") if k in changes}
+        return PlatoonParallelEnv(**self.env_kwargs(**changes), **extra)
