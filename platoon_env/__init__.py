@@ -5,6 +5,7 @@ et al. The environment package needs only numpy, scipy, gymnasium, pettingzoo an
 """
 
 from platoon_env import platoon_v0
+from platoon_env.centralized_env import PlatoonCentralizedEnv, register_envs
 from platoon_env.config import EnvConfig
 from platoon_env.dynamics import PlantParameters
 from platoon_env.env import PlatoonParallelEnv
@@ -21,6 +22,8 @@ from platoon_env.simulation import KnownParameters, PlatoonBatch
 
 __version__ = "0.1.0"
 
+register_envs()  # gymnasium.make("platoon_env/PlatoonCentralized-v0")
+
 __all__ = [
     "SCENARIOS",
     "TOPOLOGIES",
@@ -30,6 +33,7 @@ __all__ = [
     "ObservationLayout",
     "PlantParameters",
     "PlatoonBatch",
+    "PlatoonCentralizedEnv",
     "PlatoonParallelEnv",
     "RandomizationConfig",
     "ScenarioConfig",
