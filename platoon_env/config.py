@@ -42,6 +42,10 @@ def _positive_int(name: str, value: int) -> None:
         raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
 
 
+MAX_MAGNITUDE = 1e30
+"""Largest ``u_max`` and ``divergence_bound`` [SI units]: float32 observations hold them."""
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Settings of the decision process around the plant.
@@ -60,7 +64,8 @@ class EnvConfig:
         Episode length [s]; ``max_cycles = round(horizon / (action_repeat * control_period))``
         unless ``max_cycles`` is given to the env.
     u_max : float
-        Input bound: an action ``a`` in [-1, 1] is the input ``u = u_max * a``.
+        Input bound: an action ``a`` in [-1, 1] is the input ``u = u_max * a``; at most
+        :data:`MAX_MAGNITUDE`, like ``divergence_bound`` (both appear in float32 observations).
     position_weight, velocity_weight : float
         Weights of the squared local synchronization error ``e_i = sum_j a_ij (x_i - x_j)`` in
         the running cost.
@@ -89,6 +94,12 @@ class EnvConfig:
         for name in ("position_weight", "velocity_weight", "effort_weight"):
             _positive(name, getattr(self, name), allow_zero=True)
         _positive("divergence_bound", self.divergence_bound)
+        for name in ("u_max", "divergence_bound"):  # both are observed, in float32
+            if getattr(self, name) > MAX_MAGNITUDE:
+                raise ValueError(
+                    f"{name} must be <= {MAX_MAGNITUDE:g} (observations are float32), "
+                    f"got {getattr(self, name)!r}"
+                )
         if self.horizon < self.decision_period:
             raise ValueError(
                 f"horizon {self.horizon} s is shorter than one decision period "

@@ -19,6 +19,9 @@ from platoon_env.scenarios import ScenarioConfig, make_scenario
 from platoon_env.simulation import KnownParameters, PlatoonBatch
 
 _ENV_KEYS = {f.name for f in dataclasses.fields(EnvConfig)}
+# Lowest reward of a terminal step: the most negative float32, so that it stays finite in the
+# float32 buffers of RL libraries.
+_REWARD_FLOOR = float(-np.finfo(np.float32).max)
 
 
 def split_env_kwargs(
@@ -82,7 +85,8 @@ class PlatoonParallelEnv(ParallelEnv):
 
     ``-sum_k tau (w_p e_p^2 + w_v e_v^2 + w_u u_i^2)`` over the ``action_repeat`` control
     periods of the step (``tau`` the control period, ``e`` at the end of each period): an episode
-    return is minus the integral of the running cost, comparable across decision periods.
+    return is minus the integral of the running cost, comparable across decision periods. On a
+    terminal step whose state overflowed, the reward is clipped to ``-3.4e38`` (float32's lowest).
 
     ## Starting State
 
@@ -265,6 +269,8 @@ class PlatoonParallelEnv(ParallelEnv):
         terminated = not float(largest[0]) <= self._bound  # NaN fails <= too
         truncated = not terminated and self._cycles >= self.max_cycles
         obs = self._batch.observe(clip=terminated)[0]
+        if terminated:  # an overflowed state makes the cost inf or NaN (inf - inf): keep finite
+            reward = np.clip(np.nan_to_num(reward, nan=_REWARD_FLOOR), _REWARD_FLOOR, 0.0)
         agents = self.agents
         observations = dict(zip(agents, obs))
         rewards = dict(zip(agents, reward[0].tolist()))
@@ -285,8 +291,9 @@ class PlatoonParallelEnv(ParallelEnv):
         """Global state: ``[p_0, v_0, p_1, v_1, ...]`` of all vehicles (zero-padded), float32."""
         out = np.zeros(self.state_space.shape, dtype=np.float32)
         x = self._batch.state[0].ravel()
-        out[: x.size] = x
-        return np.clip(np.nan_to_num(out), self.state_space.low, self.state_space.high)
+        # Clipped in float64, before the cast: a diverged state may not fit in float32.
+        out[: x.size] = np.clip(np.nan_to_num(x), -self._bound, self._bound)
+        return out
 
     @property
     def plant(self) -> PlantParameters:
