@@ -1,0 +1,329 @@
+"""Parameter-shared multi-agent training with stable-baselines3: every follower is a VecEnv slot.
+
+:class:`PlatoonVecEnv` presents ``B`` platoons of ``N`` followers as an SB3
+:class:`~stable_baselines3.common.vec_env.VecEnv` of ``B * N`` slots, so a single-agent algorithm
+(PPO, SAC, TD3) trains one policy shared by all followers (parameter sharing). Slot ``k`` is
+follower ``k % N + 1`` of platoon ``k // N``: the ordering is fixed for the whole run
+(:attr:`PlatoonVecEnv.slot_agents`).
+
+Conventions (as SB3's own ``DummyVecEnv``):
+
+* **auto-reset**: a platoon whose episode ends (divergence: ``terminated``; horizon:
+  ``truncated``) is reset at once; its slots return the first observation of the new episode,
+  ``done = True``, and ``infos[k]["terminal_observation"]`` (the last observation of the old one)
+  and ``infos[k]["TimeLimit.truncated"]`` (truncated and not terminated, for bootstrapping).
+  A platoon ends all its followers' episodes at once.
+* **seeding**: ``seed(s)`` stores ``s + b`` for platoon ``b`` (one seed per platoon, as the
+  Gymnasium vector convention ``seed + i`` for sub-env ``i``); the next :meth:`reset` uses them,
+  later resets continue each platoon's generator. Same seed, same actions: identical rollouts.
+* **infos**: every slot's info carries its follower's ``tracking_error`` (``x_i - x_0``) and
+  ``applied_input`` (and ``base_action`` in residual mode); :attr:`reset_infos` after a reset.
+
+Two back ends, chosen by :func:`make_vec_env`:
+
+* ``"batched"``, the fast path: one :class:`platoon_env.vector_env.PlatoonVectorEnv` of ``B``
+  platoons stepped as arrays (numpy calls over all ``B * N`` followers at once).
+* ``"parallel"``, generic: ``B`` PettingZoo ParallelEnvs with the platoon API (a
+  :class:`~platoon_env.env.PlatoonParallelEnv` or a
+  :class:`~baselines.residual.ResidualParallelEnv`), stepped one after the other.
+
+The platoon size must be fixed (``random-size`` changes N per episode, hence the number of slots,
+which a VecEnv cannot): that is a ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
+
+from baselines.env_options import EnvOptions
+from baselines.residual import ResidualOptions
+from platoon_env.env import PlatoonParallelEnv
+
+
+def batched_env_available() -> bool:
+    """Whether the batched env (:mod:`platoon_env.vector_env`) is installed."""
+    return importlib.util.find_spec("platoon_env.vector_env") is not None
+
+
+class _BatchedBackend:
+    """One batched env of ``B`` platoons (fast path)."""
+
+    kind = "batched"
+
+    def __init__(self, env: Any):
+        raise NotImplementedError("the batched env has not landed yet")
+
+
+def make_batched_env(options, n_platoons, residual, **env_changes):
+    raise NotImplementedError("the batched env has not landed yet")
+
+
+class _ParallelBackend:
+    """``B`` ParallelEnvs with the platoon API, stepped in turn (generic path)."""
+
+    kind = "parallel"
+
+    def __init__(self, envs: Sequence[Any]):
+        if len(envs) == 0:
+            raise ValueError("PlatoonVecEnv needs at least one platoon env")
+        self.envs = list(envs)
+        first = self.envs[0]
+        self.agents = list(first.possible_agents)
+        for env in self.envs[1:]:
+            if list(env.possible_agents) != self.agents:
+                raise ValueError("every platoon env of a PlatoonVecEnv needs the same agents")
+        self.num_platoons = len(self.envs)
+        self.n_followers = len(self.agents)
+        self.observation_space = first.observation_space(self.agents[0])
+        self.action_space = first.action_space(self.agents[0])
+        self.obs_dim = int(self.observation_space.shape[0])
+        self._obs = np.zeros((self.num_platoons, self.n_followers, self.obs_dim), np.float32)
+
+    def _store(self, b: int, observations: dict[str, np.ndarray]) -> None:
+        if len(observations) != self.n_followers:
+            raise ValueError(
+                f"platoon {b} has {len(observations)} followers, the VecEnv has "
+                f"{self.n_followers} slots per platoon; the adapter needs a fixed platoon size "
+                "(use n_followers=... with a randomized scenario, not random-size)"
+            )
+        self._obs[b] = np.stack(list(observations.values()))
+
+    @staticmethod
+    def _info_arrays(infos: dict[str, dict[str, Any]]) -> dict[str, np.ndarray]:
+        values = list(infos.values())
+        out = {key: np.array([v[key] for v in values]) for key in values[0]}
+        return out
+
+    def reset(self, seeds: Sequence[int | None], options: Sequence[dict]) -> tuple:
+        infos = []
+        for b, env in enumerate(self.envs):
+            observations, info = env.reset(seed=seeds[b], options=options[b] or None)
+            self._store(b, observations)
+            infos.append(self._info_arrays(info))
+        return self._obs.copy(), infos
+
+    def step(self, actions: np.ndarray) -> tuple:
+        """Step every platoon with actions (B, N, 1); auto-reset the finished ones."""
+        b_n = (self.num_platoons, self.n_followers)
+        rewards = np.zeros(b_n, dtype=np.float32)
+        terminated = np.zeros(self.num_platoons, dtype=bool)
+        truncated = np.zeros(self.num_platoons, dtype=bool)
+        infos, final_obs, reset_infos = [], {}, {}
+        agents = self.agents
+        for b, env in enumerate(self.envs):
+            observations, reward, term, trunc, info = env.step(dict(zip(agents, actions[b])))
+            rewards[b] = np.fromiter(reward.values(), np.float64, len(reward))
+            terminated[b] = term[agents[0]]
+            truncated[b] = trunc[agents[0]]
+            infos.append(self._info_arrays(info))
+            self._store(b, observations)
+            if terminated[b] or truncated[b]:
+                final_obs[b] = self._obs[b].copy()
+                observations, info = env.reset()
+                self._store(b, observations)
+                reset_infos[b] = self._info_arrays(info)
+        return self._obs.copy(), rewards, terminated, truncated, infos, final_obs, reset_infos
+
+    def platoon_envs(self) -> list[Any]:
+        return self.envs
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+class PlatoonVecEnv(VecEnv):
+    """An SB3 VecEnv with one slot per (platoon, follower); see the module docstring.
+
+    Parameters
+    ----------
+    platoons : sequence of ParallelEnv, or a batched platoon env
+        ``B`` platoon ParallelEnvs (generic path) or one
+        :class:`platoon_env.vector_env.PlatoonVectorEnv` /
+        :class:`baselines.residual.ResidualVectorEnv` (fast path).
+    """
+
+    def __init__(self, platoons: Sequence[Any] | Any):
+        if isinstance(platoons, Sequence):
+            self.backend: Any = _ParallelBackend(platoons)
+        else:
+            self.backend = _BatchedBackend(platoons)
+        be = self.backend
+        self.num_platoons = be.num_platoons
+        self.n_followers = be.n_followers
+        self.agents: list[str] = list(be.agents)
+        #: ``(platoon, agent)`` of every slot, in slot order.
+        self.slot_agents: list[tuple[int, str]] = [
+            (b, a) for b in range(self.num_platoons) for a in self.agents
+        ]
+        self._actions: np.ndarray | None = None
+        #: Seconds spent in :meth:`step_wait` (the environment's share of a training loop).
+        self.step_time = 0.0
+        #: Calls of :meth:`step_wait`.
+        self.step_count = 0
+        super().__init__(be.num_platoons * be.n_followers, be.observation_space, be.action_space)
+
+    # -- helpers ---------------------------------------------------------------------------------
+    def _slot_infos(self, infos: list[dict[str, np.ndarray]]) -> list[dict[str, Any]]:
+        out: list[dict[str, Any]] = []
+        for platoon in infos:
+            keys = list(platoon)
+            columns = [list(platoon[k]) for k in keys]
+            out.extend(dict(zip(keys, row)) for row in zip(*columns))
+        return out
+
+    def _platoon_of(self, indices: VecEnvIndices) -> list[int]:
+        return [k // self.n_followers for k in self._get_indices(indices)]
+
+    # -- VecEnv API ------------------------------------------------------------------------------
+    def seed(self, seed: int | None = None) -> list[int | None]:
+        """Seed platoon ``b`` with ``seed + b`` at the next :meth:`reset`.
+
+        Returns the seed of every slot (its platoon's). ``None`` draws a seed, as SB3 does.
+        """
+        if seed is None:
+            seed = int(np.random.randint(0, np.iinfo(np.uint32).max, dtype=np.uint32))  # noqa: NPY002 (SB3's draw)
+        platoon_seeds = [seed + b for b in range(self.num_platoons)]
+        self._seeds = [platoon_seeds[b] for b, _ in self.slot_agents]
+        return list(self._seeds)
+
+    def reset(self) -> np.ndarray:
+        n = self.n_followers
+        seeds = [self._seeds[b * n] for b in range(self.num_platoons)]
+        options = [self._options[b * n] for b in range(self.num_platoons)]
+        obs, infos = self.backend.reset(seeds, options)
+        self.reset_infos = self._slot_infos(infos)
+        self._reset_seeds()
+        self._reset_options()
+        return obs.reshape(self.num_envs, -1)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = actions
+
+    def step_wait(self) -> VecEnvStepReturn:
+        if self._actions is None:
+            raise RuntimeError("step_wait() called without step_async()")
+        start = time.perf_counter()
+        actions = np.asarray(self._actions, dtype=np.float32).reshape(
+            self.num_platoons, self.n_followers, 1
+        )
+        self._actions = None
+        obs, rewards, terminated, truncated, infos, final_obs, reset_infos = self.backend.step(
+            actions
+        )
+        slot_infos = self._slot_infos(infos)
+        done_platoons = terminated | truncated
+        dones = np.repeat(done_platoons, self.n_followers)
+        n = self.n_followers
+        for b, last in final_obs.items():
+            timeout = bool(truncated[b] and not terminated[b])
+            for i in range(n):
+                info = slot_infos[b * n + i]
+                info["terminal_observation"] = last[i]
+                info["TimeLimit.truncated"] = timeout
+        if reset_infos:
+            for b, platoon in reset_infos.items():
+                self.reset_infos[b * n : (b + 1) * n] = self._slot_infos([platoon])
+        self.step_time += time.perf_counter() - start
+        self.step_count += 1
+        return obs.reshape(self.num_envs, -1), rewards.reshape(-1), dones, slot_infos
+
+    def close(self) -> None:
+        self.backend.close()
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        """Attribute of the platoon env of each slot (a platoon's followers share one env)."""
+        envs = self.backend.platoon_envs()
+        return [getattr(envs[b], attr_name) for b in self._platoon_of(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """Set an attribute of the platoon envs of the slots (once per platoon)."""
+        envs = self.backend.platoon_envs()
+        for b in dict.fromkeys(self._platoon_of(indices)):
+            setattr(envs[b], attr_name, value)
+
+    def env_method(
+        self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **kwargs: Any
+    ) -> list[Any]:
+        """Call a method of each slot's platoon env, once per platoon; results per slot."""
+        envs = self.backend.platoon_envs()
+        platoons = self._platoon_of(indices)
+        results = {
+            b: getattr(envs[b], method_name)(*method_args, **kwargs)
+            for b in dict.fromkeys(platoons)
+        }
+        return [results[b] for b in platoons]
+
+    def env_is_wrapped(
+        self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None
+    ) -> list[bool]:
+        """Platoon envs are PettingZoo envs, never Gymnasium wrappers: all False."""
+        return [False for _ in self._get_indices(indices)]
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        envs = self.backend.platoon_envs()
+        return [envs[b].render() for b in range(len(envs))]
+
+
+def env_kwargs(options: EnvOptions, **changes: Any) -> dict[str, Any]:
+    """Env keyword arguments of ``options`` with ``changes``: fields of :class:`EnvOptions`
+    replace the option, any other keyword (an ``EnvConfig`` field such as
+    ``divergence_bound``, a scenario override) is passed to the env as is."""
+    fields = set(options.to_dict())
+    own = {k: v for k, v in changes.items() if k in fields}
+    other = {k: v for k, v in changes.items() if k not in fields}
+    return {**options.env_kwargs(**own), **other}
+
+
+def make_vec_env(
+    options: EnvOptions,
+    n_platoons: int,
+    residual: ResidualOptions | None = None,
+    backend: str = "auto",
+    **env_changes: Any,
+) -> PlatoonVecEnv:
+    """A :class:`PlatoonVecEnv` of ``n_platoons`` platoons with the given env options.
+
+    Parameters
+    ----------
+    options : EnvOptions
+        Scenario, decision period (``action_repeat``), reward weights...
+    n_platoons : int
+        Platoons ``B``; the VecEnv has ``B * N`` slots.
+    residual : ResidualOptions or None
+        Residual RL on the base controller: the env then runs at ``action_repeat = 1`` and the
+        wrapper holds the agent's action for ``options.action_repeat`` control periods.
+    backend : {"auto", "batched", "parallel"}
+        ``auto``: the batched env when :mod:`platoon_env.vector_env` exists, else ParallelEnvs.
+    env_changes
+        Overrides of ``options`` fields (e.g. ``horizon=5.0``) or other env keywords
+        (:func:`env_kwargs`).
+    """
+    if isinstance(n_platoons, bool) or not isinstance(n_platoons, int) or n_platoons < 1:
+        raise ValueError(f"n_platoons must be an integer >= 1, got {n_platoons!r}")
+    if backend not in ("auto", "batched", "parallel"):
+        raise ValueError(f"backend must be 'auto', 'batched' or 'parallel', got {backend!r}")
+    if backend == "auto":
+        backend = "batched" if batched_env_available() else "parallel"
+    decision_period = int(env_changes.get("action_repeat", options.action_repeat))
+    if residual is not None:
+        env_changes = {**env_changes, "action_repeat": 1}
+    if backend == "batched":
+        return PlatoonVecEnv(make_batched_env(options, n_platoons, residual, **env_changes))
+    envs: list[Any] = []
+    for _ in range(n_platoons):
+        env = PlatoonParallelEnv(**env_kwargs(options, **env_changes))
+        if residual is not None:
+            from baselines.residual import ResidualParallelEnv
+
+            env = ResidualParallelEnv(env, residual.base, decision_period, residual.u_max)
+        envs.append(env)
+    return PlatoonVecEnv(envs)
