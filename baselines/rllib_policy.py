@@ -1,0 +1,331 @@
+"""An RLlib checkpoint as a :class:`~baselines.policy.PlatoonPolicy` (greedy actions).
+
+``scripts/train_rllib.py`` saves RLlib algorithm checkpoints (new API stack). This module loads
+the trained RLModules of such a checkpoint (``learner_group/learner/rl_module``) and, when the
+run normalized observations, the running mean/std of RLlib's ``MeanStdFilter`` connector
+(``env_runner/env_to_module_connector/MeanStdFilter``), so that an RLlib agent is evaluated with
+the same tools as every other controller::
+
+    policy = load_rllib_policy("runs/<run>/checkpoint")        # or the run directory
+    env = evaluation_options(policy.env_options).parallel_env()  # action_repeat = 1
+    obs, infos = env.reset(seed=0)
+    policy.reset(env, seed=0)
+    while env.agents:
+        obs, rewards, terminations, truncations, infos = env.step(policy(obs))
+
+As every learned agent of the project (:class:`~baselines.sb3_policy.SB3Policy`), the policy is
+run at the control period (``action_repeat = 1``, :func:`baselines.evaluation.evaluation_options`)
+and holds each decision over its training decision period (``action_repeat`` control periods);
+in an env that already repeats actions it holds each decision over
+``training action_repeat / env action_repeat`` env steps (one, in its training env).
+
+Actions are the deterministic ones RLlib's env runners take with ``explore=False``: the mode of
+the module's action distribution (the mean of its diagonal Gaussian), clipped to [-1, 1] (RLlib
+unsquashes normalized actions to the action space's bounds, which are [-1, 1] here). No Ray
+instance is needed to load or run the policy.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from baselines.env_options import EnvOptions
+from baselines.policy import PlatoonPolicy
+from baselines.rllib_env import SHARED_POLICY
+from platoon_env.dynamics import PlantParameters
+from platoon_env.simulation import KnownParameters
+
+METADATA_FILE = "platoon_rllib.json"
+"""The run record that ``scripts/train_rllib.py`` writes into every checkpoint."""
+
+POLICY_PREFIX = "rllib:"
+"""Spec prefix of RLlib checkpoints: ``rllib:<checkpoint path>`` (:func:`make_rllib_policy`)."""
+
+_MODULE_DIR = Path("learner_group", "learner", "rl_module")
+_CONNECTOR_DIR = Path("env_runner", "env_to_module_connector")
+_FILTER_DIR = _CONNECTOR_DIR / "MeanStdFilter"
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """The algorithm checkpoint directory of ``path`` (a checkpoint, or a run directory).
+
+    A run directory of ``scripts/train_rllib.py`` resolves to its final ``checkpoint/``.
+    """
+    path = Path(path).expanduser()
+    for candidate in (path, path / "checkpoint"):
+        if (candidate / _MODULE_DIR).is_dir():
+            return candidate
+    if not path.exists():
+        raise ValueError(f"RLlib checkpoint {str(path)!r} does not exist")
+    raise ValueError(
+        f"{str(path)!r} is not an RLlib algorithm checkpoint (no {_MODULE_DIR} inside) nor a run "
+        "directory of scripts/train_rllib.py (no checkpoint/ inside)"
+    )
+
+
+class _ObservationFilter:
+    """The frozen running mean/std of RLlib's ``MeanStdFilter``, vectorized over agents.
+
+    ``(x - mean) / (std + SMALL_NUMBER)`` clipped to ``[-clip, clip]``, per agent, as
+    ``ray.rllib.utils.filter.MeanStdFilter`` with ``update=False``.
+    """
+
+    def __init__(self, state: dict[str, dict[str, Any]], agents: list[str]):
+        from ray.rllib.utils.filter import RunningStat
+        from ray.rllib.utils.numpy import SMALL_NUMBER
+
+        missing = [a for a in agents if a not in state]
+        if missing:
+            raise ValueError(f"the checkpoint's MeanStdFilter has no statistics for {missing}")
+        first = state[agents[0]]
+        if any(
+            state[a][key] != first[key]
+            for a in agents
+            for key in ("de_mean_to_zero", "de_std_to_one", "clip_by_value")
+        ):
+            raise ValueError("the MeanStdFilter settings differ between agents")
+        stats = []
+        for agent in agents:
+            running = state[agent]["running_stats"]
+            if len(running) != 1:
+                raise ValueError(
+                    f"expected one running statistic per agent (a flat Box), got {len(running)}"
+                )
+            stats.append(RunningStat.from_state(running[0]))
+        dtype = np.float64
+        self.mean = np.stack([np.asarray(s.mean, dtype) for s in stats])  # (N_max, D)
+        self.scale = np.stack([np.asarray(s.std, dtype) for s in stats]) + SMALL_NUMBER
+        if not first["de_mean_to_zero"]:
+            self.mean[:] = 0.0
+        if not first["de_std_to_one"]:
+            self.scale[:] = 1.0
+        self.clip = first["clip_by_value"]
+        self.num_pushes = [int(s.num_pushes) for s in stats]
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        n = obs.shape[1]
+        x = (obs - self.mean[:n]) / self.scale[:n]
+        if self.clip:
+            np.clip(x, -self.clip, self.clip, out=x)
+        return x.astype(np.float32)
+
+
+class RLlibPolicy(PlatoonPolicy):
+    """Greedy actions of the RLModules of an RLlib checkpoint (stateless).
+
+    Parameters
+    ----------
+    checkpoint : str or Path
+        An algorithm checkpoint of ``scripts/train_rllib.py`` (or its run directory).
+
+    Attributes
+    ----------
+    checkpoint : Path
+        The resolved checkpoint directory.
+    record : dict
+        The run record (arguments, env options, decision period); empty for checkpoints not
+        written by ``scripts/train_rllib.py``.
+    module_ids : list of str
+        The RLModules: ``[SHARED_POLICY]`` for a shared policy, else one per follower.
+    decision_period : int
+        Control periods per decision in training (``action_repeat``; 1 without a record).
+    """
+
+    def __init__(self, checkpoint: str | Path):
+        from ray.rllib.core import Columns
+        from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
+
+        self.checkpoint = resolve_checkpoint(checkpoint)
+        meta = self.checkpoint / METADATA_FILE
+        self.record: dict[str, Any] = json.loads(meta.read_text()) if meta.exists() else {}
+        self._modules = MultiRLModule.from_checkpoint(str(self.checkpoint / _MODULE_DIR))
+        self.module_ids = sorted(self._modules.keys())
+        self._obs_key = Columns.OBS
+        self._logits_key = Columns.ACTION_DIST_INPUTS
+        self.shared = SHARED_POLICY in self.module_ids
+        if self.shared and len(self.module_ids) > 1:
+            raise ValueError(f"checkpoint has {self.module_ids}: a shared policy and others")
+        if "possible_agents" in self.record:
+            self.possible_agents: list[str] = list(self.record["possible_agents"])
+        elif self.shared:
+            raise ValueError(
+                f"{str(self.checkpoint)!r} has no {METADATA_FILE}: the agents of a shared "
+                "policy are unknown (train with scripts/train_rllib.py)"
+            )
+        else:
+            self.possible_agents = sorted(self.module_ids, key=_agent_index)
+        if not self.shared:
+            missing = [a for a in self.possible_agents if a not in self.module_ids]
+            if missing:
+                raise ValueError(f"checkpoint has no RLModule for {missing}")
+        modules = [self._modules[m] for m in self.module_ids]
+        spaces = {m.observation_space.shape for m in modules}
+        if len(spaces) != 1:
+            raise ValueError(f"the RLModules have different observation shapes {spaces}")
+        (self.obs_shape,) = spaces
+        for module in modules:
+            module.eval()
+        self._dist = {m: self._modules[m].get_inference_action_dist_cls() for m in self.module_ids}
+        self._filter = None
+        if (self.checkpoint / _FILTER_DIR).is_dir():
+            from ray.rllib.connectors.env_to_module import EnvToModulePipeline
+
+            pipeline = EnvToModulePipeline.from_checkpoint(str(self.checkpoint / _CONNECTOR_DIR))
+            state = pipeline.get_state()["MeanStdFilter"]
+            self._filter = _ObservationFilter(state, self.possible_agents)
+        elif self.record.get("norm_obs"):
+            raise ValueError(
+                f"the run normalized observations but {_FILTER_DIR} is missing from "
+                f"{str(self.checkpoint)!r}"
+            )
+        self.decision_period = int(self.record.get("decision_period", 1))
+        self._hold = self.decision_period
+        self._counter: np.ndarray | None = None
+        self._held: np.ndarray | None = None
+
+    # -- what the policy was trained on ---------------------------------------------------------
+    @property
+    def env_options(self) -> EnvOptions:
+        """The env options of the training run (scenario, decision period, reward)."""
+        if "env_options" not in self.record:
+            raise ValueError(f"{str(self.checkpoint)!r} has no {METADATA_FILE} with env options")
+        return EnvOptions.from_dict(self.record["env_options"])
+
+    @property
+    def decision_period_s(self) -> float:
+        """Seconds between two decisions in training (``action_repeat * control_period``)."""
+        if "decision_period_s" not in self.record:
+            raise ValueError(f"{str(self.checkpoint)!r} has no {METADATA_FILE}")
+        return float(self.record["decision_period_s"])
+
+    # -- PlatoonPolicy ---------------------------------------------------------------------------
+    def reset(self, env: Any, seed: int | None = None) -> None:
+        """Reset for ``env``; the hold is ``decision_period / env action_repeat`` env steps."""
+        config = getattr(env, "config", None)
+        repeat = int(getattr(config, "action_repeat", 1))
+        if self.decision_period % repeat != 0:
+            raise ValueError(
+                f"this agent decides every {self.decision_period} control period(s); an env with "
+                f"action_repeat={repeat} cannot hold that (use action_repeat=1 or a divisor)"
+            )
+        self._hold = self.decision_period // repeat
+        super().reset(env, seed=seed)
+
+    def reset_platoons(
+        self,
+        known: KnownParameters,
+        plant: PlantParameters | None = None,
+        index: np.ndarray | None = None,
+        seed: int | None = None,
+    ) -> None:
+        if "env_options" in self.record:
+            opts = self.env_options
+            if not np.isclose(known.u_max, opts.u_max) or not np.isclose(
+                known.control_period, opts.control_period
+            ):
+                raise ValueError(
+                    f"this agent was trained with u_max={opts.u_max}, control_period="
+                    f"{opts.control_period} s; the env has u_max={known.u_max}, control_period="
+                    f"{known.control_period} s (run it in an env with the agent's settings)"
+                )
+        if (known.layout.size,) != self.obs_shape:
+            raise ValueError(
+                f"this agent observes {self.obs_shape[0]} values per follower; the env's "
+                f"observation has {known.layout.size} ({known.layout.slots} neighbour slots): "
+                "the observation layouts differ (see policy.env_options for its scenario)"
+            )
+        b, n = np.shape(known.b1)
+        if n > len(self.possible_agents):
+            raise ValueError(
+                f"the env has {n} followers; the policy knows {len(self.possible_agents)} "
+                f"({self.possible_agents})"
+            )
+        if index is None or self._held is None or self._held.shape[:2] != (b, n):
+            self._counter = np.zeros(b, dtype=np.int64)
+            self._held = np.zeros((b, n, 1), dtype=np.float32)
+        else:
+            self._counter[index] = 0
+            self._held[index] = 0.0
+
+    # -- acting -----------------------------------------------------------------------------------
+    def _greedy(self, module_id: str, obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            out = self._modules[module_id].forward_inference({self._obs_key: torch.from_numpy(obs)})
+            dist = self._dist[module_id].from_logits(out[self._logits_key])
+            return dist.to_deterministic().sample().numpy()
+
+    def decide(self, obs: np.ndarray) -> np.ndarray:
+        """Greedy actions (B, N, 1) in [-1, 1] for observations (B, N, obs_dim), no holding."""
+        obs = np.asarray(obs)
+        if obs.ndim != 3 or obs.shape[2:] != self.obs_shape:
+            raise ValueError(
+                f"observations must have shape (B, N, {self.obs_shape[0]}), got {obs.shape}; "
+                "is the env the scenario the policy was trained on (see policy.env_options)?"
+            )
+        b, n, d = obs.shape
+        if n > len(self.possible_agents):
+            raise ValueError(
+                f"{n} followers observed; the policy knows {len(self.possible_agents)} "
+                f"({self.possible_agents})"
+            )
+        if not np.isfinite(obs).all():
+            raise ValueError("observations must be finite")
+        x = self._filter(obs) if self._filter is not None else obs.astype(np.float32)
+        if self.shared:
+            actions = self._greedy(SHARED_POLICY, np.ascontiguousarray(x.reshape(b * n, d)))
+            actions = actions.reshape(b, n, -1)
+        else:
+            actions = np.stack(
+                [
+                    self._greedy(agent, np.ascontiguousarray(x[:, i]))
+                    for i, agent in enumerate(self.possible_agents[:n])
+                ],
+                axis=1,
+            )
+        if actions.shape != (b, n, 1):
+            raise ValueError(f"the RLModule returned actions of shape {actions.shape[2:]}")
+        return np.clip(actions, -1.0, 1.0).astype(np.float32)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Actions (B, N, 1): a fresh greedy decision every ``hold`` calls, held in between."""
+        if self._held is None or self._counter is None:
+            raise ValueError("call reset(env) (or reset_platoons) before act()")
+        obs = np.asarray(obs)
+        if obs.shape[:2] != self._held.shape[:2]:
+            raise ValueError(
+                f"observations must have shape {(*self._held.shape[:2], self.obs_shape[0])} "
+                f"(the platoons of the last reset), got {obs.shape}"
+            )
+        due = self._counter == 0
+        if due.all():
+            self._held[:] = self.decide(obs)
+        elif due.any():
+            self._held[due] = self.decide(obs[due])
+        self._counter += 1
+        self._counter %= self._hold
+        return self._held.copy()
+
+    def __repr__(self) -> str:
+        return f"RLlibPolicy({str(self.checkpoint)!r}, modules={self.module_ids})"
+
+
+def _agent_index(agent: str) -> tuple[int, str]:
+    tail = agent.rsplit("_", 1)[-1]
+    return (int(tail), agent) if tail.isdigit() else (1 << 30, agent)
+
+
+def load_rllib_policy(path: str | Path) -> RLlibPolicy:
+    """Load a checkpoint (or run directory) of ``scripts/train_rllib.py`` as a policy."""
+    return RLlibPolicy(path)
+
+
+def make_rllib_policy(spec: str) -> RLlibPolicy:
+    """The policy of a spec ``rllib:<checkpoint path>`` (for the baselines' policy registry)."""
+    if not spec.startswith(POLICY_PREFIX) or len(spec) == len(POLICY_PREFIX):
+        raise ValueError(f"an RLlib policy spec is 'rllib:<checkpoint path>', got {spec!r}")
+    return RLlibPolicy(spec[len(POLICY_PREFIX) :])

@@ -1,0 +1,516 @@
+"""Train followers with PPO on Ray RLlib (new API stack), locally or on a Ray cluster.
+
+CleanRL-style: a dataclass of arguments parsed by ``tyro`` (the env flags are the shared
+:class:`baselines.env_options.EnvOptions`, ``--env.scenario``, ``--env.action-repeat``, ... as in
+``scripts/train.py``), a seeding block, a run name, TensorBoard scalars and a progress bar.
+
+Outputs under ``<output-dir>/<run-name>/``:
+
+* ``args.json``: every argument, the env options and the decision period [s];
+* ``checkpoint/``: the final RLlib algorithm checkpoint (with ``platoon_rllib.json``, the same
+  record, inside it), ``checkpoints/iter_XXXXXX/``: periodic ones;
+* ``progress.jsonl``: one line of metrics per training iteration;
+* TensorBoard event files.
+
+Evaluate a checkpoint with the project's tools through
+:func:`baselines.rllib_policy.load_rllib_policy` (or ``make_policy("rllib:<path>")``).
+
+Examples::
+
+    python scripts/train_rllib.py --env.scenario paper --env.action-repeat 10 \
+        --total-timesteps 200000 --num-env-runners 2
+    python scripts/train_rllib.py --address auto --num-env-runners 32 --seed 3   # on a cluster
+    python scripts/train_rllib.py --bench                                        # throughput
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import random
+import shlex
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import tyro
+
+from baselines.env_options import EnvOptions
+from baselines.rllib_env import (
+    ENV_NAME,
+    PlatoonMultiAgentEnv,
+    multi_agent_setup,
+    observation_filter_connector,
+    register,
+)
+from baselines.rllib_policy import METADATA_FILE, resolve_checkpoint
+
+
+@dataclass
+class Args:
+    """PPO on RLlib for the platoon followers. Budgets count agent-steps (one follower's decision),
+    as in ``scripts/train.py``."""
+
+    env: EnvOptions = field(default_factory=lambda: EnvOptions(action_repeat=10))
+    """scenario, decision period (action_repeat control periods), reward weights"""
+    exp_name: str = "rllib_ppo"
+    """experiment name (part of the run name)"""
+    run_name: str | None = None
+    """run name (default: scenario__rllib-ppo__exp_name__seed__time)"""
+    output_dir: str = "runs"
+    """where runs are written"""
+    seed: int = 1
+    """seed of Python, numpy, torch and RLlib (env runner k seeds its env with seed + k)"""
+    policy_mode: Literal["shared", "per-vehicle"] = "shared"
+    """one policy shared by all followers (parameter sharing) or one policy per vehicle"""
+    total_timesteps: int = 2_000_000
+    """training budget in agent-steps"""
+    num_iterations: int | None = None
+    """optional cap on the training iterations of this invocation (whichever budget ends first)"""
+    num_env_runners: int = 2
+    """remote sampling actors (0: sample in the driver process)"""
+    num_envs_per_env_runner: int = 1
+    """envs vectorized inside each env runner"""
+    address: str | None = None
+    """Ray cluster to join (``auto`` or ``HOST:PORT``); default: start a local Ray instance"""
+    num_cpus: int | None = None
+    """CPUs of the local Ray instance (default max(1, num_env_runners)); not with --address"""
+    resume_from: str | None = None
+    """continue training from this checkpoint (or run directory) of a run with the same env and
+    policy options; the budget counts the agent-steps of the restored run"""
+    torch_threads: int = 1
+    """torch.set_num_threads of the driver (the learner)"""
+    progress_bar: bool = True
+    """show a progress bar"""
+    tensorboard: bool = True
+    """write TensorBoard scalars to the run directory"""
+    checkpoint_every: int = 10
+    """save a checkpoint every this many iterations (0: only the final one)"""
+
+    # normalisation
+    norm_obs: bool = True
+    """normalise observations (RLlib's MeanStdFilter connector, per agent; saved in checkpoints)"""
+
+    # PPO
+    train_batch_size: int = 16_000
+    """agent-steps per training iteration (train_batch_size_per_learner)"""
+    minibatch_size: int = 2048
+    """SGD minibatch in agent-steps"""
+    n_epochs: int = 10
+    """SGD passes over each training batch"""
+    learning_rate: float = 3e-4
+    """Adam learning rate"""
+    gamma: float = 0.99
+    """discount per decision"""
+    gae_lambda: float = 0.95
+    """GAE lambda"""
+    clip_range: float = 0.2
+    """clipping of the probability ratio"""
+    vf_clip_param: float = 1e4
+    """clip of the value loss (RLlib's default 10 is far below the scale of these returns)"""
+    ent_coef: float = 0.0
+    """entropy bonus"""
+    max_grad_norm: float = 0.5
+    """gradient clipping (global norm)"""
+    net_arch: tuple[int, ...] = (64, 64)
+    """hidden layers of the actor and of the critic (tanh)"""
+
+    # benchmark
+    bench: bool = False
+    """instead of training: measure env steps/s of the bare env, the RLlib wrappers and RLlib
+    sampling with --bench-runners env runners; writes bench.json to the run directory"""
+    bench_steps: int = 4000
+    """env steps per measurement (per env runner when sampling)"""
+    bench_runners: tuple[int, ...] = (1, 2)
+    """numbers of env runners to measure sampling with"""
+
+
+# -- configuration ---------------------------------------------------------------------------------
+def ppo_config(args: Args, num_env_runners: int | None = None):
+    """The :class:`~ray.rllib.algorithms.ppo.PPOConfig` of ``args`` (env registered)."""
+    from ray.rllib.algorithms.ppo import PPOConfig
+
+    register()
+    policies, mapping = multi_agent_setup(args.env, args.policy_mode)
+    runners = args.num_env_runners if num_env_runners is None else num_env_runners
+    env_to_module = observation_filter_connector if args.norm_obs else None
+    return (
+        PPOConfig()
+        .environment(ENV_NAME, env_config=args.env.to_dict())
+        .env_runners(
+            num_env_runners=runners,
+            num_envs_per_env_runner=args.num_envs_per_env_runner,
+            rollout_fragment_length="auto",
+            env_to_module_connector=env_to_module,
+        )
+        .multi_agent(policies=policies, policy_mapping_fn=mapping, count_steps_by="agent_steps")
+        .rl_module(
+            model_config={
+                "fcnet_hiddens": list(args.net_arch),
+                "fcnet_activation": "tanh",
+                "vf_share_layers": False,
+            }
+        )
+        .training(
+            train_batch_size_per_learner=args.train_batch_size,
+            minibatch_size=args.minibatch_size,
+            num_epochs=args.n_epochs,
+            lr=args.learning_rate,
+            gamma=args.gamma,
+            lambda_=args.gae_lambda,
+            clip_param=args.clip_range,
+            vf_clip_param=args.vf_clip_param,
+            entropy_coeff=args.ent_coef,
+            grad_clip=args.max_grad_norm,
+            grad_clip_by="global_norm",
+        )
+        .debugging(seed=args.seed)
+    )
+
+
+def check_args(args: Args) -> None:
+    """Range checks (``ValueError`` naming the flag) before Ray starts."""
+    positive = {
+        "total_timesteps": args.total_timesteps,
+        "train_batch_size": args.train_batch_size,
+        "minibatch_size": args.minibatch_size,
+        "n_epochs": args.n_epochs,
+        "torch_threads": args.torch_threads,
+        "num_envs_per_env_runner": args.num_envs_per_env_runner,
+        "bench_steps": args.bench_steps,
+    }
+    for name, value in positive.items():
+        if value < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    if args.num_env_runners < 0:
+        raise ValueError(f"--num-env-runners must be >= 0, got {args.num_env_runners}")
+    if args.num_iterations is not None and args.num_iterations < 1:
+        raise ValueError(f"--num-iterations must be >= 1, got {args.num_iterations}")
+    if args.checkpoint_every < 0:
+        raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+    if args.address is not None and args.num_cpus is not None:
+        raise ValueError("--num-cpus sizes a local Ray instance; drop it with --address")
+    if not args.net_arch or min(args.net_arch) < 1:
+        raise ValueError(f"--net-arch must be positive integers, got {args.net_arch}")
+    if any(n < 0 for n in args.bench_runners):
+        raise ValueError(f"--bench-runners must be >= 0, got {args.bench_runners}")
+    PlatoonMultiAgentEnv(args.env).close()  # the env options are valid
+
+
+def run_record(args: Args) -> dict[str, Any]:
+    """Everything needed to rebuild the env and interpret a checkpoint (JSON-serialisable).
+
+    ``decision_period`` is in control periods (= ``env_options["action_repeat"]``), as in the
+    ``agent.json`` of ``scripts/train.py``; ``decision_period_s`` in seconds.
+    """
+    import ray
+
+    env = args.env.parallel_env()
+    record = {
+        "algo": "ppo",
+        "framework": "ray-rllib",
+        "ray_version": ray.__version__,
+        "command": shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+        "seed": args.seed,
+        "total_timesteps": args.total_timesteps,
+        "args": dataclasses.asdict(args),
+        "env_options": args.env.to_dict(),
+        "policy_mode": args.policy_mode,
+        "possible_agents": list(env.possible_agents),
+        "decision_period": env.config.action_repeat,
+        "decision_period_s": env.config.decision_period,
+        "control_period": env.config.control_period,
+        "norm_obs": args.norm_obs,
+    }
+    env.close()
+    return record
+
+
+# -- Ray -------------------------------------------------------------------------------------------
+def init_ray(args: Args, num_env_runners: int) -> bool:
+    """Start (or join) Ray unless it already runs; returns whether this call started it."""
+    import ray
+
+    if ray.is_initialized():
+        return False
+    if args.address is not None:
+        ray.init(address=args.address, include_dashboard=False)
+    else:
+        num_cpus = args.num_cpus if args.num_cpus is not None else max(1, num_env_runners)
+        ray.init(num_cpus=num_cpus, include_dashboard=False)
+    return True
+
+
+def _get(result: dict[str, Any], path: str, default: float = math.nan) -> Any:
+    value: Any = result
+    for key in path.split("/"):
+        if not isinstance(value, dict) or key not in value:
+            return default
+        value = value[key]
+    return value
+
+
+def iteration_metrics(result: dict[str, Any]) -> dict[str, float]:
+    """Scalars of one ``algo.train()`` result (NaN where RLlib did not report them).
+
+    ``episode_return_mean`` is RLlib's: the sum over followers of an episode's rewards (the
+    ``episode_return`` of :mod:`baselines.evaluation`); ``agent_return_mean`` the mean over
+    followers of their own returns.
+    """
+    agent_returns = _get(result, "env_runners/agent_episode_returns_mean", {})
+    agent_steps = _get(result, "env_runners/num_agent_steps_sampled_lifetime", {})
+    metrics = {
+        "iteration": float(result["training_iteration"]),
+        "agent_steps": float(sum(float(v) for v in agent_steps.values())),
+        "env_steps": float(_get(result, "env_runners/num_env_steps_sampled_lifetime")),
+        "episode_return_mean": float(_get(result, "env_runners/episode_return_mean")),
+        "agent_return_mean": (
+            float(np.mean([float(v) for v in agent_returns.values()]))
+            if agent_returns
+            else math.nan
+        ),
+        "episode_len_mean": float(_get(result, "env_runners/episode_len_mean")),
+        "num_episodes": float(_get(result, "env_runners/num_episodes", 0)),
+        "time_this_iter_s": float(result.get("time_this_iter_s", math.nan)),
+        "sample_time_s": float(_get(result, "timers/env_runner_sampling_timer")),
+        "learn_time_s": float(_get(result, "timers/learner_update_timer")),
+    }
+    for module_id, values in result.get("learners", {}).items():
+        if module_id.startswith("__") or not isinstance(values, dict):
+            continue
+        for key in ("policy_loss", "vf_loss", "entropy", "mean_kl_loss", "vf_explained_var"):
+            if key in values:
+                metrics[f"{module_id}/{key}"] = float(values[key])
+    return metrics
+
+
+def save_checkpoint(algo: Any, path: Path, record: dict[str, Any]) -> Path:
+    path = path.resolve()
+    path.mkdir(parents=True, exist_ok=True)
+    algo.save(str(path))
+    (path / METADATA_FILE).write_text(json.dumps(record, indent=2, default=str))
+    return path
+
+
+# -- training --------------------------------------------------------------------------------------
+def seed_everything(seed: int, torch_threads: int = 1) -> None:
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002 (the global generator, CleanRL-style)
+    torch.manual_seed(seed)
+    torch.set_num_threads(torch_threads)
+
+
+def make_run_dir(args: Args) -> Path:
+    name = args.run_name or (
+        f"{args.env.scenario}__rllib-ppo__{args.exp_name}__{args.seed}__{int(time.time())}"
+    )
+    run_dir = Path(args.output_dir) / name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return run_dir
+
+
+def train(args: Args) -> dict[str, Any]:
+    """Train; returns ``{"run_dir", "checkpoint", "metrics", ...}`` (last iteration's metrics)."""
+    import ray
+
+    check_args(args)
+    seed_everything(args.seed, args.torch_threads)
+    run_dir = make_run_dir(args)
+    record = run_record(args)
+    (run_dir / "args.json").write_text(json.dumps(record, indent=2, default=str))
+    writer = None
+    if args.tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(run_dir))
+        table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
+        writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+
+    started = init_ray(args, args.num_env_runners)
+    algo = None
+    bar = None
+    start = time.perf_counter()
+    try:
+        algo = ppo_config(args).build_algo()
+        if args.resume_from is not None:
+            algo.restore_from_path(str(resolve_checkpoint(args.resume_from).resolve()))
+        if args.progress_bar:
+            from tqdm import tqdm
+
+            bar = tqdm(total=args.total_timesteps, unit="agent-step", desc=run_dir.name)
+        metrics: dict[str, float] = {}
+        steps = 0
+        iteration = 0
+        with (run_dir / "progress.jsonl").open("w") as log:
+            while steps < args.total_timesteps and (
+                args.num_iterations is None or iteration < args.num_iterations
+            ):
+                result = algo.train()
+                iteration += 1
+                metrics = iteration_metrics(result)
+                steps = int(metrics["agent_steps"])  # lifetime: counts a restored run's too
+                done_iterations = int(metrics["iteration"])
+                log.write(json.dumps(metrics) + "\n")
+                log.flush()
+                if writer is not None:
+                    for key, value in metrics.items():
+                        if key not in ("iteration", "agent_steps") and math.isfinite(value):
+                            writer.add_scalar(f"rllib/{key}", value, steps)
+                if bar is not None:
+                    bar.update(max(0, min(steps, args.total_timesteps) - bar.n))
+                    bar.set_postfix(
+                        it=done_iterations,
+                        ret=f"{metrics['episode_return_mean']:.4g}",
+                        agent_ret=f"{metrics['agent_return_mean']:.4g}",
+                    )
+                if args.checkpoint_every and done_iterations % args.checkpoint_every == 0:
+                    path = run_dir / "checkpoints" / f"iter_{done_iterations:06d}"
+                    save_checkpoint(algo, path, record)
+        wall = time.perf_counter() - start
+        record["wall_time_s"] = wall
+        record["agent_steps"] = steps
+        record["iterations"] = int(metrics.get("iteration", 0))
+        record["final_metrics"] = metrics
+        checkpoint = save_checkpoint(algo, run_dir / "checkpoint", record)
+    finally:
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.close()
+        if algo is not None:
+            algo.stop()
+        if started:
+            ray.shutdown()
+    (run_dir / "args.json").write_text(json.dumps(record, indent=2, default=str))
+    summary = {
+        "run_dir": str(run_dir),
+        "checkpoint": str(checkpoint),
+        "wall_time_s": wall,
+        "metrics": metrics,
+    }
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(json.dumps(summary, indent=2))
+    return summary
+
+
+# -- benchmark -------------------------------------------------------------------------------------
+def _random_actions(n_steps: int, agents: list[str], seed: int) -> list[dict[str, np.ndarray]]:
+    rng = np.random.default_rng(seed)
+    values = rng.uniform(-1.0, 1.0, size=(n_steps, len(agents), 1)).astype(np.float32)
+    return [dict(zip(agents, row)) for row in values]
+
+
+def _loop_rate(env: Any, actions: list[dict[str, np.ndarray]], seed: int) -> float:
+    """Env steps/s of a reset/step loop over pre-drawn actions (resets counted, not stepped)."""
+    env.reset(seed=seed)
+    start = time.perf_counter()
+    for action in actions:
+        step = env.step(action)
+        terminateds, truncateds = step[2], step[3]
+        if "__all__" in terminateds:
+            done = terminateds["__all__"] or truncateds["__all__"]
+        else:
+            done = any(terminateds.values()) or any(truncateds.values())
+        if done:
+            env.reset()
+    return len(actions) / (time.perf_counter() - start)
+
+
+def wrapper_overhead(options: EnvOptions, n_steps: int, seed: int = 0, repeats: int = 3):
+    """Steps/s of the bare ParallelEnv and of the RLlib wrappers on the same random actions.
+
+    Needs a fixed platoon size (the actions are drawn for ``possible_agents``). Best of
+    ``repeats`` runs each.
+    """
+    from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
+
+    bare = options.parallel_env()
+    agents = list(bare.possible_agents)
+    actions = _random_actions(n_steps, agents, seed)
+    envs = {
+        "bare ParallelEnv": bare,
+        "PlatoonMultiAgentEnv": PlatoonMultiAgentEnv(options),
+        "RLlib ParallelPettingZooEnv": ParallelPettingZooEnv(options.parallel_env()),
+    }
+    rates = {name: 0.0 for name in envs}
+    for _ in range(repeats):  # interleaved, so that load changes hit every env alike
+        for name, env in envs.items():
+            rates[name] = max(rates[name], _loop_rate(env, actions, seed))
+    return rates
+
+
+def sampling_rate(args: Args, num_env_runners: int, n_steps: int) -> dict[str, float]:
+    """Env steps/s of RLlib sampling (policy inference included) with ``num_env_runners``.
+
+    Builds the PPO algorithm, samples once to warm up, then times one ``sample`` call of
+    ``n_steps`` env steps on every env runner at once (in the driver for 0 runners).
+    """
+    algo = ppo_config(args, num_env_runners=num_env_runners).build_algo()
+    try:
+        group = algo.env_runner_group
+
+        def count(runner: Any) -> int:
+            return int(sum(e.env_steps() for e in runner.sample(num_timesteps=n_steps)))
+
+        local = num_env_runners == 0
+        group.foreach_env_runner(count, local_env_runner=local)  # warm-up
+        start = time.perf_counter()
+        steps = sum(group.foreach_env_runner(count, local_env_runner=local))
+        elapsed = time.perf_counter() - start
+    finally:
+        algo.stop()
+    return {"env_steps": float(steps), "seconds": elapsed, "env_steps_per_s": steps / elapsed}
+
+
+def bench(args: Args) -> dict[str, Any]:
+    """Throughput figures (printed and written to ``<run dir>/bench.json``)."""
+    import ray
+
+    check_args(args)
+    seed_everything(args.seed, args.torch_threads)
+    run_dir = make_run_dir(args)
+    n_agents = len(PlatoonMultiAgentEnv(args.env).possible_agents)
+    results: dict[str, Any] = {"record": run_record(args), "n_agents": n_agents}
+    if args.env.scenario != "random-size":
+        rates = wrapper_overhead(args.env, args.bench_steps, seed=args.seed)
+        bare = rates["bare ParallelEnv"]
+        results["env_loop_steps_per_s"] = rates
+        results["wrapper_overhead_us_per_step"] = {
+            name: 1e6 * (1.0 / rate - 1.0 / bare) for name, rate in rates.items()
+        }
+        for name, rate in rates.items():
+            print(
+                f"{name:30s} {rate:10.0f} env steps/s  "
+                f"({1e6 / rate:7.1f} us/step, {rate / bare:5.3f} of bare)"
+            )
+    started = init_ray(args, max(args.bench_runners))
+    try:
+        results["sampling"] = {}
+        for n in args.bench_runners:
+            rate = sampling_rate(args, n, args.bench_steps)
+            results["sampling"][str(n)] = rate
+            print(
+                f"RLlib sampling, {n} env runner(s): {rate['env_steps_per_s']:8.0f} env steps/s "
+                f"({rate['env_steps_per_s'] * n_agents:8.0f} agent steps/s)"
+            )
+    finally:
+        if started:
+            ray.shutdown()
+    (run_dir / "bench.json").write_text(json.dumps(results, indent=2, default=str))
+    return results
+
+
+def main(args: Args) -> dict[str, Any]:
+    os.environ.setdefault("RAY_DEDUP_LOGS", "1")
+    return bench(args) if args.bench else train(args)
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

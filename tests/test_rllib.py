@@ -1,0 +1,345 @@
+"""Ray RLlib: the multi-agent env wrapper, RLlib's env checks, the training script, checkpoints.
+
+One local Ray instance (2 CPUs, no dashboard) serves the whole module; the training runs go
+through the real ``scripts/train_rllib.py`` (its ``main``, flags parsed by tyro) with a tiny
+budget.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import pickle
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ray = pytest.importorskip("ray", reason="the rllib extra is not installed (pip install .[rllib])")
+
+import tyro  # noqa: E402
+from ray.rllib.env.env_context import EnvContext  # noqa: E402
+from ray.rllib.env.multi_agent_env import MultiAgentEnv  # noqa: E402
+
+from baselines.env_options import EnvOptions  # noqa: E402
+from baselines.evaluation import evaluation_options, run_episode  # noqa: E402
+from baselines.rllib_env import (  # noqa: E402
+    SHARED_POLICY,
+    PlatoonMultiAgentEnv,
+    check_rllib_env,
+    env_creator,
+    multi_agent_setup,
+    per_vehicle_mapping,
+    shared_policy_mapping,
+)
+from baselines.rllib_policy import (  # noqa: E402
+    RLlibPolicy,
+    load_rllib_policy,
+    make_rllib_policy,
+    resolve_checkpoint,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "scripts" / "train_rllib.py"
+# A short episode (1 s at a 0.05 s decision period: 20 decisions) so that iterations end episodes.
+TINY = ["--env.horizon", "1.0", "--env.action-repeat", "5"]
+
+
+def _load_script():
+    spec = importlib.util.spec_from_file_location("train_rllib", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses need it; Ray workers never import it
+    spec.loader.exec_module(module)
+    return module
+
+
+train_rllib = _load_script()
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def shared_run(local_ray, tmp_path_factory):
+    """Two PPO iterations, shared policy, 2 env runners, through the script's CLI."""
+    out = tmp_path_factory.mktemp("rllib_runs")
+    argv = [
+        *TINY,
+        "--num-env-runners", "2",
+        "--train-batch-size", "600",
+        "--minibatch-size", "300",
+        "--n-epochs", "2",
+        "--num-iterations", "2",
+        "--checkpoint-every", "1",
+        "--output-dir", str(out),
+        "--run-name", "shared",
+        "--seed", "3",
+    ]  # fmt: skip
+    args = tyro.cli(train_rllib.Args, args=argv)
+    summary = train_rllib.main(args)
+    return args, summary
+
+
+# -- the env wrapper -------------------------------------------------------------------------------
+@pytest.mark.parametrize("scenario", ["paper", "paper-dag", "random-size"])
+def test_env_passes_rllib_checks_without_warnings(scenario):
+    env = env_creator({"scenario": scenario, "horizon": 1.0, "action_repeat": 5})
+    check_rllib_env(env)  # RLlib's check_multiagent_environments, warnings as errors
+    assert env.observation_spaces.keys() == set(env.possible_agents)
+    assert env.action_spaces.keys() == set(env.possible_agents)
+
+
+class _WarningEnv(PlatoonMultiAgentEnv):
+    def step(self, action_dict):
+        warnings.warn("something is off", UserWarning, stacklevel=2)
+        return super().step(action_dict)
+
+
+class _OutOfSpaceEnv(PlatoonMultiAgentEnv):
+    def reset(self, *, seed=None, options=None):
+        obs, infos = super().reset(seed=seed, options=options)
+        return {a: o.astype(np.float64) for a, o in obs.items()}, infos
+
+
+class _NoSuperEnv(MultiAgentEnv):  # forgets super().__init__: RLlib logs a warning
+    def __init__(self):
+        pass
+
+
+def test_env_check_fails_on_warnings_and_bad_observations():
+    with pytest.raises(ValueError, match="step") as info:  # RLlib wraps the step's error
+        check_rllib_env(_WarningEnv({"horizon": 1.0}))
+    assert isinstance(info.value.__cause__, UserWarning)
+    with pytest.raises(ValueError, match="not in its space"):
+        check_rllib_env(_OutOfSpaceEnv({"horizon": 1.0}))
+
+
+def test_env_check_fails_on_logged_warning():
+    with pytest.raises(ValueError, match="warning"):
+        check_rllib_env(_NoSuperEnv())
+
+
+def test_env_config_is_typed():
+    with pytest.raises(ValueError, match="unknown EnvOptions key"):
+        env_creator({"scenario": "paper", "horizon_s": 5})
+    with pytest.raises(ValueError, match="action_repeat"):
+        env_creator({"action_repeat": 0})
+    with pytest.raises(ValueError, match="env_config must be a dict"):
+        env_creator(["paper"])
+    context = EnvContext({"scenario": "paper-dag", "action_repeat": 2}, worker_index=3)
+    env = env_creator(context)
+    assert env.options == EnvOptions(scenario="paper-dag", action_repeat=2)
+    assert env.par_env.config.action_repeat == 2
+
+
+def test_wrapper_reproduces_the_bare_env(actions, same):
+    options = EnvOptions(scenario="random-size", horizon=0.3, action_repeat=3)
+    bare, wrapped = options.parallel_env(), PlatoonMultiAgentEnv(options)
+    rng = np.random.default_rng(0)
+    sizes = set()
+    for episode in range(4):
+        obs_b, info_b = bare.reset(seed=episode)
+        obs_w, info_w = wrapped.reset(seed=episode)
+        same(obs_w, obs_b)
+        same(info_w, info_b)
+        assert wrapped.agents == bare.agents
+        sizes.add(len(wrapped.agents))
+        while bare.agents:
+            act = actions(rng, bare.agents)
+            out_b = bare.step(act)
+            obs_w, rew_w, term_w, trunc_w, info_w = wrapped.step(act)
+            same(obs_w, out_b[0])
+            same(rew_w, out_b[1])
+            assert term_w.pop("__all__") is False
+            assert trunc_w.pop("__all__") is (not bare.agents)
+            same(term_w, out_b[2])
+            same(trunc_w, out_b[3])
+            same(info_w, out_b[4])
+            assert wrapped.agents == bare.agents
+    assert len(sizes) > 1  # the platoon size changed between episodes: agents follow
+
+
+def test_wrapper_flags_termination_for_all():
+    env = PlatoonMultiAgentEnv({"horizon": 5.0, "u_max": 1e4})
+    env.reset(seed=0)
+    for _ in range(500):
+        _, _, term, trunc, _ = env.step({a: np.ones(1, np.float32) for a in env.agents})
+        if term["__all__"]:
+            break
+    assert term["__all__"] and not trunc["__all__"]
+    assert env.agents == []
+
+
+def test_multi_agent_setup():
+    policies, mapping = multi_agent_setup(EnvOptions(), "shared")
+    assert policies == {SHARED_POLICY} and mapping is shared_policy_mapping
+    assert mapping("follower_3", None) == SHARED_POLICY
+    policies, mapping = multi_agent_setup(EnvOptions(scenario="random-size"), "per-vehicle")
+    assert policies == {f"follower_{i}" for i in range(1, 9)}
+    assert mapping is per_vehicle_mapping and mapping("follower_7", None) == "follower_7"
+    pickle.loads(pickle.dumps(mapping))  # shipped to the env runners
+    with pytest.raises(ValueError, match="policy_mode"):
+        multi_agent_setup(EnvOptions(), "one-per-platoon")
+
+
+def test_script_rejects_bad_flags():
+    for argv, flag in [
+        (["--num-env-runners", "-1"], "num-env-runners"),
+        (["--train-batch-size", "0"], "train-batch-size"),
+        (["--address", "auto", "--num-cpus", "2"], "num-cpus"),
+        (["--env.scenario", "nope"], "scenario"),
+    ]:
+        with pytest.raises(ValueError, match=flag):
+            train_rllib.check_args(tyro.cli(train_rllib.Args, args=argv))
+
+
+def test_wrapper_overhead_bench_runs():
+    rates = train_rllib.wrapper_overhead(EnvOptions(horizon=1.0), n_steps=50, repeats=1)
+    assert set(rates) == {"bare ParallelEnv", "PlatoonMultiAgentEnv", "RLlib ParallelPettingZooEnv"}
+    assert all(math.isfinite(r) and r > 0 for r in rates.values())
+
+
+# -- training through the script -----------------------------------------------------------------
+def test_training_reports_a_finite_return_and_writes_its_outputs(shared_run):
+    args, summary = shared_run
+    run_dir = Path(summary["run_dir"])
+    metrics = summary["metrics"]
+    assert metrics["iteration"] == 2
+    assert metrics["agent_steps"] >= 2 * 600
+    assert metrics["num_episodes"] > 0
+    assert math.isfinite(metrics["episode_return_mean"]) and metrics["episode_return_mean"] < 0
+    assert math.isfinite(metrics[f"{SHARED_POLICY}/policy_loss"])
+    lines = [json.loads(x) for x in (run_dir / "progress.jsonl").read_text().splitlines()]
+    assert [x["iteration"] for x in lines] == [1, 2]
+    assert all(math.isfinite(x["episode_return_mean"]) for x in lines)
+    record = json.loads((run_dir / "args.json").read_text())
+    assert record["decision_period"] == 5
+    assert math.isclose(record["decision_period_s"], 0.05)
+    assert record["env_options"] == args.env.to_dict()
+    assert record["args"]["num_env_runners"] == 2
+    assert record["possible_agents"] == [f"follower_{i}" for i in range(1, 7)]
+    assert list(run_dir.glob("events.out.tfevents.*"))
+    assert (run_dir / "checkpoints" / "iter_000001").is_dir()
+    checkpoint = resolve_checkpoint(run_dir)
+    assert checkpoint == Path(summary["checkpoint"])
+    assert json.loads((checkpoint / "platoon_rllib.json").read_text())["iterations"] == 2
+
+
+def test_checkpoint_restores_as_a_policy(shared_run):
+    _, summary = shared_run
+    policy = load_rllib_policy(summary["run_dir"])
+    assert isinstance(policy, RLlibPolicy) and policy.module_ids == [SHARED_POLICY]
+    assert policy.decision_period == 5 and policy._filter is not None
+    env = evaluation_options(policy.env_options).parallel_env()  # action_repeat = 1
+    episode = run_episode(policy, env, seed=0)
+    assert episode.inputs.shape == (100, 6) and not episode.diverged
+    assert np.all(np.abs(episode.inputs) <= env.config.u_max)
+    assert math.isfinite(episode.episode_return)
+    held = episode.inputs.reshape(20, 5, 6)  # one decision held over 5 control periods
+    assert np.all(held == held[:, :1])
+    # the same episode in the training env (action_repeat = 5), one decision per step
+    train_env = policy.env_options.parallel_env()
+    obs, _ = train_env.reset(seed=0)
+    policy.reset(train_env, seed=0)
+    total = 0.0
+    while train_env.agents:
+        actions = policy(obs)
+        assert all(a.shape == (1,) and a.dtype == np.float32 for a in actions.values())
+        assert all(-1.0 <= float(a[0]) <= 1.0 for a in actions.values())
+        obs, rewards, *_ = train_env.step(actions)
+        total += sum(rewards.values())
+    assert math.isclose(total, episode.episode_return, rel_tol=1e-9)
+
+
+def test_policy_is_batched_greedy_and_checks_its_input(shared_run):
+    _, summary = shared_run
+    policy = make_rllib_policy(f"rllib:{summary['checkpoint']}")
+    d = policy.obs_shape[0]
+    rng = np.random.default_rng(1)
+    obs = rng.normal(scale=5.0, size=(4, 6, d)).astype(np.float32)
+    actions = policy.decide(obs)
+    assert actions.shape == (4, 6, 1) and actions.dtype == np.float32
+    assert np.all(np.abs(actions) <= 1.0)
+    np.testing.assert_array_equal(policy.decide(obs), actions)  # deterministic
+    for b in range(4):  # batching does not change a platoon's actions
+        np.testing.assert_allclose(policy.decide(obs[b : b + 1])[0], actions[b], atol=1e-6)
+    with pytest.raises(ValueError, match="shape"):
+        policy.decide(obs[..., :-1])
+    with pytest.raises(ValueError, match="finite"):
+        policy.decide(np.full((1, 6, d), np.nan, np.float32))
+    with pytest.raises(ValueError, match="reset"):
+        make_rllib_policy(f"rllib:{summary['checkpoint']}").act(obs)
+    with pytest.raises(ValueError, match="layouts differ"):
+        policy.reset(EnvOptions(scenario="paper-dag").parallel_env())
+    with pytest.raises(ValueError, match="not an RLlib"):
+        load_rllib_policy(summary["run_dir"] + "/checkpoints")
+    with pytest.raises(ValueError, match="rllib:<checkpoint path>"):
+        make_rllib_policy("rllib:")
+
+
+def test_policy_normalizes_as_rllibs_filter(shared_run):
+    from ray.rllib.connectors.env_to_module import EnvToModulePipeline
+
+    _, summary = shared_run
+    policy = load_rllib_policy(summary["checkpoint"])
+    path = Path(summary["checkpoint"], "env_runner", "env_to_module_connector")
+    (mean_std,) = [
+        c
+        for c in EnvToModulePipeline.from_checkpoint(str(path)).connectors
+        if type(c).__name__ == "MeanStdFilter"
+    ]
+    obs = np.random.default_rng(2).normal(scale=3.0, size=(3, 6, policy.obs_shape[0]))
+    obs = obs.astype(np.float32)
+    filters = [mean_std._filters[a] for a in policy.possible_agents]  # RLlib's own filters
+    expected = np.stack([f(obs[:, i], update=False) for i, f in enumerate(filters)], axis=1)
+    np.testing.assert_allclose(policy._filter(obs), expected, rtol=1e-5, atol=1e-5)
+    assert min(policy._filter.num_pushes) > 0
+
+
+# RLlib's local env runner gym-registers its env again in a process that built one before.
+@pytest.mark.filterwarnings("ignore:.*Overriding environment rllib-multi-agent-env-v0")
+def test_training_resumes_from_a_checkpoint_and_per_vehicle_policies(shared_run, tmp_path):
+    """Resume the shared run (1 more iteration, sampling in the driver), then a per-vehicle run."""
+    _, summary = shared_run
+    argv = [
+        *TINY,
+        "--num-env-runners", "0",
+        "--train-batch-size", "600",
+        "--minibatch-size", "300",
+        "--n-epochs", "1",
+        "--num-iterations", "1",
+        "--checkpoint-every", "0",
+        "--output-dir", str(tmp_path),
+        "--seed", "3",
+        "--no-progress-bar",
+        "--no-tensorboard",
+    ]  # fmt: skip
+    resumed = train_rllib.main(
+        tyro.cli(
+            train_rllib.Args,
+            args=[*argv, "--run-name", "resumed", "--resume-from", summary["run_dir"]],
+        )
+    )
+    assert resumed["metrics"]["iteration"] == 3  # continued from iteration 2
+    assert resumed["metrics"]["agent_steps"] > summary["metrics"]["agent_steps"]
+
+    per_vehicle = train_rllib.main(
+        tyro.cli(
+            train_rllib.Args,
+            args=[*argv, "--run-name", "per-vehicle", "--policy-mode", "per-vehicle"],
+        )
+    )
+    assert math.isfinite(per_vehicle["metrics"]["episode_return_mean"])
+    policy = load_rllib_policy(per_vehicle["checkpoint"])
+    assert policy.module_ids == [f"follower_{i}" for i in range(1, 7)]
+    env = evaluation_options(policy.env_options).parallel_env()
+    episode = run_episode(policy, env, seed=1)
+    assert math.isfinite(episode.episode_return)
+    assert np.all(np.abs(episode.inputs) <= env.config.u_max)
