@@ -14,7 +14,12 @@ and the leader is the reference model :math:`\\dot x_0 = A_0 x_0 + b_0 r(t)` (``
 (one platoon: none; a batch of ``B`` platoons: one).
 
 Inputs of the followers are held constant over a control period (zero-order hold); the reference
-``r(t)`` is evaluated at the RK4 stage times. :meth:`PlantParameters.derivative` is the same
+``r(t)`` is evaluated at the RK4 stage times, the first and the last a hair (:data:`_INSIDE` of a
+substep) inside the substep: a jump of ``r`` at a substep boundary (a step at ``t = 5`` s, a square
+wave) then acts on the substep it starts, as in the exact solution, whatever the rounding of ``t``
+(evaluated exactly at the end, it would leak ``h/6`` of the jump into the substep before). Jumps
+strictly inside a substep cost accuracy (O(h) there), as for any fixed-step method.
+:meth:`PlantParameters.derivative` is the same
 right-hand side in a form that ``scipy.integrate.solve_ivp`` can use, so anyone can integrate the
 plant independently (the tests do).
 """
@@ -27,6 +32,9 @@ import numpy as np
 
 from platoon_env.reference import Reference
 from platoon_env.uncertainty import UncertaintyFamily, make_forcing
+
+_INSIDE = 1e-6
+"""Offset of the first and last RK4 stage times into the substep, as a fraction of it."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -277,9 +285,9 @@ class RK4Integrator:
             if constant_r:
                 d1 = d2 = d4 = b1u
             else:
-                d1 = self._drive(b1u, t)
+                d1 = self._drive(b1u, t + _INSIDE * h_t)
                 d2 = self._drive(b1u, t + 0.5 * h_t)
-                d4 = self._drive(b1u, t + h_t)
+                d4 = self._drive(b1u, t + (1.0 - _INSIDE) * h_t)
                 t = t + h_t
             # Stage accelerations k_i; each stage's position derivative is its velocity.
             if sin_tanh:
