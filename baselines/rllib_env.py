@@ -109,11 +109,13 @@ class PlatoonMultiAgentEnv(MultiAgentEnv):
 
     def step(self, action_dict: dict[str, Any]):
         obs, rewards, terminations, truncations, infos = self.par_env.step(action_dict)
-        terminated = any(terminations.values())  # the env ends every agent at once
-        truncated = any(truncations.values())
-        terminations["__all__"] = terminated
-        truncations["__all__"] = truncated and not terminated
-        self.agents = list(self.par_env.agents)
+        if self.par_env.agents:  # the env ends every agent at once, at the same step
+            terminations["__all__"] = truncations["__all__"] = False
+        else:
+            terminated = any(terminations.values())
+            terminations["__all__"] = terminated
+            truncations["__all__"] = not terminated
+            self.agents = []
         return obs, rewards, terminations, truncations, infos
 
     def render(self):

@@ -423,11 +423,11 @@ def _loop_rate(env: Any, actions: list[dict[str, np.ndarray]], seed: int) -> flo
     return len(actions) / (time.perf_counter() - start)
 
 
-def wrapper_overhead(options: EnvOptions, n_steps: int, seed: int = 0, repeats: int = 3):
+def wrapper_overhead(options: EnvOptions, n_steps: int, seed: int = 0, repeats: int = 5):
     """Steps/s of the bare ParallelEnv and of the RLlib wrappers on the same random actions.
 
-    Needs a fixed platoon size (the actions are drawn for ``possible_agents``). Best of
-    ``repeats`` runs each.
+    Best of ``repeats`` interleaved runs each (a fixed platoon size: actions are drawn for
+    ``possible_agents``).
     """
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 
@@ -439,11 +439,76 @@ def wrapper_overhead(options: EnvOptions, n_steps: int, seed: int = 0, repeats: 
         "PlatoonMultiAgentEnv": PlatoonMultiAgentEnv(options),
         "RLlib ParallelPettingZooEnv": ParallelPettingZooEnv(options.parallel_env()),
     }
-    rates = {name: 0.0 for name in envs}
+    rates = dict.fromkeys(envs, 0.0)
     for _ in range(repeats):  # interleaved, so that load changes hit every env alike
         for name, env in envs.items():
             rates[name] = max(rates[name], _loop_rate(env, actions, seed))
     return rates
+
+
+class _ReplayEnv:
+    """Stands in for the ParallelEnv: replays one recorded transition (fresh dicts) per step."""
+
+    def __init__(self, env: Any, seed: int):
+        self.possible_agents = list(env.possible_agents)
+        self.metadata, self.render_mode = env.metadata, None
+        self._spaces = env
+        self._reset = env.reset(seed=seed)
+        self.agents = list(env.agents)
+        zeros = {a: np.zeros(1, np.float32) for a in self.agents}
+        self._step = env.step(zeros)
+
+    def observation_space(self, agent: str):
+        return self._spaces.observation_space(agent)
+
+    def action_space(self, agent: str):
+        return self._spaces.action_space(agent)
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        obs, infos = self._reset
+        return dict(obs), dict(infos)
+
+    def step(self, actions: dict):
+        obs, rewards, terminations, truncations, infos = self._step
+        return dict(obs), dict(rewards), dict(terminations), dict(truncations), dict(infos)
+
+
+def wrapper_cost(
+    options: EnvOptions, n_steps: int = 20_000, seed: int = 0, repeats: int = 7
+) -> dict[str, float]:
+    """Microseconds per step that each RLlib wrapper adds to the env, measured in isolation.
+
+    The wrapped env is replaced by :class:`_ReplayEnv` (no physics), and the cost of stepping the
+    replay env directly is subtracted: what remains is the wrapper's own work per step. Best of
+    ``repeats`` runs; robust to the load of a shared machine, unlike the difference of two
+    loops that each spend ~100x more time in the physics.
+    """
+    from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
+
+    def replay() -> _ReplayEnv:
+        return _ReplayEnv(options.parallel_env(), seed)
+
+    direct = replay()
+    ours = PlatoonMultiAgentEnv(options)
+    ours.par_env = replay()
+    ours.agents = list(ours.par_env.agents)
+    theirs = ParallelPettingZooEnv(replay())
+    action = {a: np.zeros(1, np.float32) for a in direct.agents}
+
+    def per_step(env: Any) -> float:
+        best = math.inf
+        for _ in range(repeats):
+            start = time.perf_counter()
+            for _ in range(n_steps):
+                env.step(action)
+            best = min(best, (time.perf_counter() - start) / n_steps)
+        return best
+
+    base = per_step(direct)
+    return {
+        "PlatoonMultiAgentEnv": 1e6 * (per_step(ours) - base),
+        "RLlib ParallelPettingZooEnv": 1e6 * (per_step(theirs) - base),
+    }
 
 
 def sampling_rate(args: Args, num_env_runners: int, n_steps: int) -> dict[str, float]:
@@ -482,13 +547,17 @@ def bench(args: Args) -> dict[str, Any]:
         rates = wrapper_overhead(args.env, args.bench_steps, seed=args.seed)
         bare = rates["bare ParallelEnv"]
         results["env_loop_steps_per_s"] = rates
-        results["wrapper_overhead_us_per_step"] = {
-            name: 1e6 * (1.0 / rate - 1.0 / bare) for name, rate in rates.items()
-        }
         for name, rate in rates.items():
             print(
                 f"{name:30s} {rate:10.0f} env steps/s  "
                 f"({1e6 / rate:7.1f} us/step, {rate / bare:5.3f} of bare)"
+            )
+        cost = wrapper_cost(args.env, seed=args.seed)
+        results["wrapper_cost_us_per_step"] = cost
+        for name, us in cost.items():
+            print(
+                f"{name:30s} adds {us:6.2f} us/step in isolation "
+                f"({100 * us * 1e-6 * bare:5.2f} % of a bare env step)"
             )
     started = init_ray(args, max(args.bench_runners))
     try:

@@ -204,6 +204,9 @@ def test_wrapper_overhead_bench_runs():
     rates = train_rllib.wrapper_overhead(EnvOptions(horizon=1.0), n_steps=50, repeats=1)
     assert set(rates) == {"bare ParallelEnv", "PlatoonMultiAgentEnv", "RLlib ParallelPettingZooEnv"}
     assert all(math.isfinite(r) and r > 0 for r in rates.values())
+    cost = train_rllib.wrapper_cost(EnvOptions(horizon=1.0), n_steps=200, repeats=1)
+    assert set(cost) == {"PlatoonMultiAgentEnv", "RLlib ParallelPettingZooEnv"}
+    assert all(math.isfinite(us) for us in cost.values())
 
 
 # -- training through the script -----------------------------------------------------------------
