@@ -97,6 +97,21 @@ class ResidualController:
         return a
 
 
+def base_seed(seed: int | None, episode: int) -> int | None:
+    """Seed of the base controller (e.g. the MRAC's initial NN weights) for an episode.
+
+    The platoon's own seed for its first episode after seeding (as ``policy.reset(env, seed)``
+    everywhere else), a distinct one derived from it for later episodes (auto-resets), ``None``
+    when the env was never seeded. Both front ends use it, so they agree episode by episode.
+    """
+    if seed is None:
+        return None
+    return int(seed) + _EPISODE_STRIDE * int(episode)
+
+
+_EPISODE_STRIDE = 1_000_003
+
+
 def _check_inner(config: Any, decision_period: int) -> None:
     if config.action_repeat != 1:
         raise ValueError(
@@ -162,6 +177,8 @@ class ResidualParallelEnv(ParallelEnv):
         self.render_mode = env.render_mode
         self.max_cycles = math.ceil(env.max_cycles / decision_period)
         self._obs: np.ndarray | None = None
+        self._seed: int | None = None
+        self._episode = 0
 
     def observation_space(self, agent: str):
         return self.observation_spaces[agent]
@@ -185,7 +202,11 @@ class ResidualParallelEnv(ParallelEnv):
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
         observations, infos = self.env.reset(seed=seed, options=options)
-        self.base.reset(self.env, seed=seed)
+        if seed is not None:
+            self._seed, self._episode = seed, 0
+        else:
+            self._episode += 1
+        self.base.reset(self.env, seed=base_seed(self._seed, self._episode))
         self._obs = np.stack(list(observations.values()))[None]
         return observations, infos
 
@@ -227,3 +248,160 @@ class ResidualParallelEnv(ParallelEnv):
 
     def state(self) -> np.ndarray:
         return self.env.state()
+
+
+class ResidualVectorEnv:
+    """The residual formulation around a batched env of ``B`` platoons (same API as the env).
+
+    Parameters
+    ----------
+    env : PlatoonVectorEnv
+        ``B`` platoons with ``action_repeat = 1`` and ``autoreset_mode = SAME_STEP``.
+    base : str or PlatoonPolicy
+        Base controller, run on all ``B`` platoons at once (one batched instance).
+    decision_period : int
+        Control periods per decision of the learning agent.
+    residual_u_max : float
+        Residual authority [input units].
+
+    ``step(actions (B, N, 1))`` runs ``decision_period`` control periods: every period the base
+    controller acts on the current observation and the held residual is added. Rewards are summed
+    per platoon over the periods of the decision it was in. A platoon whose episode ends inside
+    a decision (divergence, or the horizon when it is not a multiple of the decision period)
+    ends its decision there, as in :class:`ResidualParallelEnv`: its final observation is
+    returned in ``infos["final_obs"]``; the batched env resets it at once and, for the rest of
+    the decision, its new episode runs under the base controller alone (residual 0), so that its
+    first observation comes with the other platoons' at the decision boundary. That is the only
+    difference from ``B`` :class:`ResidualParallelEnv` (whose next episode starts exactly at the
+    next decision): it happens only after such an early end, and then shifts that platoon's
+    later decisions by less than one decision period.
+    """
+
+    def __init__(
+        self,
+        env: Any,
+        base: str | PlatoonPolicy = "mrac",
+        decision_period: int = 10,
+        residual_u_max: float = 10.0,
+    ):
+        from gymnasium.vector import AutoresetMode
+
+        _check_inner(env.config, decision_period)
+        if env.metadata.get("autoreset_mode") is not AutoresetMode.SAME_STEP:
+            raise ValueError("ResidualVectorEnv needs a batched env with autoreset_mode=SAME_STEP")
+        self.env = env
+        self.base = resolve_policy(base)
+        self.decision_period = decision_period
+        self.controller = ResidualController(self.base, residual_u_max, env.config.u_max)
+        self.num_envs = env.num_envs
+        self.n_agents = env.n_agents
+        self.possible_agents = list(env.possible_agents)
+        self.single_agent_observation_space = env.single_agent_observation_space
+        self.single_agent_action_space = env.single_agent_action_space
+        self.single_observation_space = env.single_observation_space
+        self.single_action_space = env.single_action_space
+        self.observation_space = env.observation_space
+        self.action_space = env.action_space
+        self.metadata = dict(env.metadata)
+        self.render_mode = None
+        self.max_cycles = math.ceil(env.max_cycles / decision_period)
+        self._obs: np.ndarray | None = None
+        self._seeds: list[int | None] = [None] * self.num_envs
+        self._episodes = np.zeros(self.num_envs, dtype=np.int64)
+
+    def __getattr__(self, name: str) -> Any:
+        # Read-outs of the batched env (config, known_parameters, plant, graphs, ...).
+        if name.startswith("_") or name == "env":
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+    @property
+    def unwrapped(self) -> Any:
+        return self.env
+
+    def _reset_base(self, mask: np.ndarray) -> None:
+        index = np.flatnonzero(mask)
+        seeds = [base_seed(self._seeds[k], int(self._episodes[k])) for k in index.tolist()]
+        if all(s is None for s in seeds):
+            self.env.reset_policy(self.base, None if mask.all() else mask)
+        else:
+            if mask.all():
+                self.env.reset_policy(self.base, None, seed=seeds)
+            else:
+                self.env.reset_policy(self.base, mask, seed=seeds)
+
+    def reset(self, *, seed: Any = None, options: dict[str, Any] | None = None):
+        obs, infos = self.env.reset(seed=seed, options=options)
+        mask = infos["reset_mask"]
+        if seed is not None:
+            seeds = [seed + k for k in range(self.num_envs)] if np.ndim(seed) == 0 else seed
+            for k in np.flatnonzero(mask).tolist():
+                if seeds[k] is not None:
+                    self._seeds[k] = seeds[k]
+                    self._episodes[k] = -1
+        self._episodes[mask] += 1
+        self._reset_base(mask)
+        self._obs = obs
+        return obs, infos
+
+    def step(self, actions: np.ndarray):
+        if self._obs is None:
+            return self.env.step(actions)  # the env raises ResetNeeded
+        b, n = self.num_envs, self.n_agents
+        residual = np.asarray(actions, dtype=np.float64)
+        if residual.shape not in ((b, n, 1), (b, n)):
+            raise ValueError(
+                f"actions must have shape ({b}, {n}, 1) (or ({b}, {n})), got {residual.shape}"
+            )
+        residual = _residual_actions(residual.reshape(b, n, 1)).copy()
+        total = np.zeros((b, n))
+        active = np.ones(b, dtype=bool)
+        terminated = np.zeros(b, dtype=bool)
+        truncated = np.zeros(b, dtype=bool)
+        final_obs = None
+        final_tracking = None
+        last_applied = np.zeros((b, n))
+        last_base = np.zeros((b, n))
+        obs = self._obs
+        for _ in range(self.decision_period):
+            a = self.controller.combine(obs, residual)
+            obs, reward, term, trunc, infos = self.env.step(a)
+            total[active] += reward[active]
+            last_applied[active] = infos["applied_input"][active]
+            last_base[active] = self.controller.last_base[active, :, 0]
+            ended = (term | trunc) & active
+            if ended.any():
+                terminated |= term & active
+                truncated |= trunc & active
+                if final_obs is None:
+                    final_obs = np.zeros_like(obs)
+                    final_tracking = np.zeros((b, n, 2))
+                final_obs[ended] = infos["final_obs"][ended]
+                final_tracking[ended] = infos["final_info"]["tracking_error"][ended]
+                active &= ~ended
+                residual[ended] = 0.0
+            reset = infos["reset_mask"]
+            if reset.any():
+                self._episodes[reset] += 1
+                self._reset_base(reset)
+            if not active.any():
+                break
+        self._obs = obs
+        out_infos: dict[str, Any] = {
+            "applied_input": last_applied,
+            "base_action": last_base,
+            "tracking_error": infos["tracking_error"],
+            "reset_mask": terminated | truncated,
+        }
+        if final_obs is not None:
+            ended = terminated | truncated
+            out_infos["final_obs"] = final_obs
+            out_infos["_final_obs"] = ended
+            out_infos["final_info"] = {"tracking_error": final_tracking, "_tracking_error": ended}
+        return obs, total, terminated, truncated, out_infos
+
+    def reset_policy(self, policy: Any, mask: Any = None, seed: Any = None) -> None:
+        self.env.reset_policy(policy, mask, seed)
+
+    def close(self, **kwargs: Any) -> None:
+        self.env.close(**kwargs)

@@ -53,17 +53,93 @@ def batched_env_available() -> bool:
     return importlib.util.find_spec("platoon_env.vector_env") is not None
 
 
+# A back end steps B platoons with actions (B, N, 1) and returns, per platoon and follower:
+#   obs (B, N, D) float32 (first observation of the new episode where a platoon ended),
+#   rewards (B, N), terminated (B,), truncated (B,),
+#   infos: dict of arrays (B, N, ...) of the step (the ended episode's last step where ended),
+#   final_obs: (B, N, D) last observations of ended episodes (rows valid where ended) or None,
+#   reset_infos: dict of arrays (B, N, ...) of the new episodes (rows valid where ended) or None.
+
+
 class _BatchedBackend:
-    """One batched env of ``B`` platoons (fast path)."""
+    """One batched env of ``B`` platoons (fast path): :class:`PlatoonVectorEnv` API."""
 
     kind = "batched"
 
     def __init__(self, env: Any):
-        raise NotImplementedError("the batched env has not landed yet")
+        from gymnasium.vector import AutoresetMode
+
+        if env.metadata.get("autoreset_mode") is not AutoresetMode.SAME_STEP:
+            raise ValueError(
+                "the SB3 adapter needs a batched env with autoreset_mode=SAME_STEP (SB3 resets "
+                f"in the same step), got {env.metadata.get('autoreset_mode')}"
+            )
+        self.env = env
+        self.agents = list(env.possible_agents)
+        self.num_platoons = int(env.num_envs)
+        self.n_followers = int(env.n_agents)
+        self.observation_space = env.single_agent_observation_space
+        self.action_space = env.single_agent_action_space
+        self._zeros = np.zeros((self.num_platoons, self.n_followers))
+
+    def reset(self, seeds: Sequence[int | None], options: Sequence[dict]) -> tuple:
+        if any(options):
+            raise ValueError(
+                f"the batched back end takes no per-platoon reset options, got {list(options)}"
+            )
+        seed = None if all(s is None for s in seeds) else list(seeds)
+        obs, info = self.env.reset(seed=seed)
+        infos = {"tracking_error": info["tracking_error"], "applied_input": self._zeros}
+        return obs, infos
+
+    def step(self, actions: np.ndarray) -> tuple:
+        obs, rewards, terminated, truncated, info = self.env.step(actions)
+        infos = {k: v for k, v in info.items() if k in _STEP_INFO_KEYS}
+        final_obs = reset_infos = None
+        if "_final_obs" in info:
+            final_obs = info["final_obs"]
+            ended = info["_final_obs"]
+            reset_infos = {"tracking_error": info["tracking_error"], "applied_input": self._zeros}
+            tracking = info["tracking_error"].copy()
+            tracking[ended] = info["final_info"]["tracking_error"][ended]
+            infos["tracking_error"] = tracking
+        return obs, rewards, terminated, truncated, infos, final_obs, reset_infos
+
+    def platoon_envs(self) -> list[Any]:
+        return [self.env] * self.num_platoons
+
+    def close(self) -> None:
+        self.env.close()
 
 
-def make_batched_env(options, n_platoons, residual, **env_changes):
-    raise NotImplementedError("the batched env has not landed yet")
+_STEP_INFO_KEYS = ("tracking_error", "applied_input", "base_action")
+
+
+def make_batched_env(
+    options: EnvOptions,
+    n_platoons: int,
+    residual: ResidualOptions | None = None,
+    decision_period: int | None = None,
+    **env_changes: Any,
+) -> Any:
+    """The batched env of ``n_platoons`` platoons (residual-wrapped when ``residual``)."""
+    from platoon_env.vector_env import PlatoonVectorEnv
+
+    kwargs = env_kwargs(options, **env_changes)
+    if residual is None:
+        return PlatoonVectorEnv(n_platoons, **kwargs)
+    from baselines.residual import ResidualVectorEnv
+
+    period = kwargs.get("action_repeat", 1) if decision_period is None else decision_period
+    kwargs["action_repeat"] = 1
+    return ResidualVectorEnv(
+        PlatoonVectorEnv(n_platoons, **kwargs), residual.base, period, residual.u_max
+    )
+
+
+def _stack_infos(infos: dict[str, dict[str, Any]]) -> dict[str, np.ndarray]:
+    values = list(infos.values())
+    return {key: np.array([v[key] for v in values]) for key in values[0]}
 
 
 class _ParallelBackend:
@@ -96,40 +172,42 @@ class _ParallelBackend:
             )
         self._obs[b] = np.stack(list(observations.values()))
 
-    @staticmethod
-    def _info_arrays(infos: dict[str, dict[str, Any]]) -> dict[str, np.ndarray]:
-        values = list(infos.values())
-        out = {key: np.array([v[key] for v in values]) for key in values[0]}
-        return out
-
     def reset(self, seeds: Sequence[int | None], options: Sequence[dict]) -> tuple:
         infos = []
         for b, env in enumerate(self.envs):
             observations, info = env.reset(seed=seeds[b], options=options[b] or None)
             self._store(b, observations)
-            infos.append(self._info_arrays(info))
-        return self._obs.copy(), infos
+            infos.append(_stack_infos(info))
+        return self._obs.copy(), {k: np.stack([i[k] for i in infos]) for k in infos[0]}
 
     def step(self, actions: np.ndarray) -> tuple:
         """Step every platoon with actions (B, N, 1); auto-reset the finished ones."""
         b_n = (self.num_platoons, self.n_followers)
-        rewards = np.zeros(b_n, dtype=np.float32)
+        rewards = np.zeros(b_n)
         terminated = np.zeros(self.num_platoons, dtype=bool)
         truncated = np.zeros(self.num_platoons, dtype=bool)
-        infos, final_obs, reset_infos = [], {}, {}
+        step_infos = []
+        final_obs = reset_infos = None
         agents = self.agents
         for b, env in enumerate(self.envs):
             observations, reward, term, trunc, info = env.step(dict(zip(agents, actions[b])))
             rewards[b] = np.fromiter(reward.values(), np.float64, len(reward))
             terminated[b] = term[agents[0]]
             truncated[b] = trunc[agents[0]]
-            infos.append(self._info_arrays(info))
+            step_infos.append(_stack_infos(info))
             self._store(b, observations)
             if terminated[b] or truncated[b]:
-                final_obs[b] = self._obs[b].copy()
+                if final_obs is None:
+                    final_obs = np.zeros_like(self._obs)
+                final_obs[b] = self._obs[b]
                 observations, info = env.reset()
                 self._store(b, observations)
-                reset_infos[b] = self._info_arrays(info)
+                fresh = _stack_infos(info)
+                if reset_infos is None:
+                    reset_infos = {k: np.zeros((*b_n, *v.shape[1:])) for k, v in fresh.items()}
+                for k, v in fresh.items():
+                    reset_infos[k][b] = v
+        infos = {k: np.stack([i[k] for i in step_infos]) for k in step_infos[0]}
         return self._obs.copy(), rewards, terminated, truncated, infos, final_obs, reset_infos
 
     def platoon_envs(self) -> list[Any]:
@@ -149,9 +227,19 @@ class PlatoonVecEnv(VecEnv):
         ``B`` platoon ParallelEnvs (generic path) or one
         :class:`platoon_env.vector_env.PlatoonVectorEnv` /
         :class:`baselines.residual.ResidualVectorEnv` (fast path).
+    termination_penalty : float
+        Subtracted from every follower's reward on a step that ends in divergence
+        (``terminated``, not ``truncated``): rewards are negative costs, so without it ending
+        the episode early would look attractive to the learner. 0 (default) leaves the env's
+        rewards untouched.
     """
 
-    def __init__(self, platoons: Sequence[Any] | Any):
+    def __init__(self, platoons: Sequence[Any] | Any, termination_penalty: float = 0.0):
+        if not (np.isfinite(termination_penalty) and termination_penalty >= 0):
+            raise ValueError(
+                f"termination_penalty must be a finite number >= 0, got {termination_penalty!r}"
+            )
+        self.termination_penalty = float(termination_penalty)
         if isinstance(platoons, Sequence):
             self.backend: Any = _ParallelBackend(platoons)
         else:
@@ -172,13 +260,11 @@ class PlatoonVecEnv(VecEnv):
         super().__init__(be.num_platoons * be.n_followers, be.observation_space, be.action_space)
 
     # -- helpers ---------------------------------------------------------------------------------
-    def _slot_infos(self, infos: list[dict[str, np.ndarray]]) -> list[dict[str, Any]]:
-        out: list[dict[str, Any]] = []
-        for platoon in infos:
-            keys = list(platoon)
-            columns = [list(platoon[k]) for k in keys]
-            out.extend(dict(zip(keys, row)) for row in zip(*columns))
-        return out
+    def _slot_infos(self, infos: dict[str, np.ndarray]) -> list[dict[str, Any]]:
+        """Per-slot info dicts from arrays (B, N, ...)."""
+        keys = list(infos)
+        columns = [list(infos[k].reshape(self.num_envs, *infos[k].shape[2:])) for k in keys]
+        return [dict(zip(keys, row)) for row in zip(*columns)]
 
     def _platoon_of(self, indices: VecEnvIndices) -> list[int]:
         return [k // self.n_followers for k in self._get_indices(indices)]
@@ -220,47 +306,59 @@ class PlatoonVecEnv(VecEnv):
             actions
         )
         slot_infos = self._slot_infos(infos)
-        done_platoons = terminated | truncated
-        dones = np.repeat(done_platoons, self.n_followers)
-        n = self.n_followers
-        for b, last in final_obs.items():
-            timeout = bool(truncated[b] and not terminated[b])
-            for i in range(n):
-                info = slot_infos[b * n + i]
-                info["terminal_observation"] = last[i]
-                info["TimeLimit.truncated"] = timeout
-        if reset_infos:
-            for b, platoon in reset_infos.items():
-                self.reset_infos[b * n : (b + 1) * n] = self._slot_infos([platoon])
+        if self.termination_penalty and terminated.any():
+            rewards = rewards.copy()
+            rewards[terminated] -= self.termination_penalty
+        ended = terminated | truncated
+        dones = np.repeat(ended, self.n_followers)
+        if final_obs is not None:
+            n = self.n_followers
+            fresh = self._slot_infos(reset_infos)
+            for b in np.flatnonzero(ended).tolist():
+                timeout = bool(truncated[b] and not terminated[b])
+                for k in range(b * n, (b + 1) * n):
+                    info = slot_infos[k]
+                    info["terminal_observation"] = final_obs[b, k - b * n]
+                    info["TimeLimit.truncated"] = timeout
+                    self.reset_infos[k] = fresh[k]
         self.step_time += time.perf_counter() - start
         self.step_count += 1
-        return obs.reshape(self.num_envs, -1), rewards.reshape(-1), dones, slot_infos
+        return (
+            obs.reshape(self.num_envs, -1),
+            rewards.reshape(-1).astype(np.float32),
+            dones,
+            slot_infos,
+        )
 
     def close(self) -> None:
         self.backend.close()
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        """Attribute of the platoon env of each slot (a platoon's followers share one env)."""
+        """Attribute of the platoon env of each slot (a platoon's followers share one env; the
+        batched back end has one env for all platoons)."""
         envs = self.backend.platoon_envs()
         return [getattr(envs[b], attr_name) for b in self._platoon_of(indices)]
 
-    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        """Set an attribute of the platoon envs of the slots (once per platoon)."""
+    def _distinct(self, indices: VecEnvIndices) -> tuple[list[int], dict[int, Any]]:
         envs = self.backend.platoon_envs()
-        for b in dict.fromkeys(self._platoon_of(indices)):
-            setattr(envs[b], attr_name, value)
+        platoons = self._platoon_of(indices)
+        distinct = {id(envs[b]): envs[b] for b in platoons}
+        return [id(envs[b]) for b in platoons], distinct
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """Set an attribute of the platoon envs of the slots (once per env)."""
+        for env in self._distinct(indices)[1].values():
+            setattr(env, attr_name, value)
 
     def env_method(
         self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **kwargs: Any
     ) -> list[Any]:
-        """Call a method of each slot's platoon env, once per platoon; results per slot."""
-        envs = self.backend.platoon_envs()
-        platoons = self._platoon_of(indices)
+        """Call a method of the slots' platoon envs, once per env; the result of each slot."""
+        keys, distinct = self._distinct(indices)
         results = {
-            b: getattr(envs[b], method_name)(*method_args, **kwargs)
-            for b in dict.fromkeys(platoons)
+            key: getattr(env, method_name)(*method_args, **kwargs) for key, env in distinct.items()
         }
-        return [results[b] for b in platoons]
+        return [results[key] for key in keys]
 
     def env_is_wrapped(
         self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None
@@ -270,7 +368,7 @@ class PlatoonVecEnv(VecEnv):
 
     def get_images(self) -> Sequence[np.ndarray | None]:
         envs = self.backend.platoon_envs()
-        return [envs[b].render() for b in range(len(envs))]
+        return [env.render() for env in envs]
 
 
 def env_kwargs(options: EnvOptions, **changes: Any) -> dict[str, Any]:
@@ -288,6 +386,7 @@ def make_vec_env(
     n_platoons: int,
     residual: ResidualOptions | None = None,
     backend: str = "auto",
+    termination_penalty: float = 0.0,
     **env_changes: Any,
 ) -> PlatoonVecEnv:
     """A :class:`PlatoonVecEnv` of ``n_platoons`` platoons with the given env options.
@@ -303,6 +402,8 @@ def make_vec_env(
         wrapper holds the agent's action for ``options.action_repeat`` control periods.
     backend : {"auto", "batched", "parallel"}
         ``auto``: the batched env when :mod:`platoon_env.vector_env` exists, else ParallelEnvs.
+    termination_penalty : float
+        See :class:`PlatoonVecEnv`.
     env_changes
         Overrides of ``options`` fields (e.g. ``horizon=5.0``) or other env keywords
         (:func:`env_kwargs`).
@@ -317,7 +418,8 @@ def make_vec_env(
     if residual is not None:
         env_changes = {**env_changes, "action_repeat": 1}
     if backend == "batched":
-        return PlatoonVecEnv(make_batched_env(options, n_platoons, residual, **env_changes))
+        env = make_batched_env(options, n_platoons, residual, decision_period, **env_changes)
+        return PlatoonVecEnv(env, termination_penalty)
     envs: list[Any] = []
     for _ in range(n_platoons):
         env = PlatoonParallelEnv(**env_kwargs(options, **env_changes))
@@ -326,4 +428,4 @@ def make_vec_env(
 
             env = ResidualParallelEnv(env, residual.base, decision_period, residual.u_max)
         envs.append(env)
-    return PlatoonVecEnv(envs)
+    return PlatoonVecEnv(envs, termination_penalty)
