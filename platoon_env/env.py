@@ -212,11 +212,11 @@ class PlatoonParallelEnv(ParallelEnv):
         agents = self.agents
         try:
             a = np.array([actions[agent] for agent in agents], dtype=np.float64)
-        except (KeyError, TypeError, ValueError):
-            raise self._action_error(actions) from None
+        except (KeyError, IndexError, TypeError, ValueError):  # IndexError: an array, no dict
+            a = self._checked_actions(actions)  # raises the reason, or scalars mixed with (1,)
         n = len(agents)
         if len(actions) != n or a.shape not in ((n, 1), (n,)):
-            raise self._action_error(actions)
+            raise self._action_error(actions) or ValueError(f"invalid actions {actions!r}")
         a = a.reshape(n)
         if (
             not np.maximum.reduce(np.abs(a)) <= 1.0
@@ -230,8 +230,16 @@ class PlatoonParallelEnv(ParallelEnv):
             np.clip(a, -1.0, 1.0, out=a)
         return a * self.config.u_max
 
-    def _action_error(self, actions: Any) -> ValueError:
-        """The reason an action dict was rejected (off the hot path)."""
+    def _checked_actions(self, actions: Any) -> np.ndarray:
+        """Slow path of :meth:`_inputs` when numpy cannot stack the actions: raise the reason,
+        or (valid actions of mixed shapes, scalars and (1,)) convert them one by one."""
+        error = self._action_error(actions)
+        if error is not None:
+            raise error from None
+        return np.array([np.asarray(actions[a], dtype=np.float64).reshape(()) for a in self.agents])
+
+    def _action_error(self, actions: Any) -> ValueError | None:
+        """The reason an action dict is invalid, or None (off the hot path)."""
         if not isinstance(actions, dict):
             return ValueError(
                 f"actions must be a dict {{agent: action}}, got {type(actions).__name__}"
@@ -243,11 +251,14 @@ class PlatoonParallelEnv(ParallelEnv):
             )
         unknown = [a for a in actions if a not in self.agents]
         if unknown:
-            why = "finished" if all(a in self.possible_agents for a in unknown) else "unknown"
+            # possible agents that are not live: finished, or not in this episode (random-size)
+            why = "inactive" if all(a in self.possible_agents for a in unknown) else "unknown"
             return ValueError(
                 f"action(s) for {why} agent(s) {unknown}; live agents are {self.agents}"
             )
         for agent in self.agents:
+            if actions[agent] is None:  # numpy would make it NaN
+                return ValueError(f"action of {agent} is None; a live agent needs one in [-1, 1]")
             try:
                 value = np.asarray(actions[agent], dtype=np.float64)
             except (TypeError, ValueError):
@@ -256,7 +267,7 @@ class PlatoonParallelEnv(ParallelEnv):
                 return ValueError(
                     f"action of {agent} has shape {value.shape}; expected (1,) (or a scalar)"
                 )
-        return ValueError(f"invalid actions {actions!r}")
+        return None
 
     def step(self, actions: dict[str, Any]):
         if self._needs_reset:
