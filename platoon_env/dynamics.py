@@ -178,6 +178,13 @@ class RK4Integrator:
         RK4 steps per control period.
     dtype : numpy dtype
         float64 (default) or float32.
+    followers_first : bool
+        Order of the flat state. ``False`` (default): platoon by platoon, leader first (entry
+        ``b (N+1) + k`` is vehicle ``k`` of platoon ``b``; :attr:`p` and :attr:`v` are views).
+        ``True``: every follower first, platoon by platoon (entry ``b N + k - 1``), then the
+        ``B`` leaders (entry ``B N + b``), so that the followers form one contiguous (B, N)
+        block (:attr:`p` and :attr:`v` are then copies). The arithmetic is element-wise, so
+        the order changes no result.
     """
 
     def __init__(
@@ -187,11 +194,13 @@ class RK4Integrator:
         control_period: float,
         substeps: int = 1,
         dtype: np.dtype = np.float64,
+        followers_first: bool = False,
     ):
         self.dtype = np.dtype(dtype)
         self.control_period = float(control_period)
         self.substeps = int(substeps)
         self.reference = reference
+        self.followers_first = bool(followers_first)
         self.batch_size, self.n_vehicles = np.shape(plant.a1)
         self.set_plant(plant)
         size = self.batch_size * self.n_vehicles
@@ -218,35 +227,69 @@ class RK4Integrator:
                 merged[k][index] = getattr(plant, k)
             self.plant = PlantParameters(family=self.plant.family, **merged)
         plant = self.plant
-        self._a1 = plant.a1.ravel()
-        self._a2 = plant.a2.ravel()
+        self._a1 = self._flat(plant.a1)
+        self._a2 = self._flat(plant.a2)
         self._b1_leader = plant.b1[:, 0].copy()
         self._b1_followers = plant.b1[:, 1:].copy()
         self._forcing = make_forcing(
-            plant.family, plant.b1.ravel(), plant.coefficients.reshape(-1, 2)
+            plant.family,
+            self._flat(plant.b1),
+            np.stack([self._flat(plant.coefficients[..., k]) for k in (0, 1)], axis=-1),
         )
         # b1 * input, held over a period; the leader's entries are b1_0 r for a constant r.
         self._drive_held = np.zeros(plant.a1.size, dtype=self.dtype)
+        self._drive_followers = self._followers(self._drive_held)
         if self.reference.is_constant:
-            self._drive_held.reshape(self.batch_size, -1)[:, 0] = (
-                self._b1_leader * self.reference.value
-            )
+            self._leaders(self._drive_held)[...] = self._b1_leader * self.reference.value
+        self._chunks = None  # views for step_inplace, made on first use
+        self._owns_plant = False  # set_plant_rows copies the plant before writing into it
+
+    # -- flat layout -----------------------------------------------------------------------------
+    def _flat(self, x: np.ndarray) -> np.ndarray:
+        """Per-vehicle values (B, N+1) in the order of the flat state (a view if possible)."""
+        if self.followers_first:
+            return np.concatenate([x[:, 1:].ravel(), x[:, 0]])
+        return x.ravel()
+
+    def _followers(self, flat: np.ndarray) -> np.ndarray:
+        """The followers' entries of a flat per-vehicle array, as a (B, N) view."""
+        b = self.batch_size
+        if self.followers_first:
+            return flat[: flat.size - b].reshape(b, -1)
+        return flat.reshape(b, -1)[:, 1:]
+
+    def _leaders(self, flat: np.ndarray) -> np.ndarray:
+        """The leaders' entries of a flat per-vehicle array, as a (B,) view."""
+        b = self.batch_size
+        if self.followers_first:
+            return flat[flat.size - b :]
+        return flat.reshape(b, -1)[:, 0]
 
     def reset(self, index: np.ndarray | None = None) -> None:
         """Put platoons (all, or those in ``index``) at their initial states and time 0."""
         sel = slice(None) if index is None else index
-        self.p[sel] = self.plant.x0[sel, :, 0]
-        self.v[sel] = self.plant.x0[sel, :, 1]
+        x0 = self.plant.x0
+        if self.followers_first:
+            for k, x in enumerate((self._p, self._v)):
+                self._followers(x)[sel] = x0[sel, 1:, k]
+                self._leaders(x)[sel] = x0[sel, 0, k]
+        else:
+            self.p[sel] = x0[sel, :, 0]
+            self.v[sel] = x0[sel, :, 1]
         self.steps[sel] = 0
 
     @property
     def p(self) -> np.ndarray:
-        """Positions, shape (B, N+1) (a view of the state)."""
+        """Positions, shape (B, N+1) (a view of the state; a copy if ``followers_first``)."""
+        if self.followers_first:
+            return np.concatenate([self._leaders(self._p)[:, None], self._followers(self._p)], 1)
         return self._p.reshape(self.batch_size, self.n_vehicles)
 
     @property
     def v(self) -> np.ndarray:
-        """Velocities, shape (B, N+1) (a view of the state)."""
+        """Velocities, shape (B, N+1) (a view of the state; a copy if ``followers_first``)."""
+        if self.followers_first:
+            return np.concatenate([self._leaders(self._v)[:, None], self._followers(self._v)], 1)
         return self._v.reshape(self.batch_size, self.n_vehicles)
 
     @property
@@ -262,7 +305,7 @@ class RK4Integrator:
     def _drive(self, b1u: np.ndarray, t: np.ndarray) -> np.ndarray:
         """``b1 * input`` at times ``t`` (B,), the leader's entries set to ``b1_0 r(t)``."""
         drive = b1u.copy()
-        drive.reshape(self.batch_size, -1)[:, 0] = self._b1_leader * self.reference(t)
+        self._leaders(drive)[...] = self._b1_leader * self.reference(t)
         return drive
 
     def step(self, u: np.ndarray) -> None:
@@ -271,7 +314,7 @@ class RK4Integrator:
         a1, a2 = self._a1, self._a2
         forcing = self._forcing
         b1u = self._drive_held
-        np.multiply(self._b1_followers, u, out=b1u.reshape(self.batch_size, -1)[:, 1:])
+        np.multiply(self._b1_followers, u, out=self._drive_followers)
         constant_r = self.reference.is_constant
         # The default family inlined: saves a call per stage on the hot path.
         sin_tanh = forcing is not None and forcing._default
@@ -324,3 +367,194 @@ class RK4Integrator:
             v = v + h6 * (k1 + two * (k2 + k3) + k4)
         self._p, self._v = p, v
         self.steps += 1  # t = steps * period exactly: no drift from adding h again and again
+
+    # -- large batches ---------------------------------------------------------------------------
+    #: Elements per chunk of :meth:`step_inplace` (f64: 12 scratch arrays of 32 KiB stay in L2).
+    CHUNK = 4096
+
+    def bind_state(self, p: np.ndarray, v: np.ndarray) -> None:
+        """Keep the state in caller-owned flat arrays ``p``, ``v`` of shape (B (N+1),).
+
+        They receive the current state. :meth:`step_inplace` updates them in place (views of them
+        stay valid); :meth:`step` would replace them by new arrays.
+        """
+        for name, x in (("p", p), ("v", v)):
+            if x.shape != self._p.shape or x.dtype != self.dtype:
+                raise ValueError(
+                    f"{name} must have shape {self._p.shape} and dtype {self.dtype}, "
+                    f"got {x.shape} {x.dtype}"
+                )
+        p[...] = self._p
+        v[...] = self._v
+        self._p, self._v = p, v
+        self._chunks = None
+
+    def set_plant_rows(self, plant: PlantParameters, index: np.ndarray) -> None:
+        """:meth:`set_plant` with ``index``, in place: cost proportional to ``len(index)``.
+
+        The arrays of :attr:`plant` are written in place (they are the integrator's own copy
+        after the first call), so views of them and of the step constants stay valid.
+        """
+        index = np.asarray(index)
+        if plant.family is not self.plant.family:
+            raise ValueError("a batch of platoons must share one uncertainty family")
+        if not getattr(self, "_owns_plant", False):  # never write into arrays a caller passed
+            own = self.plant
+            self.plant = PlantParameters(
+                *(np.array(getattr(own, k)) for k in ("a1", "a2", "b1", "x0")),
+                family=own.family,
+                coefficients=np.array(own.coefficients),
+            )
+            self._owns_plant = True
+            self._a1 = self._flat(self.plant.a1)
+            self._a2 = self._flat(self.plant.a2)
+            self._chunks = None
+        mine = self.plant
+        new = plant.astype(self.dtype)
+        for k in ("a1", "a2", "b1", "x0", "coefficients"):
+            getattr(mine, k)[index] = getattr(new, k)
+        for flat, x in ((self._a1, new.a1), (self._a2, new.a2)):
+            self._followers(flat)[index] = x[:, 1:]
+            self._leaders(flat)[index] = x[:, 0]
+        self._b1_leader[index] = new.b1[:, 0]
+        self._b1_followers[index] = new.b1[:, 1:]
+        forcing = self._forcing
+        if forcing is None or not forcing._default:
+            # rare (zero forcing so far, or a generic family): rebuild it whole, as set_plant
+            self._forcing = make_forcing(
+                mine.family,
+                self._flat(mine.b1),
+                np.stack([self._flat(mine.coefficients[..., k]) for k in (0, 1)], axis=-1),
+            )
+            self._chunks = None
+        else:  # gain * coefficient, as Forcing computes it
+            for flat, k in ((forcing.k1, 0), (forcing.k2, 1)):
+                self._followers(flat)[index] = new.b1[:, 1:] * new.coefficients[:, 1:, k]
+                self._leaders(flat)[index] = new.b1[:, 0] * new.coefficients[:, 0, k]
+        if self.reference.is_constant:
+            self._leaders(self._drive_held)[index] = self._b1_leader[index] * self.reference.value
+
+    def step_inplace(self, u: np.ndarray) -> None:
+        """:meth:`step` for large batches: the same result, bitwise, with less memory traffic.
+
+        Every element goes through exactly the operations of :meth:`step`, in the same order
+        (only the constants are Python scalars instead of arrays of one value, which IEEE
+        arithmetic does not tell apart), into preallocated buffers, chunk by chunk so that the
+        working set stays in cache. The state is updated in place.
+        """
+        b1u = self._drive_held
+        np.multiply(self._b1_followers, u, out=self._drive_followers)
+        if self._chunks is None or self._chunked_state[0] is not self._p:
+            self._make_chunks()  # first use, new plant, or step() replaced the state arrays
+        h = self.control_period / self.substeps
+        hh, h6 = 0.5 * h, h / 6.0
+        constant_r = self.reference.is_constant
+        if not constant_r:
+            t = self.t
+        mul, add = np.multiply, np.add
+        for _ in range(self.substeps):
+            if constant_r:
+                drives = None
+            else:
+                drives = (
+                    self._drive(b1u, t + _INSIDE * h),
+                    self._drive(b1u, t + 0.5 * h),
+                    self._drive(b1u, t + (1.0 - _INSIDE) * h),
+                )
+                t = t + h
+            for sl, p, v, a1, a2, c1, c2, d, bufs in self._chunks:
+                if drives is not None:
+                    d1, d2, d4 = (x[sl] for x in drives)
+                else:
+                    d1 = d2 = d4 = d
+                k1, k2, k3, k4, v2, v3, v4, q, s = bufs
+                coef = (a1, a2, c1, c2, sl, s)
+                accel = self._accel
+                accel(p, v, d1, k1, *coef)
+                mul(hh, v, out=q)
+                add(p, q, out=q)  # p2
+                mul(hh, k1, out=v2)
+                add(v, v2, out=v2)
+                accel(q, v2, d2, k2, *coef)
+                mul(hh, v2, out=q)
+                add(p, q, out=q)  # p3
+                mul(hh, k2, out=v3)
+                add(v, v3, out=v3)
+                accel(q, v3, d2, k3, *coef)
+                mul(h, v3, out=q)
+                add(p, q, out=q)  # p4
+                mul(h, k3, out=v4)
+                add(v, v4, out=v4)
+                accel(q, v4, d4, k4, *coef)
+                # p + h6 * (v + 2 * (v2 + v3) + v4), then the same for v with the k's
+                add(v2, v3, out=q)
+                mul(2.0, q, out=q)
+                add(v, q, out=q)
+                add(q, v4, out=q)
+                mul(h6, q, out=q)
+                add(p, q, out=p)
+                add(k2, k3, out=q)
+                mul(2.0, q, out=q)
+                add(k1, q, out=q)
+                add(q, k4, out=q)
+                mul(h6, q, out=q)
+                add(v, q, out=v)
+        self.steps += 1
+
+    def _accel(self, p, v, d, out, a1, a2, c1, c2, sl, s) -> None:
+        """``out = a1 p + a2 v + d + b1 f(p, v)`` with the operations of :meth:`step` (``s``:
+        scratch)."""
+        mul, add = np.multiply, np.add
+        mul(a1, p, out=out)
+        mul(a2, v, out=s)
+        add(out, s, out=out)
+        add(out, d, out=out)
+        if c1 is not None:  # the default family, inlined as in step
+            np.sin(p, out=s)
+            mul(c1, s, out=s)
+            add(out, s, out=out)
+            np.tanh(v, out=s)
+            mul(c2, s, out=s)
+            add(out, s, out=out)
+        elif self._forcing is not None:
+            g1, g2 = self._forcing.family.basis(p, v)
+            add(out, self._forcing.k1[sl] * g1 + self._forcing.k2[sl] * g2, out=out)
+
+    def _make_chunks(self) -> None:
+        """Views of the state, parameters and drive per chunk, and the shared scratch buffers."""
+        size = self._p.size
+        chunk = min(self.CHUNK, size)
+        forcing = self._forcing
+        c1 = c2 = None
+        if forcing is not None and forcing._default:
+            c1, c2 = forcing.k1, forcing.k2
+        scratch = [np.empty(chunk, dtype=self.dtype) for _ in range(9)]
+        chunks = []
+        for lo in range(0, size, chunk):
+            sl = slice(lo, min(lo + chunk, size))
+            n = sl.stop - sl.start
+            chunks.append(
+                (
+                    sl,
+                    self._p[sl],
+                    self._v[sl],
+                    self._a1[sl],
+                    self._a2[sl],
+                    None if c1 is None else c1[sl],
+                    None if c2 is None else c2[sl],
+                    self._drive_held[sl],
+                    [buf[:n] for buf in scratch],
+                )
+            )
+        self._chunks = chunks
+        self._chunked_state = (self._p, self._v)
+
+    def __getstate__(self) -> dict:
+        # views would unpickle as copies, detached from their base: rebuild them instead
+        skip = ("_chunks", "_chunked_state", "_drive_followers")
+        return {k: v for k, v in self.__dict__.items() if k not in skip}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._drive_followers = self._followers(self._drive_held)
+        self._chunks = None

@@ -376,3 +376,422 @@ class PlatoonBatch:
     def tracking_error(self) -> np.ndarray:
         """``x_i - x_0`` of every follower, shape (B, N, 2) (the true error, for infos/metrics)."""
         return self._v_own_state - self._v_leader_state
+
+
+def _splitmix64_inplace(z: np.ndarray, tmp: np.ndarray) -> None:
+    """:func:`_splitmix64` of ``z`` in place (``tmp``: scratch of the same shape), bitwise equal."""
+    with np.errstate(over="ignore"):
+        np.add(z, np.uint64(0x9E3779B97F4A7C15), out=z)
+        np.right_shift(z, np.uint64(30), out=tmp)
+        np.bitwise_xor(z, tmp, out=z)
+        np.multiply(z, np.uint64(0xBF58476D1CE4E5B9), out=z)
+        np.right_shift(z, np.uint64(27), out=tmp)
+        np.bitwise_xor(z, tmp, out=z)
+        np.multiply(z, np.uint64(0x94D049BB133111EB), out=z)
+        np.right_shift(z, np.uint64(31), out=tmp)
+        np.bitwise_xor(z, tmp, out=z)
+
+
+class WidePlatoonBatch:
+    """:class:`PlatoonBatch` laid out for large batches: the same decision process, bitwise.
+
+    Every quantity is a contiguous array per component (positions, velocities, inputs; one
+    array per neighbour slot), updated in place in preallocated buffers, so that a step makes
+    a fixed number of numpy calls, each over all ``B N`` followers, with little memory traffic:
+
+    * the plant is stepped by :meth:`RK4Integrator.step_inplace`;
+    * neighbours are gathered with one flat ``take`` per component and slot from padded state
+      arrays (one trailing zero for empty slots) instead of a gather of ``(p, v, u)`` rows;
+    * the observation is assembled column by column in a column-major buffer, then transposed
+      into a C-contiguous ``(B, N, obs_dim)`` array in one copy;
+    * divergence is detected by one min/max over the whole batch, and per platoon only when
+      that finds a state beyond the bound.
+
+    Each element goes through the operations :class:`PlatoonBatch` applies to it, in the same
+    order, so platoon ``b`` follows exactly (bitwise) the trajectory it follows alone; the
+    tests check it. It has the read-outs of :class:`PlatoonBatch` (same names, shapes and
+    values) and, for auto-resets, :meth:`observe` and :meth:`reset` of a subset of platoons.
+
+    Parameters are those of :class:`PlatoonBatch`.
+    """
+
+    def __init__(
+        self,
+        scenario: ScenarioConfig,
+        config: EnvConfig,
+        instances: list[PlatoonInstance],
+        dtype: np.dtype = np.float64,
+    ):
+        self.scenario = scenario
+        self.config = config
+        self.dtype = np.dtype(dtype)
+        self.layout = ObservationLayout(scenario.neighbor_slots)
+        self.batch_size = b = len(instances)
+        self.n_followers = n = instances[0].plant.n_followers
+        d = self.layout.slots
+        nv = n + 1
+        self.loss_prob = float(scenario.comm_loss_prob)
+        self._constant_r = scenario.reference.is_constant
+        dt = self.dtype
+        self.integrator = RK4Integrator(
+            stack_plants([inst.plant for inst in instances]),
+            scenario.reference,
+            config.control_period,
+            config.substeps,
+            dtype=dt,
+            followers_first=True,
+        )
+        # Padded state and inputs in the integrator's followers-first order: entry b N + k - 1
+        # is follower k of platoon b, entry B N + b its leader (whose input is r); the last
+        # entry stays 0 and is what empty neighbour slots gather.
+        size = b * nv
+        self._p_ext = np.zeros(size + 1, dtype=dt)
+        self._v_ext = np.zeros(size + 1, dtype=dt)
+        self._u_ext = np.zeros(size + 1, dtype=dt)
+        self.integrator.bind_state(self._p_ext[:-1], self._v_ext[:-1])
+        self._views()
+        if self._constant_r:
+            self._r[...] = scenario.reference.value
+        # Graph tables, slot-major (D follower slots, then the leader slot).
+        self._gather = np.full((d + 1, b, n), size, dtype=np.intp)
+        self._weight = np.zeros((d + 1, b, n), dtype=dt)
+        self._degree = np.zeros((b, n), dtype=dt)
+        self._comm = np.zeros((d, b, n), dtype=bool)
+        # Gathered neighbours and the synchronization error.
+        self._nb_p = np.zeros((d + 1, b, n), dtype=dt)
+        self._nb_v = np.zeros((d + 1, b, n), dtype=dt)
+        self._nb_u = np.zeros((d + 1, b, n), dtype=dt)
+        self._e_p = np.zeros((b, n), dtype=dt)
+        self._e_v = np.zeros((b, n), dtype=dt)
+        self._tmp = np.zeros((b, n), dtype=dt)
+        self._tmp2 = np.zeros((b, n), dtype=dt)
+        # Column-major observation; constant columns (weights, link flags) are written by load.
+        self._cols = np.zeros((self.layout.size, b, n), dtype=np.float32)
+        self.loss_keys = np.zeros(b, dtype=np.uint64)
+        self.received = np.zeros((d, b, n), dtype=bool)
+        self._received_f = np.zeros((d, b, n), dtype=dt)
+        if self.loss_prob > 0.0:
+            link = np.arange(n * d, dtype=np.uint64).reshape(n, d).T  # link i D + k, slot-major
+            self._link = link[:, None, :]
+            self._hash = np.zeros((d, b, n), dtype=np.uint64)
+            self._hash_tmp = np.zeros((d, b, n), dtype=np.uint64)
+            self._uniform = np.zeros((d, b, n), dtype=np.float64)
+        self.graphs: list = [None] * b
+        self._tables: dict = {}
+        self._set_graphs(instances, np.arange(b))
+        tau = config.control_period
+        self._w_p = -tau * config.position_weight
+        self._w_v = -tau * config.velocity_weight
+        self._w_u = -tau * config.effort_weight
+        self._bound = config.divergence_bound
+        self.observation_space = self.layout.space(
+            state_bound=config.divergence_bound,
+            input_bound=config.u_max,
+            reference_bound=scenario.reference.bound,
+            weight_bound=scenario_weight_bound(scenario),
+        )
+        self.reset()
+
+    # -- set-up ----------------------------------------------------------------------------------
+    def _table(self, graph) -> tuple:
+        """Slot tables of one graph, as :meth:`PlatoonBatch._set_graphs` builds them (cached)."""
+        key = id(graph)
+        hit = self._tables.get(key)
+        if hit is not None and hit[0] is graph:
+            return hit[1]
+        n, d = self.n_followers, self.layout.slots
+        if graph.n_followers != n:
+            raise ValueError(
+                f"every platoon of a batch needs {n} followers, got one with {graph.n_followers}"
+            )
+        nbr, weight, comm = graph.neighbor_table(d)
+        leader_weight = graph.leader_weight
+        local = np.concatenate(
+            [np.where(weight > 0, nbr, -1), np.where(leader_weight > 0, 0, -1)[:, None]], axis=1
+        )
+        all_weights = np.concatenate([weight, leader_weight[:, None]], axis=1)
+        table = (local.T, all_weights.T, comm.T, all_weights.sum(axis=1), leader_weight)
+        if len(self._tables) > 4096:  # drawn graphs: keep the cache bounded
+            self._tables.clear()
+        self._tables[key] = (graph, table)
+        return table
+
+    def _views(self) -> None:
+        b, n = self.batch_size, self.n_followers
+        bn = b * n
+        self._own_p = self._p_ext[:bn].reshape(b, n)
+        self._own_v = self._v_ext[:bn].reshape(b, n)
+        self._u = self._u_ext[:bn].reshape(b, n)
+        self._lead_p = self._p_ext[bn:-1]
+        self._lead_v = self._v_ext[bn:-1]
+        self._r = self._u_ext[bn:-1]
+
+    def _set_graphs(self, instances: list[PlatoonInstance], index: np.ndarray) -> None:
+        b, n = self.batch_size, self.n_followers
+        tables = [self._table(inst.graph) for inst in instances]
+        local = np.stack([t[0] for t in tables], axis=1)  # (D+1, k, N): -1 none, 0 leader, j
+        rows = np.asarray(index)[None, :, None]
+        self._gather[:, index] = np.where(
+            local > 0, rows * n + local - 1, np.where(local == 0, b * n + rows, b * (n + 1))
+        )
+        self._weight[:, index] = np.stack([t[1] for t in tables], axis=1)
+        self._degree[index] = np.stack([t[3] for t in tables])
+        comm = np.stack([t[2] for t in tables], axis=1)
+        self._comm[:, index] = comm
+        cols = self._cols
+        cols[5, index] = np.stack([t[4] for t in tables])
+        for k in range(self.layout.slots):
+            cols[OWN + SLOT * k, index] = self._weight[k, index]
+            cols[OWN + SLOT * k + 3, index] = comm[k]
+        for j, inst in zip(np.asarray(index).tolist(), instances):
+            self.graphs[j] = inst.graph
+        d = self.layout.slots
+        self._all_communicated = bool((self._comm | ~(self._weight[:d] > 0)).all())
+
+    def load(
+        self, instances: list[PlatoonInstance], index: np.ndarray, loss_keys: np.ndarray
+    ) -> None:
+        """Replace platoons ``index`` by ``instances`` and put them at their initial state."""
+        index = np.asarray(index)
+        plants = stack_plants([inst.plant for inst in instances])
+        if plants.n_followers != self.n_followers:
+            raise ValueError(f"every platoon of a batch needs {self.n_followers} followers")
+        self.integrator.set_plant_rows(plants, index)
+        self._set_graphs(instances, index)
+        self.reset(index, loss_keys)
+
+    def reset(self, index: np.ndarray | None = None, loss_keys: np.ndarray | None = None) -> None:
+        """Put platoons (all, or ``index``) at their initial state, inputs zero."""
+        sel = slice(None) if index is None else index
+        self.integrator.reset(index)
+        self._u[sel] = 0.0
+        self.received[:, sel] = self._comm[:, sel]
+        self._received_f[:, sel] = self.received[:, sel]
+        if loss_keys is not None:
+            self.loss_keys[sel] = loss_keys
+        self._refresh(None if index is None else np.asarray(index))
+
+    # -- hot path --------------------------------------------------------------------------------
+    def _refresh(self, rows: np.ndarray | None = None) -> None:
+        """Gather the neighbours and the synchronization error ``e_i`` (all, or ``rows``)."""
+        if not self._constant_r:
+            self._r[...] = self.integrator.reference(self.integrator.t)
+        take, mul, sub = np.take, np.multiply, np.subtract
+        if rows is None:
+            g = self._gather
+            take(self._p_ext, g, out=self._nb_p, mode="clip")
+            take(self._v_ext, g, out=self._nb_v, mode="clip")
+            take(self._u_ext, g, out=self._nb_u, mode="clip")
+            tmp = self._tmp
+            for e, own, nb in (
+                (self._e_p, self._own_p, self._nb_p),
+                (self._e_v, self._own_v, self._nb_v),
+            ):
+                mul(self._degree, own, out=e)
+                for w, x in zip(self._weight, nb):
+                    mul(w, x, out=tmp)
+                    sub(e, tmp, out=e)
+            return
+        g = self._gather[:, rows]
+        for nb, src in (
+            (self._nb_p, self._p_ext),
+            (self._nb_v, self._v_ext),
+            (self._nb_u, self._u_ext),
+        ):
+            nb[:, rows] = take(src, g)
+        degree, weight = self._degree[rows], self._weight[:, rows]
+        for e, own, nb in (
+            (self._e_p, self._own_p, self._nb_p),
+            (self._e_v, self._own_v, self._nb_v),
+        ):
+            er = degree * own[rows]
+            for w, x in zip(weight, nb[:, rows]):
+                er -= w * x
+            e[rows] = er
+
+    def _draw_losses(self) -> None:
+        """:meth:`PlatoonBatch._draw_losses` in place, slot-major."""
+        n, d = self.n_followers, self.layout.slots
+        z, tmp = self._hash, self._hash_tmp
+        steps = self.integrator.steps.astype(np.uint64)
+        with np.errstate(over="ignore"):
+            np.multiply(steps[None, :, None], np.uint64(n * d + 1), out=z)
+            np.add(z, self._link, out=z)
+            _splitmix64_inplace(z, tmp)
+            np.bitwise_xor(self.loss_keys[None, :, None], z, out=z)
+            _splitmix64_inplace(z, tmp)
+        np.right_shift(z, np.uint64(11), out=z)
+        uniform = self._uniform
+        np.copyto(uniform, z, casting="unsafe")
+        np.multiply(uniform, 1.0 / 2**53, out=uniform)
+        np.greater_equal(uniform, self.loss_prob, out=self.received)
+        np.logical_and(self._comm, self.received, out=self.received)
+        np.copyto(self._received_f, self.received)
+
+    def advance(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Hold inputs ``u`` (B, N) for ``action_repeat`` control periods.
+
+        Returns
+        -------
+        reward : ndarray, shape (B, N)
+            As :meth:`PlatoonBatch.step`.
+        diverged : bool ndarray, shape (B,)
+            :meth:`diverged` after the step.
+        """
+        effort = np.multiply(u, u)
+        effort *= self._w_u
+        self._u[...] = u
+        reward = None
+        mul, add = np.multiply, np.add
+        tmp2 = self._tmp2
+        for _ in range(self.config.action_repeat):
+            self.integrator.step_inplace(u)
+            self._refresh()
+            period = mul(self._e_p, self._e_p)
+            period *= self._w_p
+            mul(self._e_v, self._e_v, out=tmp2)
+            tmp2 *= self._w_v
+            add(period, tmp2, out=period)
+            add(period, effort, out=period)
+            if reward is None:
+                reward = period
+            else:
+                add(reward, period, out=reward)
+        if self.loss_prob > 0.0:
+            self._draw_losses()
+        return reward, self.diverged()
+
+    def step(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`PlatoonBatch.step`: ``(reward, largest_state)``."""
+        reward, _ = self.advance(u)
+        return reward, self.largest_state()
+
+    def largest_state(self) -> np.ndarray:
+        """``max |p|, |v|`` over the vehicles of every platoon, shape (B,) (NaN if any is NaN)."""
+        own = np.maximum(np.abs(self._own_p), np.abs(self._own_v)).max(axis=1)
+        return np.maximum(own, np.maximum(np.abs(self._lead_p), np.abs(self._lead_v)))
+
+    def diverged(self) -> np.ndarray:
+        """Platoons with a state beyond ``divergence_bound`` or not finite, shape (B,)."""
+        p, v, bound = self.integrator._p, self.integrator._v, self._bound
+        out = np.zeros(self.batch_size, dtype=bool)
+        # One pass over the batch decides whether any platoon needs a look (NaN fails <=).
+        if max(p.max(), v.max()) <= bound and -min(p.min(), v.min()) <= bound:
+            return out
+        b, n = self.batch_size, self.n_followers
+        for x in (p, v):  # the few offending entries, then their platoons
+            bad = np.flatnonzero(~(np.abs(x) <= bound))
+            out[np.where(bad < b * n, bad // n, bad - b * n)] = True
+        return out
+
+    def observe(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """Every follower's observation, shape (B, N, 9 + 5 D) (or (len(rows), N, ...)), float32.
+
+        C-contiguous and new at every call. Unclipped: project the rows of diverged platoons
+        into :attr:`observation_space` as :meth:`PlatoonBatch.observe` with ``clip`` does.
+        """
+        d = self.layout.slots
+        if rows is None:
+            cols = self._cols
+
+            def pick(x):
+                return x
+
+            def pick_slots(x):
+                return x
+        else:
+            cols = self._cols[:, rows]
+
+            def pick(x):
+                return x[rows]
+
+            def pick_slots(x):
+                return x[:, rows]
+
+        copyto = np.copyto
+        copyto(cols[0], pick(self._own_p), casting="same_kind")
+        copyto(cols[1], pick(self._own_v), casting="same_kind")
+        copyto(cols[2], pick(self._u), casting="same_kind")
+        copyto(cols[3], pick(self._e_p), casting="same_kind")
+        copyto(cols[4], pick(self._e_v), casting="same_kind")
+        nb_p, nb_v, nb_u = pick_slots(self._nb_p), pick_slots(self._nb_v), pick_slots(self._nb_u)
+        copyto(cols[6], nb_p[d], casting="same_kind")
+        copyto(cols[7], nb_v[d], casting="same_kind")
+        copyto(cols[8], nb_u[d], casting="same_kind")
+        lossy = self.loss_prob > 0.0
+        if lossy or not self._all_communicated:
+            received_f = pick_slots(self._received_f)
+        if lossy:
+            received = pick_slots(self.received)
+        for k in range(d):
+            c = OWN + SLOT * k
+            copyto(cols[c + 1], nb_p[k], casting="same_kind")
+            copyto(cols[c + 2], nb_v[k], casting="same_kind")
+            if lossy:
+                copyto(cols[c + 3], received[k], casting="same_kind")
+                np.multiply(received_f[k], nb_u[k], out=cols[c + 4], casting="same_kind")
+            elif self._all_communicated:
+                copyto(cols[c + 4], nb_u[k], casting="same_kind")
+            else:
+                np.multiply(received_f[k], nb_u[k], out=cols[c + 4], casting="same_kind")
+        obs = np.empty((cols.shape[1], self.n_followers, self.layout.size), dtype=np.float32)
+        copyto(obs, cols.transpose(1, 2, 0))
+        return obs
+
+    def clip_observation(self, obs: np.ndarray) -> np.ndarray:
+        """Project observations into :attr:`observation_space`, NaN to 0 (in place)."""
+        space = self.observation_space
+        return np.clip(np.nan_to_num(obs, copy=False), space.low, space.high, out=obs)
+
+    # -- read-outs -------------------------------------------------------------------------------
+    def known_parameters(self) -> KnownParameters:
+        """Controller-known quantities of every platoon (shapes (B, N) and (B,))."""
+        plant = self.integrator.plant
+        return KnownParameters(
+            np.array(plant.b1[:, 1:], dtype=np.float64),
+            np.array(plant.a1[:, 0], dtype=np.float64),
+            np.array(plant.a2[:, 0], dtype=np.float64),
+            np.array(plant.b1[:, 0], dtype=np.float64),
+            self.config.control_period,
+            self.config.u_max,
+            self.layout,
+        )
+
+    def sync_error(self) -> np.ndarray:
+        """``e_i = sum_j a_ij (x_i - x_j)`` of every follower, shape (B, N, 2) (a copy)."""
+        return np.stack([self._e_p, self._e_v], axis=-1)
+
+    @property
+    def state(self) -> np.ndarray:
+        """States of every vehicle, leader at index 0, shape (B, N+1, 2)."""
+        return self.integrator.state
+
+    @property
+    def last_input(self) -> np.ndarray:
+        """Inputs applied over the last control period, shape (B, N)."""
+        return self._u.copy()
+
+    @property
+    def time(self) -> np.ndarray:
+        """Time since reset [s] of every platoon, shape (B,)."""
+        return self.integrator.t
+
+    def tracking_error(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """``x_i - x_0`` of every follower (or of ``rows``), shape (B, N, 2)."""
+        sel = slice(None) if rows is None else rows
+        own_p, own_v = self._own_p[sel], self._own_v[sel]
+        out = np.empty((own_p.shape[0], self.n_followers, 2), dtype=self.dtype)
+        np.subtract(own_p, self._lead_p[sel, None], out=out[..., 0])
+        np.subtract(own_v, self._lead_v[sel, None], out=out[..., 1])
+        return out
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        for k in ("_own_p", "_own_v", "_u", "_lead_p", "_lead_v", "_r"):
+            state.pop(k)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.integrator.bind_state(self._p_ext[:-1], self._v_ext[:-1])
+        self._views()
