@@ -357,8 +357,3 @@ class PlatoonParallelEnv(ParallelEnv):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state["_renderer"] = None  # matplotlib figures do not pickle; rebuilt on demand
-        return state

@@ -25,8 +25,16 @@ class PlatoonRenderer:
 
     def __init__(self, render_mode: str, width: int = 640, height: int = 480):
         self.render_mode = render_mode
+        self.size = (width, height)
+        self._make_figure()
+        self.times: list[float] = []
+        self.positions: list[np.ndarray] = []
+        self.velocities: list[np.ndarray] = []
+
+    def _make_figure(self) -> None:
+        width, height = self.size
         dpi = 80
-        if render_mode == "human" and _interactive_backend():
+        if self.render_mode == "human" and _interactive_backend():
             import matplotlib.pyplot as plt
 
             self.figure = plt.figure(figsize=(width / dpi, height / dpi), dpi=dpi)
@@ -37,9 +45,15 @@ class PlatoonRenderer:
             FigureCanvasAgg(self.figure)
             self._pyplot = False
         self.road, self.traces = self.figure.subplots(2, 1, height_ratios=(1, 2))
-        self.times: list[float] = []
-        self.positions: list[np.ndarray] = []
-        self.velocities: list[np.ndarray] = []
+
+    def __getstate__(self) -> dict:
+        """The episode's history without the figure (a copied env draws the same frames)."""
+        skip = ("figure", "road", "traces", "_pyplot")
+        return {k: v for k, v in self.__dict__.items() if k not in skip}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._make_figure()
 
     def reset(self, env: PlatoonParallelEnv) -> None:
         self.times.clear()

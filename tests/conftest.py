@@ -24,7 +24,9 @@ def assert_same(a, b, where: str = "") -> None:
     elif isinstance(a, np.ndarray):
         assert isinstance(b, np.ndarray), f"{where}: ndarray vs {type(b).__name__}"
         assert a.dtype == b.dtype and a.shape == b.shape, f"{where}: {a.dtype}{a.shape}"
-        assert a.tobytes() == b.tobytes(), f"{where}: {a} != {b}"
+        if a.tobytes() != b.tobytes():
+            shown = f"{a} != {b}" if a.size <= 32 else f"{np.count_nonzero(a != b)} entries differ"
+            raise AssertionError(f"{where}: {shown}")
     else:
         assert type(a) is type(b), f"{where}: {type(a).__name__} vs {type(b).__name__}"
         if isinstance(a, float):
