@@ -292,7 +292,7 @@ def iteration_metrics(result: dict[str, Any]) -> dict[str, float]:
 def save_checkpoint(algo: Any, path: Path, record: dict[str, Any]) -> Path:
     path = path.resolve()
     path.mkdir(parents=True, exist_ok=True)
-    algo.save(str(path))
+    algo.save_to_path(str(path))
     (path / METADATA_FILE).write_text(json.dumps(record, indent=2, default=str))
     return path
 
