@@ -15,7 +15,7 @@ from platoon_env.config import EnvConfig, from_dict
 from platoon_env.dynamics import PlantParameters
 from platoon_env.graph import CommunicationGraph
 from platoon_env.observations import ObservationLayout
-from platoon_env.scenarios import ScenarioConfig, make_scenario
+from platoon_env.scenarios import LEADER, ScenarioConfig, make_scenario
 from platoon_env.simulation import KnownParameters, PlatoonBatch
 
 _ENV_KEYS = {f.name for f in dataclasses.fields(EnvConfig)}
@@ -52,6 +52,15 @@ def split_env_kwargs(
     if env_changes:
         config = from_dict(EnvConfig, {**dataclasses.asdict(config), **env_changes})
     return scenario_cfg, config
+
+
+def initial_state_bound(scenario: ScenarioConfig) -> float:
+    """Largest ``|p|`` or ``|v|`` an episode of ``scenario`` can start from (leader included)."""
+    if scenario.vehicles is not None:
+        return max(abs(c) for x in scenario.vehicles.x0 for c in x)
+    cfg = scenario.randomization
+    assert cfg is not None
+    return max(*(abs(c) for c in LEADER[3]), *map(abs, (*cfg.position, *cfg.velocity)))
 
 
 class PlatoonParallelEnv(ParallelEnv):
@@ -128,6 +137,13 @@ class PlatoonParallelEnv(ParallelEnv):
         **kwargs: Any,
     ):
         self.scenario, self.config = split_env_kwargs(scenario, config, kwargs)
+        start = initial_state_bound(self.scenario)
+        if not start <= self.config.divergence_bound:
+            raise ValueError(
+                f"scenario {self.scenario.name!r} can start at |x| = {start:g}, beyond "
+                f"divergence_bound {self.config.divergence_bound:g} (episodes would start "
+                "diverged): raise divergence_bound or narrow the initial states"
+            )
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode must be one of {self.metadata['render_modes']} or None, "

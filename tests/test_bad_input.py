@@ -195,6 +195,11 @@ def test_clipping_gives_the_trajectory_of_the_bound(high, bound, same):
         ({"scenario": "papr"}, r"unknown scenario 'papr'; choose one of \["),
         ({"scenario": 3}, r"cannot make a scenario from 3"),
         ({"n_followers": 3}, r"\['n_followers'\] apply to randomized scenarios only"),
+        ({"divergence_bound": 0.9}, r"'paper' can start at \|x\| = 1, beyond divergence_bound 0.9"),
+        (
+            {"scenario": "random", "velocity": (-0.5, 4.0), "divergence_bound": 3.0},
+            r"'random' can start at \|x\| = 4, beyond divergence_bound 3",
+        ),
     ],
 )
 def test_bad_env_arguments(kwargs, message):
