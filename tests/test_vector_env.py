@@ -1,0 +1,405 @@
+"""The batched env against B ParallelEnvs, bitwise, and its Gymnasium-vector API.
+
+* Platoon ``b`` of ``PlatoonVectorEnv(B).reset(seed=s)`` is ``ParallelEnv.reset(seed=s+b)``:
+  observations, rewards, terminations, truncations, tracking errors, final observations and
+  reset masks are bitwise equal for the same actions, across auto-resets (short horizons, and
+  divergence with large actions), for several B, fixed and randomized scenarios, communication
+  losses, and both auto-reset modes.
+* The engine (:class:`WidePlatoonBatch`) equals :class:`PlatoonBatch` bitwise on what the env
+  tests do not reach: other uncertainty families, a time-varying reference, sub-steps, action
+  repeat, and the read-outs.
+* float32 stays within a measured tolerance of float64 over 40 s closed-loop episodes.
+* The batched MRAC closed loop reproduces the single-env baseline run, per-platoon policy resets
+  included.
+"""
+
+from __future__ import annotations
+
+import pickle
+import warnings
+
+import numpy as np
+import pytest
+from gymnasium.error import ResetNeeded
+from gymnasium.vector import AutoresetMode
+
+from platoon_env import platoon_v0
+from platoon_env.config import EnvConfig
+from platoon_env.scenarios import make_scenario
+from platoon_env.simulation import PlatoonBatch, WidePlatoonBatch
+from platoon_env.vector_env import PlatoonVectorEnv
+
+
+def _joint(obs_dict: dict) -> np.ndarray:
+    return np.stack(list(obs_dict.values()))
+
+
+def _bitwise(a: np.ndarray, b: np.ndarray, what: str) -> None:
+    a, b = np.asarray(a), np.asarray(b)
+    assert a.shape == b.shape, f"{what}: shape {a.shape} != {b.shape}"
+    assert a.tobytes() == b.tobytes(), f"{what}: {np.count_nonzero(a != b)} entries differ"
+
+
+def compare_with_parallel_envs(
+    b: int, scenario: str, steps: int, scale: float, mode: str = "SameStep", **kwargs
+) -> dict[str, int]:
+    """Step ``b`` platoons together and ``b`` ParallelEnvs with the same seeds and actions;
+    assert bitwise equality of everything; return how many episodes ended and how."""
+    seed = 11
+    venv = PlatoonVectorEnv(b, scenario=scenario, autoreset_mode=mode, **kwargs)
+    envs = [platoon_v0.parallel_env(scenario=scenario, **kwargs) for _ in range(b)]
+    obs, info = venv.reset(seed=seed)
+    for k, env in enumerate(envs):
+        o, i = env.reset(seed=seed + k)
+        _bitwise(obs[k], _joint(o), f"reset obs {k}")
+        _bitwise(info["tracking_error"][k], np.stack([x["tracking_error"] for x in i.values()]), "")
+    rng = np.random.default_rng(5)
+    n = venv.n_agents
+    counts = {"terminated": 0, "truncated": 0}
+    pending = [False] * b
+    for t in range(steps):
+        actions = rng.uniform(-scale, scale, size=(b, n, 1)).astype(np.float32)
+        obs, rewards, term, trunc, info = venv.step(actions)
+        assert obs.dtype == np.float32 and obs.flags.c_contiguous
+        for k, env in enumerate(envs):
+            where = f"step {t}, platoon {k}"
+            if pending[k]:  # NEXT_STEP: this step resets platoon k, its action is ignored
+                o, i = env.reset()
+                pending[k] = False
+                _bitwise(obs[k], _joint(o), f"{where}: next-step reset obs")
+                assert info["reset_mask"][k] and not term[k] and not trunc[k]
+                assert (rewards[k] == 0).all()
+                continue
+            o, r, te, tr, i = env.step({a: actions[k, j] for j, a in enumerate(env.agents)})
+            _bitwise(rewards[k], np.array(list(r.values())), f"{where}: rewards")
+            assert term[k] == te["follower_1"] and trunc[k] == tr["follower_1"], where
+            error = np.stack([x["tracking_error"] for x in i.values()])
+            _bitwise(
+                info["applied_input"][k], np.array([x["applied_input"] for x in i.values()]), ""
+            )
+            ended = te["follower_1"] or tr["follower_1"]
+            if ended:
+                counts["terminated" if te["follower_1"] else "truncated"] += 1
+            if ended and mode == "SameStep":
+                assert info["_final_obs"][k] and info["reset_mask"][k], where
+                _bitwise(info["final_obs"][k], _joint(o), f"{where}: final obs")
+                _bitwise(info["final_info"]["tracking_error"][k], error, f"{where}: final error")
+                o, i = env.reset()  # the auto-reset: no seed, the platoon's generator goes on
+                _bitwise(obs[k], _joint(o), f"{where}: first obs of the next episode")
+                error = np.stack([x["tracking_error"] for x in i.values()])
+            else:
+                assert not info["reset_mask"][k], where
+                _bitwise(obs[k], _joint(o), f"{where}: obs")
+                pending[k] = ended and mode == "NextStep"
+            _bitwise(info["tracking_error"][k], error, f"{where}: tracking error")
+    return counts
+
+
+@pytest.mark.parametrize(
+    ("b", "scenario", "steps", "scale", "kwargs"),
+    [
+        (1, "paper", 60, 0.05, {"max_cycles": 25}),
+        (3, "paper", 80, 0.05, {"max_cycles": 30}),
+        (8, "random", 90, 1.0, {"max_cycles": 40, "divergence_bound": 3.0}),
+        (3, "paper-comm-loss", 120, 1.0, {"max_cycles": 50, "divergence_bound": 5.0}),
+        (4, "paper-dag", 60, 1.0, {"divergence_bound": 2.0}),
+        (5, "random", 60, 1.0, {"comm_loss_prob": 0.4, "inputs_communicated": False}),
+    ],
+)
+def test_platoons_equal_parallel_envs_bitwise(b, scenario, steps, scale, kwargs):
+    counts = compare_with_parallel_envs(b, scenario, steps, scale, **kwargs)
+    if "max_cycles" in kwargs:
+        assert counts["truncated"] > 0, counts  # the auto-reset boundary was crossed
+    if "divergence_bound" in kwargs:
+        assert counts["terminated"] > 0, counts
+
+
+def test_next_step_autoreset_equals_parallel_envs():
+    counts = compare_with_parallel_envs(
+        5, "random", 80, 1.0, mode="NextStep", max_cycles=20, divergence_bound=3.0
+    )
+    assert counts["terminated"] > 0 and counts["truncated"] > 0, counts
+
+
+def test_divergence_to_overflow_keeps_rewards_finite_and_obs_in_space():
+    """Inputs of 1e30 drive the state to 1e30 in 150 steps: the terminal cost (e^2 ~ 1e60) is
+    floored at float32's lowest, as in the ParallelEnv."""
+    kwargs = {"u_max": 1e30, "divergence_bound": 1e30}
+    counts = compare_with_parallel_envs(3, "paper", 170, 1.0, **kwargs)
+    assert counts["terminated"] > 0
+    env = PlatoonVectorEnv(3, scenario="paper", **kwargs)
+    env.reset(seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for _ in range(60):
+            obs, rewards, term, _, info = env.step(np.ones((3, 6, 1), dtype=np.float32))
+            assert np.isfinite(rewards).all() and env.observation_space.contains(obs)
+            if term.any():
+                assert env.observation_space.contains(info["final_obs"])
+
+
+# -- the engine ------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("scenario", "changes", "config", "dtype"),
+    [
+        ("paper", {"uncertainty": "friction"}, {"substeps": 2}, np.float64),
+        ("paper", {"uncertainty": "none"}, {}, np.float64),
+        ("random", {"reference": {"kind": "sine"}}, {"action_repeat": 3}, np.float64),
+        ("random", {"reference": {"kind": "square"}, "comm_loss_prob": 0.3}, {}, np.float64),
+        ("random", {}, {"action_repeat": 2}, np.float32),
+    ],
+)
+def test_wide_batch_equals_platoon_batch(scenario, changes, config, dtype):
+    sc = make_scenario(scenario, **changes)
+    cfg = EnvConfig(**config)
+    rng = np.random.default_rng(2)
+    instances = [sc.sample(rng) for _ in range(5)]
+    keys = rng.integers(0, 2**63, dtype=np.uint64, size=5)
+    singles = [PlatoonBatch(sc, cfg, [inst], dtype=dtype) for inst in instances]
+    for single, key in zip(singles, keys):
+        single.reset(loss_keys=np.array([key], dtype=np.uint64))
+    wide = WidePlatoonBatch(sc, cfg, instances, dtype=dtype)
+    wide.reset(loss_keys=keys)
+    for t in range(60):
+        u = (rng.uniform(-1, 1, size=(5, wide.n_followers)) * 10).astype(dtype)
+        if t == 30:  # replace two platoons mid-run, as an auto-reset does
+            fresh = [sc.sample(rng) for _ in range(2)]
+            wide.load(fresh, np.array([1, 3]), keys[[1, 3]])
+            for k, inst in zip((1, 3), fresh):
+                singles[k] = PlatoonBatch(sc, cfg, [inst], dtype=dtype)
+                singles[k].reset(loss_keys=keys[[k]])
+        reward, largest = wide.step(u)
+        obs = wide.observe()
+        for k, single in enumerate(singles):
+            r, big = single.step(u[k : k + 1])
+            _bitwise(reward[k], r[0], f"reward {t} {k}")
+            _bitwise(largest[k], big[0], f"largest {t} {k}")
+            _bitwise(obs[k], single.observe()[0], f"obs {t} {k}")
+            _bitwise(wide.sync_error()[k], single.sync_error()[0], "sync error")
+            _bitwise(wide.tracking_error()[k], single.tracking_error()[0], "tracking error")
+            _bitwise(wide.state[k], single.state[0], "state")
+            _bitwise(wide.last_input[k], single.last_input[0], "last input")
+            _bitwise(wide.time[k], single.time[0], "time")
+    known, one = wide.known_parameters(), singles[2].known_parameters()
+    _bitwise(known.b1[2], one.b1[0], "known b1")
+    assert known.layout == one.layout and known.u_max == one.u_max
+
+
+def test_wide_batch_pickles_mid_run():
+    sc = make_scenario("random", comm_loss_prob=0.2)
+    rng = np.random.default_rng(0)
+    wide = WidePlatoonBatch(sc, EnvConfig(), [sc.sample(rng) for _ in range(3)])
+    wide.reset(loss_keys=np.arange(3, dtype=np.uint64))
+    u = rng.uniform(-5, 5, size=(3, 6))
+    wide.advance(u)
+    copy = pickle.loads(pickle.dumps(wide))
+    for _ in range(5):
+        _bitwise(wide.advance(u)[0], copy.advance(u)[0], "reward after unpickling")
+        _bitwise(wide.observe(), copy.observe(), "obs after unpickling")
+
+
+# -- float32 ---------------------------------------------------------------------------------
+def _pd(obs: np.ndarray) -> np.ndarray:
+    """A stabilizing local PD on the synchronization error (kp = 20, kd = 10)."""
+    return np.clip(-(20.0 * obs[..., 3] + 10.0 * obs[..., 4]) / 50.0, -1, 1)[..., None]
+
+
+#: float32 against float64, 40 s episodes of a stable closed loop (local PD), 16 platoons:
+#: measured max |state difference| 3e-5 (states up to 4.6), observation 1.8e-4 (inputs up to
+#: 50), reward per step 1.1e-7. Tested with some margin:
+F32_STATE_TOL, F32_OBS_TOL, F32_REWARD_TOL = 1e-4, 1e-3, 1e-6
+
+
+@pytest.mark.parametrize("scenario", ["paper", "random"])
+def test_float32_within_tolerance_of_float64(scenario):
+    envs = [PlatoonVectorEnv(16, scenario=scenario, dtype=d) for d in (np.float64, np.float32)]
+    obs = [env.reset(seed=1)[0] for env in envs]
+    assert envs[1].vehicle_states().dtype == np.float32
+    for _ in range(envs[0].max_cycles):  # 4000 steps, 40 s
+        out = [env.step(_pd(o).astype(np.float32)) for env, o in zip(envs, obs)]
+        obs = [x[0] for x in out]
+        assert out[1][1].dtype == np.float32
+        states = [env.vehicle_states().astype(np.float64) for env in envs]
+        assert np.abs(states[0] - states[1]).max() <= F32_STATE_TOL
+        assert np.abs(obs[0].astype(np.float64) - obs[1]).max() <= F32_OBS_TOL
+        assert np.abs(out[0][1] - out[1][1]).max() <= F32_REWARD_TOL
+        assert not out[0][2].any() and not out[1][2].any()
+    assert out[0][3].all()  # the whole horizon ran
+
+
+# -- API -------------------------------------------------------------------------------------
+def test_spaces_and_shapes():
+    env = PlatoonVectorEnv(4, scenario="random")
+    n, d = env.n_agents, env.layout.size
+    assert env.single_observation_space.shape == (n, d)
+    assert env.observation_space.shape == (4, n, d)
+    assert env.single_action_space.shape == (n, 1)
+    assert env.action_space.shape == (4, n, 1)
+    assert env.single_agent_observation_space.shape == (d,)
+    assert env.metadata["autoreset_mode"] is AutoresetMode.SAME_STEP
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.contains(obs) and info["reset_mask"].all()
+    env.action_space.seed(0)
+    for _ in range(20):
+        obs, rewards, term, trunc, info = env.step(env.action_space.sample())
+        assert env.observation_space.contains(obs)
+        assert rewards.shape == (4, n) and rewards.dtype == np.float64
+        assert term.shape == trunc.shape == (4,) and term.dtype == np.bool_
+        assert info["tracking_error"].shape == (4, n, 2)
+    assert len(env.graphs) == 4 and env.known_parameters.b1.shape == (4, n)
+    assert env.plant.a1.shape == (4, n + 1) and env.vehicle_states().shape == (4, n + 1, 2)
+
+
+def test_seeding():
+    env = PlatoonVectorEnv(3, scenario="random")
+    first, _ = env.reset(seed=7)
+    again, _ = env.reset(seed=7)
+    _bitwise(first, again, "same seed")
+    listed, _ = env.reset(seed=[7, 8, 9])
+    _bitwise(first, listed, "seed list")
+    other, _ = env.reset(seed=[9, 8, 7])
+    _bitwise(other[0], first[2], "seed follows the platoon")
+    # Without a seed each platoon's generator continues, as a ParallelEnv reset again.
+    single = platoon_v0.parallel_env(scenario="random")
+    single.reset(seed=8)
+    env.reset(seed=7)
+    nxt, _ = env.reset()
+    _bitwise(nxt[1], _joint(single.reset()[0]), "unseeded reset continues the generator")
+    # Unseeded first reset: fresh entropy, platoons differ.
+    fresh, _ = PlatoonVectorEnv(2, scenario="random").reset()
+    assert fresh[0].tobytes() != fresh[1].tobytes()
+
+
+def test_partial_reset_with_reset_mask():
+    env = PlatoonVectorEnv(3, scenario="paper", autoreset_mode="Disabled", max_cycles=5)
+    start, _ = env.reset(seed=0)
+    for _ in range(5):
+        obs, _, _, trunc, info = env.step(np.full((3, 6, 1), 0.01, dtype=np.float32))
+    assert trunc.all() and not info["reset_mask"].any()
+    with pytest.raises(ResetNeeded, match="reset_mask"):
+        env.step(np.zeros((3, 6, 1), dtype=np.float32))
+    mask = np.array([True, False, True])
+    again, info = env.reset(options={"reset_mask": mask})
+    _bitwise(info["reset_mask"], mask, "reset mask")
+    _bitwise(again[[0, 2]], start[[0, 2]], "reset platoons start over")
+    _bitwise(again[1], obs[1], "the other platoon keeps its state")
+    with pytest.raises(ValueError, match="reset_mask"):
+        env.reset(options={"reset_mask": np.array([1, 0, 1])})
+
+
+def test_bad_input_is_a_clear_value_error():
+    with pytest.raises(ValueError, match="n_followers=8"):
+        PlatoonVectorEnv(4, scenario="random-size")
+    assert PlatoonVectorEnv(2, scenario="random-size", n_followers=5).n_agents == 5
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="num_envs"):
+            PlatoonVectorEnv(bad)
+    with pytest.raises(ValueError, match="dtype"):
+        PlatoonVectorEnv(2, dtype=np.int32)
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        PlatoonVectorEnv(2, autoreset_mode="sometimes")
+    env = PlatoonVectorEnv(2)
+    with pytest.raises(ResetNeeded):
+        env.step(np.zeros((2, 6, 1), dtype=np.float32))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(2, 6, 1\)"):
+        env.step(np.zeros((2, 5, 1), dtype=np.float32))
+    nan = np.zeros((2, 6, 1), dtype=np.float32)
+    nan[1, 3] = np.nan
+    with pytest.raises(ValueError, match="platoon 1, follower_4"):
+        env.step(nan)
+    with pytest.raises(ValueError, match="seed list"):
+        env.reset(seed=[1, 2, 3])
+    with pytest.raises(ValueError, match="unknown reset option"):
+        env.reset(options={"bogus": 1})
+    # out-of-range actions are clipped, as in the ParallelEnv
+    _, _, _, _, info = env.step(np.full((2, 6, 1), 3.0, dtype=np.float32))
+    assert (info["applied_input"] == env.config.u_max).all()
+
+
+def test_pickle_mid_episode():
+    env = PlatoonVectorEnv(3, scenario="random", comm_loss_prob=0.3)
+    env.reset(seed=4)
+    actions = np.full((3, 6, 1), 0.2, dtype=np.float32)
+    env.step(actions)
+    copy = pickle.loads(pickle.dumps(env))
+    for _ in range(10):
+        a, b = env.step(actions), copy.step(actions)
+        _bitwise(a[0], b[0], "obs")
+        _bitwise(a[1], b[1], "rewards")
+
+
+class _RecordingPolicy:
+    """Records every reset_platoons call."""
+
+    privileged = False
+
+    def __init__(self):
+        self.calls = []
+
+    def reset_platoons(self, known, plant=None, index=None, seed=None):
+        self.calls.append((None if index is None else np.asarray(index).tolist(), seed))
+
+
+def test_reset_policy_follows_auto_resets():
+    env = PlatoonVectorEnv(4, scenario="paper", max_cycles=3)
+    policy = _RecordingPolicy()
+    env.reset(seed=0)
+    env.reset_policy(policy)
+    assert policy.calls == [(None, None)]
+    env.step(np.zeros((4, 6, 1), dtype=np.float32))
+    env.reset(options={"reset_mask": np.array([False, True, False, False])})
+    for _ in range(3):
+        _, _, _, trunc, info = env.step(np.zeros((4, 6, 1), dtype=np.float32))
+        env.reset_policy(policy, info["reset_mask"])
+    # platoon 1 was reset a step later: it truncates a step after the others
+    assert trunc.tolist() == [False, True, False, False]
+    assert policy.calls[1:] == [([0, 2, 3], None), ([1], None)]
+    env.reset_policy(policy, np.array([True, False, True, False]), seed=[5, 6])
+    assert policy.calls[-2:] == [([0], 5), ([2], 6)]
+
+
+# -- the MRAC baseline -----------------------------------------------------------------------
+mrac = pytest.importorskip("baselines.mrac", reason="the batched MRAC baseline (baselines/mrac.py)")
+
+
+@pytest.mark.parametrize("scenario", ["paper", "random"])
+def test_batched_mrac_reproduces_single_env_runs(scenario):
+    """B platoons under one batched MRAC policy = B single-env MRAC runs (same seeds), over
+    three episodes each (truncated by a short horizon), the policy reset per platoon at every
+    auto-reset with the seed the single run uses for that episode."""
+    b, horizon = 3, 70
+    seeds = [[100 * k + e for e in range(3)] for k in range(b)]  # platoon k, episode e
+    venv = PlatoonVectorEnv(b, scenario=scenario, max_cycles=horizon)
+    policy = mrac.MRACPolicy()
+    obs, _ = venv.reset(seed=0)
+    venv.reset_policy(policy, seed=[s[0] for s in seeds])
+    episode = [0] * b
+    runs = []
+    for k in range(b):
+        env = platoon_v0.parallel_env(scenario=scenario, max_cycles=horizon)
+        single = mrac.MRACPolicy()
+        o, _ = env.reset(seed=k)
+        single.reset(env, seed=seeds[k][0])
+        runs.append((env, single, o))
+    for t in range(3 * horizon - 1):
+        actions = policy.act(obs)
+        obs, rewards, _, _, info = venv.step(actions)
+        for k, (env, single, o) in enumerate(runs):
+            a = single(o)
+            _bitwise(actions[k], np.stack(list(a.values())), f"MRAC actions {t} {k}")
+            o, r, _, tr, _ = env.step(a)
+            _bitwise(rewards[k], np.array(list(r.values())), f"rewards {t} {k}")
+            if tr["follower_1"]:
+                o, _ = env.reset()
+                episode[k] += 1
+                single.reset(env, seed=seeds[k][episode[k]])
+            _bitwise(obs[k], _joint(o), f"obs {t} {k}")
+            runs[k] = (env, single, o)
+        if info["reset_mask"].any():
+            index = np.flatnonzero(info["reset_mask"])
+            venv.reset_policy(
+                policy, info["reset_mask"], seed=[seeds[k][episode[k]] for k in index]
+            )
+    assert episode == [2] * b
+    assert np.isfinite(info["tracking_error"]).all()
