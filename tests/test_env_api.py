@@ -117,6 +117,11 @@ def test_pettingzoo_max_cycles(case):
         pzt.max_cycles_test(module)
 
 
+def test_pettingzoo_max_cycles_on_the_module():
+    with strict_warnings():
+        pzt.max_cycles_test(platoon_v0)  # the module itself: default scenario ``paper``
+
+
 @pytest.mark.parametrize("case", CASES, ids=IDS)
 def test_pettingzoo_render(case):
     with strict_warnings():
