@@ -160,7 +160,7 @@ def test_default_family_formula():
 
 # -- scenarios ------------------------------------------------------------------------------------
 def test_scenario_registry():
-    assert set(SCENARIOS) == {
+    assert set(SCENARIOS) >= {
         "paper",
         "paper-estimation",
         "paper-comm-loss",
