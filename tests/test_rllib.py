@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import os
 import pickle
 import sys
 import warnings
@@ -61,30 +62,50 @@ train_rllib = _load_script()
 
 @pytest.fixture(scope="module")
 def local_ray():
+    """One local Ray instance for the module's tests that need it (requested lazily)."""
+    if ray.is_initialized():  # pragma: no cover - another module left one running
+        yield
+        return
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield
     ray.shutdown()
 
 
+SHARED_ARGV = [
+    *TINY,
+    "--num-env-runners", "2",
+    "--train-batch-size", "600",
+    "--minibatch-size", "300",
+    "--n-epochs", "2",
+    "--num-iterations", "2",
+    "--checkpoint-every", "1",
+    "--run-name", "shared",
+    "--seed", "3",
+]  # fmt: skip
+
+
 @pytest.fixture(scope="module")
-def shared_run(local_ray, tmp_path_factory):
-    """Two PPO iterations, shared policy, 2 env runners, through the script's CLI."""
-    out = tmp_path_factory.mktemp("rllib_runs")
-    argv = [
-        *TINY,
-        "--num-env-runners", "2",
-        "--train-batch-size", "600",
-        "--minibatch-size", "300",
-        "--n-epochs", "2",
-        "--num-iterations", "2",
-        "--checkpoint-every", "1",
-        "--output-dir", str(out),
-        "--run-name", "shared",
-        "--seed", "3",
-    ]  # fmt: skip
+def shared_run(request, tmp_path_factory):
+    """Two PPO iterations, shared policy, 2 env runners, through the script's CLI.
+
+    Trained once per test session (the outputs are files): under pytest-xdist the first worker
+    that needs it trains, holding a file lock, and the others read its outputs.
+    """
+    from filelock import FileLock  # a dependency of ray
+
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    root = tmp_path_factory.getbasetemp()
+    if worker is not None:
+        root = root.parent  # shared by the workers of this session
+    out = root / "rllib_runs"
+    argv = [*SHARED_ARGV, "--output-dir", str(out)]
     args = tyro.cli(train_rllib.Args, args=argv)
-    summary = train_rllib.main(args)
-    return args, summary
+    summary_file = out / "shared" / "summary.json"
+    with FileLock(str(root / "rllib_shared_run.lock")):
+        if not summary_file.exists():
+            request.getfixturevalue("local_ray")
+            train_rllib.main(args)
+    return args, json.loads(summary_file.read_text())
 
 
 # -- the env wrapper -------------------------------------------------------------------------------
@@ -308,7 +329,9 @@ def test_policy_normalizes_as_rllibs_filter(shared_run):
 
 # RLlib's local env runner gym-registers its env again in a process that built one before.
 @pytest.mark.filterwarnings("ignore:.*Overriding environment rllib-multi-agent-env-v0")
-def test_training_resumes_from_a_checkpoint_and_per_vehicle_policies(shared_run, tmp_path):
+def test_training_resumes_from_a_checkpoint_and_per_vehicle_policies(
+    shared_run, local_ray, tmp_path
+):
     """Resume the shared run (1 more iteration, sampling in the driver), then a per-vehicle run."""
     _, summary = shared_run
     argv = [
