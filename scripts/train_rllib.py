@@ -6,14 +6,19 @@ CleanRL-style: a dataclass of arguments parsed by ``tyro`` (the env flags are th
 
 Outputs under ``<output-dir>/<run-name>/``:
 
-* ``args.json``: every argument, the env options and the decision period [s];
+* ``args.json``: the command, every argument, the env options, the decision period (in control
+  periods and in seconds), wall time and final metrics;
 * ``checkpoint/``: the final RLlib algorithm checkpoint (with ``platoon_rllib.json``, the same
   record, inside it), ``checkpoints/iter_XXXXXX/``: periodic ones;
-* ``progress.jsonl``: one line of metrics per training iteration;
+* ``progress.jsonl``: one line of metrics per training iteration, ``summary.json``: the last;
 * TensorBoard event files.
 
 Evaluate a checkpoint with the project's tools through
-:func:`baselines.rllib_policy.load_rllib_policy` (or ``make_policy("rllib:<path>")``).
+:func:`baselines.rllib_policy.load_rllib_policy` (a :class:`~baselines.policy.PlatoonPolicy`;
+spec ``rllib:<path>`` through :func:`baselines.rllib_policy.make_rllib_policy`).
+
+On a cluster every node needs this checkout installed (``pip install -e ".[rllib]"``): env
+runners import ``platoon_env`` and ``baselines``.
 
 Examples::
 
