@@ -27,6 +27,7 @@ graph is the predecessor chain, and ``r = 1``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -198,6 +199,13 @@ class RandomizationConfig:
             raise ValueError(
                 f"no topology of {self.topologies} has follower in-degree <= {self.max_in_degree}"
             )
+
+
+@functools.lru_cache(maxsize=256)
+def _named_graph(name: str, n_followers: int, communicated: bool) -> CommunicationGraph:
+    """``CommunicationGraph.named``, built once per arguments (graphs are immutable): drawing a
+    platoon then costs no graph validation for named topologies."""
+    return CommunicationGraph.named(name, n_followers, communicated)
 
 
 def _topology_fits(name: str, n_range: tuple[int, int], max_in_degree: int) -> bool:
@@ -383,14 +391,14 @@ class ScenarioConfig:
         usable = [
             t
             for t in cfg.topologies
-            if t == "random" or CommunicationGraph.named(t, n).max_in_degree <= cfg.max_in_degree
+            if t == "random" or _named_graph(t, n, True).max_in_degree <= cfg.max_in_degree
         ]
         topology = usable[int(rng.integers(len(usable)))]
         comm = True if self.inputs_communicated is None else self.inputs_communicated
         if topology == "random":
             graph = random_graph(rng, n, cfg.max_in_degree, comm)
         else:
-            graph = CommunicationGraph.named(topology, n, comm)
+            graph = _named_graph(topology, n, bool(comm))
         la1, la2, lb1, lx0 = LEADER
         plant = PlantParameters(
             np.concatenate([[la1], a1]),

@@ -15,8 +15,13 @@
 
 from __future__ import annotations
 
+import json
 import pickle
+import re
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -403,3 +408,29 @@ def test_batched_mrac_reproduces_single_env_runs(scenario):
             )
     assert episode == [2] * b
     assert np.isfinite(info["tracking_error"]).all()
+
+
+# -- the benchmark script --------------------------------------------------------------------
+def test_bench_quick_prints_numbers(tmp_path):
+    """``scripts/bench.py --quick`` runs every part in seconds and prints measured rates."""
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "bench.json"
+    proc = subprocess.run(
+        [sys.executable, str(root / "scripts" / "bench.py"), "--quick", "--json", str(out)],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    text = proc.stdout
+    assert re.search(r"ParallelEnv \(paper\).*\d[\d,]+", text)
+    assert re.search(r"batched \(random\).*float32.*\d[\d,]+", text)
+    assert "B/platoon" in text and "ns/agent-step" in text and "ratio" in text
+    for peer, name in (("mpe2", "mpe2 simple_spread_v3"), ("vmas", "VMAS navigation")):
+        assert name in text or f"{peer}: skipped" in text  # a missing peer is said, not hidden
+    data = json.loads(out.read_text())
+    rates = {(r["name"], r["batch"], r["dtype"]): r["steps_per_s"] for r in data["results"]}
+    assert rates[("batched (paper)", 64, "float64")] > 0
+    assert all(np.isfinite(v) and v > 0 for v in rates.values())
+    assert all(b > 0 for b in data["bytes_per_platoon"])
