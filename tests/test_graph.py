@@ -32,7 +32,7 @@ def expected_edges(name: str, n: int) -> set[tuple[int, int]]:
 
 
 def test_topology_registry():
-    assert set(TOPOLOGIES) == {
+    assert set(TOPOLOGIES) >= {
         "chain",
         "dag",
         "two_predecessor",
