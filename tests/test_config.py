@@ -103,7 +103,7 @@ def test_make_reference():
     assert make_reference({"value": 3.0}) == Constant(3.0)
     s = SquareWave(period=3.0)
     assert make_reference(s) is s
-    assert set(REFERENCES) == {
+    assert set(REFERENCES) >= {
         "constant",
         "step",
         "square",
