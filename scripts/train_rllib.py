@@ -516,27 +516,48 @@ def wrapper_cost(
     }
 
 
+def _timed_sample(runner: Any, n_steps: int) -> tuple[int, float, float]:
+    """``(env steps, CPU s, wall s)`` of one ``sample`` call, measured inside the env runner."""
+    cpu, wall = time.process_time(), time.perf_counter()
+    steps = sum(e.env_steps() for e in runner.sample(num_timesteps=n_steps))
+    return int(steps), time.process_time() - cpu, time.perf_counter() - wall
+
+
 def sampling_rate(args: Args, num_env_runners: int, n_steps: int) -> dict[str, float]:
     """Env steps/s of RLlib sampling (policy inference included) with ``num_env_runners``.
 
     Builds the PPO algorithm, samples once to warm up, then times one ``sample`` call of
-    ``n_steps`` env steps on every env runner at once (in the driver for 0 runners).
+    ``n_steps`` env steps on every env runner at once (in the driver for 0 runners). Reports
+    the wall-clock rate seen by the driver and, from the CPU time of each runner process, the
+    rate per busy core (what each runner reaches when it has a core to itself, robust to other
+    load on the machine).
     """
-    algo = ppo_config(args, num_env_runners=num_env_runners).build_algo()
+    config = ppo_config(args, num_env_runners=num_env_runners)
+    # ``sample(num_timesteps=...)`` counts agent-steps (count_steps_by="agent_steps").
+    n_agents = len(PlatoonMultiAgentEnv(args.env).possible_agents)
+    per_call = n_steps * n_agents if config.count_steps_by == "agent_steps" else n_steps
+    algo = config.build_algo()
     try:
         group = algo.env_runner_group
-
-        def count(runner: Any) -> int:
-            return int(sum(e.env_steps() for e in runner.sample(num_timesteps=n_steps)))
-
         local = num_env_runners == 0
-        group.foreach_env_runner(count, local_env_runner=local)  # warm-up
+
+        def sample(runner: Any) -> tuple[int, float, float]:
+            return _timed_sample(runner, per_call)
+
+        group.foreach_env_runner(sample, local_env_runner=local)  # warm-up
         start = time.perf_counter()
-        steps = sum(group.foreach_env_runner(count, local_env_runner=local))
+        per_runner = group.foreach_env_runner(sample, local_env_runner=local)
         elapsed = time.perf_counter() - start
     finally:
         algo.stop()
-    return {"env_steps": float(steps), "seconds": elapsed, "env_steps_per_s": steps / elapsed}
+    steps = sum(r[0] for r in per_runner)
+    return {
+        "env_steps": float(steps),
+        "seconds": elapsed,
+        "env_steps_per_s": steps / elapsed,
+        "env_steps_per_cpu_s": [r[0] / r[1] for r in per_runner],
+        "runner_cpu_share": [r[1] / r[2] for r in per_runner],
+    }
 
 
 def bench(args: Args) -> dict[str, Any]:
@@ -570,9 +591,13 @@ def bench(args: Args) -> dict[str, Any]:
         for n in args.bench_runners:
             rate = sampling_rate(args, n, args.bench_steps)
             results["sampling"][str(n)] = rate
+            per_core = rate["env_steps_per_cpu_s"]
+            share = rate["runner_cpu_share"]
             print(
                 f"RLlib sampling, {n} env runner(s): {rate['env_steps_per_s']:8.0f} env steps/s "
-                f"({rate['env_steps_per_s'] * n_agents:8.0f} agent steps/s)"
+                f"({rate['env_steps_per_s'] * n_agents:8.0f} agent steps/s) wall; per busy "
+                f"core {', '.join(f'{r:.0f}' for r in per_core)} env steps/s "
+                f"(runners got {', '.join(f'{100 * c:.0f}%' for c in share)} of a core)"
             )
     finally:
         if started:

@@ -230,6 +230,16 @@ def test_wrapper_overhead_bench_runs():
     assert all(math.isfinite(us) for us in cost.values())
 
 
+@pytest.mark.filterwarnings("ignore:.*Overriding environment rllib-multi-agent-env-v0")
+def test_sampling_bench_runs(local_ray):
+    args = tyro.cli(
+        train_rllib.Args, args=[*TINY, "--train-batch-size", "120", "--minibatch-size", "60"]
+    )
+    rate = train_rllib.sampling_rate(args, num_env_runners=0, n_steps=40)
+    assert rate["env_steps"] >= 40 and rate["env_steps_per_s"] > 0
+    assert len(rate["env_steps_per_cpu_s"]) == 1 and rate["env_steps_per_cpu_s"][0] > 0
+
+
 # -- training through the script -----------------------------------------------------------------
 def test_training_reports_a_finite_return_and_writes_its_outputs(shared_run):
     args, summary = shared_run
