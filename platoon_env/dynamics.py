@@ -27,6 +27,7 @@ plant independently (the tests do).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -202,6 +203,7 @@ class RK4Integrator:
         self.reference = reference
         self.followers_first = bool(followers_first)
         self.batch_size, self.n_vehicles = np.shape(plant.a1)
+        self._inplace_stop: int | None = None
         self.set_plant(plant)
         size = self.batch_size * self.n_vehicles
         self._p = np.zeros(size, dtype=self.dtype)
@@ -369,8 +371,10 @@ class RK4Integrator:
         self.steps += 1  # t = steps * period exactly: no drift from adding h again and again
 
     # -- large batches ---------------------------------------------------------------------------
-    #: Elements per chunk of :meth:`step_inplace` (f64: 12 scratch arrays of 32 KiB stay in L2).
-    CHUNK = 4096
+    #: Elements per chunk of :meth:`step_inplace`, by item size. Measured at B = 4096, N = 6:
+    #: float64 is fastest at 4096 (its scalar ``sin`` dominates; the working set stays in L2),
+    #: float32 (SIMD ``sin``) at 16384 to 32768 (fewer calls).
+    CHUNK: ClassVar[dict[int, int]] = {8: 4096, 4: 32768}
 
     def bind_state(self, p: np.ndarray, v: np.ndarray) -> None:
         """Keep the state in caller-owned flat arrays ``p``, ``v`` of shape (B (N+1),).
@@ -433,6 +437,15 @@ class RK4Integrator:
                 self._leaders(flat)[index] = new.b1[:, 0] * new.coefficients[:, 0, k]
         if self.reference.is_constant:
             self._leaders(self._drive_held)[index] = self._b1_leader[index] * self.reference.value
+
+    def set_inplace_range(self, stop: int | None) -> None:
+        """Let :meth:`step_inplace` integrate only the flat entries ``[0, stop)`` (all: None).
+
+        With ``followers_first``, ``stop = B N`` leaves the leaders out, for a caller that
+        knows their trajectory otherwise; the entries left out are not touched.
+        """
+        self._inplace_stop = None if stop is None else int(stop)
+        self._chunks = None
 
     def step_inplace(self, u: np.ndarray) -> None:
         """:meth:`step` for large batches: the same result, bitwise, with less memory traffic.
@@ -523,7 +536,9 @@ class RK4Integrator:
     def _make_chunks(self) -> None:
         """Views of the state, parameters and drive per chunk, and the shared scratch buffers."""
         size = self._p.size
-        chunk = min(self.CHUNK, size)
+        if self._inplace_stop is not None:
+            size = min(size, self._inplace_stop)
+        chunk = min(self.CHUNK.get(self.dtype.itemsize, 4096), size)
         forcing = self._forcing
         c1 = c2 = None
         if forcing is not None and forcing._default:

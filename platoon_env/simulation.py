@@ -15,9 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from platoon_env.config import EnvConfig
-from platoon_env.dynamics import RK4Integrator, stack_plants
+from platoon_env.dynamics import PlantParameters, RK4Integrator, stack_plants
 from platoon_env.observations import OWN, SLOT, ObservationLayout
 from platoon_env.scenarios import PlatoonInstance, ScenarioConfig
+from platoon_env.uncertainty import Forcing
 
 _MASK64 = np.uint64(0xFFFFFFFFFFFFFFFF)
 
@@ -392,6 +393,66 @@ def _splitmix64_inplace(z: np.ndarray, tmp: np.ndarray) -> None:
         np.bitwise_xor(z, tmp, out=z)
 
 
+class LeaderTrajectory:
+    """The leader's states after ``k`` control periods, ``k = 0, 1, ...``, computed once.
+
+    The leader (the reference model) is driven by ``r(t)`` alone, so in a batch whose platoons
+    share the leader's parameters and initial state its state depends only on the time since
+    the platoon's reset. This integrates one leader with :class:`RK4Integrator` (the arithmetic
+    a leader entry of any batch goes through, the zero uncertainty terms included when the
+    batch has them) and keeps every state, extending the table on demand.
+    """
+
+    def __init__(
+        self,
+        plant: PlantParameters,
+        reference,
+        control_period: float,
+        substeps: int,
+        dtype: np.dtype,
+        with_forcing: bool,
+    ):
+        leader = PlantParameters(
+            plant.a1[:1, :1],
+            plant.a2[:1, :1],
+            plant.b1[:1, :1],
+            plant.x0[:1, :1],
+            plant.family,
+            np.zeros((1, 1, 2)),
+        )
+        self.key = self.leader_of(plant, 0)
+        self._integ = RK4Integrator(leader, reference, control_period, substeps, dtype=dtype)
+        self.with_forcing = with_forcing
+        if with_forcing:  # the zero terms a leader entry gets when its batch has a forcing
+            gain = self._integ._flat(self._integ.plant.b1)
+            self._integ._forcing = Forcing(plant.family, gain, np.zeros((1, 2), dtype=dtype))
+        self._integ.reset()
+        self._u = np.zeros((1, 0), dtype=dtype)
+        self.p = np.empty(1024, dtype=dtype)
+        self.v = np.empty(1024, dtype=dtype)
+        self.p[0], self.v[0] = self._integ._p[0], self._integ._v[0]
+        self.size = 1
+
+    @staticmethod
+    def leader_of(plant: PlantParameters, b: int) -> tuple:
+        return (plant.a1[b, 0], plant.a2[b, 0], plant.b1[b, 0], *plant.x0[b, 0])
+
+    def ensure(self, k: int) -> None:
+        """Extend the table to hold the state after ``k`` periods."""
+        if k < self.size:
+            return
+        if k >= self.p.size:
+            grow = max(k + 1, 2 * self.p.size)
+            self.p, self.v = (
+                np.concatenate([x, np.empty(grow - x.size, x.dtype)]) for x in (self.p, self.v)
+            )
+        integ = self._integ
+        for j in range(self.size, k + 1):
+            integ.step(self._u)
+            self.p[j], self.v[j] = integ._p[0], integ._v[0]
+        self.size = k + 1
+
+
 class WidePlatoonBatch:
     """:class:`PlatoonBatch` laid out for large batches: the same decision process, bitwise.
 
@@ -450,6 +511,7 @@ class WidePlatoonBatch:
         self._u_ext = np.zeros(size + 1, dtype=dt)
         self.integrator.bind_state(self._p_ext[:-1], self._v_ext[:-1])
         self._views()
+        self._setup_leaders()
         if self._constant_r:
             self._r[...] = scenario.reference.value
         # Graph tables, slot-major (D follower slots, then the leader slot).
@@ -457,6 +519,7 @@ class WidePlatoonBatch:
         self._weight = np.zeros((d + 1, b, n), dtype=dt)
         self._degree = np.zeros((b, n), dtype=dt)
         self._comm = np.zeros((d, b, n), dtype=bool)
+        self._unit = np.zeros(b, dtype=bool)  # platoons whose weights are all 0 or 1
         # Gathered neighbours and the synchronization error.
         self._nb_p = np.zeros((d + 1, b, n), dtype=dt)
         self._nb_v = np.zeros((d + 1, b, n), dtype=dt)
@@ -510,11 +573,39 @@ class WidePlatoonBatch:
             [np.where(weight > 0, nbr, -1), np.where(leader_weight > 0, 0, -1)[:, None]], axis=1
         )
         all_weights = np.concatenate([weight, leader_weight[:, None]], axis=1)
-        table = (local.T, all_weights.T, comm.T, all_weights.sum(axis=1), leader_weight)
+        unit = bool(np.isin(all_weights, (0.0, 1.0)).all())
+        table = (local.T, all_weights.T, comm.T, all_weights.sum(axis=1), leader_weight, unit)
         if len(self._tables) > 4096:  # drawn graphs: keep the cache bounded
             self._tables.clear()
         self._tables[key] = (graph, table)
         return table
+
+    def _setup_leaders(self) -> None:
+        """Take the leaders out of the integration when every platoon has the same leader."""
+        plant, integ = self.integrator.plant, self.integrator
+        shared = all(
+            (x == x[0]).all()
+            for x in (
+                plant.a1[:, 0],
+                plant.a2[:, 0],
+                plant.b1[:, 0],
+                plant.x0[:, 0, 0],
+                plant.x0[:, 0, 1],
+            )
+        )
+        if shared:
+            self._leader = LeaderTrajectory(
+                plant,
+                integ.reference,
+                integ.control_period,
+                integ.substeps,
+                self.dtype,
+                with_forcing=integ._forcing is not None,
+            )
+            integ.set_inplace_range(self.batch_size * self.n_followers)
+        else:
+            self._leader = None
+            integ.set_inplace_range(None)
 
     def _views(self) -> None:
         b, n = self.batch_size, self.n_followers
@@ -545,6 +636,8 @@ class WidePlatoonBatch:
             cols[OWN + SLOT * k + 3, index] = comm[k]
         for j, inst in zip(np.asarray(index).tolist(), instances):
             self.graphs[j] = inst.graph
+        self._unit[index] = [t[5] for t in tables]
+        self._all_unit = bool(self._unit.all())
         d = self.layout.slots
         self._all_communicated = bool((self._comm | ~(self._weight[:d] > 0)).all())
 
@@ -557,6 +650,12 @@ class WidePlatoonBatch:
         if plants.n_followers != self.n_followers:
             raise ValueError(f"every platoon of a batch needs {self.n_followers} followers")
         self.integrator.set_plant_rows(plants, index)
+        leader = self._leader
+        if leader is not None and not (
+            (leader.with_forcing == (self.integrator._forcing is not None))
+            and all(LeaderTrajectory.leader_of(plants, k) == leader.key for k in range(len(index)))
+        ):
+            self._setup_leaders()
         self._set_graphs(instances, index)
         self.reset(index, loss_keys)
 
@@ -588,9 +687,13 @@ class WidePlatoonBatch:
                 (self._e_v, self._own_v, self._nb_v),
             ):
                 mul(self._degree, own, out=e)
-                for w, x in zip(self._weight, nb):
-                    mul(w, x, out=tmp)
-                    sub(e, tmp, out=e)
+                if self._all_unit:  # w x == x exactly for w = 1, and x = +0 where w = 0
+                    for x in nb:
+                        sub(e, x, out=e)
+                else:
+                    for w, x in zip(self._weight, nb):
+                        mul(w, x, out=tmp)
+                        sub(e, tmp, out=e)
             return
         g = self._gather[:, rows]
         for nb, src in (
@@ -644,8 +747,14 @@ class WidePlatoonBatch:
         reward = None
         mul, add = np.multiply, np.add
         tmp2 = self._tmp2
+        leader = self._leader
         for _ in range(self.config.action_repeat):
             self.integrator.step_inplace(u)
+            if leader is not None:  # leaders from their shared trajectory, by time since reset
+                steps = self.integrator.steps
+                leader.ensure(int(steps.max()))
+                np.take(leader.p, steps, out=self._lead_p)
+                np.take(leader.v, steps, out=self._lead_v)
             self._refresh()
             period = mul(self._e_p, self._e_p)
             period *= self._w_p

@@ -30,7 +30,9 @@ from gymnasium.vector import AutoresetMode
 
 from platoon_env import platoon_v0
 from platoon_env.config import EnvConfig
-from platoon_env.scenarios import make_scenario
+from platoon_env.dynamics import PlantParameters
+from platoon_env.graph import CommunicationGraph
+from platoon_env.scenarios import PlatoonInstance, make_scenario
 from platoon_env.simulation import PlatoonBatch, WidePlatoonBatch
 from platoon_env.vector_env import PlatoonVectorEnv
 
@@ -188,6 +190,60 @@ def test_wide_batch_equals_platoon_batch(scenario, changes, config, dtype):
     known, one = wide.known_parameters(), singles[2].known_parameters()
     _bitwise(known.b1[2], one.b1[0], "known b1")
     assert known.layout == one.layout and known.u_max == one.u_max
+
+
+def _with(instance, leader_x0=None, graph=None):
+    """A copy of a platoon with another leader initial state and/or graph."""
+    plant = instance.plant
+    x0 = np.array(plant.x0)
+    if leader_x0 is not None:
+        x0[0] = leader_x0
+    return PlatoonInstance(
+        PlantParameters(plant.a1, plant.a2, plant.b1, x0, plant.family, plant.coefficients),
+        instance.graph if graph is None else graph,
+    )
+
+
+def test_wide_batch_mixed_leaders_and_weighted_graphs():
+    """Platoons with different leaders (no shared leader trajectory), a weighted graph (no
+    unit-weight shortcut), and a load that brings a different leader into a batch that had a
+    shared one: still bitwise equal to PlatoonBatch."""
+    sc = make_scenario("paper-dag")
+    cfg = EnvConfig()
+    base = sc.sample(np.random.default_rng(0))
+    a = np.array(base.graph.adjacency)
+    a[a > 0] = np.linspace(0.5, 2.0, np.count_nonzero(a))
+    weighted = CommunicationGraph(a, base.graph.communicated)
+    for first in (
+        [base, _with(base, leader_x0=(0.5, 0.0)), _with(base, graph=weighted)],
+        [base, base, base],
+    ):
+        instances = list(first)
+        keys = np.arange(3, dtype=np.uint64)
+        wide = WidePlatoonBatch(sc, cfg, instances)
+        wide.reset(loss_keys=keys)
+        shared = first[1] is base
+        assert (wide._leader is not None) == shared and wide._all_unit == shared  # the paths
+        singles = []
+        for inst, key in zip(instances, keys):
+            singles.append(PlatoonBatch(sc, cfg, [inst]))
+            singles[-1].reset(loss_keys=np.array([key]))
+        rng = np.random.default_rng(1)
+        for t in range(40):
+            if t == 20:
+                fresh = _with(base, leader_x0=(-1.0, 2.0), graph=weighted)
+                wide.load([fresh], np.array([0]), keys[[0]])
+                assert wide._leader is None and not wide._all_unit
+                singles[0] = PlatoonBatch(sc, cfg, [fresh])
+                singles[0].reset(loss_keys=keys[[0]])
+            u = rng.uniform(-5, 5, size=(3, 6))
+            reward, _ = wide.step(u)
+            obs = wide.observe()
+            for k, single in enumerate(singles):
+                r, _ = single.step(u[k : k + 1])
+                _bitwise(reward[k], r[0], f"reward {t} {k}")
+                _bitwise(obs[k], single.observe()[0], f"obs {t} {k}")
+                _bitwise(wide.state[k], single.state[0], f"state {t} {k}")
 
 
 def test_wide_batch_pickles_mid_run():
