@@ -7,15 +7,15 @@ run normalized observations, the running mean/std of RLlib's ``MeanStdFilter`` c
 the same tools as every other controller::
 
     policy = load_rllib_policy("runs/<run>/checkpoint")        # or the run directory
-    env = evaluation_options(policy.env_options).parallel_env()  # action_repeat = 1
+    env = policy.evaluation_options.parallel_env()              # action_repeat = 1
     obs, infos = env.reset(seed=0)
     policy.reset(env, seed=0)
     while env.agents:
         obs, rewards, terminations, truncations, infos = env.step(policy(obs))
 
 As every learned agent of the project (:class:`~baselines.sb3_policy.SB3Policy`), the policy is
-run at the control period (``action_repeat = 1``, :func:`baselines.evaluation.evaluation_options`)
-and holds each decision over its training decision period (``action_repeat`` control periods);
+run at the control period (``action_repeat = 1``, :attr:`RLlibPolicy.evaluation_options`) and
+holds each decision over its training decision period (``action_repeat`` control periods);
 in an env that already repeats actions it holds each decision over
 ``training action_repeat / env action_repeat`` env steps (one, in its training env).
 
@@ -195,6 +195,11 @@ class RLlibPolicy(PlatoonPolicy):
         if "env_options" not in self.record:
             raise ValueError(f"{str(self.checkpoint)!r} has no {METADATA_FILE} with env options")
         return EnvOptions.from_dict(self.record["env_options"])
+
+    @property
+    def evaluation_options(self) -> EnvOptions:
+        """The training env options at the control period (``action_repeat = 1``)."""
+        return EnvOptions.from_dict({**self.env_options.to_dict(), "action_repeat": 1})
 
     @property
     def decision_period_s(self) -> float:

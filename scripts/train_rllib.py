@@ -81,6 +81,10 @@ class Args:
     """remote sampling actors (0: sample in the driver process)"""
     num_envs_per_env_runner: int = 1
     """envs vectorized inside each env runner"""
+    episodes_to_numpy: bool = False
+    """RLlib's episodes_to_numpy (its default True). Ray 2.60 numpy-izes every episode finished
+    so far in a sample call again each time one finishes: quadratic in the episodes per call,
+    measured 2.2x slower per env step for 4000-step samples of short (diverging) episodes"""
     address: str | None = None
     """Ray cluster to join (``auto`` or ``HOST:PORT``); default: start a local Ray instance"""
     num_cpus: int | None = None
@@ -152,6 +156,7 @@ def ppo_config(args: Args, num_env_runners: int | None = None):
             num_envs_per_env_runner=args.num_envs_per_env_runner,
             rollout_fragment_length="auto",
             env_to_module_connector=env_to_module,
+            episodes_to_numpy=args.episodes_to_numpy,
         )
         .multi_agent(policies=policies, policy_mapping_fn=mapping, count_steps_by="agent_steps")
         .rl_module(

@@ -26,7 +26,6 @@ from ray.rllib.env.env_context import EnvContext  # noqa: E402
 from ray.rllib.env.multi_agent_env import MultiAgentEnv  # noqa: E402
 
 from baselines.env_options import EnvOptions  # noqa: E402
-from baselines.evaluation import evaluation_options, run_episode  # noqa: E402
 from baselines.rllib_env import (  # noqa: E402
     SHARED_POLICY,
     PlatoonMultiAgentEnv,
@@ -47,6 +46,20 @@ ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "train_rllib.py"
 # A short episode (1 s at a 0.05 s decision period: 20 decisions) so that iterations end episodes.
 TINY = ["--env.horizon", "1.0", "--env.action-repeat", "5"]
+
+
+def rollout(policy, env, seed: int):
+    """One episode of ``policy`` in a ParallelEnv: applied inputs (T, N), return, diverged."""
+    obs, _ = env.reset(seed=seed)
+    policy.reset(env, seed=seed)
+    inputs, total, terminated = [], 0.0, False
+    while env.agents:
+        agents = list(env.agents)
+        obs, rewards, terminations, _, infos = env.step(policy(obs))
+        inputs.append([infos[a]["applied_input"] for a in agents])
+        total += sum(rewards.values())
+        terminated = any(terminations.values())
+    return np.array(inputs), total, terminated
 
 
 def _load_script():
@@ -271,12 +284,13 @@ def test_checkpoint_restores_as_a_policy(shared_run):
     policy = load_rllib_policy(summary["run_dir"])
     assert isinstance(policy, RLlibPolicy) and policy.module_ids == [SHARED_POLICY]
     assert policy.decision_period == 5 and policy._filter is not None
-    env = evaluation_options(policy.env_options).parallel_env()  # action_repeat = 1
-    episode = run_episode(policy, env, seed=0)
-    assert episode.inputs.shape == (100, 6) and not episode.diverged
-    assert np.all(np.abs(episode.inputs) <= env.config.u_max)
-    assert math.isfinite(episode.episode_return)
-    held = episode.inputs.reshape(20, 5, 6)  # one decision held over 5 control periods
+    assert policy.evaluation_options.action_repeat == 1
+    env = policy.evaluation_options.parallel_env()  # at the control period
+    inputs, episode_return, diverged = rollout(policy, env, seed=0)
+    assert inputs.shape == (100, 6) and not diverged
+    assert np.all(np.abs(inputs) <= env.config.u_max)
+    assert math.isfinite(episode_return)
+    held = inputs.reshape(20, 5, 6)  # one decision held over 5 control periods
     assert np.all(held == held[:, :1])
     # the same episode in the training env (action_repeat = 5), one decision per step
     train_env = policy.env_options.parallel_env()
@@ -289,7 +303,7 @@ def test_checkpoint_restores_as_a_policy(shared_run):
         assert all(-1.0 <= float(a[0]) <= 1.0 for a in actions.values())
         obs, rewards, *_ = train_env.step(actions)
         total += sum(rewards.values())
-    assert math.isclose(total, episode.episode_return, rel_tol=1e-9)
+    assert math.isclose(total, episode_return, rel_tol=1e-9)
 
 
 def test_policy_is_batched_greedy_and_checks_its_input(shared_run):
@@ -375,7 +389,7 @@ def test_training_resumes_from_a_checkpoint_and_per_vehicle_policies(
     assert math.isfinite(per_vehicle["metrics"]["episode_return_mean"])
     policy = load_rllib_policy(per_vehicle["checkpoint"])
     assert policy.module_ids == [f"follower_{i}" for i in range(1, 7)]
-    env = evaluation_options(policy.env_options).parallel_env()
-    episode = run_episode(policy, env, seed=1)
-    assert math.isfinite(episode.episode_return)
-    assert np.all(np.abs(episode.inputs) <= env.config.u_max)
+    env = policy.evaluation_options.parallel_env()
+    inputs, episode_return, _ = rollout(policy, env, seed=1)
+    assert math.isfinite(episode_return)
+    assert np.all(np.abs(inputs) <= env.config.u_max)
