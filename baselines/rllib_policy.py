@@ -329,6 +329,25 @@ def load_rllib_policy(path: str | Path) -> RLlibPolicy:
     return RLlibPolicy(path)
 
 
+def register_rllib_policy(path: str | Path, name: str | None = None) -> str:
+    """Register a checkpoint with the baselines' registry (``make_policy(name)``).
+
+    ``name`` defaults to ``rllib:<path>``. The checkpoint is checked now and loaded anew by every
+    ``make_policy`` call (the factory takes ``seed``, which a greedy policy ignores). Returns
+    the name.
+    """
+    from baselines.controllers import register_policy
+
+    checkpoint = resolve_checkpoint(path)
+    name = name or f"{POLICY_PREFIX}{path}"
+
+    def factory(seed: int | None = None) -> RLlibPolicy:
+        return RLlibPolicy(checkpoint)
+
+    register_policy(name, factory, overwrite=True)
+    return name
+
+
 def make_rllib_policy(spec: str) -> RLlibPolicy:
     """The policy of a spec ``rllib:<checkpoint path>`` (for the baselines' policy registry)."""
     if not spec.startswith(POLICY_PREFIX) or len(spec) == len(POLICY_PREFIX):

@@ -39,6 +39,7 @@ from baselines.rllib_policy import (  # noqa: E402
     RLlibPolicy,
     load_rllib_policy,
     make_rllib_policy,
+    register_rllib_policy,
     resolve_checkpoint,
 )
 
@@ -330,6 +331,15 @@ def test_policy_is_batched_greedy_and_checks_its_input(shared_run):
         load_rllib_policy(summary["run_dir"] + "/checkpoints")
     with pytest.raises(ValueError, match="rllib:<checkpoint path>"):
         make_rllib_policy("rllib:")
+
+
+def test_checkpoint_registers_with_the_policy_registry(shared_run):
+    controllers = pytest.importorskip("baselines.controllers")
+    _, summary = shared_run
+    name = register_rllib_policy(summary["run_dir"])
+    assert name == f"rllib:{summary['run_dir']}" and name in controllers.available_policies()
+    policy = controllers.make_policy(name, seed=0)
+    assert isinstance(policy, RLlibPolicy) and policy.checkpoint == Path(summary["checkpoint"])
 
 
 def test_policy_normalizes_as_rllibs_filter(shared_run):
