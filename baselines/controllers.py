@@ -1,0 +1,258 @@
+"""Comparison controllers and the policy registry (``make_policy``).
+
+============== ================================================================================
+name           policy
+============== ================================================================================
+``zero``       ``u = 0`` (open loop; every follower is open-loop unstable)
+``nominal``    fixed matching gains of one nominal vehicle (default: the middle of
+               :class:`~platoon_env.scenarios.RandomizationConfig`'s ranges): no adaptation, no
+               knowledge of the heterogeneity, no uncertainty cancellation
+``oracle``     privileged: the true ``A_i, b_i, f_i`` of the agent, exact matching and
+               cancellation (feedback linearisation onto the reference model)
+``mrac``       the paper's distributed MRAC with the documented in-env default gains
+               (:class:`~baselines.mrac.MRACConfig`)
+``mrac-paper`` the same with the paper's literal gains (gamma = 10, Q = diag(100, 1),
+               unnormalised laws): unstable at the env's control period (SPEC section 4)
+``mrac-no-nn`` the default MRAC without the neural network
+============== ================================================================================
+
+Other packages add policies with :func:`register_policy` (for instance learned agents loaded
+from a checkpoint); scripts look policies up with :func:`make_policy` only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from baselines.mrac import PAPER_GAINS, MRACConfig, MRACPolicy
+from baselines.policy import PlatoonPolicy, ZeroPolicy
+from platoon_env.dynamics import PlantParameters
+from platoon_env.observations import OWN, SLOT
+from platoon_env.scenarios import RandomizationConfig
+from platoon_env.simulation import KnownParameters
+from platoon_env.uncertainty import make_forcing
+
+_DEFAULT_RANGES = RandomizationConfig()
+NOMINAL_VEHICLE = {
+    "a1": float(np.mean(_DEFAULT_RANGES.a1)),
+    "a2": float(np.mean(_DEFAULT_RANGES.a2)),
+    "b1": float(np.mean(_DEFAULT_RANGES.b1)),
+}
+"""The nominal vehicle: the middle of the default randomization ranges."""
+
+
+class NominalPolicy(MRACPolicy):
+    """Fixed matching gains computed for one nominal vehicle, for every follower.
+
+    The law of :mod:`baselines.mrac` with the adaptation and the NN off and the gains at the
+    ideal values *of the nominal vehicle* ``A_n = [[0, 1], [a1, a2]]``, ``b_n = [0, b1]``:
+    ``k_m = (A_0 - A_n)[1, :] / b1`` (leader slot and ``e_i`` term), ``k_r = b1_0 / b1`` for
+    the leader's ``r``, and for follower neighbours ``k_mij = 0``, ``k_rij = 1`` (a homogeneous
+    platoon). A link whose input is not received gets no feed-forward (the estimator stays 0).
+
+    Parameters
+    ----------
+    a1, a2, b1 : float
+        The nominal vehicle (default :data:`NOMINAL_VEHICLE`).
+    """
+
+    def __init__(
+        self,
+        a1: float = NOMINAL_VEHICLE["a1"],
+        a2: float = NOMINAL_VEHICLE["a2"],
+        b1: float = NOMINAL_VEHICLE["b1"],
+        seed: int | None = 0,
+    ):
+        if not b1 > 0:
+            raise ValueError(f"nominal b1 must be > 0, got {b1}")
+        super().__init__(MRACConfig(adapt=False, neural_network=False), seed=seed)
+        self.nominal = (float(a1), float(a2), float(b1))
+
+    def reset_platoons(
+        self,
+        known: KnownParameters,
+        plant: PlantParameters | None = None,
+        index: np.ndarray | None = None,
+        seed: int | None = None,
+    ) -> None:
+        super().reset_platoons(known, plant, index, seed)
+        known = known.batched()
+        a1, a2, b1 = self.nominal
+        _, _, d = self._shape
+        k_leader = (
+            np.stack([np.asarray(known.leader_a1) - a1, np.asarray(known.leader_a2) - a2], axis=-1)
+            / b1
+        )  # (B, 2)
+        k_m = np.zeros((*np.shape(known.b1), d + 1, 2))
+        k_m[..., d, :] = k_leader[:, None, :]
+        k_r = np.ones((*np.shape(known.b1), d + 1))
+        k_r[..., d] = np.asarray(known.leader_b1)[:, None] / b1
+        k_e = np.broadcast_to(k_leader[:, None, :], (*np.shape(known.b1), 2))
+        sel = slice(None) if index is None else index
+        self.set_gains(index=index, k_m=k_m[sel], k_r=k_r[sel], k_e=k_e[sel], uhat=0.0)
+
+
+class OraclePolicy(PlatoonPolicy):
+    """Exact matching with the agent's true parameters (privileged), local observations only.
+
+    Follower ``i`` knows its true ``A_i, b_i, f_i`` and makes its local error follow the
+    reference model, ``d e_i / dt = A_0 e_i``, which requires
+
+    .. math::
+
+        u_i = \\frac{1}{b_{1i}} \\Big[\\frac{1}{d_i}\\Big((A_0 e_i)_2
+              + \\sum_{j \\in N_i} a_{ij} \\dot v_j\\Big) - a_{1i} p_i - a_{2i} v_i\\Big]
+              - f_i(x_i),
+
+    i.e. Proposition 1's ideal gains with exact cancellation for a leader-connected agent,
+    ``k*`` of Theorem 1 for the others. The neighbours' accelerations: the leader's is exact
+    (``(A_0 x_0 + b_0 r)_2``, both known to its neighbours); a follower neighbour's is taken from
+    its sampled velocity, ``(v_j(t_k) - v_j(t_{k-1})) / dt`` (0 at the first step): the oracle
+    uses no other agent's parameters or internals. Sampling makes it slightly worse than the
+    continuous-time ideal (one period of lag per hop).
+    """
+
+    privileged = True
+
+    def reset_platoons(
+        self,
+        known: KnownParameters,
+        plant: PlantParameters | None = None,
+        index: np.ndarray | None = None,
+        seed: int | None = None,
+    ) -> None:
+        if plant is None:
+            raise ValueError(
+                "the oracle is privileged: reset it with the true plant "
+                "(policy.reset(env) does; reset_platoons(known, plant=env plant))"
+            )
+        known = known.batched()
+        if np.ndim(plant.a1) == 1:
+            from platoon_env.dynamics import stack_plants
+
+            plant = stack_plants([plant])
+        b, n = np.shape(known.b1)
+        d = known.layout.slots
+        if index is None or getattr(self, "_shape", None) != (b, n, d):
+            self._shape = (b, n, d)
+            self._dt = float(known.control_period)
+            self._inv_umax = 1.0 / float(known.u_max)
+            self._prev_v = np.zeros((b, n, d))
+            self._have_prev = np.zeros(b, dtype=bool)
+            self._a = np.zeros((b, n, 2))
+            self._b1 = np.ones((b, n))
+            self._a0 = np.zeros((b, 1, 2))
+            self._b0 = np.zeros((b, 1))
+            self._coef = np.zeros((b, n, 2))
+            index = np.arange(b)
+        index = np.atleast_1d(np.asarray(index))
+        self._family = plant.family
+        self._a[index, :, 0] = plant.a1[index, 1:]
+        self._a[index, :, 1] = plant.a2[index, 1:]
+        self._b1[index] = plant.b1[index, 1:]
+        self._a0[index, 0, 0] = plant.a1[index, 0]
+        self._a0[index, 0, 1] = plant.a2[index, 0]
+        self._b0[index, 0] = plant.b1[index, 0]
+        self._coef[index] = plant.coefficients[index, 1:]
+        self._have_prev[index] = False
+        self._forcing = make_forcing(self._family, self._b1.ravel(), self._coef.reshape(-1, 2))
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        if getattr(self, "_shape", None) is None:
+            raise ValueError("OraclePolicy.act called before reset: call policy.reset(env)")
+        b, n, d = self._shape
+        obs = np.asarray(obs, dtype=np.float64)
+        if obs.shape[:2] != (b, n):
+            raise ValueError(f"observations of shape {obs.shape}; the oracle was reset for {b, n}")
+        p, v = obs[..., 0], obs[..., 1]
+        e = obs[..., 3:5]
+        w0 = obs[..., 5]
+        x0 = obs[..., 6:8]
+        r = obs[..., 8]
+        slots = obs[..., OWN:].reshape(b, n, d, SLOT)
+        w = slots[..., 0]
+        vj = slots[..., 2]
+        acc_j = np.where(self._have_prev[:, None, None], (vj - self._prev_v) / self._dt, 0.0)
+        self._prev_v[...] = vj
+        self._have_prev[:] = True
+        acc_0 = self._a0[..., 0] * x0[..., 0] + self._a0[..., 1] * x0[..., 1] + self._b0 * r
+        degree = w0 + w.sum(axis=-1)
+        ae = self._a0[..., 0] * e[..., 0] + self._a0[..., 1] * e[..., 1]
+        target = (ae + w0 * acc_0 + (w * acc_j).sum(axis=-1)) / degree
+        own = self._a[..., 0] * p + self._a[..., 1] * v
+        u = (target - own) / self._b1
+        if self._forcing is not None:
+            u -= self._forcing(p.ravel(), v.ravel()).reshape(b, n) / self._b1
+        self._u = u
+        return np.clip(u * self._inv_umax, -1.0, 1.0)[..., None].astype(np.float32)
+
+    def input(self) -> np.ndarray:
+        """The unclipped inputs of the last :meth:`act`, shape (B, N)."""
+        return self._u.copy()
+
+
+# -- registry ------------------------------------------------------------------------------------
+_REGISTRY: dict[str, Callable[..., PlatoonPolicy]] = {}
+
+
+def register_policy(
+    name: str, factory: Callable[..., PlatoonPolicy], overwrite: bool = False
+) -> None:
+    """Make ``make_policy(name, **kwargs)`` return ``factory(**kwargs)``.
+
+    Raises ``ValueError`` if the name is taken (unless ``overwrite``) or not a non-empty string.
+    """
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"policy name must be a non-empty string, got {name!r}")
+    if not callable(factory):
+        raise ValueError(f"factory for {name!r} must be callable")
+    if name in _REGISTRY and not overwrite:
+        raise ValueError(f"policy {name!r} is already registered (pass overwrite=True)")
+    _REGISTRY[name] = factory
+
+
+def available_policies() -> list[str]:
+    """Registered policy names."""
+    return sorted(_REGISTRY)
+
+
+def make_policy(name: str, **kwargs: Any) -> PlatoonPolicy:
+    """A new policy by name (see the table above and :func:`register_policy`).
+
+    ``kwargs`` go to the factory: for the MRAC names any :class:`~baselines.mrac.MRACConfig`
+    field and ``seed``; for ``nominal`` ``a1, a2, b1, seed``.
+    """
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown policy {name!r}; choose one of {available_policies()}")
+    try:
+        return _REGISTRY[name](**kwargs)
+    except TypeError as err:
+        raise ValueError(f"bad arguments for policy {name!r}: {err}") from None
+
+
+def _zero(**kwargs: Any) -> PlatoonPolicy:
+    kwargs.pop("seed", None)
+    if kwargs:
+        raise ValueError(f"the zero policy takes no arguments, got {sorted(kwargs)}")
+    return ZeroPolicy()
+
+
+def _oracle(**kwargs: Any) -> PlatoonPolicy:
+    kwargs.pop("seed", None)
+    if kwargs:
+        raise ValueError(f"the oracle takes no arguments, got {sorted(kwargs)}")
+    return OraclePolicy()
+
+
+register_policy("zero", _zero)
+register_policy("nominal", NominalPolicy)
+register_policy("oracle", _oracle)
+register_policy("mrac", lambda seed=0, **kw: MRACPolicy(MRACConfig(), seed=seed, **kw))
+register_policy("mrac-paper", lambda seed=0, **kw: MRACPolicy(PAPER_GAINS, seed=seed, **kw))
+register_policy(
+    "mrac-no-nn",
+    lambda seed=0, **kw: MRACPolicy(MRACConfig(neural_network=False), seed=seed, **kw),
+)
