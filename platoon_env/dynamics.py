@@ -399,10 +399,23 @@ class RK4Integrator:
         The arrays of :attr:`plant` are written in place (they are the integrator's own copy
         after the first call), so views of them and of the step constants stay valid.
         """
-        index = np.asarray(index)
         if plant.family is not self.plant.family:
             raise ValueError("a batch of platoons must share one uncertainty family")
-        if not getattr(self, "_owns_plant", False):  # never write into arrays a caller passed
+        self.set_rows(index, plant.a1, plant.a2, plant.b1, plant.x0, plant.coefficients)
+
+    def set_rows(
+        self,
+        index: np.ndarray,
+        a1: np.ndarray,
+        a2: np.ndarray,
+        b1: np.ndarray,
+        x0: np.ndarray,
+        coefficients: np.ndarray,
+    ) -> None:
+        """:meth:`set_plant_rows` from arrays (shapes (k, N+1) and (k, N+1, 2)), unchecked:
+        they must be valid plant parameters (as :class:`PlantParameters` checks them)."""
+        index = np.asarray(index)
+        if not self._owns_plant:  # never write into arrays a caller passed
             own = self.plant
             self.plant = PlantParameters(
                 *(np.array(getattr(own, k)) for k in ("a1", "a2", "b1", "x0")),
@@ -414,14 +427,23 @@ class RK4Integrator:
             self._a2 = self._flat(self.plant.a2)
             self._chunks = None
         mine = self.plant
-        new = plant.astype(self.dtype)
-        for k in ("a1", "a2", "b1", "x0", "coefficients"):
-            getattr(mine, k)[index] = getattr(new, k)
-        for flat, x in ((self._a1, new.a1), (self._a2, new.a2)):
+        dt = self.dtype
+        a1, a2, b1, x0, coefficients = (
+            np.asarray(x, dtype=dt) for x in (a1, a2, b1, x0, coefficients)
+        )
+        for k, x in (
+            ("a1", a1),
+            ("a2", a2),
+            ("b1", b1),
+            ("x0", x0),
+            ("coefficients", coefficients),
+        ):
+            getattr(mine, k)[index] = x
+        for flat, x in ((self._a1, a1), (self._a2, a2)):
             self._followers(flat)[index] = x[:, 1:]
             self._leaders(flat)[index] = x[:, 0]
-        self._b1_leader[index] = new.b1[:, 0]
-        self._b1_followers[index] = new.b1[:, 1:]
+        self._b1_leader[index] = b1[:, 0]
+        self._b1_followers[index] = b1[:, 1:]
         forcing = self._forcing
         if forcing is None or not forcing._default:
             # rare (zero forcing so far, or a generic family): rebuild it whole, as set_plant
@@ -433,8 +455,8 @@ class RK4Integrator:
             self._chunks = None
         else:  # gain * coefficient, as Forcing computes it
             for flat, k in ((forcing.k1, 0), (forcing.k2, 1)):
-                self._followers(flat)[index] = new.b1[:, 1:] * new.coefficients[:, 1:, k]
-                self._leaders(flat)[index] = new.b1[:, 0] * new.coefficients[:, 0, k]
+                self._followers(flat)[index] = b1[:, 1:] * coefficients[:, 1:, k]
+                self._leaders(flat)[index] = b1[:, 0] * coefficients[:, 0, k]
         if self.reference.is_constant:
             self._leaders(self._drive_held)[index] = self._b1_leader[index] * self.reference.value
 

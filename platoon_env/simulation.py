@@ -16,6 +16,7 @@ import numpy as np
 
 from platoon_env.config import EnvConfig
 from platoon_env.dynamics import PlantParameters, RK4Integrator, stack_plants
+from platoon_env.graph import CommunicationGraph
 from platoon_env.observations import OWN, SLOT, ObservationLayout
 from platoon_env.scenarios import PlatoonInstance, ScenarioConfig
 from platoon_env.uncertainty import Forcing
@@ -428,8 +429,8 @@ class LeaderTrajectory:
             self._integ._forcing = Forcing(plant.family, gain, np.zeros((1, 2), dtype=dtype))
         self._integ.reset()
         self._u = np.zeros((1, 0), dtype=dtype)
-        self.p = np.empty(1024, dtype=dtype)
-        self.v = np.empty(1024, dtype=dtype)
+        self.p = np.empty(1, dtype=dtype)
+        self.v = np.empty(1, dtype=dtype)
         self.p[0], self.v[0] = self._integ._p[0], self._integ._v[0]
         self.size = 1
 
@@ -438,19 +439,20 @@ class LeaderTrajectory:
         return (plant.a1[b, 0], plant.a2[b, 0], plant.b1[b, 0], *plant.x0[b, 0])
 
     def ensure(self, k: int) -> None:
-        """Extend the table to hold the state after ``k`` periods."""
+        """Extend the table to hold the state after ``k`` periods (at least doubling it, so that
+        a long episode pays for its leader in a few bursts, not at every step)."""
         if k < self.size:
             return
-        if k >= self.p.size:
-            grow = max(k + 1, 2 * self.p.size)
+        target = max(k + 1, 2 * self.size)
+        if target > self.p.size:
             self.p, self.v = (
-                np.concatenate([x, np.empty(grow - x.size, x.dtype)]) for x in (self.p, self.v)
+                np.concatenate([x, np.empty(target - x.size, x.dtype)]) for x in (self.p, self.v)
             )
         integ = self._integ
-        for j in range(self.size, k + 1):
+        for j in range(self.size, target):
             integ.step(self._u)
             self.p[j], self.v[j] = integ._p[0], integ._v[0]
-        self.size = k + 1
+        self.size = target
 
 
 class WidePlatoonBatch:
@@ -539,9 +541,14 @@ class WidePlatoonBatch:
             self._hash = np.zeros((d, b, n), dtype=np.uint64)
             self._hash_tmp = np.zeros((d, b, n), dtype=np.uint64)
             self._uniform = np.zeros((d, b, n), dtype=np.float64)
-        self.graphs: list = [None] * b
+        self._graphs: list = [None] * b
         self._tables: dict = {}
-        self._set_graphs(instances, np.arange(b))
+        self._comm_ok = np.zeros(b, dtype=bool)  # platoons whose follower links all carry u
+        self._set_graphs(
+            [self.graph_table(inst.graph) for inst in instances],
+            [inst.graph for inst in instances],
+            np.arange(b),
+        )
         tau = config.control_period
         self._w_p = -tau * config.position_weight
         self._w_v = -tau * config.velocity_weight
@@ -556,29 +563,59 @@ class WidePlatoonBatch:
         self.reset()
 
     # -- set-up ----------------------------------------------------------------------------------
-    def _table(self, graph) -> tuple:
-        """Slot tables of one graph, as :meth:`PlatoonBatch._set_graphs` builds them (cached)."""
+    def graph_table(self, graph: CommunicationGraph) -> tuple:
+        """:meth:`adjacency_table` of a graph, cached per graph object."""
         key = id(graph)
         hit = self._tables.get(key)
         if hit is not None and hit[0] is graph:
             return hit[1]
-        n, d = self.n_followers, self.layout.slots
-        if graph.n_followers != n:
+        if graph.n_followers != self.n_followers:
             raise ValueError(
-                f"every platoon of a batch needs {n} followers, got one with {graph.n_followers}"
+                f"every platoon of a batch needs {self.n_followers} followers, got one with "
+                f"{graph.n_followers}"
             )
-        nbr, weight, comm = graph.neighbor_table(d)
-        leader_weight = graph.leader_weight
-        local = np.concatenate(
-            [np.where(weight > 0, nbr, -1), np.where(leader_weight > 0, 0, -1)[:, None]], axis=1
-        )
-        all_weights = np.concatenate([weight, leader_weight[:, None]], axis=1)
-        unit = bool(np.isin(all_weights, (0.0, 1.0)).all())
-        table = (local.T, all_weights.T, comm.T, all_weights.sum(axis=1), leader_weight, unit)
+        table = self.adjacency_table(graph.adjacency, graph.communicated)
         if len(self._tables) > 4096:  # drawn graphs: keep the cache bounded
             self._tables.clear()
         self._tables[key] = (graph, table)
         return table
+
+    def adjacency_table(self, adjacency: np.ndarray, communicated: np.ndarray) -> tuple:
+        """The slot tables of a (valid) graph, from its matrices.
+
+        The follower slots are :meth:`CommunicationGraph.neighbor_table`'s (in-neighbours in
+        increasing index), vectorized. Returns ``(local (D+1, N)`` node per slot, -1 empty, 0
+        the leader, ``weight (D+1, N)``, ``communicated (D, N)``, ``degree (N,)``,
+        ``leader_weight (N,)``, ``unit`` (all weights 0 or 1), ``all_comm`` (every follower
+        link carries its input)``)``.
+        """
+        n, d = self.n_followers, self.layout.slots
+        a = np.asarray(adjacency, dtype=float)
+        f = a[1:, 1:]
+        mask = f != 0
+        if d < n and mask.sum(axis=1).max() > d:
+            raise ValueError(
+                f"a graph has a follower with {int(mask.sum(axis=1).max())} follower "
+                f"in-neighbours but only {d} observation slot(s); raise max_in_degree"
+            )
+        order = np.argsort(~mask, axis=1, kind="stable")[:, :d]  # senders first, in order
+        rows = np.arange(n)[:, None]
+        valid = mask[rows, order]
+        if order.shape[1] < d:  # more slots than followers
+            order = np.concatenate([order, np.zeros((n, d - order.shape[1]), np.intp)], axis=1)
+            valid = np.concatenate([valid, np.zeros((n, d - valid.shape[1]), bool)], axis=1)
+        nbr = np.where(valid, order + 1, 0)
+        weight = np.where(valid, f[rows, order], 0.0)
+        comm = valid & np.asarray(communicated)[1:, 1:][rows, order]
+        leader_weight = a[1:, 0].copy()
+        local = np.concatenate(
+            [np.where(weight > 0, nbr, -1), np.where(leader_weight > 0, 0, -1)[:, None]], axis=1
+        )
+        all_weights = np.concatenate([weight, leader_weight[:, None]], axis=1)
+        unit = bool(((all_weights == 0.0) | (all_weights == 1.0)).all())
+        all_comm = bool((comm | ~(weight > 0)).all())
+        degree = all_weights.sum(axis=1)
+        return (local.T, all_weights.T, comm.T, degree, leader_weight, unit, all_comm)
 
     def _setup_leaders(self) -> None:
         """Take the leaders out of the integration when every platoon has the same leader."""
@@ -617,9 +654,8 @@ class WidePlatoonBatch:
         self._lead_v = self._v_ext[bn:-1]
         self._r = self._u_ext[bn:-1]
 
-    def _set_graphs(self, instances: list[PlatoonInstance], index: np.ndarray) -> None:
+    def _set_graphs(self, tables: list[tuple], graphs: list, index: np.ndarray) -> None:
         b, n = self.batch_size, self.n_followers
-        tables = [self._table(inst.graph) for inst in instances]
         local = np.stack([t[0] for t in tables], axis=1)  # (D+1, k, N): -1 none, 0 leader, j
         rows = np.asarray(index)[None, :, None]
         self._gather[:, index] = np.where(
@@ -634,29 +670,66 @@ class WidePlatoonBatch:
         for k in range(self.layout.slots):
             cols[OWN + SLOT * k, index] = self._weight[k, index]
             cols[OWN + SLOT * k + 3, index] = comm[k]
-        for j, inst in zip(np.asarray(index).tolist(), instances):
-            self.graphs[j] = inst.graph
+        for j, graph in zip(np.asarray(index).tolist(), graphs):
+            self._graphs[j] = graph
         self._unit[index] = [t[5] for t in tables]
+        self._comm_ok[index] = [t[6] for t in tables]
         self._all_unit = bool(self._unit.all())
-        d = self.layout.slots
-        self._all_communicated = bool((self._comm | ~(self._weight[:d] > 0)).all())
+        self._all_communicated = bool(self._comm_ok.all())
+
+    @property
+    def graphs(self) -> list[CommunicationGraph]:
+        """The graph of every platoon (made on first access where drawn as matrices)."""
+        graphs = self._graphs
+        for k, g in enumerate(graphs):
+            if not isinstance(g, CommunicationGraph):
+                graphs[k] = g()  # a functools.partial(CommunicationGraph, ...)
+        return graphs
 
     def load(
         self, instances: list[PlatoonInstance], index: np.ndarray, loss_keys: np.ndarray
     ) -> None:
         """Replace platoons ``index`` by ``instances`` and put them at their initial state."""
+        family = self.integrator.plant.family
+        for inst in instances:
+            if inst.plant.n_followers != self.n_followers:
+                raise ValueError(f"every platoon of a batch needs {self.n_followers} followers")
+            if inst.plant.family is not family:
+                raise ValueError("a batch of platoons must share one uncertainty family")
+        arrays = [
+            np.stack([getattr(inst.plant, k) for inst in instances])
+            for k in ("a1", "a2", "b1", "x0", "coefficients")
+        ]
+        tables = [self.graph_table(inst.graph) for inst in instances]
+        self.load_rows(index, *arrays, tables, [inst.graph for inst in instances], loss_keys)
+
+    def load_rows(
+        self,
+        index: np.ndarray,
+        a1: np.ndarray,
+        a2: np.ndarray,
+        b1: np.ndarray,
+        x0: np.ndarray,
+        coefficients: np.ndarray,
+        tables: list[tuple],
+        graphs: list,
+        loss_keys: np.ndarray,
+    ) -> None:
+        """:meth:`load` from arrays (k, N+1) / (k, N+1, 2), slot tables (:meth:`graph_table`,
+        :meth:`adjacency_table`) and graphs (or zero-argument callables that make them), all
+        valid: nothing is checked."""
         index = np.asarray(index)
-        plants = stack_plants([inst.plant for inst in instances])
-        if plants.n_followers != self.n_followers:
-            raise ValueError(f"every platoon of a batch needs {self.n_followers} followers")
-        self.integrator.set_plant_rows(plants, index)
+        self.integrator.set_rows(index, a1, a2, b1, x0, coefficients)
         leader = self._leader
-        if leader is not None and not (
-            (leader.with_forcing == (self.integrator._forcing is not None))
-            and all(LeaderTrajectory.leader_of(plants, k) == leader.key for k in range(len(index)))
-        ):
-            self._setup_leaders()
-        self._set_graphs(instances, index)
+        if leader is not None:
+            key = leader.key
+            same = all(
+                (np.asarray(x, dtype=self.dtype) == k).all()
+                for x, k in zip((a1[:, 0], a2[:, 0], b1[:, 0], x0[:, 0, 0], x0[:, 0, 1]), key)
+            )
+            if not same or leader.with_forcing != (self.integrator._forcing is not None):
+                self._setup_leaders()
+        self._set_graphs(tables, graphs, index)
         self.reset(index, loss_keys)
 
     def reset(self, index: np.ndarray | None = None, loss_keys: np.ndarray | None = None) -> None:

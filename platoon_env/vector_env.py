@@ -66,6 +66,9 @@ within the tolerance documented in the tests (``tests/test_vector_env.py``).
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import warnings
 from collections.abc import Sequence
 from functools import cached_property
 from typing import Any
@@ -79,11 +82,119 @@ from gymnasium.vector import AutoresetMode
 from platoon_env.config import EnvConfig
 from platoon_env.dynamics import PlantParameters
 from platoon_env.env import split_env_kwargs
-from platoon_env.scenarios import ScenarioConfig
+from platoon_env.graph import CommunicationGraph
+from platoon_env.scenarios import LEADER, ScenarioConfig
 from platoon_env.simulation import KnownParameters, WidePlatoonBatch
 
 #: Lowest reward of a terminal step (float32's lowest), as in the ParallelEnv.
 REWARD_FLOOR = float(-np.finfo(np.float32).max)
+
+
+class _RandomDraws:
+    """The draws of :meth:`ScenarioConfig.sample` for a randomized scenario, as arrays.
+
+    Draw for draw the same generator calls as ``ScenarioConfig._sample_random`` and
+    :func:`platoon_env.graph.random_graph` (so the same platoon from the same generator state),
+    written straight into the batch's arrays: no :class:`PlantParameters` or
+    :class:`CommunicationGraph` is built or validated per platoon (drawn graphs are made on
+    first access of ``env.graphs``). That is what makes an auto-reset of a randomized platoon
+    cheap (about 25 us instead of 150). :meth:`matches` checks it against ``sample`` itself;
+    the env uses it only when that check passes.
+    """
+
+    def __init__(self, scenario: ScenarioConfig, batch: WidePlatoonBatch):
+        self.scenario = scenario
+        self.cfg = scenario.randomization
+        self.batch = batch
+        self.comm = True if scenario.inputs_communicated is None else scenario.inputs_communicated
+        self.n = scenario.n_followers_range[0]
+        n, cfg = self.n, self.cfg
+        self.usable = [
+            t
+            for t in cfg.topologies
+            if t == "random"
+            or CommunicationGraph.named(t, n, True).max_in_degree <= cfg.max_in_degree
+        ]
+        self.named = {
+            t: CommunicationGraph.named(t, n, bool(self.comm)) for t in self.usable if t != "random"
+        }
+        self.comm_matrix = np.full((n + 1, n + 1), bool(self.comm))
+        self.tables: dict[bytes, tuple] = {}
+
+    def draw(self, rng: np.random.Generator, row: int, arrays: tuple) -> tuple:
+        """Draw one platoon into row ``row`` of ``arrays`` = (a1, a2, b1, x0, coefficients);
+        return its (slot table, graph or graph factory)."""
+        cfg = self.cfg
+        a1, a2, b1, x0, coefficients = arrays
+        n = int(rng.integers(cfg.n_followers[0], cfg.n_followers[1] + 1))
+        a1[row, 1:] = rng.uniform(*cfg.a1, size=n)
+        a2[row, 1:] = rng.uniform(*cfg.a2, size=n)
+        b1[row, 1:] = rng.uniform(*cfg.b1, size=n)
+        x0[row, 1:, 0] = rng.uniform(*cfg.position, size=n)
+        x0[row, 1:, 1] = rng.uniform(*cfg.velocity, size=n)
+        coefficients[row, 1:] = rng.uniform(*cfg.coefficient, size=(n, 2))
+        topology = self.usable[int(rng.integers(len(self.usable)))]
+        if topology != "random":
+            graph = self.named[topology]
+            return self.batch.graph_table(graph), graph
+        a = np.zeros((n + 1, n + 1))  # random_graph's draws
+        for i in range(1, n + 1):
+            first = int(rng.integers(0, i))
+            a[i, first] = 1.0
+            others = [j for j in range(1, i) if j != first]
+            rng.shuffle(others)
+            followers_so_far = int(first != 0)
+            for j in others:
+                if followers_so_far >= cfg.max_in_degree:
+                    break
+                if rng.random() < 0.5:
+                    a[i, j] = 1.0
+                    followers_so_far += 1
+        key = a.tobytes()  # drawn graphs repeat: N = 6 has a few thousand
+        table = self.tables.get(key)
+        if table is None:
+            if len(self.tables) > 16384:
+                self.tables.clear()
+            table = self.tables[key] = self.batch.adjacency_table(a, self.comm_matrix)
+        return table, functools.partial(CommunicationGraph, a, self.comm, name="random")
+
+    def arrays(self, k: int) -> tuple:
+        """Buffers for ``k`` draws, the leaders' entries (and zero coefficients) filled in."""
+        nv = self.n + 1
+        la1, la2, lb1, lx0 = LEADER
+        a1, a2, b1 = np.empty((k, nv)), np.empty((k, nv)), np.empty((k, nv))
+        x0, coefficients = np.empty((k, nv, 2)), np.zeros((k, nv, 2))
+        a1[:, 0], a2[:, 0], b1[:, 0] = la1, la2, lb1
+        x0[:, 0] = lx0
+        return a1, a2, b1, x0, coefficients
+
+    def matches(self, trials: int = 24) -> bool:
+        """Whether :meth:`draw` gives what ``scenario.sample`` gives (and leaves the generator
+        in the same state), for ``trials`` seeds, also with only drawn (random) graphs."""
+        scenarios = [self.scenario]
+        if "random" in self.usable and len(self.usable) > 1:
+            only = dataclasses.replace(self.cfg, topologies=("random",))
+            scenarios.append(dataclasses.replace(self.scenario, randomization=only))
+        for scenario in scenarios:
+            draws = self if scenario is self.scenario else _RandomDraws(scenario, self.batch)
+            for seed in range(trials):
+                rng_a, rng_b = np.random.default_rng(seed), np.random.default_rng(seed)
+                inst = scenario.sample(rng_a)
+                arrays = draws.arrays(1)
+                _, graph = draws.draw(rng_b, 0, arrays)
+                graph = graph if isinstance(graph, CommunicationGraph) else graph()
+                plant = inst.plant
+                same = all(
+                    np.array_equal(np.asarray(getattr(plant, k))[None], x)
+                    for k, x in zip(("a1", "a2", "b1", "x0", "coefficients"), arrays)
+                )
+                if not (
+                    same
+                    and graph == inst.graph
+                    and rng_a.bit_generator.state == rng_b.bit_generator.state
+                ):
+                    return False
+        return True
 
 
 class PlatoonVectorEnv:
@@ -172,6 +283,18 @@ class PlatoonVectorEnv:
         )
         self.single_action_space = spaces.Box(-1.0, 1.0, (n, 1), dtype=np.float32)
         self.layout = self._batch.layout
+        self._draws = None
+        if self.scenario.randomized and type(self.scenario) is ScenarioConfig:
+            draws = _RandomDraws(self.scenario, self._batch)
+            if draws.matches():
+                self._draws = draws
+            else:  # scenarios.py draws differently now: stay exact, use its sample()
+                warnings.warn(
+                    "PlatoonVectorEnv: the fast per-platoon draws no longer match "
+                    "ScenarioConfig.sample; using sample() (slower resets)",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
         self._rngs: list[np.random.Generator] | None = None
         self.np_random_seeds: list[int | None] = [None] * b
         self._cycles = np.zeros(b, dtype=np.int64)
@@ -274,15 +397,25 @@ class PlatoonVectorEnv:
             return
         rngs = self._rngs
         keys = np.empty(index.size, dtype=np.uint64)
-        instances = []
         randomized = self.scenario.randomized
+        draws = self._draws
+        if draws is not None:
+            arrays = draws.arrays(index.size)
+            tables, graphs = [], []
+        instances = []
         for j, k in enumerate(index.tolist()):
             rng = rngs[k]
             # The draws of PlatoonParallelEnv.reset, in its order: the loss key, then the platoon.
             keys[j] = rng.integers(0, 2**63, dtype=np.uint64, size=1)[0]
-            if randomized:
+            if draws is not None:
+                table, graph = draws.draw(rng, j, arrays)
+                tables.append(table)
+                graphs.append(graph)
+            elif randomized:
                 instances.append(self.scenario.sample(rng))
-        if randomized:
+        if draws is not None:
+            self._batch.load_rows(index, *arrays, tables, graphs, keys)
+        elif randomized:
             self._batch.load(instances, index, keys)
         else:
             self._batch.reset(index, keys)

@@ -58,6 +58,7 @@ from platoon_env import platoon_v0  # noqa: E402
 from platoon_env.scenarios import make_scenario  # noqa: E402
 from platoon_env.vector_env import PlatoonVectorEnv  # noqa: E402
 
+CLOCK = time.perf_counter  # set by Args (--clock)
 PARTS = ("parallel", "batched", "mrac", "mpe2", "vmas", "memory", "horizon", "size")
 
 
@@ -89,10 +90,17 @@ class Args:
     sizes: tuple[int, ...] = (6, 24, 96)
     size_steps: int = 300
     seed: int = 0
+    clock: str = "wall"
+    """``wall`` (time.perf_counter) or ``cpu`` (time.process_time: this process's CPU time, for a
+    machine shared with other jobs)."""
     json: str | None = None
     """Also write every result to this JSON file."""
 
     def __post_init__(self) -> None:
+        if self.clock not in ("wall", "cpu"):
+            raise ValueError(f"clock must be 'wall' or 'cpu', got {self.clock!r}")
+        global CLOCK
+        CLOCK = time.perf_counter if self.clock == "wall" else time.process_time
         unknown = sorted(set(self.parts) - set(PARTS))
         if unknown:
             raise ValueError(f"unknown part(s) {unknown}; choose from {list(PARTS)}")
@@ -144,11 +152,11 @@ def timed_rate(step: Callable[[], None], duration: float, repeats: int) -> tuple
     rates = []
     for _ in range(repeats):
         gc.collect()
-        n, start = 0, time.perf_counter()
+        n, start = 0, CLOCK()
         while True:
             step()
             n += 1
-            elapsed = time.perf_counter() - start
+            elapsed = CLOCK() - start
             if elapsed >= duration:
                 break
         rates.append(n / elapsed)
@@ -161,9 +169,9 @@ def counted_rate(loop: Callable[[int], None], steps: int, repeats: int) -> tuple
     rates = []
     for _ in range(repeats):
         gc.collect()
-        start = time.perf_counter()
+        start = CLOCK()
         loop(steps)
-        rates.append(steps / (time.perf_counter() - start))
+        rates.append(steps / (CLOCK() - start))
     return float(np.median(rates)), float(max(rates))
 
 
@@ -352,7 +360,7 @@ def _timed_closed_loop(env: PlatoonVectorEnv, steps: int) -> tuple[np.ndarray, i
     obs = env.reset(seed=0)[0]
     times = np.empty(steps)
     terminated = 0
-    clock = time.perf_counter
+    clock = CLOCK
     for t in range(steps):
         a = pd_actions(obs)
         start = clock()
@@ -468,7 +476,7 @@ def header(args: Args) -> dict[str, Any]:
     print(
         f"platoon-env benchmark: {cpu}, {info['cores']} cores, load average {load}, "
         f"numpy {np.__version__}, one thread (OMP/BLAS/torch = 1; numpy ufuncs are "
-        "single-threaded)",
+        f"single-threaded), clock: {args.clock}",
         flush=True,
     )
     return info

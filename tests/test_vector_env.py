@@ -32,7 +32,7 @@ from platoon_env import platoon_v0
 from platoon_env.config import EnvConfig
 from platoon_env.dynamics import PlantParameters
 from platoon_env.graph import CommunicationGraph
-from platoon_env.scenarios import PlatoonInstance, make_scenario
+from platoon_env.scenarios import PlatoonInstance, ScenarioConfig, make_scenario
 from platoon_env.simulation import PlatoonBatch, WidePlatoonBatch
 from platoon_env.vector_env import PlatoonVectorEnv
 
@@ -257,6 +257,55 @@ def test_wide_batch_pickles_mid_run():
     for _ in range(5):
         _bitwise(wide.advance(u)[0], copy.advance(u)[0], "reward after unpickling")
         _bitwise(wide.observe(), copy.observe(), "obs after unpickling")
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {},
+        {"inputs_communicated": False, "comm_loss_prob": 0.2},
+        {"topologies": ("random",), "max_in_degree": 3},
+        {"n_followers": 9, "topologies": ("chain", "random", "star")},
+    ],
+)
+def test_fast_random_draws_equal_scenario_sample(changes):
+    """The batched env draws randomized platoons without building objects; they are the
+    platoons ScenarioConfig.sample draws from the same generator, which is left in the same
+    state (the env checks this itself at construction and falls back to sample() if not)."""
+    scenario = make_scenario("random", **changes)
+    env = PlatoonVectorEnv(4, scenario=scenario)
+    draws = env._draws
+    assert draws is not None  # the fast path is on
+    nv = env.n_agents + 1
+    for seed in range(40):
+        rng_a, rng_b = np.random.default_rng(seed), np.random.default_rng(seed)
+        inst = scenario.sample(rng_a)
+        arrays = draws.arrays(1)
+        table, graph = draws.draw(rng_b, 0, arrays)
+        assert rng_a.bit_generator.state == rng_b.bit_generator.state
+        for name, x in zip(("a1", "a2", "b1", "x0", "coefficients"), arrays):
+            _bitwise(x[0], np.asarray(getattr(inst.plant, name)), name)
+        graph = graph if isinstance(graph, CommunicationGraph) else graph()
+        assert graph == inst.graph and x.shape[1] == nv
+        expected = env._batch.graph_table(inst.graph)
+        for got, want in zip(table, expected):
+            _bitwise(np.asarray(got), np.asarray(want), "slot table")
+
+
+def test_fast_draws_fall_back_when_sample_changes(monkeypatch):
+    """If ScenarioConfig.sample drew differently, the env would notice and use it."""
+    original = ScenarioConfig._sample_random
+
+    def shifted(self, rng, family):
+        rng.random()  # one extra draw
+        return original(self, rng, family)
+
+    monkeypatch.setattr(ScenarioConfig, "_sample_random", shifted)
+    with pytest.warns(RuntimeWarning, match="no longer match"):
+        env = PlatoonVectorEnv(3, scenario="random")
+    assert env._draws is None
+    with pytest.warns(RuntimeWarning, match="no longer match"):  # and still exact
+        compare_with_parallel_envs(3, "random", 30, 1.0, max_cycles=10)
 
 
 # -- float32 ---------------------------------------------------------------------------------
