@@ -16,8 +16,10 @@ name           policy
 ``mrac-no-nn`` the default MRAC without the neural network
 ============== ================================================================================
 
-Other packages add policies with :func:`register_policy` (for instance learned agents loaded
-from a checkpoint); scripts look policies up with :func:`make_policy` only.
+Other packages add policies with :func:`register_policy` or, for a family named by a path,
+:func:`register_policy_prefix` (learned agents: ``baselines.sb3_policy`` registers the shipped
+agents and ``sb3:<path>`` on import of this module); scripts look policies up with
+:func:`make_policy` only.
 """
 
 from __future__ import annotations
@@ -214,9 +216,29 @@ def register_policy(
     _REGISTRY[name] = factory
 
 
+_PREFIXES: dict[str, Callable[..., PlatoonPolicy]] = {}
+
+
+def register_policy_prefix(
+    prefix: str, factory: Callable[..., PlatoonPolicy], overwrite: bool = False
+) -> None:
+    """Make ``make_policy(prefix + rest, **kwargs)`` return ``factory(rest, **kwargs)``.
+
+    For families of policies named by a path or an id, e.g. ``"sb3:runs/ppo/model.zip"``.
+    Exact names registered with :func:`register_policy` win over prefixes.
+    """
+    if not isinstance(prefix, str) or not prefix:
+        raise ValueError(f"policy prefix must be a non-empty string, got {prefix!r}")
+    if not callable(factory):
+        raise ValueError(f"factory for prefix {prefix!r} must be callable")
+    if prefix in _PREFIXES and not overwrite:
+        raise ValueError(f"policy prefix {prefix!r} is already registered (pass overwrite=True)")
+    _PREFIXES[prefix] = factory
+
+
 def available_policies() -> list[str]:
-    """Registered policy names."""
-    return sorted(_REGISTRY)
+    """Registered policy names (prefixes end in ``...``)."""
+    return sorted(_REGISTRY) + sorted(f"{p}..." for p in _PREFIXES)
 
 
 def make_policy(name: str, **kwargs: Any) -> PlatoonPolicy:
@@ -225,10 +247,16 @@ def make_policy(name: str, **kwargs: Any) -> PlatoonPolicy:
     ``kwargs`` go to the factory: for the MRAC names any :class:`~baselines.mrac.MRACConfig`
     field and ``seed``; for ``nominal`` ``a1, a2, b1, seed``.
     """
-    if name not in _REGISTRY:
-        raise ValueError(f"unknown policy {name!r}; choose one of {available_policies()}")
+    if name in _REGISTRY:
+        factory, args = _REGISTRY[name], ()
+    else:
+        match = [p for p in _PREFIXES if isinstance(name, str) and name.startswith(p)]
+        if not match:
+            raise ValueError(f"unknown policy {name!r}; choose one of {available_policies()}")
+        prefix = max(match, key=len)
+        factory, args = _PREFIXES[prefix], (name[len(prefix) :],)
     try:
-        return _REGISTRY[name](**kwargs)
+        return factory(*args, **kwargs)
     except TypeError as err:
         raise ValueError(f"bad arguments for policy {name!r}: {err}") from None
 
@@ -256,3 +284,15 @@ register_policy(
     "mrac-no-nn",
     lambda seed=0, **kw: MRACPolicy(MRACConfig(neural_network=False), seed=seed, **kw),
 )
+
+
+def _register_learned_agents() -> None:
+    """Shipped learned agents register themselves when their module is importable."""
+    try:
+        from baselines.sb3_policy import register_sb3_agents
+    except ImportError:
+        return
+    register_sb3_agents()
+
+
+_register_learned_agents()
