@@ -15,8 +15,8 @@ element-wise ufuncs are single-threaded anyway):
 * ``batched``: :class:`platoon_env.vector_env.PlatoonVectorEnv` at each batch size, scenario and
   dtype: 16 pre-drawn random action arrays (B, N, 1), auto-resets included (open-loop, random
   actions make platoons diverge and reset every few hundred steps).
-* ``mrac``: the batched closed loop with the MRAC baseline (``policy.act`` + ``env.step`` +
-  per-platoon policy resets), when ``baselines.mrac`` is importable.
+* ``mrac``: the batched closed loop with the MRAC baseline (``make_policy("mrac")``:
+  ``policy.act`` + ``env.step`` + per-platoon policy resets), when ``baselines`` is importable.
 * ``mpe2``: ``simple_spread_v3`` parallel env, N = 6, continuous actions, 64 pre-drawn random
   action dicts, reset when done (the same loop as ``parallel``).
 * ``vmas``: VMAS ``navigation``, 6 agents, device cpu, ``num_envs`` from ``--vmas-envs``,
@@ -79,6 +79,11 @@ class Args:
     parallel_repeats: int = 7
     """Timed runs of the ParallelEnv and mpe2 loops."""
     batch_sizes: tuple[int, ...] = (1, 64, 1024, 4096, 16384)
+    warmup_steps: int = 500
+    """Batched env: steps run before timing (capped by ``warmup_seconds``), so that the timed
+    runs see the steady state of random actions, auto-resets included (platoons diverge after
+    a few hundred steps)."""
+    warmup_seconds: float = 5.0
     scenarios: tuple[str, ...] = ("paper", "random")
     dtypes: tuple[str, ...] = ("float64", "float32")
     mrac_batch_sizes: tuple[int, ...] = (1024, 4096)
@@ -110,6 +115,7 @@ class Args:
             self.parallel_steps = min(self.parallel_steps, 1000)
             self.parallel_repeats = 1
             self.batch_sizes = tuple(b for b in self.batch_sizes if b <= 64) or (64,)
+            self.warmup_steps = 20
             self.mrac_batch_sizes = (64,)
             self.vmas_envs = (64,)
             self.memory_batch_sizes = (64, 256)
@@ -222,8 +228,18 @@ def bench_batched(args: Args, report: Report) -> None:
                     resets[0] += int(np.count_nonzero(info["reset_mask"]))
                     resets[1] += 1
 
+                start, warm = time.perf_counter(), 0
+                while (
+                    warm < args.warmup_steps and time.perf_counter() - start < args.warmup_seconds
+                ):
+                    step()
+                    warm += 1
+                resets[:] = [0, 0]
                 med, best = timed_rate(step, args.duration, args.repeats)
-                note = f"resets/step {resets[0] / resets[1]:.1f}; make+reset {made:.2f} s"
+                note = (
+                    f"resets/step {resets[0] / resets[1]:.1f} (after {warm} warm-up steps); "
+                    f"make+reset {made:.2f} s"
+                )
                 report.results.append(
                     Result(f"batched ({scenario})", b, env.n_agents, dtype, med, best, note)
                 )
@@ -232,14 +248,14 @@ def bench_batched(args: Args, report: Report) -> None:
 
 def bench_mrac(args: Args, report: Report) -> None:
     try:
-        from baselines.mrac import MRACPolicy
+        from baselines.controllers import make_policy
     except ImportError as err:
         report.say(f"mrac: skipped, the MRAC baseline is missing ({err})")
         return
     for scenario in args.scenarios:
         for b in args.mrac_batch_sizes:
             env = PlatoonVectorEnv(b, scenario=scenario)
-            policy = MRACPolicy()
+            policy = make_policy("mrac")
             state = {"obs": env.reset(seed=args.seed)[0]}
             env.reset_policy(policy)
 

@@ -28,6 +28,7 @@ import pytest
 from gymnasium.error import ResetNeeded
 from gymnasium.vector import AutoresetMode
 
+from baselines.controllers import make_policy
 from platoon_env import platoon_v0
 from platoon_env.config import EnvConfig
 from platoon_env.dynamics import PlantParameters
@@ -470,7 +471,6 @@ def test_reset_policy_follows_auto_resets():
 
 
 # -- the MRAC baseline -----------------------------------------------------------------------
-mrac = pytest.importorskip("baselines.mrac", reason="the batched MRAC baseline (baselines/mrac.py)")
 
 
 @pytest.mark.parametrize("scenario", ["paper", "random"])
@@ -481,14 +481,14 @@ def test_batched_mrac_reproduces_single_env_runs(scenario):
     b, horizon = 3, 70
     seeds = [[100 * k + e for e in range(3)] for k in range(b)]  # platoon k, episode e
     venv = PlatoonVectorEnv(b, scenario=scenario, max_cycles=horizon)
-    policy = mrac.MRACPolicy()
+    policy = make_policy("mrac")
     obs, _ = venv.reset(seed=0)
     venv.reset_policy(policy, seed=[s[0] for s in seeds])
     episode = [0] * b
     runs = []
     for k in range(b):
         env = platoon_v0.parallel_env(scenario=scenario, max_cycles=horizon)
-        single = mrac.MRACPolicy()
+        single = make_policy("mrac")
         o, _ = env.reset(seed=k)
         single.reset(env, seed=seeds[k][0])
         runs.append((env, single, o))
@@ -539,3 +539,36 @@ def test_bench_quick_prints_numbers(tmp_path):
     assert rates[("batched (paper)", 64, "float64")] > 0
     assert all(np.isfinite(v) and v > 0 for v in rates.values())
     assert all(b > 0 for b in data["bytes_per_platoon"])
+
+
+@pytest.mark.parametrize("name", ["oracle", "nominal"])
+def test_batched_comparison_controllers_reproduce_single_env_runs(name):
+    """Privileged (oracle: reads env.plant) and stateless controllers on the batched env, reset
+    per platoon at auto-resets, equal their single-env runs."""
+    b, horizon = 3, 40
+    venv = PlatoonVectorEnv(b, scenario="random", max_cycles=horizon)
+    policy = make_policy(name)
+    obs, _ = venv.reset(seed=20)
+    venv.reset_policy(policy)
+    runs = []
+    for k in range(b):
+        env = platoon_v0.parallel_env(scenario="random", max_cycles=horizon)
+        single = make_policy(name)
+        o, _ = env.reset(seed=20 + k)
+        single.reset(env)
+        runs.append([env, single, o])
+    for t in range(2 * horizon + 5):
+        actions = policy.act(obs)
+        obs, rewards, _, _, info = venv.step(actions)
+        venv.reset_policy(policy, info["reset_mask"])
+        for k, run in enumerate(runs):
+            env, single, o = run
+            a = single(o)
+            _bitwise(actions[k], np.stack(list(a.values())), f"{name} actions {t} {k}")
+            o, r, te, tr, _ = env.step(a)
+            _bitwise(rewards[k], np.array(list(r.values())), f"rewards {t} {k}")
+            if te["follower_1"] or tr["follower_1"]:
+                o, _ = env.reset()
+                single.reset(env)
+            _bitwise(obs[k], _joint(o), f"obs {t} {k}")
+            run[2] = o
