@@ -197,6 +197,20 @@ class _RandomDraws:
         return True
 
 
+_MATCHED: dict[Any, bool] = {}
+
+
+def _draws_match(draws: _RandomDraws) -> bool:
+    """:meth:`_RandomDraws.matches`, once per scenario."""
+    try:
+        return _MATCHED[draws.scenario]
+    except KeyError:
+        result = _MATCHED[draws.scenario] = draws.matches()
+    except TypeError:  # unhashable scenario
+        result = draws.matches()
+    return result
+
+
 class PlatoonVectorEnv:
     """``num_envs`` platoons of ``N`` followers as one batched environment.
 
@@ -286,7 +300,7 @@ class PlatoonVectorEnv:
         self._draws = None
         if self.scenario.randomized and type(self.scenario) is ScenarioConfig:
             draws = _RandomDraws(self.scenario, self._batch)
-            if draws.matches():
+            if _draws_match(draws):
                 self._draws = draws
             else:  # scenarios.py draws differently now: stay exact, use its sample()
                 warnings.warn(

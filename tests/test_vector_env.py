@@ -29,7 +29,7 @@ from gymnasium.error import ResetNeeded
 from gymnasium.vector import AutoresetMode
 
 from baselines.controllers import make_policy
-from platoon_env import platoon_v0
+from platoon_env import platoon_v0, vector_env
 from platoon_env.config import EnvConfig
 from platoon_env.dynamics import PlantParameters
 from platoon_env.graph import CommunicationGraph
@@ -302,6 +302,7 @@ def test_fast_draws_fall_back_when_sample_changes(monkeypatch):
         return original(self, rng, family)
 
     monkeypatch.setattr(ScenarioConfig, "_sample_random", shifted)
+    monkeypatch.setattr(vector_env, "_MATCHED", {})  # forget the checks made so far
     with pytest.warns(RuntimeWarning, match="no longer match"):
         env = PlatoonVectorEnv(3, scenario="random")
     assert env._draws is None
