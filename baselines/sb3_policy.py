@@ -289,3 +289,26 @@ def shipped_agents() -> list[str]:
     if not AGENTS_DIR.is_dir():
         return []
     return sorted(p.name for p in AGENTS_DIR.iterdir() if (p / METADATA_FILE).is_file())
+
+
+def register_sb3_agents() -> None:
+    """Register every shipped agent (``agents/<name>/``) and the ``sb3:<path>`` prefix.
+
+    Called by :mod:`baselines.controllers` when it is imported; the factories load the model
+    only when called, so the registry does not import torch or SB3 by itself.
+    """
+    from baselines.controllers import register_policy, register_policy_prefix
+
+    def factory(path: Path):
+        def make(deterministic: bool = True, seed: int | None = None) -> SB3Policy:
+            return SB3Policy.load(path, deterministic)
+
+        return make
+
+    for name in shipped_agents():
+        register_policy(name, factory(AGENTS_DIR / name), overwrite=True)
+
+    def from_path(path: str, deterministic: bool = True, seed: int | None = None) -> SB3Policy:
+        return SB3Policy.load(path, deterministic)
+
+    register_policy_prefix("sb3:", from_path, overwrite=True)

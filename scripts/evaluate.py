@@ -1,0 +1,302 @@
+"""Benchmark: policies x scenarios x seeds -> a metrics table (Markdown and CSV) and plots.
+
+Every policy, learned or not, runs in the env at its control period (``action_repeat = 1``) over
+the same physical horizon (40 s by default) with the same seeds, and every metric is computed at
+that control period from the recorded trajectory (:mod:`platoon_env.metrics`). A learned agent
+decides every ``decision_period`` control periods (its own, from its ``agent.json``) and holds its
+action in between (:class:`baselines.sb3_policy.SB3Policy`). The default seeds (20000 +) are
+never used in training (:mod:`scripts.train` seeds platoon ``b`` with ``seed + b`` for small
+seeds and evaluates on 10000 +).
+
+Policies are registry names (:func:`baselines.controllers.make_policy`): the comparison
+controllers (``zero``, ``nominal``, ``mrac``, ``oracle``, ...), the shipped agents
+(``ppo-paper``, ``sac-random``, ``residual-ppo-paper``, ...) and ``sb3:<run directory>``. A
+learned agent whose observation layout differs from the scenario's (an agent trained on the
+chain, one neighbour slot, in a scenario with two) is reported as not applicable.
+
+Examples::
+
+    python scripts/evaluate.py                                  # the README table
+    python scripts/evaluate.py --policies mrac sb3:runs/my_run --scenarios paper --n-seeds 10
+
+Output (``--output-dir``): ``table.md``, ``table.csv`` (mean and std over seeds per policy and
+scenario), ``runs.csv`` (one row per episode), ``tracking_iae.png`` and one
+``trajectories_<scenario>.png`` per scenario.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tyro
+
+from baselines.env_options import EnvOptions
+from platoon_env.recording import Trajectory, record_episode
+
+DEFAULT_POLICIES = (
+    "zero",
+    "nominal",
+    "mrac",
+    "mrac-estimation",
+    "oracle",
+    "ppo-paper",
+    "sac-paper",
+    "residual-ppo-paper",
+    "ppo-random",
+    "sac-random",
+)
+DEFAULT_SCENARIOS = ("paper", "paper-estimation", "random", "paper-comm-loss")
+
+#: Metric columns of the table: (key, header, format).
+COLUMNS = (
+    ("tracking_iae", "tracking IAE", "{:.3g}"),
+    ("tracking_ise", "tracking ISE", "{:.3g}"),
+    ("sync_iae", "sync IAE", "{:.3g}"),
+    ("energy", "energy", "{:.3g}"),
+    ("settling_time", "settling [s]", "{:.3g}"),
+    ("overshoot", "overshoot", "{:.3g}"),
+    ("string_stability", "string ratio", "{:.3g}"),
+    ("return", "return", "{:.4g}"),
+)
+
+
+@dataclass
+class Args:
+    """Evaluation settings."""
+
+    policies: tuple[str, ...] = DEFAULT_POLICIES
+    """registry names of the policies (sb3:<path> for a trained run)"""
+    scenarios: tuple[str, ...] = DEFAULT_SCENARIOS
+    """scenario names"""
+    n_seeds: int = 10
+    """episodes per policy and scenario (seeds first_seed, first_seed + 1, ...)"""
+    first_seed: int = 20_000
+    """first evaluation seed (never used in training)"""
+    env: EnvOptions = field(default_factory=EnvOptions)
+    """control period, horizon, u_max, reward weights (action_repeat must stay 1)"""
+    output_dir: str = "outputs/evaluation"
+    """where the table and plots go"""
+    plots: bool = True
+    """write the plots"""
+
+
+@dataclass
+class Cell:
+    """The episodes of one policy on one scenario (or why it could not run)."""
+
+    policy: str
+    scenario: str
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    skipped: str | None = None
+    trajectory: Trajectory | None = None
+
+
+def episode_metrics(trajectory: Trajectory) -> dict[str, float]:
+    """The table's metrics of one recorded episode (``B = 1``), one number each.
+
+    From :func:`platoon_env.metrics.compute_metrics` (per follower): IAE, ISE and energy are
+    averaged over the followers; settling time, overshoot and the string-stability ratio are the
+    worst follower's (the platoon has settled when its last follower has). ``return`` is the sum
+    over followers and periods of the env rewards. A diverged episode ends at its divergence
+    (its integrals cover the time until then).
+    """
+    from platoon_env.metrics import compute_metrics
+
+    m = compute_metrics(
+        trajectory.time,
+        trajectory.states[0],
+        trajectory.inputs[0],
+        graph=trajectory.graphs[0],
+        sync_error=trajectory.sync_error[0],
+    )
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN string ratios (one follower)
+        out = {
+            "tracking_iae": float(np.mean(m.tracking_iae)),
+            "tracking_ise": float(np.mean(m.tracking_ise)),
+            "sync_iae": float(np.mean(m.sync_iae)),
+            "energy": float(np.mean(m.control_energy)),
+            "settling_time": float(np.max(m.settling_time)),
+            "overshoot": float(np.max(m.overshoot)),
+            "string_stability": float(np.nanmax(m.string_ratio)),
+        }
+    out["return"] = float(trajectory.rewards[0].sum())
+    out["diverged"] = float(trajectory.diverged[0])
+    return out
+
+
+def run_cell(name: str, scenario: str, seeds: list[int], options: EnvOptions) -> Cell:
+    """Run policy ``name`` on ``scenario`` for every seed."""
+    from baselines.controllers import make_policy
+
+    cell = Cell(name, scenario)
+    env_options = EnvOptions.from_dict({**options.to_dict(), "scenario": scenario})
+    if env_options.action_repeat != 1:
+        raise ValueError(
+            "evaluate at the control period: --env.action-repeat must be 1 (learned agents hold "
+            "their own decision period)"
+        )
+    env = env_options.parallel_env()
+    policy = make_policy(name)
+    for seed in seeds:
+        try:
+            trajectory = record_episode(env, policy, seed=seed)
+        except ValueError as err:
+            if "observation layouts differ" in str(err):
+                cell.skipped = "n/a (observation layout)"
+                return cell
+            raise
+        if cell.trajectory is None:
+            cell.trajectory = trajectory
+        cell.rows.append(
+            {"policy": name, "scenario": scenario, "seed": seed, **episode_metrics(trajectory)}
+        )
+    return cell
+
+
+def summarize(cell: Cell) -> dict[str, Any]:
+    """Mean and std over seeds of each metric, plus the fraction of diverged runs."""
+    out: dict[str, Any] = {"policy": cell.policy, "scenario": cell.scenario}
+    if cell.skipped:
+        out["note"] = cell.skipped
+        return out
+    out["n"] = len(cell.rows)
+    for key in [k for k, _, _ in COLUMNS] + ["diverged"]:
+        values = np.array([row.get(key, np.nan) for row in cell.rows], dtype=float)
+        out[f"{key}_mean"] = float(np.mean(values))
+        out[f"{key}_std"] = float(np.std(values))
+    return out
+
+
+def _fmt(mean: float, std: float, fmt: str) -> str:
+    if not math.isfinite(mean):
+        return "diverged" if mean == -math.inf or mean == math.inf else "nan"
+    return f"{fmt.format(mean)} ± {fmt.format(std)}"
+
+
+def markdown(summaries: list[dict[str, Any]], args: Args, seeds: list[int]) -> str:
+    """One Markdown table per scenario: policies as rows, metrics (mean ± std) as columns."""
+    lines = [
+        f"Mean ± std over {len(seeds)} seeds ({seeds[0]}-{seeds[-1]}), {args.env.horizon:g} s "
+        f"at a {args.env.control_period:g} s control period; metrics from "
+        "`platoon_env.metrics`, return = sum over followers of the env rewards.",
+        "",
+    ]
+    for scenario in args.scenarios:
+        lines += [f"### `{scenario}`", ""]
+        header = ["policy", *(h for _, h, _ in COLUMNS), "diverged"]
+        lines.append("| " + " | ".join(header) + " |")
+        lines.append("|" + "---|" * len(header))
+        for s in summaries:
+            if s["scenario"] != scenario:
+                continue
+            if "note" in s:
+                lines.append(f"| {s['policy']} | " + " | ".join([s["note"]] * (len(header) - 1)))
+                continue
+            cells = [_fmt(s[f"{k}_mean"], s[f"{k}_std"], f) for k, _, f in COLUMNS]
+            cells.append(f"{s['diverged_mean']:.0%}")
+            lines.append(f"| {s['policy']} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    keys: list[str] = []
+    for row in rows:
+        keys += [k for k in row if k not in keys]
+    with path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=keys)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def plot(cells: list[Cell], summaries: list[dict[str, Any]], args: Args, out: Path) -> None:
+    """Bar chart of the tracking IAE, and tracking-error trajectories per scenario."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    policies = list(args.policies)
+    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(policies) * len(args.scenarios) / 2), 4))
+    width = 0.8 / max(1, len(args.scenarios))
+    for j, scenario in enumerate(args.scenarios):
+        xs, means, stds = [], [], []
+        for i, name in enumerate(policies):
+            s = next(
+                (s for s in summaries if s["policy"] == name and s["scenario"] == scenario), None
+            )
+            if s is None or "note" in s or not math.isfinite(s["tracking_iae_mean"]):
+                continue
+            xs.append(i + j * width)
+            means.append(s["tracking_iae_mean"])
+            stds.append(s["tracking_iae_std"])
+        ax.bar(xs, means, width, yerr=stds, label=scenario, capsize=2)
+    ax.set_yscale("log")
+    ax.set_xticks(np.arange(len(policies)) + 0.4 - width / 2, policies, rotation=30, ha="right")
+    ax.set_ylabel("tracking-error IAE")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "tracking_iae.png", dpi=120)
+    plt.close(fig)
+    for scenario in args.scenarios:
+        shown = [c for c in cells if c.scenario == scenario and c.trajectory is not None]
+        if not shown:
+            continue
+        fig, axes = plt.subplots(len(shown), 1, figsize=(7, 1.6 * len(shown)), sharex=True)
+        axes = np.atleast_1d(axes)
+        for ax, cell in zip(axes, shown):
+            tr = cell.trajectory
+            err = tr.tracking_error[0, :, :, 0]
+            ax.plot(tr.time, err, lw=0.8)
+            ax.set_ylabel(cell.policy, fontsize=8)
+            finite = err[np.isfinite(err)]
+            bound = max(1e-3, min(10.0, float(np.abs(finite).max()) if finite.size else 1.0))
+            ax.set_ylim(-bound, bound)
+        axes[0].set_title(f"{scenario}: position tracking error p_i - p_0, seed {args.first_seed}")
+        axes[-1].set_xlabel("time [s]")
+        fig.tight_layout()
+        fig.savefig(out / f"trajectories_{scenario}.png", dpi=110)
+        plt.close(fig)
+
+
+def main(args: Args) -> list[dict[str, Any]]:
+    if args.n_seeds < 1:
+        raise ValueError(f"n_seeds must be >= 1, got {args.n_seeds}")
+    seeds = [args.first_seed + k for k in range(args.n_seeds)]
+    out = Path(args.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cells: list[Cell] = []
+    start = time.perf_counter()
+    for scenario in args.scenarios:
+        for name in args.policies:
+            t0 = time.perf_counter()
+            cell = run_cell(name, scenario, seeds, args.env)
+            cells.append(cell)
+            print(
+                f"{scenario:>18} {name:>20}: "
+                + (cell.skipped or f"{len(cell.rows)} episodes")
+                + f" ({time.perf_counter() - t0:.1f} s)",
+                flush=True,
+            )
+    summaries = [summarize(c) for c in cells]
+    write_csv(out / "runs.csv", [row for c in cells for row in c.rows])
+    write_csv(out / "table.csv", summaries)
+    table = markdown(summaries, args, seeds)
+    (out / "table.md").write_text(table + "\n")
+    if args.plots:
+        plot(cells, summaries, args, out)
+    print(table)
+    print(f"wrote {out}/table.md, table.csv, runs.csv ({time.perf_counter() - start:.0f} s)")
+    return summaries
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
