@@ -230,16 +230,27 @@ class PlatoonVecEnv(VecEnv):
     termination_penalty : float
         Subtracted from every follower's reward on a step that ends in divergence
         (``terminated``, not ``truncated``): rewards are negative costs, so without it ending
-        the episode early would look attractive to the learner. 0 (default) leaves the env's
-        rewards untouched.
+        the episode early would look attractive to the learner.
+    reward_scale : float
+        Multiplies the env's rewards (before the penalty): slot reward =
+        ``reward_scale * r - termination_penalty * terminated``. The defaults (1, 0) pass the
+        env's rewards through untouched; ``infos`` are never changed.
     """
 
-    def __init__(self, platoons: Sequence[Any] | Any, termination_penalty: float = 0.0):
+    def __init__(
+        self,
+        platoons: Sequence[Any] | Any,
+        termination_penalty: float = 0.0,
+        reward_scale: float = 1.0,
+    ):
         if not (np.isfinite(termination_penalty) and termination_penalty >= 0):
             raise ValueError(
                 f"termination_penalty must be a finite number >= 0, got {termination_penalty!r}"
             )
+        if not (np.isfinite(reward_scale) and reward_scale > 0):
+            raise ValueError(f"reward_scale must be a finite number > 0, got {reward_scale!r}")
         self.termination_penalty = float(termination_penalty)
+        self.reward_scale = float(reward_scale)
         if isinstance(platoons, Sequence):
             self.backend: Any = _ParallelBackend(platoons)
         else:
@@ -306,6 +317,8 @@ class PlatoonVecEnv(VecEnv):
             actions
         )
         slot_infos = self._slot_infos(infos)
+        if self.reward_scale != 1.0:
+            rewards = rewards * self.reward_scale
         if self.termination_penalty and terminated.any():
             rewards = rewards.copy()
             rewards[terminated] -= self.termination_penalty
@@ -387,6 +400,7 @@ def make_vec_env(
     residual: ResidualOptions | None = None,
     backend: str = "auto",
     termination_penalty: float = 0.0,
+    reward_scale: float = 1.0,
     **env_changes: Any,
 ) -> PlatoonVecEnv:
     """A :class:`PlatoonVecEnv` of ``n_platoons`` platoons with the given env options.
@@ -402,8 +416,8 @@ def make_vec_env(
         wrapper holds the agent's action for ``options.action_repeat`` control periods.
     backend : {"auto", "batched", "parallel"}
         ``auto``: the batched env when :mod:`platoon_env.vector_env` exists, else ParallelEnvs.
-    termination_penalty : float
-        See :class:`PlatoonVecEnv`.
+    termination_penalty, reward_scale : float
+        Training-time reward transform, see :class:`PlatoonVecEnv`.
     env_changes
         Overrides of ``options`` fields (e.g. ``horizon=5.0``) or other env keywords
         (:func:`env_kwargs`).
@@ -419,7 +433,7 @@ def make_vec_env(
         env_changes = {**env_changes, "action_repeat": 1}
     if backend == "batched":
         env = make_batched_env(options, n_platoons, residual, decision_period, **env_changes)
-        return PlatoonVecEnv(env, termination_penalty)
+        return PlatoonVecEnv(env, termination_penalty, reward_scale)
     envs: list[Any] = []
     for _ in range(n_platoons):
         env = PlatoonParallelEnv(**env_kwargs(options, **env_changes))
@@ -428,4 +442,4 @@ def make_vec_env(
 
             env = ResidualParallelEnv(env, residual.base, decision_period, residual.u_max)
         envs.append(env)
-    return PlatoonVecEnv(envs, termination_penalty)
+    return PlatoonVecEnv(envs, termination_penalty, reward_scale)

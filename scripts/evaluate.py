@@ -129,6 +129,7 @@ def episode_metrics(trajectory: Trajectory) -> dict[str, float]:
         }
     out["return"] = float(trajectory.rewards[0].sum())
     out["diverged"] = float(trajectory.diverged[0])
+    out["end_time"] = float(trajectory.end_time[0])
     return out
 
 
@@ -162,31 +163,52 @@ def run_cell(name: str, scenario: str, seeds: list[int], options: EnvOptions) ->
 
 
 def summarize(cell: Cell) -> dict[str, Any]:
-    """Mean and std over seeds of each metric, plus the fraction of diverged runs."""
+    """Mean and std over seeds of each metric, the fraction of diverged runs and when.
+
+    Metrics are averaged over the runs that did not diverge (``n_finished``): a diverged run has
+    no value over the horizon (its error integrals would be infinite); the ``diverged`` column
+    and ``divergence_time`` (mean time [s] of the divergence of those that did) report them.
+    """
     out: dict[str, Any] = {"policy": cell.policy, "scenario": cell.scenario}
     if cell.skipped:
         out["note"] = cell.skipped
         return out
-    out["n"] = len(cell.rows)
-    for key in [k for k, _, _ in COLUMNS] + ["diverged"]:
-        values = np.array([row.get(key, np.nan) for row in cell.rows], dtype=float)
-        out[f"{key}_mean"] = float(np.mean(values))
-        out[f"{key}_std"] = float(np.std(values))
+    rows = cell.rows
+    ok = [row for row in rows if not row["diverged"]]
+    out["n"] = len(rows)
+    out["n_finished"] = len(ok)
+    for key in [k for k, _, _ in COLUMNS]:
+        values = np.array([row.get(key, np.nan) for row in ok], dtype=float)
+        out[f"{key}_mean"] = float(np.mean(values)) if ok else math.nan
+        out[f"{key}_std"] = float(np.std(values)) if ok else math.nan
+    out["diverged"] = float(np.mean([row["diverged"] for row in rows]))
+    times = [row["end_time"] for row in rows if row["diverged"]]
+    out["divergence_time"] = float(np.mean(times)) if times else math.nan
     return out
 
 
 def _fmt(mean: float, std: float, fmt: str) -> str:
-    if not math.isfinite(mean):
-        return "diverged" if mean == -math.inf or mean == math.inf else "nan"
+    if math.isnan(mean):
+        return "—"
+    if math.isinf(mean):
+        return "never" if mean > 0 else "-inf"
     return f"{fmt.format(mean)} ± {fmt.format(std)}"
+
+
+def _diverged(s: dict[str, Any]) -> str:
+    if s["diverged"] == 0:
+        return "0%"
+    return f"{s['diverged']:.0%} (at {s['divergence_time']:.1f} s)"
 
 
 def markdown(summaries: list[dict[str, Any]], args: Args, seeds: list[int]) -> str:
     """One Markdown table per scenario: policies as rows, metrics (mean ± std) as columns."""
     lines = [
-        f"Mean ± std over {len(seeds)} seeds ({seeds[0]}-{seeds[-1]}), {args.env.horizon:g} s "
-        f"at a {args.env.control_period:g} s control period; metrics from "
-        "`platoon_env.metrics`, return = sum over followers of the env rewards.",
+        f"Mean ± std over {len(seeds)} seeds ({seeds[0]}-{seeds[-1]}) of the runs that did not "
+        f"diverge, {args.env.horizon:g} s at a {args.env.control_period:g} s control period "
+        "(metrics: `platoon_env.metrics`; IAE, ISE, energy: mean over followers; settling, "
+        "overshoot, string ratio: worst follower; return: sum over followers of the env "
+        "rewards). `—`: every run diverged; `never`: some follower never settled.",
         "",
     ]
     for scenario in args.scenarios:
@@ -201,7 +223,7 @@ def markdown(summaries: list[dict[str, Any]], args: Args, seeds: list[int]) -> s
                 lines.append(f"| {s['policy']} | " + " | ".join([s["note"]] * (len(header) - 1)))
                 continue
             cells = [_fmt(s[f"{k}_mean"], s[f"{k}_std"], f) for k, _, f in COLUMNS]
-            cells.append(f"{s['diverged_mean']:.0%}")
+            cells.append(_diverged(s))
             lines.append(f"| {s['policy']} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)

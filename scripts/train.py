@@ -98,7 +98,9 @@ class Args:
     divergence_bound: float = 20.0
     """end training episodes when a state leaves +-divergence_bound (the env's default: 1e3)"""
     termination_penalty: float = 1000.0
-    """subtracted from each follower's reward when a training episode diverges"""
+    """subtracted from each follower's (scaled) reward when a training episode diverges"""
+    reward_scale: float = 1.0
+    """multiplies the env's rewards in training (useful without reward normalisation)"""
 
     # normalisation
     norm_obs: bool = True
@@ -385,6 +387,7 @@ def main(args: Args) -> Path:
         residual=residual,
         backend=args.backend,
         termination_penalty=args.termination_penalty,
+        reward_scale=args.reward_scale,
         divergence_bound=args.divergence_bound,
     )
     env = VecNormalize(
@@ -411,6 +414,7 @@ def main(args: Args) -> Path:
             "clip_obs": args.clip_obs,
             "divergence_bound": args.divergence_bound,
             "termination_penalty": args.termination_penalty,
+            "reward_scale": args.reward_scale,
         },
         command=command,
     )
