@@ -285,7 +285,8 @@ class MRACPolicy(PlatoonPolicy):
         o_xbar = n_omega
         o_err = o_xbar + 3
         o_recv = o_err + 2
-        n_total = o_recv + s
+        o_uraw = o_recv + s
+        n_total = o_uraw + s
         self._sl = {
             "state": slice(o_state, o_input),
             "input": slice(o_input, o_est),
@@ -296,7 +297,8 @@ class MRACPolicy(PlatoonPolicy):
             "omega": slice(0, n_omega),
             "xbar": slice(o_xbar, o_err),
             "err": slice(o_err, o_recv),
-            "recv": slice(o_recv, n_total),
+            "recv": slice(o_recv, o_uraw),
+            "uraw": slice(o_uraw, n_total),
         }
         self._n_omega = n_omega
         # Gather table (local observation indices) for a Theorem-1/2 agent, and its variant for
@@ -310,7 +312,8 @@ class MRACPolicy(PlatoonPolicy):
         local[o_e:o_phi] = (3, 4)
         local[o_xbar:o_err] = (0, 0, 1)
         local[o_err:o_recv] = (3, 4)
-        local[o_recv:n_total] = np.append(slot_base + 3, 0)
+        local[o_recv:o_uraw] = np.append(slot_base + 3, 0)
+        local[o_uraw:n_total] = np.append(slot_base + 4, 0)
         local_p1 = local.copy()
         local_p1[o_input - 2 : o_input] = (0, 1)
         self._local = np.stack([local, local_p1])
@@ -322,37 +325,21 @@ class MRACPolicy(PlatoonPolicy):
         self._scale = np.zeros((b, n, n_omega), dtype=f64)  # S_i: 1/d_i (lin), -1 (NN), 0
         self._h = np.zeros((b, n, n_omega), dtype=f64)  # gamma dt [1 (lin), b1_i/b1_0 (NN), 0]
         self._hw = np.zeros((b, n, 1), dtype=f64)  # gamma dt a b1_i / b1_0
-        self._inv_w = np.zeros((b, n, s), dtype=f64)
         self._b1_ratio = np.zeros((b, n), dtype=f64)
         self._pb = np.zeros((b, 1, 2), dtype=f64)  # P b_0 per platoon
         # Adaptive state: Theta = [k_m (2S), k_r (S), uhat (S), k_e (2), theta (m+1), 0].
         self._theta = np.zeros((b, n, n_omega), dtype=f64)
         self._w = np.zeros((b, n, 3, m), dtype=f64)
         self._fresh = np.ones(b, dtype=bool)
+        self._any_fresh = True
         self._carries = np.zeros(b, dtype=bool)
-        # Per-step buffers and views of them (made once: slicing costs as much as arithmetic).
-        self._obs64 = np.zeros(self._obs_shape, dtype=f64)
+        # Per-step buffers (views of them: _make_views).
         self._z = np.zeros((b, n, n_total), dtype=f64)
-        z, sl = self._z, self._sl
-        self._v_omega = z[..., sl["omega"]]
-        self._v_phi_sig = z[..., o_phi + 1 : o_one]
-        self._v_xbar_row = z[..., sl["xbar"]][..., None, :]
-        self._v_xbar_col = z[..., sl["xbar"]][..., :, None]
-        self._v_err = z[..., sl["err"]]
-        self._v_recv = z[..., sl["recv"]]
-        self._v_omega_u = z[..., sl["input"]]
         self._s = np.zeros((b, n, 1, m), dtype=f64)
-        self._v_s = self._s[..., 0, :]
-        th = self._theta
-        self._v_theta_u = th[..., sl["input"]]
-        self._v_theta_est = th[..., sl["est"]]
-        self._v_theta_v = th[..., o_phi + 1 : o_one]  # v_i = theta_i[1:]
         self._c = np.zeros((b, n, 1), dtype=f64)
-        self._v_c = self._c[..., 0]
         self._cw = np.zeros((b, n, 1), dtype=f64)
         self._tmp = np.zeros((b, n, n_omega), dtype=f64)
         self._q = np.zeros((b, n, m), dtype=f64)
-        self._v_q_row = self._q[..., None, :]
         self._dw = np.zeros((b, n, 3, m), dtype=f64)
         self._ones_m = np.ones((b, n, m), dtype=f64)
         self._tmp_s = np.zeros((b, n, s), dtype=f64)
@@ -361,10 +348,38 @@ class MRACPolicy(PlatoonPolicy):
         self._a64 = np.zeros((b, n), dtype=f64)
         self._inv_umax = np.full((b, n), 1.0 / float(known.u_max))
         self._act = np.zeros((b, n, 1), dtype=np.float32)
-        self._v_act = self._act[..., 0]
         self._lo = np.full((b, n), -1.0)
         self._hi = np.full((b, n), 1.0)
         self._track = True
+        self._make_views()
+
+    def _make_views(self) -> None:
+        """Views into the buffers, made once (slicing costs as much as arithmetic on arrays this
+        small). Rebuilt after unpickling or copying, since views do not survive either."""
+        z, sl, th = self._z, self._sl, self._theta
+        phi = sl["phi"]
+        self._v_omega = z[..., sl["omega"]]
+        self._v_phi_sig = z[..., phi.start + 1 : phi.stop]
+        self._v_xbar_row = z[..., sl["xbar"]][..., None, :]
+        self._v_xbar_col = z[..., sl["xbar"]][..., :, None]
+        self._v_err = z[..., sl["err"]]
+        self._v_recv = z[..., sl["recv"]]
+        self._v_uraw = z[..., sl["uraw"]]
+        self._v_s = self._s[..., 0, :]
+        self._v_theta_u = th[..., sl["input"]]
+        self._v_theta_est = th[..., sl["est"]]
+        self._v_theta_v = th[..., phi.start + 1 : phi.stop]  # v_i = theta_i[1:]
+        self._v_c = self._c[..., 0]
+        self._v_q_row = self._q[..., None, :]
+        self._v_act = self._act[..., 0]
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if not k.startswith("_v_")}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        if self._shape is not None:
+            self._make_views()
 
     # -- reset -----------------------------------------------------------------------------------
     def reset_platoons(
@@ -411,6 +426,7 @@ class MRACPolicy(PlatoonPolicy):
             self._theta[index, :, sl["phi"]] = theta
             self._w[index] = w
         self._fresh[index] = True
+        self._any_fresh = True
 
     def _read_structure(self, obs: np.ndarray) -> None:
         """Gather tables of the freshly reset platoons, from their first observation."""
@@ -448,6 +464,7 @@ class MRACPolicy(PlatoonPolicy):
         mul[..., sl["xbar"].start + 1 : sl["xbar"].stop] = 1.0
         mul[..., sl["err"]] = 1.0
         mul[..., sl["recv"]] = follower_w > 0
+        mul[..., sl["uraw"]] = follower_w > 0
         self._mul[rows] = mul
         self._add[rows] = add
         scale = np.zeros((rows.size, n, self._n_omega))
@@ -462,7 +479,6 @@ class MRACPolicy(PlatoonPolicy):
                 h[..., sl["phi"]] = -gdt * self._b1_ratio[rows][..., None]
         self._h[rows] = h
         self._hw[rows, :, 0] = gdt * cfg.slope * self._b1_ratio[rows] if cfg.adapt else 0.0
-        self._inv_w[rows] = np.where(follower_w > 0, 1.0 / np.where(used, weight, 1.0), 0.0)
         # Estimators track communicated terms only where some input arrives (first observation:
         # the links that carry inputs).
         self._carries[rows] = (o[..., OWN + 3 :: SLOT][..., :d] > 0.5).any(axis=(1, 2))
@@ -478,13 +494,11 @@ class MRACPolicy(PlatoonPolicy):
                 f"observations of shape {obs.shape}, but the policy was reset for "
                 f"{self._obs_shape} (B, N, obs_dim); reset it with the env"
             )
-        obs64 = self._obs64
-        np.copyto(obs64, obs)
-        first = self._fresh.any()
+        first = self._any_fresh
         if first:
-            self._read_structure(obs64)
+            self._read_structure(np.asarray(obs, dtype=np.float64))
         z = self._z
-        np.take(obs64, self._idx, out=z, mode="clip")
+        z[...] = obs.reshape(-1)[self._idx]  # the gather (float32 -> float64)
         z *= self._mul
         z += self._add
         cfg = self.config
@@ -518,12 +532,12 @@ class MRACPolicy(PlatoonPolicy):
             theta -= tmp
             if self._track:  # keep each estimator at the communicated term it would replace
                 ts = self._tmp_s
-                np.multiply(self._v_theta_u, self._v_omega_u, out=ts)
-                ts *= self._inv_w
+                np.multiply(self._v_theta_u, self._v_uraw, out=ts)
                 np.greater(self._v_recv, 0.5, out=self._recv_mask)
                 np.copyto(self._v_theta_est, ts, where=self._recv_mask)
         if first:
             self._fresh[:] = False
+            self._any_fresh = False
         tmp = self._tmp
         np.multiply(theta, self._scale, out=tmp)
         np.vecdot(tmp, omega, out=self._u)

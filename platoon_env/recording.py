@@ -99,10 +99,18 @@ def sync_errors(states: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
     return degree[..., None] * states[..., 1:, :] - a @ states
 
 
-def _reset_policy(policy: Any, batch: PlatoonBatch, seed: int | None) -> None:
+def _reset_policy(policy: Any, batch: PlatoonBatch, seed: int | list[int] | None) -> None:
     known = batch.known_parameters()
     plant = batch.integrator.plant if getattr(policy, "privileged", False) else None
-    policy.reset_platoons(known, plant=plant, index=None, seed=seed)
+    if seed is None or isinstance(seed, (int, np.integer)):
+        policy.reset_platoons(known, plant=plant, index=None, seed=seed)
+        return
+    seeds = list(seed)
+    if len(seeds) != batch.batch_size:
+        raise ValueError(f"got {len(seeds)} policy seeds for {batch.batch_size} platoons")
+    policy.reset_platoons(known, plant=plant, index=None, seed=seeds[0])
+    for k, s in enumerate(seeds):  # each platoon as it would be reset alone
+        policy.reset_platoons(known, plant=plant, index=np.array([k]), seed=s)
 
 
 def record_batch(
@@ -111,7 +119,7 @@ def record_batch(
     instances: list[PlatoonInstance],
     policy: Any,
     steps: int | None = None,
-    seed: int | None = 0,
+    seed: int | list[int] | None = 0,
 ) -> Trajectory:
     """Run ``policy`` on a batch of platoons for ``steps`` control periods.
 
@@ -126,8 +134,9 @@ def record_batch(
         ``policy.privileged``).
     steps : int or None
         Control periods (default: ``config.max_cycles``).
-    seed : int or None
-        Passed to the policy's reset.
+    seed : int, list of int, or None
+        Passed to the policy's reset; a list gives each platoon its own seed (platoon ``k`` then
+        starts as it would in a single-platoon run with ``seeds[k]``).
     """
     if config.action_repeat != 1:
         raise ValueError("record_batch records one action per control period: use action_repeat=1")

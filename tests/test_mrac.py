@@ -1,0 +1,271 @@
+"""The in-env MRAC baseline: contract, locality, batching, and synchronization at dt = 0.01 s."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+from baselines.mrac import (
+    PAPER_GAINS,
+    MRACConfig,
+    MRACPolicy,
+    draw_nn_weights,
+    ideal_gains,
+    lyapunov_matrix,
+    slot_table,
+)
+from platoon_env import platoon_v0
+from platoon_env.config import EnvConfig
+from platoon_env.graph import CommunicationGraph
+from platoon_env.metrics import final_error
+from platoon_env.recording import env_instances, record_batch, record_episode
+from platoon_env.scenarios import make_scenario
+from platoon_env.simulation import PlatoonBatch
+
+A0 = np.array([[0.0, 1.0], [-0.25, -0.5]])
+
+
+def run_batch(scenario, seeds, config=None, horizon=40.0, dt=0.01, policy_seed=0, **overrides):
+    sc = make_scenario(scenario, **overrides)
+    env = platoon_v0.parallel_env(scenario=sc, control_period=dt)
+    conf = EnvConfig(control_period=dt, horizon=horizon)
+    policy = MRACPolicy(config, seed=0)
+    return record_batch(sc, conf, env_instances(env, seeds), policy, seed=policy_seed), policy
+
+
+def final(tr):
+    with np.errstate(invalid="ignore"):
+        err = np.nanmax(final_error(tr.time, tr.tracking_error, 5.0), axis=-1)
+    return np.where(tr.diverged, np.inf, err)
+
+
+def test_lyapunov_matrix_is_the_papers():
+    p = lyapunov_matrix((100.0, 1.0), -0.25, -0.5)
+    np.testing.assert_allclose(p, [[200.25, 200.0], [200.0, 401.0]], rtol=1e-12)
+    np.testing.assert_allclose(p @ A0 + A0.T @ p, -np.diag([100.0, 1.0]), atol=1e-9)
+    with pytest.raises(ValueError, match="Hurwitz"):
+        lyapunov_matrix((1.0, 1.0), 0.25, -0.5)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [{"gamma": 0.0}, {"gamma": float("nan")}, {"q": (1.0,)}, {"q": (1.0, -1.0)}, {"hidden": 0}],
+)
+def test_config_rejects_bad_values(bad):
+    with pytest.raises(ValueError):
+        MRACConfig(**bad)
+    with pytest.raises(ValueError, match="unknown"):
+        MRACConfig().replace(gama=1.0)
+
+
+def test_effective_gain_is_capped_by_the_period():
+    cfg = MRACConfig()
+    assert cfg.effective_gamma(0.01) == 0.5
+    assert cfg.effective_gamma(0.05) == pytest.approx(0.1)
+    assert PAPER_GAINS.effective_gamma(0.05) == 10.0
+
+
+def test_act_contract_and_errors():
+    env = platoon_v0.parallel_env(scenario="paper")
+    obs, _ = env.reset(seed=0)
+    policy = MRACPolicy()
+    stacked = np.stack(list(obs.values()))[None]
+    with pytest.raises(ValueError, match="before reset"):
+        policy.act(stacked)
+    policy.reset(env, seed=0)
+    actions = policy.act(stacked)
+    assert actions.shape == (1, 6, 1) and actions.dtype == np.float32
+    assert np.all(np.abs(actions) <= 1.0)
+    with pytest.raises(ValueError, match="reset it with the env"):
+        policy.act(stacked[:, :3])
+    out = policy(obs)  # the PettingZoo dict form
+    assert set(out) == set(env.agents) and out["follower_1"].shape == (1,)
+
+
+def test_nn_weights_come_from_the_seed():
+    env = platoon_v0.parallel_env(scenario="paper")
+    env.reset(seed=0)
+    a, b, c = MRACPolicy(), MRACPolicy(), MRACPolicy()
+    a.reset(env, seed=3)
+    b.reset(env, seed=3)
+    c.reset(env, seed=4)
+    theta, w = draw_nn_weights(np.random.default_rng(3), 1, 6, 5, 0.3)
+    np.testing.assert_array_equal(a.gains()["theta"], theta)
+    np.testing.assert_array_equal(a.gains()["W"], w)
+    np.testing.assert_array_equal(a.gains()["W"], b.gains()["W"])
+    assert not np.array_equal(a.gains()["W"], c.gains()["W"])
+    assert np.abs(w).max() <= 0.3
+    for name in ("k_m", "k_r", "uhat", "k_e"):
+        assert not a.gains()[name].any()  # matching gains start at zero
+
+
+def test_each_agent_uses_only_its_own_observation():
+    """Agent i's action depends on row i of the observation only (and on its own state)."""
+    env = platoon_v0.parallel_env(scenario="paper-dag")
+    obs, _ = env.reset(seed=0)
+    policy = MRACPolicy()
+    policy.reset(env, seed=0)
+    assert not policy.privileged
+    agents = list(env.agents)
+    for _ in range(50):  # a few steps, so that the adaptive states are not trivial
+        obs, *_ = env.step(policy(obs))
+    stacked = np.stack([obs[a] for a in agents])[None]
+    base = copy.deepcopy(policy).act(stacked)
+    for j in range(len(agents)):
+        perturbed = stacked.copy()
+        perturbed[0, j] += 0.1
+        act = copy.deepcopy(policy).act(perturbed)
+        others = [i for i in range(len(agents)) if i != j]
+        np.testing.assert_array_equal(act[0, others], base[0, others])
+        assert act[0, j, 0] != base[0, j, 0]
+
+
+def test_slot_table_treats_the_leader_as_a_neighbour():
+    g = CommunicationGraph.named("two_predecessor", 4)
+    table = slot_table(g, 2)
+    # Vehicle 1 has only the leader: Proposition 1 (own state in the leader slot).
+    np.testing.assert_array_equal(table["prop1"], [True, False, False, False])
+    assert table["node"][0, -1] == 1
+    # Vehicle 2 hears the leader and vehicle 1: a Theorem-1 agent with the leader as j = 0.
+    assert table["weight"][1].tolist() == [1.0, 0.0, 1.0] and table["node"][1, -1] == 0
+    np.testing.assert_array_equal(table["degree"], [1, 2, 2, 2])
+
+
+@pytest.mark.parametrize("scenario", ["paper", "paper-estimation"])
+def test_synchronizes_the_paper_scenarios(scenario):
+    tr, _ = run_batch(scenario, [0])
+    assert not tr.diverged[0]
+    assert final(tr)[0] < 2e-2
+
+
+@pytest.mark.parametrize(
+    "scenario, overrides",
+    [("paper-comm-loss", {}), ("paper-dag", {}), ("paper", {"graph": "two_predecessor"})],
+)
+def test_synchronizes_other_graphs_and_losses(scenario, overrides):
+    tr, _ = run_batch(scenario, [0], **overrides)
+    assert final(tr)[0] < 2e-2
+
+
+@pytest.mark.parametrize("communicated", [True, False])
+def test_random_scenarios_mostly_synchronize(communicated):
+    """CI version of the 100-seed check of scripts/baseline_checks.py (20 seeds)."""
+    tr, _ = run_batch("random", np.arange(20), inputs_communicated=communicated)
+    err = final(tr)
+    assert not tr.diverged.any()
+    assert np.mean(err < 2e-2) >= 0.9, err
+
+
+def test_batch_equals_single_platoons():
+    """Per-platoon graphs in one batch: each platoon follows its single-platoon trajectory."""
+    seeds = [1, 2, 3, 4]
+    tr, _ = run_batch("random", seeds, horizon=3.0, policy_seed=seeds)
+    graphs = {g.adjacency.tobytes() for g in tr.graphs}
+    assert len(graphs) > 1  # really different graphs in the batch
+    for k, s in enumerate(seeds):
+        single, _ = run_batch("random", [s], horizon=3.0, policy_seed=s)
+        np.testing.assert_allclose(tr.states[k], single.states[0], rtol=1e-10, atol=1e-10)
+
+
+def test_partial_reset_restarts_one_platoon():
+    sc = make_scenario("random")
+    env = platoon_v0.parallel_env(scenario=sc)
+    inst = env_instances(env, [7, 7])
+    conf = EnvConfig()
+    batch = PlatoonBatch(sc, conf, inst)
+    policy = MRACPolicy()
+    policy.reset_platoons(batch.known_parameters(), seed=11)
+    for _ in range(100):
+        batch.step(policy.act(batch.observe())[..., 0] * conf.u_max)
+    batch.reset(np.array([1]))
+    policy.reset_platoons(batch.known_parameters(), index=np.array([1]), seed=11)
+    fresh = PlatoonBatch(sc, conf, inst[:1])
+    fresh_policy = MRACPolicy()
+    fresh_policy.reset_platoons(fresh.known_parameters(), seed=11)
+    for _ in range(100):
+        batch.step(policy.act(batch.observe())[..., 0] * conf.u_max)
+        fresh.step(fresh_policy.act(fresh.observe())[..., 0] * conf.u_max)
+    np.testing.assert_allclose(batch.state[1], fresh.state[0], rtol=1e-10, atol=1e-10)
+    assert not np.allclose(batch.state[0], batch.state[1])
+
+
+def test_lost_input_falls_back_to_its_estimator_without_a_jump():
+    env = platoon_v0.parallel_env(scenario="paper-comm-loss")
+    obs, _ = env.reset(seed=0)
+    policy = MRACPolicy()
+    policy.reset(env, seed=0)
+    agents = list(env.agents)
+    seen_loss = seen_received = False
+    for _ in range(300):
+        stacked = np.stack([obs[a] for a in agents])[None]
+        actions = policy.act(stacked)
+        parts = env.split_observation(stacked[0])
+        received = parts["input_received"][:, 0] > 0.5  # slot 0: the predecessor
+        g = policy.gains()
+        # While u_j arrives, the estimator holds the term it would replace, k_rij u_j.
+        expected = g["k_r"][0, received, 0] * parts["neighbor_input"][received, 0]
+        np.testing.assert_allclose(g["uhat"][0, received, 0], expected, rtol=1e-6, atol=1e-9)
+        seen_received |= received[1:].any()
+        seen_loss |= (~received[1:]).any()
+        obs, *_ = env.step(dict(zip(agents, actions[0])))
+    assert seen_loss and seen_received
+
+
+class FixedGains(MRACPolicy):
+    """The MRAC law with its gains set (after every reset) to given values."""
+
+    def __init__(self, gains, **config):
+        super().__init__(**config)
+        self.fixed = {k: np.asarray(v)[None] for k, v in gains.items()}
+
+    def reset(self, env, seed=None):
+        super().reset(env, seed)
+        self.set_gains(**self.fixed)
+
+
+def test_ideal_gains_follow_the_reference_model():
+    """Gains fixed at their matching values, no uncertainty: e_i(t) ~ expm(A_0 t) e_i(0)."""
+    errors = []
+    for dt in (0.01, 0.005):
+        env = platoon_v0.parallel_env(
+            scenario="paper", uncertainty="none", horizon=20.0, control_period=dt
+        )
+        env.reset(seed=0)
+        gains = ideal_gains(env.plant, env.graph, env.scenario.neighbor_slots)
+        tr = record_episode(env, FixedGains(gains, adapt=False, neural_network=False), seed=0)
+        e = tr.sync_error[0]
+        pred = np.einsum("tij,nj->tni", expm(A0[None] * tr.time[:, None, None]), e[0])
+        errors.append(np.abs(e - pred).max(axis=(0, 2)))
+    # Vehicle 1 (Proposition 1) is exact up to the zero-order hold; the others carry the
+    # neighbours' inputs of the previous period. All first order in dt.
+    assert errors[0][0] < 0.02 * np.abs(tr.sync_error[0, 0, 0]).max()
+    assert errors[0].max() < 0.1
+    assert np.all(errors[1] < 0.6 * errors[0])
+
+
+def test_paper_gains_fail_at_the_env_period():
+    """SPEC section 4: the literal gains as a sampled-data controller at dt = 0.01 s diverge with
+    communicated inputs and do not synchronize with estimated ones."""
+    tr, _ = run_batch("paper", [0], config=PAPER_GAINS, horizon=20.0)
+    assert tr.diverged[0]
+    tr, _ = run_batch("paper-estimation", [0], config=PAPER_GAINS, horizon=40.0)
+    assert not tr.diverged[0] and final(tr)[0] > 0.1
+
+
+def test_policy_survives_copy_and_pickle():
+    import pickle
+
+    env = platoon_v0.parallel_env(scenario="paper")
+    obs, _ = env.reset(seed=0)
+    policy = MRACPolicy()
+    policy.reset(env, seed=0)
+    for _ in range(20):
+        obs, *_ = env.step(policy(obs))
+    stacked = np.stack(list(obs.values()))[None]
+    clones = [copy.deepcopy(policy), pickle.loads(pickle.dumps(policy))]
+    expected = policy.act(stacked)
+    for clone in clones:
+        np.testing.assert_array_equal(clone.act(stacked), expected)
