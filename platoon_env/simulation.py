@@ -961,10 +961,12 @@ class WidePlatoonBatch:
     def tracking_error(self, rows: np.ndarray | None = None) -> np.ndarray:
         """``x_i - x_0`` of every follower (or of ``rows``), shape (B, N, 2)."""
         sel = slice(None) if rows is None else rows
+        n = self.n_followers
         own_p, own_v = self._own_p[sel], self._own_v[sel]
-        out = np.empty((own_p.shape[0], self.n_followers, 2), dtype=self.dtype)
-        np.subtract(own_p, self._lead_p[sel, None], out=out[..., 0])
-        np.subtract(own_v, self._lead_v[sel, None], out=out[..., 1])
+        out = np.empty((own_p.shape[0], n, 2), dtype=self.dtype)
+        flat = out.reshape(-1, 2)  # 1-D strided outputs: faster than broadcasting (B, 1)
+        np.subtract(own_p.reshape(-1), np.repeat(self._lead_p[sel], n), out=flat[:, 0])
+        np.subtract(own_v.reshape(-1), np.repeat(self._lead_v[sel], n), out=flat[:, 1])
         return out
 
     def __getstate__(self) -> dict:

@@ -200,6 +200,31 @@ class _RandomDraws:
 _MATCHED: dict[Any, bool] = {}
 
 
+def _loss_key(rng: np.random.Generator) -> np.uint64:
+    """``rng.integers(0, 2**63, dtype=np.uint64, size=1)[0]``: the loss key the ParallelEnv
+    draws at reset."""
+    return rng.integers(0, 2**63, dtype=np.uint64, size=1)[0]
+
+
+def _loss_key_raw(rng: np.random.Generator) -> np.uint64:
+    """The same draw, 20 times cheaper: numpy's bounded uint64 sampler (Lemire's method) maps
+    one raw 64-bit output ``x`` to ``x >> 1`` for the range ``[0, 2**63)``, with no rejection.
+    Used only if :func:`_raw_keys_match` confirms it on this numpy."""
+    return np.uint64(rng.bit_generator.random_raw() >> 1)
+
+
+@functools.cache
+def _raw_keys_match() -> bool:
+    for seed in range(64):
+        a, b = np.random.default_rng(seed), np.random.default_rng(seed)
+        for _ in range(3):
+            if _loss_key(a) != _loss_key_raw(b):
+                return False
+        if a.bit_generator.state != b.bit_generator.state:
+            return False
+    return True
+
+
 def _draws_match(draws: _RandomDraws) -> bool:
     """:meth:`_RandomDraws.matches`, once per scenario."""
     try:
@@ -411,6 +436,7 @@ class PlatoonVectorEnv:
             return
         rngs = self._rngs
         keys = np.empty(index.size, dtype=np.uint64)
+        key = _loss_key_raw if _raw_keys_match() else _loss_key
         randomized = self.scenario.randomized
         draws = self._draws
         if draws is not None:
@@ -420,7 +446,7 @@ class PlatoonVectorEnv:
         for j, k in enumerate(index.tolist()):
             rng = rngs[k]
             # The draws of PlatoonParallelEnv.reset, in its order: the loss key, then the platoon.
-            keys[j] = rng.integers(0, 2**63, dtype=np.uint64, size=1)[0]
+            keys[j] = key(rng)
             if draws is not None:
                 table, graph = draws.draw(rng, j, arrays)
                 tables.append(table)

@@ -79,11 +79,16 @@ class Args:
     parallel_repeats: int = 7
     """Timed runs of the ParallelEnv and mpe2 loops."""
     batch_sizes: tuple[int, ...] = (1, 64, 1024, 4096, 16384)
-    warmup_steps: int = 500
+    warmup_steps: int = 1000
     """Batched env: steps run before timing (capped by ``warmup_seconds``), so that the timed
     runs see the steady state of random actions, auto-resets included (platoons diverge after
     a few hundred steps)."""
-    warmup_seconds: float = 5.0
+    warmup_seconds: float = 8.0
+    closed_loop_batch_sizes: tuple[int, ...] = (1024, 4096)
+    """Batched env also timed under a stabilizing PD (states stay bounded, no resets; only
+    ``env.step`` is timed): float64 ``sin`` costs about twice as much on the large states that
+    random actions produce before divergence."""
+    closed_loop_steps: int = 300
     scenarios: tuple[str, ...] = ("paper", "random")
     dtypes: tuple[str, ...] = ("float64", "float32")
     mrac_batch_sizes: tuple[int, ...] = (1024, 4096)
@@ -116,6 +121,7 @@ class Args:
             self.parallel_repeats = 1
             self.batch_sizes = tuple(b for b in self.batch_sizes if b <= 64) or (64,)
             self.warmup_steps = 20
+            self.closed_loop_batch_sizes, self.closed_loop_steps = (64,), 30
             self.mrac_batch_sizes = (64,)
             self.vmas_envs = (64,)
             self.memory_batch_sizes = (64, 256)
@@ -244,6 +250,23 @@ def bench_batched(args: Args, report: Report) -> None:
                     Result(f"batched ({scenario})", b, env.n_agents, dtype, med, best, note)
                 )
                 del env, pool
+            for b in args.closed_loop_batch_sizes:
+                env = PlatoonVectorEnv(b, scenario=scenario, dtype=np.dtype(dtype))
+                times, terminated = _timed_closed_loop(env, args.closed_loop_steps)
+                rates = 1.0 / times[args.closed_loop_steps // 5 :]
+                note = f"env.step only, {terminated} terminations"
+                report.results.append(
+                    Result(
+                        f"batched, PD loop ({scenario})",
+                        b,
+                        env.n_agents,
+                        dtype,
+                        float(np.median(rates)),
+                        float(rates.max()),
+                        note,
+                    )
+                )
+                del env
 
 
 def bench_mrac(args: Args, report: Report) -> None:
