@@ -13,11 +13,18 @@ solved exactly (one batched linear solve), so any graph and any per-link mix of 
 estimated inputs works. Random communication losses are a sampled-data notion and are not
 modelled here: a link either carries its input or not (``graph.communicated``).
 
-The right-hand side is vectorized (``y`` of shape (n, k), as ``solve_ivp(..., vectorized=True)``
-passes it), so implicit solvers get their finite-difference Jacobian in one call. With the
-paper's gains the loop is stiff (adaptation rates of 1e2-1e4 1/s in the first milliseconds,
-SPEC section 4): use ``LSODA``, ``BDF`` or ``Radau``; the normalised default gains are mild and
-``DOP853`` is fine.
+The right-hand side is vectorized (``y`` of shape (n, k)), so :meth:`ContinuousMRAC.jacobian`
+gets the whole finite-difference Jacobian in one call and hands it to the implicit solvers.
+Gains that can never change or matter (empty slots, the estimator of a communicated link, the
+NN when it is off) are left out of the ODE state, so that the Jacobian has no zero columns.
+
+Solvers (measured on the paper's scenarios, 40 s): with the paper's gains the loop is stiff
+(explicit steps are held near 2e-3 s by stability long after the transient: DOP853 needs ~340k
+evaluations for Fig. 3), so the default is ``LSODA`` with :meth:`~ContinuousMRAC.jacobian`
+(about 10k evaluations, 1-5 s); ``BDF``/``Radau`` work too. The normalised default gains are
+mild and ``DOP853`` is the fastest there. With the paper's literal laws and communicated inputs
+on the chain no solver gets past ~2 ms: the inputs grow to 1e6-1e8 and oscillate on ever shorter
+time scales (``solve(..., input_bound=...)`` stops there and reports the time).
 """
 
 from __future__ import annotations

@@ -52,6 +52,16 @@ normalised laws this is the discrete-time normalised gradient algorithm; its per
 While a communicated input arrives, the link's estimator is kept equal to the term it replaces
 (``uhat_ji = k_rij u_j``), so that a lost packet switches to the estimator without a jump.
 
+Default gains (measured, ``scripts/baseline_checks.py``; README)
+-----------------------------------------------------------------
+``gamma = 0.5``, ``Q = diag(100, 1)`` (the paper's), normalised laws, ``m = 5``, ``a = 1``, and
+``gamma`` capped at ``0.005 / dt`` for control periods above 0.01 s. At ``dt = 0.01 s`` the
+normalised laws synchronize ``paper`` and ``paper-estimation`` to below 1e-4 for
+``gamma`` in [0.3, 1] (``gamma dt <= 0.01``) and fail at ``gamma = 3``; at ``dt = 0.05 s`` they
+need ``gamma dt <= 0.005``. The paper's literal gains (:data:`PAPER_GAINS`, unnormalised
+``gamma = 10``) diverge at ``dt = 0.01 s`` with communicated inputs and do not synchronize with
+estimated ones.
+
 Implementation
 --------------
 Everything is an array over (platoon ``B``, follower ``N``, ...): no Python loop over platoons or
