@@ -59,9 +59,19 @@ a seed does. ``reset()`` without any seed before draws fresh entropy per platoon
 
 Precision
 ---------
-``dtype=np.float64`` (default) is the reference. ``dtype=np.float32`` integrates, observes and
-rewards in float32 (about twice as fast); measured against float64 over 40 s episodes it stays
-within the tolerance documented in the tests (``tests/test_vector_env.py``).
+``dtype=np.float64`` (default) is the reference. ``dtype=np.float32`` integrates, rewards and
+reports tracking errors in float32 (1.5 to 3 times faster at large B). Measured against float64
+on 16 platoons over 40 s episodes of a stable closed loop (a local PD on the synchronization
+error), the largest difference was 3e-5 in the states (which reach 4.6), 1.8e-4 in the
+observations (inputs reach 50) and 1.1e-7 in a step's reward; the tests hold it to 1e-4, 1e-3
+and 1e-6. (An open-loop unstable platoon amplifies any rounding difference exponentially: there
+the two precisions part ways, as two float64 runs with a 1-ulp difference would.)
+
+Speed
+-----
+``scripts/bench.py`` measures it; at B = 4096 one step takes about 2 ms in float64 (12 M
+agent-steps/s) while the states stay bounded, and roughly twice that under random actions, whose
+large states make float64 ``sin`` (glibc, scalar) slower and make platoons diverge and reset.
 """
 
 from __future__ import annotations

@@ -14,7 +14,9 @@ element-wise ufuncs are single-threaded anyway):
   action dicts, reset when the episode ends; steps/s over a fixed number of steps.
 * ``batched``: :class:`platoon_env.vector_env.PlatoonVectorEnv` at each batch size, scenario and
   dtype: 16 pre-drawn random action arrays (B, N, 1), auto-resets included (open-loop, random
-  actions make platoons diverge and reset every few hundred steps).
+  actions make platoons diverge and reset every few hundred steps), timed after a warm-up into
+  that steady state. Also ``batched, PD loop``: the same env under a stabilizing local PD
+  (bounded states, no resets), only ``env.step`` timed.
 * ``mrac``: the batched closed loop with the MRAC baseline (``make_policy("mrac")``:
   ``policy.act`` + ``env.step`` + per-platoon policy resets), when ``baselines`` is importable.
 * ``mpe2``: ``simple_spread_v3`` parallel env, N = 6, continuous actions, 64 pre-drawn random
