@@ -550,7 +550,7 @@ def test_batched_comparison_controllers_reproduce_single_env_runs(name):
     venv = PlatoonVectorEnv(b, scenario="random", max_cycles=horizon)
     policy = make_policy(name)
     obs, _ = venv.reset(seed=20)
-    venv.reset_policy(policy)
+    policy.reset(venv)  # the PlatoonPolicy protocol reads known_parameters (and plant)
     runs = []
     for k in range(b):
         env = platoon_v0.parallel_env(scenario="random", max_cycles=horizon)
