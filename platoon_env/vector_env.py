@@ -78,6 +78,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import sys
 import warnings
 from collections.abc import Sequence
 from functools import cached_property
@@ -349,6 +350,7 @@ class PlatoonVectorEnv:
         self._cycles = np.zeros(b, dtype=np.int64)
         self._ended = np.zeros(b, dtype=bool)  # ended, not reset yet (NEXT_STEP, DISABLED)
         self._needs_reset = True
+        self._finals: dict[str, list] = {}  # reusable final_obs / final_info buffers
         self._u_max = float(self.config.u_max)
         self._obs_low = agent_space.low
         self._obs_high = agent_space.high
@@ -549,9 +551,11 @@ class PlatoonVectorEnv:
         infos: dict[str, Any] = {"applied_input": u}
         if ended is not None and mode is AutoresetMode.SAME_STEP:
             index = np.flatnonzero(ended)
-            final_obs = np.zeros(obs.shape, dtype=obs.dtype)  # calloc: pages only where written
+            final_obs = self._final_buffer("obs", obs.shape, obs.dtype, index)
             final_obs[index] = obs[index]
-            final_error = np.zeros((self.num_envs, self.n_agents, 2), dtype=self.dtype)
+            final_error = self._final_buffer(
+                "error", (self.num_envs, self.n_agents, 2), self.dtype, index
+            )
             final_error[index] = batch.tracking_error(index)
             infos["final_obs"] = final_obs
             infos["_final_obs"] = ended
@@ -566,6 +570,27 @@ class PlatoonVectorEnv:
             np.zeros(self.num_envs, dtype=bool) if reset_mask is None else reset_mask
         )
         return obs, reward, terminated, truncated, infos
+
+    def _final_buffer(self, name: str, shape: tuple, dtype: Any, index: np.ndarray) -> np.ndarray:
+        """A zero array for ``infos["final_obs"]`` / ``final_info``, rows ``index`` to be filled.
+
+        Reuses one returned before if nobody holds it any more (CPython reference count: the
+        pool's and the call's; a view or any other reference keeps it alive), zeroing the rows
+        written then; a loop that keeps the last ``infos`` frees the one of two steps ago, so
+        the pool holds up to three. Two fresh arrays of about 0.5 kB per platoon at every step
+        with an auto-reset made glibc return and re-map the memory each time: some 600 page
+        faults per step at B = 4096.
+        """
+        pool = self._finals.setdefault(name, [])
+        for k, (buf, written) in enumerate(pool):
+            if sys.getrefcount(buf) == 3:  # the pool's tuple, ``buf``, the argument
+                buf[written] = 0
+                pool[k] = (buf, index)
+                return buf
+        buf = np.zeros(shape, dtype=dtype)
+        if len(pool) < 3:
+            pool.append((buf, index))
+        return buf
 
     # -- policies --------------------------------------------------------------------------------
     def reset_policy(

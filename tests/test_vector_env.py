@@ -129,6 +129,30 @@ def test_next_step_autoreset_equals_parallel_envs():
     assert counts["terminated"] > 0 and counts["truncated"] > 0, counts
 
 
+def test_final_obs_rows_and_no_aliasing():
+    """``final_obs`` is zero outside the platoons that ended, and an ``infos`` a caller keeps
+    is never written again (the env reuses only buffers nobody holds)."""
+    env = PlatoonVectorEnv(6, scenario="random", divergence_bound=2.0, max_cycles=15)
+    env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    kept = []
+    for t in range(120):
+        info = env.step(rng.uniform(-1, 1, size=(6, 6, 1)).astype(np.float32))[4]
+        if "final_obs" in info:
+            ended = info["_final_obs"]
+            assert not info["final_obs"][~ended].any()
+            assert not info["final_info"]["tracking_error"][~ended].any()
+            assert np.isfinite(info["final_obs"][ended]).all()
+            if t % 3 == 0:  # keep some, drop the others
+                kept.append(
+                    (info, info["final_obs"].copy(), info["final_info"]["tracking_error"].copy())
+                )
+    assert len(kept) > 5
+    for info, obs, error in kept:
+        _bitwise(info["final_obs"], obs, "a kept final_obs changed")
+        _bitwise(info["final_info"]["tracking_error"], error, "a kept final error changed")
+
+
 def test_divergence_to_overflow_keeps_rewards_finite_and_obs_in_space():
     """Inputs of 1e30 drive the state to 1e30 in 150 steps: the terminal cost (e^2 ~ 1e60) is
     floored at float32's lowest, as in the ParallelEnv."""
