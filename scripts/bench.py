@@ -101,6 +101,8 @@ class Args:
     size_batch: int = 1024
     sizes: tuple[int, ...] = (6, 24, 96)
     size_steps: int = 300
+    size_agents: int = 24576
+    """The second size series keeps B N at this (B = size_agents / N)."""
     seed: int = 0
     clock: str = "wall"
     """``wall`` (time.perf_counter) or ``cpu`` (time.process_time: this process's CPU time, for a
@@ -129,6 +131,7 @@ class Args:
             self.memory_batch_sizes = (64, 256)
             self.horizon_batch, self.horizon_steps = 16, 400
             self.size_batch, self.sizes, self.size_steps = 16, (6, 24), 60
+            self.size_agents = 96
 
 
 @dataclass
@@ -427,25 +430,31 @@ def bench_horizon(args: Args, report: Report) -> None:
 
 def bench_size(args: Args, report: Report) -> None:
     rows = []
-    for n in args.sizes:
-        scenario = make_scenario("random", n_followers=n, topologies=("chain",))
-        env = PlatoonVectorEnv(args.size_batch, scenario=scenario)
-        times, terminated = _timed_closed_loop(env, args.size_steps)
-        per_step = float(np.median(times[args.size_steps // 5 :]))
-        rows.append(
-            {
-                "n": n,
-                "step_us": per_step * 1e6,
-                "ns_per_agent_step": per_step / (args.size_batch * n) * 1e9,
-                "terminated": terminated,
-            }
-        )
+    for fixed in ("B", "B N"):
+        for n in args.sizes:
+            b = args.size_batch if fixed == "B" else max(1, args.size_agents // n)
+            scenario = make_scenario("random", n_followers=n, topologies=("chain",))
+            env = PlatoonVectorEnv(b, scenario=scenario)
+            times, terminated = _timed_closed_loop(env, args.size_steps)
+            per_step = float(np.median(times[args.size_steps // 5 :]))
+            rows.append(
+                {
+                    "fixed": fixed,
+                    "n": n,
+                    "batch": b,
+                    "step_us": per_step * 1e6,
+                    "ns_per_agent_step": per_step / (b * n) * 1e9,
+                    "terminated": terminated,
+                }
+            )
+            del env
     report.extra["size"] = rows
-    report.say(f"size: B = {args.size_batch}, chain graph, PD closed loop, median env.step:")
+    report.say("size: chain graph, PD closed loop, median env.step:")
     for r in rows:
         report.say(
-            f"  N = {r['n']:>3}: {r['step_us']:9.0f} us/step, {r['ns_per_agent_step']:6.1f} "
-            f"ns/agent-step ({r['terminated']} terminations)"
+            f"  {r['fixed']:>3} fixed, N = {r['n']:>3}, B = {r['batch']:>5}: {r['step_us']:9.0f} "
+            f"us/step, {r['ns_per_agent_step']:6.1f} ns/agent-step "
+            f"({r['terminated']} terminations)"
         )
 
 
