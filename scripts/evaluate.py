@@ -27,7 +27,10 @@ scenario), ``runs.csv`` (one row per episode), ``tracking_iae.png`` and one
 from __future__ import annotations
 
 import csv
+import json
 import math
+import shlex
+import sys
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -85,6 +88,9 @@ class Args:
     """where the table and plots go"""
     plots: bool = True
     """write the plots"""
+    agent_rows: bool = False
+    """also write agents/<name>/eval.json (this run's episodes of each shipped agent: the
+    reference that tests/test_shipped_agents.py reproduces)"""
 
 
 @dataclass
@@ -289,6 +295,23 @@ def plot(cells: list[Cell], summaries: list[dict[str, Any]], args: Args, out: Pa
         plt.close(fig)
 
 
+def write_agent_rows(cells: list[Cell], args: Args, seeds: list[int]) -> None:
+    """``agents/<name>/eval.json``: the episodes of each shipped agent in this evaluation."""
+    from baselines.sb3_policy import AGENTS_DIR, shipped_agents
+
+    for name in shipped_agents():
+        rows = [row for c in cells if c.policy == name for row in c.rows]
+        if not rows:
+            continue
+        data = {
+            "command": "python scripts/evaluate.py " + shlex.join(sys.argv[1:]),
+            "env": args.env.to_dict(),
+            "seeds": seeds,
+            "rows": rows,
+        }
+        (AGENTS_DIR / name / "eval.json").write_text(json.dumps(data, indent=1) + "\n")
+
+
 def main(args: Args) -> list[dict[str, Any]]:
     if args.n_seeds < 1:
         raise ValueError(f"n_seeds must be >= 1, got {args.n_seeds}")
@@ -315,6 +338,8 @@ def main(args: Args) -> list[dict[str, Any]]:
     (out / "table.md").write_text(table + "\n")
     if args.plots:
         plot(cells, summaries, args, out)
+    if args.agent_rows:
+        write_agent_rows(cells, args, seeds)
     print(table)
     print(f"wrote {out}/table.md, table.csv, runs.csv ({time.perf_counter() - start:.0f} s)")
     return summaries

@@ -151,6 +151,8 @@ class Args:
     """SAC/TD3: VecEnv steps between updates"""
     gradient_steps: int = 2
     """SAC/TD3: gradient steps per update"""
+    target_entropy: float | None = None
+    """SAC: target entropy (None: SB3's -dim(action) = -1; lower means less exploration noise)"""
 
     # evaluation and checkpoints
     eval_freq: int = 250_000
@@ -315,8 +317,12 @@ def algorithm_kwargs(args: Args, n_slots: int) -> dict[str, Any]:
                 "log_std_init": args.log_std_init,
             },
         }
+    off_policy = {}
+    if args.algo == "sac" and args.target_entropy is not None:
+        off_policy["target_entropy"] = args.target_entropy
     return {
         **common,
+        **off_policy,
         "buffer_size": args.buffer_size,
         "learning_starts": args.learning_starts,
         "batch_size": args.off_policy_batch_size,
