@@ -19,6 +19,7 @@ from platoon_env.scenarios import (
     make_scenario,
 )
 from platoon_env.simulation import KnownParameters, PlatoonBatch
+from platoon_env.vector_env import PlatoonVectorEnv
 
 __version__ = "0.1.0"
 
@@ -35,6 +36,7 @@ __all__ = [
     "PlatoonBatch",
     "PlatoonCentralizedEnv",
     "PlatoonParallelEnv",
+    "PlatoonVectorEnv",
     "RandomizationConfig",
     "ScenarioConfig",
     "VehicleTable",

@@ -5,6 +5,7 @@ Follows PettingZoo's convention (``from platoon_env import platoon_v0``)::
     env = platoon_v0.parallel_env(scenario="paper")      # ParallelEnv
     aec = platoon_v0.env(scenario="paper")               # AEC, order-enforced
     raw = platoon_v0.raw_env(scenario="paper")           # AEC without wrappers
+    vec = platoon_v0.vector_env(1024, scenario="random") # 1024 platoons as arrays
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from pettingzoo.utils import wrappers
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from platoon_env.env import PlatoonParallelEnv
+from platoon_env.vector_env import PlatoonVectorEnv
 
 
 def parallel_env(**kwargs: Any) -> PlatoonParallelEnv:
@@ -32,4 +34,10 @@ def env(**kwargs: Any):
     return wrappers.OrderEnforcingWrapper(raw_env(**kwargs))
 
 
-__all__ = ["PlatoonParallelEnv", "env", "parallel_env", "raw_env"]
+def vector_env(num_envs: int, **kwargs: Any) -> PlatoonVectorEnv:
+    """``num_envs`` platoons stepped together (the batched fast path); keywords as
+    :class:`~platoon_env.vector_env.PlatoonVectorEnv`."""
+    return PlatoonVectorEnv(num_envs, **kwargs)
+
+
+__all__ = ["PlatoonParallelEnv", "PlatoonVectorEnv", "env", "parallel_env", "raw_env", "vector_env"]
