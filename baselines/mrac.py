@@ -64,22 +64,29 @@ estimated ones.
 
 Implementation
 --------------
-Everything is an array over (platoon ``B``, follower ``N``, ...): no Python loop over platoons or
-agents in :meth:`MRACPolicy.act`. The graph structure is read from the first observation after a
-(partial) reset, so each platoon of a batch may have its own graph. Per step, one gather pulls
-every observation entry the law needs into a flat regressor buffer; the gains of agent ``i`` are
-one flat vector ``Theta_i`` with ``u_i = (S_i * Theta_i) . Omega_i``.
+No Python loop over platoons or agents in :meth:`MRACPolicy.act`: the arrays are feature-major,
+one row per quantity and one column per agent, so every numpy call runs over contiguous runs of
+agents. The columns are cut into blocks of about :attr:`MRACPolicy.block_agents` agents (one
+block up to 2048 agents, 12 at B = 4096 platoons of 6), stepped one after the other so that the
+per-step scratch rows, shared by the blocks, stay in cache. Every operation is per agent (sums
+over rows run row by row: ``np.add.reduce`` along the row axis, in the same order for any number
+>= 2 of columns), so a platoon's result does not depend on B or on the blocking, bitwise. The
+graph structure is read from the first observation after a (partial) reset, so each platoon of a
+batch may have its own graph. Per step the observation is cast into a float64 buffer (a row per
+entry) and the regressors ``Omega_i`` are those rows times the link weights, in the order of the
+observation entries they come from; the gains of agent ``i`` are one vector ``Theta_i`` with an
+entry per regressor, and ``u_i = (1 / d_i) Theta_lin,i . omega_i - theta_i^T phi_i``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 from scipy.linalg import solve_continuous_lyapunov
-from scipy.special import expit
 
 from baselines.policy import PlatoonPolicy
 from platoon_env.config import from_dict
@@ -279,109 +286,190 @@ class MRACPolicy(PlatoonPolicy):
         self._shape: tuple[int, int, int] | None = None
 
     # -- layout ----------------------------------------------------------------------------------
+    #: Agents per column block of the feature-major buffers: small enough that a block's working
+    #: set stays in a core's cache, large enough that a numpy call's fixed cost is amortised
+    #: (measured at B = 4096, 6 followers: 1024 to 8192 within noise; 256 slower).
+    block_agents: int = 2048
+
     def _allocate(self, known: KnownParameters) -> None:
         b, n = np.shape(known.b1)
         d = known.layout.slots
         m = self.config.hidden
-        s = d + 1
+        a = b * n
+        # nb blocks of w >= 2 columns (a sum over rows then runs row by row, in the same order
+        # for every B); agent k (platoon-major) sits in column k % w of block k // w.
+        nb = -(-a // self.block_agents)
+        w = max(-(-a // nb), 2)
         self._shape = (b, n, d)
         self._obs_shape = (b, n, known.layout.size)
+        self._agents = a
+        self._blocks = (nb, w)
         self.control_period = float(known.control_period)
-        # Omega = [state 2S | input S | estimator S | e 2 | phi m+1 | 1]; then xbar 3, e 2, recv S.
-        o_state, o_input, o_est, o_e = 0, 2 * s, 3 * s, 4 * s
-        o_phi = 4 * s + 2
-        o_one = o_phi + m + 1
-        n_omega = o_one + 1
-        o_xbar = n_omega
-        o_err = o_xbar + 3
-        o_recv = o_err + 2
-        o_uraw = o_recv + s
-        n_total = o_uraw + s
-        self._sl = {
-            "state": slice(o_state, o_input),
-            "input": slice(o_input, o_est),
-            "est": slice(o_est, o_e),
-            "e": slice(o_e, o_phi),
-            "lin": slice(0, o_phi),
-            "phi": slice(o_phi, o_one),
-            "omega": slice(0, n_omega),
-            "xbar": slice(o_xbar, o_err),
-            "err": slice(o_err, o_recv),
-            "recv": slice(o_recv, o_uraw),
-            "uraw": slice(o_uraw, n_total),
+        # Omega rows, in the order of the observation entries they are read from:
+        # [e_i (2), 0, x_0 (2), r | per follower slot: x_j (2), a_ij (1 - rho_ij), u_j]
+        # (regressors, weights included; a Proposition-1 agent has x_i in place of x_0 and no
+        # e_i), then [-sigma(s_i), -1] (the NN rows, -phi_i with its constant last).
+        o_nn = 6 + 4 * d
+        n_omega = o_nn + m + 1
+        slots = np.arange(d)
+        self._rows = {
+            "k_m": np.stack(
+                [np.append(6 + 4 * slots, 3), np.append(7 + 4 * slots, 4)], axis=-1
+            ),  # (S, 2)
+            "k_r": np.append(9 + 4 * slots, 5),
+            "uhat": np.append(8 + 4 * slots, 2),
+            "k_e": np.array([0, 1]),
+            "theta": np.append(n_omega - 1, np.arange(o_nn, n_omega - 1)),
         }
         self._n_omega = n_omega
-        # Gather table (local observation indices) for a Theorem-1/2 agent, and its variant for
-        # a Proposition-1 agent (leader slot state -> own state).
-        local = np.zeros(n_total, dtype=np.intp)
-        slot_base = np.array([OWN + SLOT * k for k in range(d)], dtype=np.intp)
-        local[o_state:o_input:2] = np.append(slot_base + 1, 6)
-        local[o_state + 1 : o_input : 2] = np.append(slot_base + 2, 7)
-        local[o_input:o_est] = np.append(slot_base + 4, 8)
-        local[o_est:o_e] = np.append(slot_base + 3, 0)
-        local[o_e:o_phi] = (3, 4)
-        local[o_xbar:o_err] = (0, 0, 1)
-        local[o_err:o_recv] = (3, 4)
-        local[o_recv:o_uraw] = np.append(slot_base + 3, 0)
-        local[o_uraw:n_total] = np.append(slot_base + 4, 0)
-        local_p1 = local.copy()
-        local_p1[o_input - 2 : o_input] = (0, 1)
-        self._local = np.stack([local, local_p1])
-        self._agent_base = (np.arange(b * n, dtype=np.intp) * known.layout.size).reshape(b, n, 1)
+        self._o_nn = o_nn
         f64 = np.float64
-        self._idx = np.zeros((b, n, n_total), dtype=np.intp)
-        self._mul = np.zeros((b, n, n_total), dtype=f64)
-        self._add = np.zeros((b, n, n_total), dtype=f64)
-        self._scale = np.zeros((b, n, n_omega), dtype=f64)  # S_i: 1/d_i (lin), -1 (NN), 0
-        self._h = np.zeros((b, n, n_omega), dtype=f64)  # gamma dt [1 (lin), b1_i/b1_0 (NN), 0]
-        self._hw = np.zeros((b, n, 1), dtype=f64)  # gamma dt a b1_i / b1_0
-        self._b1_ratio = np.zeros((b, n), dtype=f64)
-        self._pb = np.zeros((b, 1, 2), dtype=f64)  # P b_0 per platoon
-        # Adaptive state: Theta = [k_m (2S), k_r (S), uhat (S), k_e (2), theta (m+1), 0].
-        self._theta = np.zeros((b, n, n_omega), dtype=f64)
-        self._w = np.zeros((b, n, 3, m), dtype=f64)
+
+        def buf(*rows: int, fill: float | bool = 0.0, dtype: type = f64) -> np.ndarray:
+            return np.full((nb, *rows, w), fill, dtype=dtype)
+
+        def scratch(*rows: int, dtype: type = f64) -> np.ndarray:
+            return np.zeros((*rows, w), dtype=dtype)
+
+        # Feature-major buffers (block, rows..., column): a row per quantity, a column per
+        # agent, so that every operation runs over contiguous runs of agents. Per-step values
+        # live in scratch buffers (rows..., column) that every block reuses (they stay in cache).
+        self._ob = scratch(1 + known.layout.size)  # [1, observation entries...] as float64
+        self._ob[0] = 1.0
+        self._z = scratch(n_omega)  # Omega
+        if self.config.neural_network:
+            self._z[-1] = -1.0
+        # n_i = 1 + |omega_i|^2 + |phi_i|^2: the sum of squares over the varying rows, from
+        self._n0 = 2.0 if self.config.neural_network else 1.0
+        self._mul_lead = buf(6)  # [1, 1, 0, a_i0, a_i0, a_i0] (e_i: 0 for Proposition 1)
+        self._mul_slot = buf(d, 4)  # a_ij [1, 1, -1, 1]
+        self._add = buf(d)  # a_ij on the estimator rows
+        self._p1 = buf(2, dtype=bool)  # Proposition-1 agents (two rows: no broadcasting)
+        self._inv_d = buf()  # 1 / d_i
+        self._b1_ratio = buf()  # b1_i / b1_0
+        self._thr = buf(d, fill=np.inf)  # 0.5 on links that may carry an input
+        self._pb = buf(2)  # gamma dt P b_0 of the agent's platoon
+        # Adaptive state: Theta, one gain per row of Omega (names: self._rows); W_i[k, j] in
+        # _w[block, k, j, column].
+        self._theta = buf(n_omega)
+        self._w = buf(3, m)
         self._fresh = np.ones(b, dtype=bool)
+        self._fresh_agents = buf(dtype=bool)
         self._any_fresh = True
         self._carries = np.zeros(b, dtype=bool)
         # Per-step buffers (views of them: _make_views).
-        self._z = np.zeros((b, n, n_total), dtype=f64)
-        self._s = np.zeros((b, n, 1, m), dtype=f64)
-        self._c = np.zeros((b, n, 1), dtype=f64)
-        self._cw = np.zeros((b, n, 1), dtype=f64)
-        self._tmp = np.zeros((b, n, n_omega), dtype=f64)
-        self._q = np.zeros((b, n, m), dtype=f64)
-        self._dw = np.zeros((b, n, 3, m), dtype=f64)
-        self._ones_m = np.ones((b, n, m), dtype=f64)
-        self._tmp_s = np.zeros((b, n, s), dtype=f64)
-        self._recv_mask = np.zeros((b, n, s), dtype=bool)
-        self._u = np.zeros((b, n), dtype=f64)
-        self._a64 = np.zeros((b, n), dtype=f64)
-        self._inv_umax = np.full((b, n), 1.0 / float(known.u_max))
+        self._c = scratch()
+        self._cn = scratch()
+        self._nrm = scratch()
+        self._tmp = scratch(n_omega)
+        self._tmp2 = scratch(2)
+        self._q = scratch(m)
+        self._tmp_m = scratch(m)
+        self._dw = scratch(3, m)
+        self._tmp_s = scratch(d)
+        self._recv_mask = scratch(d, dtype=bool)
+        self._u = buf()
+        self._a64 = np.zeros(a, dtype=f64)
+        self._inv_umax = np.full(a, 1.0 / float(known.u_max))
         self._act = np.zeros((b, n, 1), dtype=np.float32)
-        self._lo = np.full((b, n), -1.0)
-        self._hi = np.full((b, n), 1.0)
+        self._lo = np.full(a, -1.0)
+        self._hi = np.full(a, 1.0)
         self._track = True
         self._make_views()
 
+    def _columns(self, platoons: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(block, column) of every agent of ``platoons``, shape (len(platoons), N) each."""
+        n = self._shape[1]
+        agent = np.asarray(platoons)[:, None] * n + np.arange(n)
+        w = self._blocks[1]
+        return agent // w, agent % w
+
+    def _get(self, x: np.ndarray, platoons: np.ndarray) -> np.ndarray:
+        """Entries of ``x`` (block, rows..., column) for ``platoons``: (len, N, rows...), a copy."""
+        blk, col = self._columns(platoons)
+        return np.moveaxis(x, -1, 1)[blk, col]
+
+    def _put(self, x: np.ndarray, platoons: np.ndarray, value: Any) -> None:
+        """Write ``value`` (broadcast to (len, N, rows...)) into ``x`` for ``platoons``."""
+        blk, col = self._columns(platoons)
+        np.moveaxis(x, -1, 1)[blk, col] = value
+
     def _make_views(self) -> None:
-        """Views into the buffers, made once (slicing costs as much as arithmetic on arrays this
-        small). Rebuilt after unpickling or copying, since views do not survive either."""
-        z, sl, th = self._z, self._sl, self._theta
-        phi = sl["phi"]
-        self._v_omega = z[..., sl["omega"]]
-        self._v_phi_sig = z[..., phi.start + 1 : phi.stop]
-        self._v_xbar_row = z[..., sl["xbar"]][..., None, :]
-        self._v_xbar_col = z[..., sl["xbar"]][..., :, None]
-        self._v_err = z[..., sl["err"]]
-        self._v_recv = z[..., sl["recv"]]
-        self._v_uraw = z[..., sl["uraw"]]
-        self._v_s = self._s[..., 0, :]
-        self._v_theta_u = th[..., sl["input"]]
-        self._v_theta_est = th[..., sl["est"]]
-        self._v_theta_v = th[..., phi.start + 1 : phi.stop]  # v_i = theta_i[1:]
-        self._v_c = self._c[..., 0]
-        self._v_q_row = self._q[..., None, :]
-        self._v_act = self._act[..., 0]
+        """Views into the buffers, one set per column block, made once (slicing costs as much as
+        arithmetic on arrays this small). Rebuilt after unpickling or copying, since views do not
+        survive either."""
+        b, n, d = self._shape
+        nb, w = self._blocks
+        o_nn, o_one = self._o_nn, self._n_omega - 1  # o_one: the constant -1 of -phi_i
+        o_lin = 1 + OWN + SLOT * d  # end of the observation rows in _ob
+        blocks = []
+        for k in range(nb):
+            lo, hi = k * w, min((k + 1) * w, self._agents)
+            z, th, ob, tmp, q = self._z, self._theta[k], self._ob, self._tmp, self._q
+            slot_rows = ob[1 + OWN : o_lin].reshape(d, SLOT, w)
+            blocks.append(
+                SimpleNamespace(
+                    agents=slice(lo, hi),
+                    ob_in=ob[1:, : hi - lo].T if nb > 1 else ob[1:, :hi].T.reshape(b, n, -1),
+                    lead_state=ob[7:9],
+                    own_state=ob[1:3],
+                    p1=self._p1[k],
+                    ob_lead=ob[4:10],
+                    mul_lead=self._mul_lead[k],
+                    z_lead=z[0:6],
+                    ob_slot=slot_rows[:, 1:5],
+                    mul_slot=self._mul_slot[k],
+                    z_slot=z[6:o_nn].reshape(d, 4, w),
+                    z_est=z[8:o_nn:4],
+                    add=self._add[k],
+                    w0=self._w[k, 0],
+                    w1=self._w[k, 1],
+                    w2=self._w[k, 2],
+                    p=ob[1],
+                    v=ob[2],
+                    t=self._tmp_m,
+                    sig=z[o_nn:o_one],  # -sigma(s_i)
+                    err=ob[4:6],
+                    pb=self._pb[k],
+                    tmp2=self._tmp2,
+                    tmp2_0=self._tmp2[0],
+                    tmp2_1=self._tmp2[1],
+                    c=self._c,
+                    z_var=z[:o_one],
+                    tmp_var=tmp[:o_one],
+                    nrm=self._nrm,
+                    fresh=self._fresh_agents[k],
+                    z_lin=z[:o_nn],
+                    th_lin=th[:o_nn],
+                    tmp_lin=tmp[:o_nn],
+                    cn=self._cn,
+                    b1_ratio=self._b1_ratio[k],
+                    q=q,
+                    theta_v=th[o_nn:o_one],  # v_i = theta_i[1:]
+                    xbar=ob[0:3][:, None, :],  # [1, p_i, v_i]
+                    q3=q[None],
+                    dw=self._dw,
+                    w=self._w[k],
+                    z_nn=z[o_nn:],
+                    th_nn=th[o_nn:],
+                    tmp_nn=tmp[o_nn:],
+                    theta_u=th[9:o_nn:4],
+                    theta_est=th[8:o_nn:4],
+                    uraw=slot_rows[:, 4],
+                    recv=slot_rows[:, 3],
+                    thr=self._thr[k],
+                    ts=self._tmp_s,
+                    mask=self._recv_mask,
+                    z_u=z,
+                    th_u=th,
+                    tmp_u=tmp,
+                    inv_d=self._inv_d[k],
+                    u=self._u[k],
+                )
+            )
+        self._v_blocks = blocks
+        self._v_u = self._u.reshape(-1)[: self._agents]  # agent order
+        self._v_act = self._act.reshape(-1)
 
     def __getstate__(self) -> dict:
         return {k: v for k, v in self.__dict__.items() if not k.startswith("_v_")}
@@ -422,28 +510,30 @@ class MRACPolicy(PlatoonPolicy):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         cfg = self.config
-        sl = self._sl
         # Reference model, P and the known b_i of the reset platoons.
+        gdt = cfg.effective_gamma(self.control_period) * self.control_period
         for k in np.unique(np.stack([known.leader_a1[index], known.leader_a2[index]], -1), axis=0):
             p = lyapunov_matrix(cfg.q, *k)
             rows = index[(known.leader_a1[index] == k[0]) & (known.leader_a2[index] == k[1])]
-            self._pb[rows, 0] = p[:, 1] * np.asarray(known.leader_b1)[rows, None]
-        self._b1_ratio[index] = known.b1[index] / np.asarray(known.leader_b1)[index, None]
-        self._theta[index] = 0.0
-        self._w[index] = 0.0
+            pb = gdt * p[:, 1] * np.asarray(known.leader_b1)[rows, None]
+            self._put(self._pb, rows, pb[:, None])
+        b1_ratio = known.b1[index] / np.asarray(known.leader_b1)[index, None]
+        self._put(self._b1_ratio, index, b1_ratio)
+        theta = np.zeros((index.size, n, self._n_omega))
+        w = np.zeros((index.size, n, 3, cfg.hidden))
         if cfg.neural_network:
-            theta, w = draw_nn_weights(self._rng, index.size, n, cfg.hidden, cfg.init_scale)
-            self._theta[index, :, sl["phi"]] = theta
-            self._w[index] = w
+            theta[..., self._rows["theta"]], w[...] = draw_nn_weights(
+                self._rng, index.size, n, cfg.hidden, cfg.init_scale
+            )
+        self._put(self._theta, index, theta)
+        self._put(self._w, index, w)
         self._fresh[index] = True
         self._any_fresh = True
 
     def _read_structure(self, obs: np.ndarray) -> None:
-        """Gather tables of the freshly reset platoons, from their first observation."""
+        """Regressor tables of the freshly reset platoons, from their first observation."""
         rows = np.flatnonzero(self._fresh)
-        _, n, d = self._shape
-        cfg = self.config
-        sl = self._sl
+        d = self._shape[2]
         o = obs[rows]
         weight = np.concatenate([o[..., OWN::SLOT][..., :d], o[..., 5:6]], axis=-1)
         if not (np.isfinite(weight).all() and (weight >= 0).all()):
@@ -457,38 +547,17 @@ class MRACPolicy(PlatoonPolicy):
                 "observation: the graph violates Assumption 3"
             )
         prop1 = used[..., d] & ~used[..., :d].any(axis=-1)
-        self._idx[rows] = self._local[prop1.astype(np.intp)] + self._agent_base[rows]
-        mul = np.zeros((rows.size, n, self._z.shape[-1]))
-        add = np.zeros_like(mul)
-        mul[..., sl["state"]] = np.repeat(weight, 2, axis=-1)
-        mul[..., sl["input"]] = weight
-        follower_w = weight.copy()
-        follower_w[..., d] = 0.0  # the leader's r is always known: no estimator
-        mul[..., sl["est"]] = -follower_w
-        add[..., sl["est"]] = follower_w
-        mul[..., sl["e"]] = (~prop1)[..., None]
-        if cfg.neural_network:
-            add[..., sl["phi"].start] = 1.0
-        add[..., sl["omega"].stop - 1] = 1.0
-        add[..., sl["xbar"].start] = 1.0
-        mul[..., sl["xbar"].start + 1 : sl["xbar"].stop] = 1.0
-        mul[..., sl["err"]] = 1.0
-        mul[..., sl["recv"]] = follower_w > 0
-        mul[..., sl["uraw"]] = follower_w > 0
-        self._mul[rows] = mul
-        self._add[rows] = add
-        scale = np.zeros((rows.size, n, self._n_omega))
-        scale[..., sl["lin"]] = 1.0 / degree[..., None]
-        scale[..., sl["phi"]] = -1.0 if cfg.neural_network else 0.0  # u = ... - theta^T phi
-        self._scale[rows] = scale
-        gdt = cfg.effective_gamma(self.control_period) * self.control_period
-        h = np.zeros_like(scale)
-        if cfg.adapt:
-            h[..., sl["lin"]] = gdt
-            if cfg.neural_network:  # theta's law has the opposite sign: theta -= -h c phi
-                h[..., sl["phi"]] = -gdt * self._b1_ratio[rows][..., None]
-        self._h[rows] = h
-        self._hw[rows, :, 0] = gdt * cfg.slope * self._b1_ratio[rows] if cfg.adapt else 0.0
+        self._put(self._p1, rows, prop1[..., None])
+        lead = weight[..., d, None]
+        e = (~prop1)[..., None].astype(float)
+        self._put(self._mul_lead, rows, np.concatenate([e, e, 0 * lead, lead, lead, lead], -1))
+        follower_w = weight[..., :d]  # the leader's r is always known: no estimator
+        # a_ij [x_j, 1 - rho_ij, u_j], with a_ij (1 - rho_ij) = -a_ij rho_ij + a_ij
+        self._put(self._mul_slot, rows, follower_w[..., None] * np.array([1.0, 1.0, -1.0, 1.0]))
+        self._put(self._add, rows, follower_w)
+        self._put(self._thr, rows, np.where(follower_w > 0, 0.5, np.inf))
+        self._put(self._inv_d, rows, 1.0 / degree)
+        self._put(self._fresh_agents, rows, True)
         # Estimators track communicated terms only where some input arrives (first observation:
         # the links that carry inputs).
         self._carries[rows] = (o[..., OWN + 3 :: SLOT][..., :d] > 0.5).any(axis=(1, 2))
@@ -507,60 +576,81 @@ class MRACPolicy(PlatoonPolicy):
         first = self._any_fresh
         if first:
             self._read_structure(np.asarray(obs, dtype=np.float64))
-        z = self._z
-        z[...] = obs.reshape(-1)[self._idx]  # the gather (float32 -> float64)
-        z *= self._mul
-        z += self._add
-        cfg = self.config
-        if cfg.neural_network:
-            np.matmul(self._v_xbar_row, self._w, out=self._s)
-            if cfg.slope != 1.0:
-                self._s *= cfg.slope
-            expit(self._v_s, out=self._v_phi_sig)
-        omega = self._v_omega
-        theta = self._theta
-        if cfg.adapt:
-            c = self._v_c
-            np.vecdot(self._v_err, self._pb, out=c)  # beta_i = b_0^T P e_i
-            if cfg.normalized:
-                c /= np.vecdot(omega, omega)
-            if first:
-                c[self._fresh] = 0.0  # t = 0: act with the initial gains
-            if cfg.neural_network:  # W law, with v_i = theta_i[1:] before this step's update
-                q = self._q
-                sig = self._v_phi_sig
-                np.subtract(self._ones_m, sig, out=q)
-                q *= sig
-                q *= self._v_theta_v
-                np.multiply(self._c, self._hw, out=self._cw)
-                q *= self._cw
-                np.multiply(self._v_xbar_col, self._v_q_row, out=self._dw)
-                self._w += self._dw
-            tmp = self._tmp
-            np.multiply(self._c, self._h, out=tmp)
-            tmp *= omega
-            theta -= tmp
-            if self._track:  # keep each estimator at the communicated term it would replace
-                ts = self._tmp_s
-                np.multiply(self._v_theta_u, self._v_uraw, out=ts)
-                np.greater(self._v_recv, 0.5, out=self._recv_mask)
-                np.copyto(self._v_theta_est, ts, where=self._recv_mask)
+        blocks = self._v_blocks
+        if len(blocks) == 1:
+            self._act_block(blocks[0], obs, first)
+        else:
+            obs = obs.reshape(self._agents, -1)
+            for v in blocks:
+                self._act_block(v, obs[v.agents], first)
         if first:
             self._fresh[:] = False
+            self._fresh_agents[:] = False
             self._any_fresh = False
-        tmp = self._tmp
-        np.multiply(theta, self._scale, out=tmp)
-        np.vecdot(tmp, omega, out=self._u)
         a = self._a64
-        np.multiply(self._u, self._inv_umax, out=a)
+        np.multiply(self._v_u, self._inv_umax, out=a)
         np.maximum(a, self._lo, out=a)
         np.minimum(a, self._hi, out=self._v_act)
         return self._act.copy()
 
+    def _act_block(self, v: SimpleNamespace, obs: np.ndarray, first: bool) -> None:
+        """:meth:`act` for the agents of one column block (every operation is per agent)."""
+        np.copyto(v.ob_in, obs)  # float32 -> float64, one row per entry
+        np.copyto(v.lead_state, v.own_state, where=v.p1)  # Proposition 1: x_i in x_0's place
+        np.multiply(v.ob_lead, v.mul_lead, out=v.z_lead)
+        np.multiply(v.ob_slot, v.mul_slot, out=v.z_slot)
+        v.z_est += v.add
+        cfg = self.config
+        nn = cfg.neural_network
+        if nn:  # -sigma(s_i), s_i = W_i^T [1, x_i]
+            sig, t = v.sig, v.t
+            np.multiply(v.w1, v.p, out=t)
+            t += v.w0
+            np.multiply(v.w2, v.v, out=sig)
+            t += sig
+            np.multiply(t, -cfg.slope, out=t)
+            np.minimum(t, 700.0, out=t)  # exp(700) ~ 1e304: no overflow (sigma ~ 1e-304)
+            np.exp(t, out=t)
+            t += 1.0
+            np.divide(-1.0, t, out=sig)  # -1 / (1 + exp(-a s_i))
+        if cfg.adapt:
+            c = v.c
+            np.multiply(v.err, v.pb, out=v.tmp2)
+            np.add(v.tmp2_0, v.tmp2_1, out=c)  # gamma dt beta_i = gamma dt b_0^T P e_i
+            if cfg.normalized:
+                np.multiply(v.z_var, v.z_var, out=v.tmp_var)
+                c /= np.add.reduce(v.tmp_var, axis=0, out=v.nrm, initial=self._n0)
+            if first:
+                c[v.fresh] = 0.0  # t = 0: act with the initial gains
+            np.multiply(v.z_lin, c, out=v.tmp_lin)
+            v.th_lin -= v.tmp_lin  # K_i -= gamma dt beta_i omega_i / n_i
+            if nn:  # W law, with v_i = theta_i[1:] before this step's update
+                cn = v.cn
+                np.multiply(c, v.b1_ratio, out=cn)  # gamma dt (b1_i / b1_0) beta_i / n_i
+                q = v.q
+                np.subtract(-1.0, v.sig, out=q)  # sigma - 1
+                q *= v.sig
+                q *= v.theta_v
+                q *= cn  # gamma dt (b1_i / b1_0) beta_i sigma'(s_i) v_i / (a n_i)
+                if cfg.slope != 1.0:
+                    q *= cfg.slope
+                np.multiply(v.xbar, v.q3, out=v.dw)
+                v.w += v.dw
+                np.multiply(v.z_nn, cn, out=v.tmp_nn)
+                v.th_nn -= v.tmp_nn  # theta_i += gamma dt (b1_i / b1_0) beta_i phi_i / n_i
+            if self._track:  # keep each estimator at the communicated term it would replace
+                np.multiply(v.theta_u, v.uraw, out=v.ts)
+                np.greater(v.recv, v.thr, out=v.mask)
+                np.copyto(v.theta_est, v.ts, where=v.mask)
+        # u_i = (1 / d_i) Theta_lin . omega_i - theta_i^T phi_i
+        np.multiply(v.th_u, v.z_u, out=v.tmp_u)
+        v.tmp_lin *= v.inv_d
+        np.add.reduce(v.tmp_u, axis=0, out=v.u)
+
     # -- read-outs -------------------------------------------------------------------------------
     def input(self) -> np.ndarray:
         """The unclipped inputs ``u_i`` [physical units] of the last :meth:`act`, shape (B, N)."""
-        return self._u.copy()
+        return self._v_u.reshape(self._shape[:2]).copy()
 
     def gains(self) -> dict[str, np.ndarray]:
         """Copies of the adaptive state, named as in SPEC section 2.
@@ -571,16 +661,11 @@ class MRACPolicy(PlatoonPolicy):
         """
         if self._shape is None:
             raise ValueError("no gains before reset: call policy.reset(env)")
-        b, n, d = self._shape
-        th, sl = self._theta, self._sl
-        return {
-            "k_m": th[..., sl["state"]].reshape(b, n, d + 1, 2).copy(),
-            "k_r": th[..., sl["input"]].copy(),
-            "uhat": th[..., sl["est"]].copy(),
-            "k_e": th[..., sl["e"]].copy(),
-            "theta": th[..., sl["phi"]].copy(),
-            "W": self._w.copy(),
-        }
+        everyone = np.arange(self._shape[0])
+        th = self._get(self._theta, everyone)
+        out = {name: th[..., rows] for name, rows in self._rows.items()}
+        out["W"] = self._get(self._w, everyone)
+        return out
 
     def set_gains(self, index: np.ndarray | None = None, **gains: np.ndarray) -> None:
         """Overwrite some of the adaptive state (names as :meth:`gains`), e.g. ideal gains.
@@ -590,24 +675,20 @@ class MRACPolicy(PlatoonPolicy):
         """
         if self._shape is None:
             raise ValueError("set_gains needs a reset policy: call policy.reset(env) first")
-        b, n, d = self._shape
-        sel = slice(None) if index is None else np.asarray(index)
-        th, sl = self._theta, self._sl
-        views = {
-            "k_m": th[..., sl["state"]].reshape(b, n, d + 1, 2),
-            "k_r": th[..., sl["input"]],
-            "uhat": th[..., sl["est"]],
-            "k_e": th[..., sl["e"]],
-        }
+        platoons = np.arange(self._shape[0])[slice(None) if index is None else np.asarray(index)]
+        th = self._get(self._theta, platoons)
+        w = None
         for name, value in gains.items():
             value = np.asarray(value, dtype=float)
             if not np.isfinite(value).all():
                 raise ValueError(f"gain {name} must be finite")
-            if name in views:
-                views[name][sel] = value
-            elif name == "theta":
-                th[sel, :, sl["phi"]] = value
+            if name in self._rows:
+                th[..., self._rows[name]] = value
             elif name == "W":
-                self._w[sel] = value
+                w = self._get(self._w, platoons)
+                w[...] = value
             else:
-                raise ValueError(f"unknown gain {name!r}; choose from {[*views, 'theta', 'W']}")
+                raise ValueError(f"unknown gain {name!r}; choose from {[*self._rows, 'W']}")
+        self._put(self._theta, platoons, th)
+        if w is not None:
+            self._put(self._w, platoons, w)
