@@ -82,7 +82,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -256,6 +255,74 @@ def ideal_gains(plant: PlantParameters, graph: CommunicationGraph, slots: int) -
     return {"k_m": k_m, "k_r": k_r, "uhat": np.zeros_like(k_r), "k_e": k_e}
 
 
+class _BlockViews:
+    """Views of one column block's rows (see :meth:`MRACPolicy._make_views`); slotted, since
+    :meth:`MRACPolicy.act` reads about 60 of them per block and per step."""
+
+    __slots__ = (
+        "add",
+        "agents",
+        "b1_ratio",
+        "c",
+        "cn",
+        "dw",
+        "err",
+        "fresh",
+        "inv_d",
+        "lead_state",
+        "mask",
+        "mul_lead",
+        "mul_slot",
+        "nrm",
+        "ob_in",
+        "ob_lead",
+        "ob_slot",
+        "own_state",
+        "p",
+        "p1",
+        "pb",
+        "q",
+        "q3",
+        "recv",
+        "sig",
+        "t",
+        "th_lin",
+        "th_nn",
+        "th_u",
+        "theta_est",
+        "theta_u",
+        "theta_v",
+        "thr",
+        "tmp2",
+        "tmp2_0",
+        "tmp2_1",
+        "tmp_lin",
+        "tmp_nn",
+        "tmp_u",
+        "tmp_var",
+        "ts",
+        "u",
+        "uraw",
+        "v",
+        "w",
+        "w0",
+        "w1",
+        "w2",
+        "xbar",
+        "z_est",
+        "z_lead",
+        "z_lin",
+        "z_nn",
+        "z_slot",
+        "z_u",
+        "z_var",
+    )
+
+    def __init__(self, **views: np.ndarray) -> None:
+        for name, view in views.items():
+            setattr(self, name, view)
+
+
 class MRACPolicy(PlatoonPolicy):
     """The distributed MRAC baseline as a batched :class:`~baselines.policy.PlatoonPolicy`.
 
@@ -286,9 +353,11 @@ class MRACPolicy(PlatoonPolicy):
         self._shape: tuple[int, int, int] | None = None
 
     # -- layout ----------------------------------------------------------------------------------
-    #: Agents per column block of the feature-major buffers: small enough that a block's working
-    #: set stays in a core's cache, large enough that a numpy call's fixed cost is amortised
-    #: (measured at B = 4096, 6 followers: 1024 to 8192 within noise; 256 slower).
+    #: Agents per column block of the feature-major buffers: small enough that a block's scratch
+    #: rows stay in a core's cache, large enough that a numpy call's fixed cost is amortised.
+    #: Measured in the closed loop at B = 4096 platoons of 6: 1024 to 4096 alike (within the
+    #: noise of a shared machine), 256 about 1.5x and one block of 24576 about 1.2x slower.
+    #: It changes no result (every operation is per agent).
     block_agents: int = 2048
 
     def _allocate(self, known: KnownParameters) -> None:
@@ -298,8 +367,11 @@ class MRACPolicy(PlatoonPolicy):
         a = b * n
         # nb blocks of w >= 2 columns (a sum over rows then runs row by row, in the same order
         # for every B); agent k (platoon-major) sits in column k % w of block k // w.
-        nb = -(-a // self.block_agents)
-        w = max(-(-a // nb), 2)
+        block = self.block_agents
+        if isinstance(block, bool) or not isinstance(block, int) or block < 1:
+            raise ValueError(f"MRACPolicy.block_agents must be an integer >= 1, got {block!r}")
+        w = max(-(-a // -(-a // block)), 2)  # ceil(a / number of blocks), at least 2
+        nb = -(-a // w)
         self._shape = (b, n, d)
         self._obs_shape = (b, n, known.layout.size)
         self._agents = a
@@ -312,7 +384,7 @@ class MRACPolicy(PlatoonPolicy):
         o_nn = 6 + 4 * d
         n_omega = o_nn + m + 1
         slots = np.arange(d)
-        self._rows = {
+        self._gain_rows = {
             "k_m": np.stack(
                 [np.append(6 + 4 * slots, 3), np.append(7 + 4 * slots, 4)], axis=-1
             ),  # (S, 2)
@@ -339,8 +411,9 @@ class MRACPolicy(PlatoonPolicy):
         self._z = scratch(n_omega)  # Omega
         if self.config.neural_network:
             self._z[-1] = -1.0
-        # n_i = 1 + |omega_i|^2 + |phi_i|^2: the sum of squares over the varying rows, from
+        # n_i = 1 + |omega_i|^2 + |phi_i|^2 = n0 + (sum of squares of the rows that vary)
         self._n0 = 2.0 if self.config.neural_network else 1.0
+        self._neg_slope = -float(self.config.slope)
         self._mul_lead = buf(6)  # [1, 1, 0, a_i0, a_i0, a_i0] (e_i: 0 for Proposition 1)
         self._mul_slot = buf(d, 4)  # a_ij [1, 1, -1, 1]
         self._add = buf(d)  # a_ij on the estimator rows
@@ -349,7 +422,7 @@ class MRACPolicy(PlatoonPolicy):
         self._b1_ratio = buf()  # b1_i / b1_0
         self._thr = buf(d, fill=np.inf)  # 0.5 on links that may carry an input
         self._pb = buf(2)  # gamma dt P b_0 of the agent's platoon
-        # Adaptive state: Theta, one gain per row of Omega (names: self._rows); W_i[k, j] in
+        # Adaptive state: Theta, one gain per row of Omega (names: _gain_rows); W_i[k, j] in
         # _w[block, k, j, column].
         self._theta = buf(n_omega)
         self._w = buf(3, m)
@@ -408,7 +481,7 @@ class MRACPolicy(PlatoonPolicy):
             z, th, ob, tmp, q = self._z, self._theta[k], self._ob, self._tmp, self._q
             slot_rows = ob[1 + OWN : o_lin].reshape(d, SLOT, w)
             blocks.append(
-                SimpleNamespace(
+                _BlockViews(
                     agents=slice(lo, hi),
                     ob_in=ob[1:, : hi - lo].T if nb > 1 else ob[1:, :hi].T.reshape(b, n, -1),
                     lead_state=ob[7:9],
@@ -522,7 +595,7 @@ class MRACPolicy(PlatoonPolicy):
         theta = np.zeros((index.size, n, self._n_omega))
         w = np.zeros((index.size, n, 3, cfg.hidden))
         if cfg.neural_network:
-            theta[..., self._rows["theta"]], w[...] = draw_nn_weights(
+            theta[..., self._gain_rows["theta"]], w[...] = draw_nn_weights(
                 self._rng, index.size, n, cfg.hidden, cfg.init_scale
             )
         self._put(self._theta, index, theta)
@@ -593,7 +666,7 @@ class MRACPolicy(PlatoonPolicy):
         np.minimum(a, self._hi, out=self._v_act)
         return self._act.copy()
 
-    def _act_block(self, v: SimpleNamespace, obs: np.ndarray, first: bool) -> None:
+    def _act_block(self, v: _BlockViews, obs: np.ndarray, first: bool) -> None:
         """:meth:`act` for the agents of one column block (every operation is per agent)."""
         np.copyto(v.ob_in, obs)  # float32 -> float64, one row per entry
         np.copyto(v.lead_state, v.own_state, where=v.p1)  # Proposition 1: x_i in x_0's place
@@ -608,7 +681,7 @@ class MRACPolicy(PlatoonPolicy):
             t += v.w0
             np.multiply(v.w2, v.v, out=sig)
             t += sig
-            np.multiply(t, -cfg.slope, out=t)
+            np.multiply(t, self._neg_slope, out=t)
             np.minimum(t, 700.0, out=t)  # exp(700) ~ 1e304: no overflow (sigma ~ 1e-304)
             np.exp(t, out=t)
             t += 1.0
@@ -663,7 +736,7 @@ class MRACPolicy(PlatoonPolicy):
             raise ValueError("no gains before reset: call policy.reset(env)")
         everyone = np.arange(self._shape[0])
         th = self._get(self._theta, everyone)
-        out = {name: th[..., rows] for name, rows in self._rows.items()}
+        out = {name: th[..., rows] for name, rows in self._gain_rows.items()}
         out["W"] = self._get(self._w, everyone)
         return out
 
@@ -682,13 +755,13 @@ class MRACPolicy(PlatoonPolicy):
             value = np.asarray(value, dtype=float)
             if not np.isfinite(value).all():
                 raise ValueError(f"gain {name} must be finite")
-            if name in self._rows:
-                th[..., self._rows[name]] = value
+            if name in self._gain_rows:
+                th[..., self._gain_rows[name]] = value
             elif name == "W":
                 w = self._get(self._w, platoons)
                 w[...] = value
             else:
-                raise ValueError(f"unknown gain {name!r}; choose from {[*self._rows, 'W']}")
+                raise ValueError(f"unknown gain {name!r}; choose from {[*self._gain_rows, 'W']}")
         self._put(self._theta, platoons, th)
         if w is not None:
             self._put(self._w, platoons, w)

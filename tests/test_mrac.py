@@ -269,3 +269,69 @@ def test_policy_survives_copy_and_pickle():
     expected = policy.act(stacked)
     for clone in clones:
         np.testing.assert_array_equal(clone.act(stacked), expected)
+
+
+def _closed_loop(policy, env, steps):
+    """Actions (steps, B, N, 1) and final gains of ``policy`` driving the batched ``env``, with a
+    partial reset of platoons 1 and 3 half-way."""
+    obs, _ = env.reset(seed=0)
+    env.reset_policy(policy)
+    actions = []
+    for t in range(steps):
+        if t == steps // 2:
+            mask = np.isin(np.arange(env.num_envs), [1, 3])
+            obs, _ = env.reset(options={"reset_mask": mask})
+            env.reset_policy(policy, mask)
+        a = policy.act(obs)
+        actions.append(a)
+        obs, _, _, _, info = env.step(a)
+        if info["reset_mask"].any():
+            env.reset_policy(policy, info["reset_mask"])
+    return np.stack(actions), policy.gains()
+
+
+@pytest.mark.parametrize("scenario", ["random", "paper-comm-loss"])
+def test_column_blocks_leave_results_bitwise_unchanged(scenario):
+    """``act`` steps the agents in column blocks of about ``block_agents``: blocks of 2, 4 and 5
+    columns (the last one partly empty) give the one-block result bit for bit."""
+    from platoon_env.vector_env import PlatoonVectorEnv
+
+    ref_actions, ref_gains = _closed_loop(MRACPolicy(), PlatoonVectorEnv(7, scenario=scenario), 80)
+    for block in (1, 4, 5):
+        policy = MRACPolicy()
+        policy.block_agents = block
+        actions, gains = _closed_loop(policy, PlatoonVectorEnv(7, scenario=scenario), 80)
+        assert policy._blocks[0] > 1  # several blocks
+        assert actions.tobytes() == ref_actions.tobytes(), block
+        for name, value in ref_gains.items():
+            assert gains[name].tobytes() == value.tobytes(), (block, name)
+
+
+def test_one_follower_alone_acts_as_in_a_batch():
+    """B = N = 1 (one agent, one padding column) acts bit for bit as the same agent in a batch."""
+    from platoon_env.vector_env import PlatoonVectorEnv
+
+    env = PlatoonVectorEnv(3, scenario=make_scenario("random", n_followers=(1, 1)))
+    obs, _ = env.reset(seed=0)
+    seeds = [5, 6, 7]
+    policy = MRACPolicy()
+    env.reset_policy(policy, seed=seeds)
+    singles = [MRACPolicy() for _ in seeds]
+    for k, single in enumerate(singles):
+        single.reset_platoons(env.known_parameters[k], seed=seeds[k])
+    for t in range(150):
+        actions = policy.act(obs)
+        for k, single in enumerate(singles):
+            assert single.act(obs[k : k + 1]).tobytes() == actions[k : k + 1].tobytes(), (t, k)
+        np.testing.assert_array_equal(singles[0].input(), policy.input()[:1])
+        obs, _, _, _, info = env.step(actions)
+        assert not info["reset_mask"].any()
+
+
+def test_block_size_must_be_a_positive_integer():
+    env = platoon_v0.parallel_env(scenario="paper")
+    env.reset(seed=0)
+    policy = MRACPolicy()
+    policy.block_agents = 0
+    with pytest.raises(ValueError, match="block_agents"):
+        policy.reset(env)
