@@ -11,8 +11,9 @@ seeds and evaluates on 10000 +).
 Policies are registry names (:func:`baselines.controllers.make_policy`): the comparison
 controllers (``zero``, ``nominal``, ``mrac``, ``oracle``, ...), the shipped agents
 (``ppo-paper``, ``sac-random``, ``residual-ppo-paper``, ...) and ``sb3:<run directory>``. A
-learned agent whose observation layout differs from the scenario's (an agent trained on the
-chain, one neighbour slot, in a scenario with two) is reported as not applicable.
+learned agent trained with more neighbour slots than a scenario has (``random``: two; the
+chain: one) sees it through empty slots, as its training graphs; one trained with fewer slots
+than a scenario's graph needs (a ``paper`` agent on ``random``) is reported as not applicable.
 
 Examples::
 
@@ -41,6 +42,9 @@ import numpy as np
 import tyro
 
 from baselines.env_options import EnvOptions
+from baselines.sb3_adapter import env_kwargs
+from platoon_env.env import PlatoonParallelEnv
+from platoon_env.observations import OWN, SLOT
 from platoon_env.recording import Trajectory, record_episode
 
 DEFAULT_POLICIES = (
@@ -150,20 +154,31 @@ def run_cell(name: str, scenario: str, seeds: list[int], options: EnvOptions) ->
             "evaluate at the control period: --env.action-repeat must be 1 (learned agents hold "
             "their own decision period)"
         )
-    env = env_options.parallel_env()
     policy = make_policy(name)
+    env = env_options.parallel_env()
+    slots = env.layout.slots
+    wanted = getattr(policy, "obs_dim", None)  # a learned agent's observation size
+    if wanted is not None and wanted != env.layout.size:
+        # An agent trained with more neighbour slots (e.g. on `random`, two) sees a scenario
+        # with fewer through empty slots (weight 0), exactly as in its training graphs; the
+        # physics and seeds are the same. Fewer slots than the graph needs: not applicable.
+        slots = (wanted - OWN) // SLOT
+        if slots < env.scenario.neighbor_slots or OWN + SLOT * slots != wanted:
+            cell.skipped = "n/a (observation layout)"
+            return cell
+        env = PlatoonParallelEnv(**env_kwargs(env_options, observation_slots=slots))
     for seed in seeds:
-        try:
-            trajectory = record_episode(env, policy, seed=seed)
-        except ValueError as err:
-            if "observation layouts differ" in str(err):
-                cell.skipped = "n/a (observation layout)"
-                return cell
-            raise
+        trajectory = record_episode(env, policy, seed=seed)
         if cell.trajectory is None:
             cell.trajectory = trajectory
         cell.rows.append(
-            {"policy": name, "scenario": scenario, "seed": seed, **episode_metrics(trajectory)}
+            {
+                "policy": name,
+                "scenario": scenario,
+                "seed": seed,
+                "observation_slots": slots,
+                **episode_metrics(trajectory),
+            }
         )
     return cell
 
@@ -226,7 +241,7 @@ def markdown(summaries: list[dict[str, Any]], args: Args, seeds: list[int]) -> s
             if s["scenario"] != scenario:
                 continue
             if "note" in s:
-                lines.append(f"| {s['policy']} | " + " | ".join([s["note"]] * (len(header) - 1)))
+                lines.append(f"| {s['policy']} | {s['note']} |" + " |" * (len(header) - 2))
                 continue
             cells = [_fmt(s[f"{k}_mean"], s[f"{k}_std"], f) for k, _, f in COLUMNS]
             cells.append(_diverged(s))

@@ -345,6 +345,10 @@ def write_agent_card(path: Path, name: str, metadata: AgentMetadata) -> None:
         f"- scenario: `{env.scenario}`",
         f"- decision period: {env.action_repeat} control periods = "
         f"{env.action_repeat * env.control_period:g} s (control period {env.control_period} s)",
+        f"- training reward weights: position {env.position_weight:g}, velocity "
+        f"{env.velocity_weight:g}, effort {env.effort_weight:g}; training episodes end at "
+        f"|x| > {metadata.hyperparameters.get('divergence_bound', 'n/a')} (penalty "
+        f"{metadata.hyperparameters.get('termination_penalty', 'n/a')})",
         f"- seed: {metadata.seed}",
         f"- budget: {metadata.total_timesteps} agent-steps ({metadata.n_platoons} platoons in "
         "parallel)",
