@@ -222,6 +222,11 @@ class SB3Policy(PlatoonPolicy):
                 f"this agent observes {self.obs_dim} values per follower (scenario "
                 f"{opts.scenario!r}); the env's observation has {known.layout.size} "
                 f"({known.layout.slots} neighbour slots): the observation layouts differ"
+                + (
+                    f"; give the env observation_slots={(self.obs_dim - 9) // 5}"
+                    if self.obs_dim > known.layout.size
+                    else ""
+                )
             )
         b, n = np.shape(known.b1)
         if index is None or self._held is None or self._held.shape[:2] != (b, n):

@@ -51,7 +51,6 @@ DEFAULT_POLICIES = (
     "zero",
     "nominal",
     "mrac",
-    "mrac-estimation",
     "oracle",
     "ppo-paper",
     "sac-paper",
