@@ -200,7 +200,9 @@ def summarize(cell: Cell) -> dict[str, Any]:
     for key in [k for k, _, _ in COLUMNS]:
         values = np.array([row.get(key, np.nan) for row in ok], dtype=float)
         out[f"{key}_mean"] = float(np.mean(values)) if ok else math.nan
-        out[f"{key}_std"] = float(np.std(values)) if ok else math.nan
+        # inf (a follower that never settled) has no spread; std of [inf, ...] would be nan.
+        finite = ok and bool(np.isfinite(values).all())
+        out[f"{key}_std"] = float(np.std(values)) if finite else math.nan
     out["diverged"] = float(np.mean([row["diverged"] for row in rows]))
     times = [row["end_time"] for row in rows if row["diverged"]]
     out["divergence_time"] = float(np.mean(times)) if times else math.nan
@@ -212,6 +214,8 @@ def _fmt(mean: float, std: float, fmt: str) -> str:
         return "—"
     if math.isinf(mean):
         return "never" if mean > 0 else "-inf"
+    if not math.isfinite(std) or std <= 1e-9 * abs(mean):
+        std = 0.0  # identical runs (a deterministic policy on a fixed scenario): rounding noise
     return f"{fmt.format(mean)} ± {fmt.format(std)}"
 
 
