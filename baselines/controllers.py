@@ -14,6 +14,7 @@ name           policy
 ``mrac-paper`` the same with the paper's literal gains (gamma = 10, Q = diag(100, 1),
                unnormalised laws): unstable at the env's control period (SPEC section 4)
 ``mrac-no-nn`` the default MRAC without the neural network
+``rllib:...``  a checkpoint of ``scripts/train_rllib.py`` (imports Ray only when asked for)
 ============== ================================================================================
 
 Other packages add policies with :func:`register_policy` or, for a family named by a path,
@@ -286,8 +287,22 @@ register_policy(
 )
 
 
+def _rllib_checkpoint(path: str, seed: int | None = None) -> PlatoonPolicy:
+    """``rllib:<checkpoint>``: imports Ray only when such a policy is asked for."""
+    try:
+        from baselines.rllib_policy import RLlibPolicy
+    except ImportError as err:
+        raise ValueError(
+            f"policy 'rllib:{path}' needs Ray RLlib: pip install -e '.[rllib]' ({err})"
+        ) from None
+    if not path:
+        raise ValueError("an RLlib policy is named 'rllib:<checkpoint path>', got 'rllib:'")
+    return RLlibPolicy(path)
+
+
 def _register_learned_agents() -> None:
     """Shipped learned agents register themselves when their module is importable."""
+    register_policy_prefix("rllib:", _rllib_checkpoint)
     try:
         from baselines.sb3_policy import register_sb3_agents
     except ImportError:

@@ -13,9 +13,10 @@ Outputs under ``<output-dir>/<run-name>/``:
 * ``progress.jsonl``: one line of metrics per training iteration, ``summary.json``: the last;
 * TensorBoard event files.
 
-Evaluate a checkpoint with the project's tools through
-:func:`baselines.rllib_policy.load_rllib_policy` (a :class:`~baselines.policy.PlatoonPolicy`;
-spec ``rllib:<path>`` through :func:`baselines.rllib_policy.make_rllib_policy`).
+Evaluate a checkpoint with the project's tools: its policy name is ``rllib:<path>`` (a run
+directory or a checkpoint), e.g. ``python scripts/evaluate.py --policies mrac
+rllib:runs/<run-name>``; in code :func:`baselines.controllers.make_policy` or
+:func:`baselines.rllib_policy.load_rllib_policy` (a :class:`~baselines.policy.PlatoonPolicy`).
 
 On a cluster every node needs this checkout installed (``pip install -e ".[rllib]"``): env
 runners import ``platoon_env`` and ``baselines``.

@@ -340,6 +340,12 @@ def test_checkpoint_registers_with_the_policy_registry(shared_run):
     assert name == f"rllib:{summary['run_dir']}" and name in controllers.available_policies()
     policy = controllers.make_policy(name, seed=0)
     assert isinstance(policy, RLlibPolicy) and policy.checkpoint == Path(summary["checkpoint"])
+    # Unregistered paths work through the registry's ``rllib:`` prefix.
+    by_prefix = controllers.make_policy(f"rllib:{summary['checkpoint']}")
+    assert isinstance(by_prefix, RLlibPolicy)
+    assert by_prefix.checkpoint == Path(summary["checkpoint"])
+    with pytest.raises(ValueError, match="rllib:<checkpoint path>"):
+        controllers.make_policy("rllib:")
 
 
 def test_policy_normalizes_as_rllibs_filter(shared_run):
