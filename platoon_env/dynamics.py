@@ -244,6 +244,7 @@ class RK4Integrator:
         if self.reference.is_constant:
             self._leaders(self._drive_held)[...] = self._b1_leader * self.reference.value
         self._chunks = None  # views for step_inplace, made on first use
+        self._stack = None  # buffers of _step_stacked, made on first use
         self._owns_plant = False  # set_plant_rows copies the plant before writing into it
 
     # -- flat layout -----------------------------------------------------------------------------
@@ -318,10 +319,9 @@ class RK4Integrator:
         b1u = self._drive_held
         np.multiply(self._b1_followers, u, out=self._drive_followers)
         constant_r = self.reference.is_constant
-        # The default family inlined: saves a call per stage on the hot path.
-        sin_tanh = forcing is not None and forcing._default
-        if sin_tanh:
-            c1, c2 = forcing.k1, forcing.k2
+        if forcing is not None and forcing._default:
+            self._step_stacked(b1u, constant_r)
+            return
         p, v = self._p, self._v
         if not constant_r:
             t = self.t
@@ -335,40 +335,107 @@ class RK4Integrator:
                 d4 = self._drive(b1u, t + (1.0 - _INSIDE) * h_t)
                 t = t + h_t
             # Stage accelerations k_i; each stage's position derivative is its velocity.
-            if sin_tanh:
-                k1 = a1 * p + a2 * v + d1 + c1 * np.sin(p) + c2 * np.tanh(v)
-                p2 = p + hh * v
-                v2 = v + hh * k1
-                k2 = a1 * p2 + a2 * v2 + d2 + c1 * np.sin(p2) + c2 * np.tanh(v2)
-                p3 = p + hh * v2
-                v3 = v + hh * k2
-                k3 = a1 * p3 + a2 * v3 + d2 + c1 * np.sin(p3) + c2 * np.tanh(v3)
-                p4 = p + h * v3
-                v4 = v + h * k3
-                k4 = a1 * p4 + a2 * v4 + d4 + c1 * np.sin(p4) + c2 * np.tanh(v4)
-            else:
-                k1 = a1 * p + a2 * v + d1
-                if forcing is not None:
-                    k1 += forcing(p, v)
-                p2 = p + hh * v
-                v2 = v + hh * k1
-                k2 = a1 * p2 + a2 * v2 + d2
-                if forcing is not None:
-                    k2 += forcing(p2, v2)
-                p3 = p + hh * v2
-                v3 = v + hh * k2
-                k3 = a1 * p3 + a2 * v3 + d2
-                if forcing is not None:
-                    k3 += forcing(p3, v3)
-                p4 = p + h * v3
-                v4 = v + h * k3
-                k4 = a1 * p4 + a2 * v4 + d4
-                if forcing is not None:
-                    k4 += forcing(p4, v4)
+            k1 = a1 * p + a2 * v + d1
+            if forcing is not None:
+                k1 += forcing(p, v)
+            p2 = p + hh * v
+            v2 = v + hh * k1
+            k2 = a1 * p2 + a2 * v2 + d2
+            if forcing is not None:
+                k2 += forcing(p2, v2)
+            p3 = p + hh * v2
+            v3 = v + hh * k2
+            k3 = a1 * p3 + a2 * v3 + d2
+            if forcing is not None:
+                k3 += forcing(p3, v3)
+            p4 = p + h * v3
+            v4 = v + h * k3
+            k4 = a1 * p4 + a2 * v4 + d4
+            if forcing is not None:
+                k4 += forcing(p4, v4)
             p = p + h6 * (v + two * (v2 + v3) + v4)
             v = v + h6 * (k1 + two * (k2 + k3) + k4)
         self._p, self._v = p, v
         self.steps += 1  # t = steps * period exactly: no drift from adding h again and again
+
+    def _step_stacked(self, b1u: np.ndarray, constant_r: bool) -> None:
+        """:meth:`step` for the default family (``c1 sin p + c2 tanh v``), bitwise the same.
+
+        Small batches (the ParallelEnv) pay per numpy call, not per element, so the stages are
+        stacked to take fewer calls (40 instead of 64 per RK4 step, with views made once):
+        stage ``s`` lives in the rows ``[p_s, v_s, sin p_s, tanh v_s, k_s]`` of one buffer, so
+        that one multiply by the rows ``[a1, a2, c1, c2]`` forms every product of the
+        acceleration and the rows ``[v_s, k_s]`` (a strided view) are the stage's derivative.
+        Every element still goes through the operations of the unstacked formula in the same
+        order (tested bitwise against :meth:`step_inplace`):
+        ``(((a1 p + a2 v) + d) + c1 sin p) + c2 tanh v``.
+        """
+        if self._stack is None:
+            self._make_stack()
+        x, stages, derivs, (a1p, a2v, c1s, c2t), coef, prod, acc_sum, h6, two = self._stack
+        mul, add, sin, tanh = np.multiply, np.add, np.sin, np.tanh
+        x[0] = self._p
+        x[1] = self._v
+        if constant_r:
+            drives = (b1u, b1u, b1u, b1u)
+        else:
+            t = self.t
+            h_t = self.control_period / self.substeps
+        for sub in range(self.substeps):
+            if not constant_r:
+                d2 = self._drive(b1u, t + 0.5 * h_t)
+                drives = (self._drive(b1u, t + _INSIDE * h_t), d2, d2)
+                drives += (self._drive(b1u, t + (1.0 - _INSIDE) * h_t),)
+                t = t + h_t
+            for (p, v, sin_p, tanh_v, y, k, deriv, to, nxt), d in zip(stages, drives):
+                sin(p, out=sin_p)
+                tanh(v, out=tanh_v)
+                mul(coef, y, out=prod)
+                add(a1p, a2v, out=k)
+                add(k, d, out=k)
+                add(k, c1s, out=k)
+                add(k, c2t, out=k)
+                if nxt is not None:
+                    mul(to, deriv, out=nxt)
+                    add(x, nxt, out=nxt)
+            dx1, dx2, dx3, dx4 = derivs  # x + h/6 (dx1 + 2 (dx2 + dx3) + dx4)
+            add(dx2, dx3, out=acc_sum)
+            mul(two, acc_sum, out=acc_sum)
+            add(dx1, acc_sum, out=acc_sum)
+            add(acc_sum, dx4, out=acc_sum)
+            mul(h6, acc_sum, out=acc_sum)
+            if sub + 1 < self.substeps:
+                add(x, acc_sum, out=x)
+            else:  # new arrays: views of the old state taken by a caller stay valid
+                new = add(x, acc_sum)
+                self._p, self._v = new[0], new[1]
+        self.steps += 1
+
+    def _make_stack(self) -> None:
+        """Buffers, their views and the row-stacked constants of :meth:`_step_stacked`, made
+        once per plant (slicing costs as much as arithmetic on arrays this small)."""
+        size, dt = self._p.size, self.dtype
+        h = self.control_period / self.substeps
+        forcing = self._forcing
+        z = np.zeros((4, 5, size), dtype=dt)
+        hh_, h_, h6, two = (np.full((2, size), c, dtype=dt) for c in (0.5 * h, h, h / 6.0, 2.0))
+        steps_to = (hh_, hh_, h_, None)  # stage s + 1 starts at x + steps_to[s] * deriv_s
+        deriv = [z[s, 1::3] for s in range(4)]  # rows v_s and k_s: the derivative of stage s
+        stages = tuple(
+            (
+                *(z[s, r] for r in range(4)),  # p_s, v_s, sin p_s, tanh v_s
+                z[s, :4],
+                z[s, 4],  # k_s
+                deriv[s],
+                steps_to[s],
+                z[s + 1, :2] if s < 3 else None,
+            )
+            for s in range(4)
+        )
+        prod = np.zeros((4, size), dtype=dt)
+        coef = np.stack([self._a1, self._a2, forcing.k1, forcing.k2]).astype(dt)
+        acc_sum = np.zeros((2, size), dtype=dt)
+        self._stack = (z[0, :2], stages, tuple(deriv), tuple(prod), coef, prod, acc_sum, h6, two)
 
     # -- large batches ---------------------------------------------------------------------------
     #: Elements per chunk of :meth:`step_inplace`, by item size. Measured at B = 4096, N = 6:
@@ -415,6 +482,7 @@ class RK4Integrator:
         """:meth:`set_plant_rows` from arrays (shapes (k, N+1) and (k, N+1, 2)), unchecked:
         they must be valid plant parameters (as :class:`PlantParameters` checks them)."""
         index = np.asarray(index)
+        self._stack = None  # its row-stacked constants are copies
         if not self._owns_plant:  # never write into arrays a caller passed
             own = self.plant
             self.plant = PlantParameters(
@@ -588,10 +656,11 @@ class RK4Integrator:
 
     def __getstate__(self) -> dict:
         # views would unpickle as copies, detached from their base: rebuild them instead
-        skip = ("_chunks", "_chunked_state", "_drive_followers")
+        skip = ("_chunks", "_chunked_state", "_drive_followers", "_stack")
         return {k: v for k, v in self.__dict__.items() if k not in skip}
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self._drive_followers = self._followers(self._drive_held)
         self._chunks = None
+        self._stack = None

@@ -160,3 +160,31 @@ def test_batched_platoons_follow_their_own_trajectories():
             single.step(u[b : b + 1])
             assert np.array_equal(batch.state[b], single.state[0])
             assert np.array_equal(batch.observe()[b], single.observe()[0])
+
+
+@pytest.mark.parametrize("uncertainty", ["sin_tanh", "saturation", "none"])
+@pytest.mark.parametrize("reference", [None, SINE, {"kind": "square", "period": 0.37}])
+@pytest.mark.parametrize("substeps", [1, 3])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_small_and_large_batch_steps_agree_bitwise(uncertainty, reference, substeps, dtype):
+    """``step`` (stacked stages for the default family, for small batches) and ``step_inplace``
+    (chunked, for large ones) are the same arithmetic: equal bitwise, state by state; and a view
+    of the state taken before a ``step`` keeps its values."""
+    overrides = {"uncertainty": uncertainty}
+    if reference is not None:
+        overrides["reference"] = reference
+    scenario = make_scenario("random", **overrides)
+    rng = np.random.default_rng(1)
+    instances = [scenario.sample(rng) for _ in range(4)]
+    config = platoon_v0.parallel_env(scenario=scenario, substeps=substeps).config
+    small, large = (PlatoonBatch(scenario, config, instances, dtype=dtype) for _ in range(2))
+    a, b = small.integrator, large.integrator
+    for k in range(150):
+        u = rng.uniform(-3, 3, size=(4, small.n_followers)).astype(dtype)
+        before = a.p
+        kept = before.copy()
+        a.step(u)
+        b.step_inplace(u)
+        assert np.array_equal(before, kept)
+        assert np.array_equal(a.p, b.p) and np.array_equal(a.v, b.v), k
+    assert np.isfinite(a.p).all() and np.abs(a.p).max() > 0.1
