@@ -93,8 +93,10 @@ def batch_final_error(
     env = platoon_v0.parallel_env(scenario=sc, control_period=dt)
     conf = EnvConfig(control_period=dt, horizon=horizon)
     tr = record_batch(sc, conf, env_instances(env, seeds), MRACPolicy(config, seed=0))
-    with np.errstate(invalid="ignore"):
-        final = np.nanmax(final_error(tr.time, tr.tracking_error, 5.0), axis=-1)
+    window = final_error(tr.time, tr.tracking_error, 5.0)
+    # A diverged run has no final window (all NaN): it counts as inf, without nanmax's warning.
+    window = np.where(np.isnan(window), np.inf, window)
+    final = window.max(axis=-1)
     final[tr.diverged] = np.inf
     cmd = np.abs(tr.commanded)
     peak = np.nanmax(cmd, axis=(1, 2))
