@@ -12,6 +12,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from platoon_env.config import from_dict
 from platoon_env.env import PlatoonParallelEnv
 
@@ -63,6 +65,16 @@ class EnvOptions:
         options = dataclasses.replace(self, **changes) if changes else self
         kwargs = {k: v for k, v in options.to_dict().items() if v is not None}
         return kwargs
+
+    def require_plant_settings(self, u_max: float, control_period: float) -> None:
+        """Raise a ``ValueError`` unless an env's ``u_max`` and control period are these (an agent
+        trained with these options acts in physical units at this period)."""
+        if not np.isclose(u_max, self.u_max) or not np.isclose(control_period, self.control_period):
+            raise ValueError(
+                f"this agent was trained with u_max={self.u_max}, control_period="
+                f"{self.control_period} s; the env has u_max={u_max}, control_period="
+                f"{control_period} s (run it in an env with the agent's settings)"
+            )
 
     def parallel_env(self, **changes: Any) -> PlatoonParallelEnv:
         """A ParallelEnv with these options (``changes`` override fields, e.g. ``horizon=5``)."""

@@ -209,14 +209,7 @@ class SB3Policy(PlatoonPolicy):
         seed: int | None = None,
     ) -> None:
         opts = self._train_options
-        if not np.isclose(known.u_max, opts.u_max) or not np.isclose(
-            known.control_period, opts.control_period
-        ):
-            raise ValueError(
-                f"this agent was trained with u_max={opts.u_max}, control_period="
-                f"{opts.control_period} s; the env has u_max={known.u_max}, control_period="
-                f"{known.control_period} s (run it in an env with the agent's settings)"
-            )
+        opts.require_plant_settings(known.u_max, known.control_period)
         if known.layout.size != self.obs_dim:
             raise ValueError(
                 f"this agent observes {self.obs_dim} values per follower (scenario "

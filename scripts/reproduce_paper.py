@@ -30,6 +30,7 @@ import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -39,7 +40,7 @@ import numpy as np
 import tyro
 
 from baselines.continuous import ContinuousMRAC, ContinuousSolution
-from baselines.mrac import PAPER_GAINS
+from baselines.mrac import PAPER_GAINS, MRACConfig
 from platoon_env import metrics
 
 
@@ -152,6 +153,27 @@ def plot_blowup(sol: ContinuousSolution, title: str, path: Path) -> None:
     plt.close(fig)
 
 
+def synchronizing_run(
+    args: Args, scenario: str, config: MRACConfig, title: str, path: Path
+) -> dict[str, Any]:
+    """Integrate one figure's closed loop over the horizon, plot it, and report its table."""
+    t0 = time.perf_counter()
+    cl = ContinuousMRAC.from_scenario(scenario, config, seed=args.seed)
+    sol = cl.solve(args.horizon, method=args.method, rtol=args.rtol, atol=args.atol)
+    table = vehicle_table(sol, args.window)
+    plot_run(sol, title, path)
+    return {
+        "scenario": scenario,
+        "config": asdict(config),
+        "solver_success": sol.success,
+        "t_final": sol.t_final,
+        "nfev": sol.nfev,
+        "seconds": time.perf_counter() - t0,
+        "table": table,
+        "synchronized": bool(sol.success and max(table["max_error_last_window"]) < args.sync_tol),
+    }
+
+
 def run(args: Args) -> dict:
     if not args.horizon > args.window:
         raise ValueError(f"--horizon ({args.horizon}) must exceed --window ({args.window})")
@@ -163,26 +185,14 @@ def run(args: Args) -> dict:
     t_start = time.perf_counter()
 
     # Fig. 3: input estimation, literal laws.
-    t0 = time.perf_counter()
-    cl = ContinuousMRAC.from_scenario("paper-estimation", literal, seed=args.seed)
-    sol3 = cl.solve(args.horizon, method=args.method, rtol=args.rtol, atol=args.atol)
-    table3 = vehicle_table(sol3, args.window)
-    plot_run(
-        sol3,
+    results["runs"]["fig3"] = synchronizing_run(
+        args,
+        "paper-estimation",
+        literal,
         "Fig. 3: input estimation (Theorem 2), paper's gains and laws "
         f"(gamma=10, Q=diag(100,1)); {args.method}",
         out / "fig3.png",
     )
-    results["runs"]["fig3"] = {
-        "scenario": "paper-estimation",
-        "config": asdict(literal),
-        "solver_success": sol3.success,
-        "t_final": sol3.t_final,
-        "nfev": sol3.nfev,
-        "seconds": time.perf_counter() - t0,
-        "table": table3,
-        "synchronized": bool(sol3.success and max(table3["max_error_last_window"]) < args.sync_tol),
-    }
 
     # Fig. 2 with the literal laws: integrate until the inputs explode.
     t0 = time.perf_counter()
@@ -222,26 +232,14 @@ def run(args: Args) -> dict:
     }
 
     # Fig. 2, nearest configuration that synchronizes: normalised laws, same gains.
-    t0 = time.perf_counter()
-    cl = ContinuousMRAC.from_scenario("paper", normalised, seed=args.seed)
-    sol2 = cl.solve(args.horizon, method=args.method, rtol=args.rtol, atol=args.atol)
-    table2 = vehicle_table(sol2, args.window)
-    plot_run(
-        sol2,
+    results["runs"]["fig2"] = synchronizing_run(
+        args,
+        "paper",
+        normalised,
         "Fig. 2: communicated inputs (Theorem 1), gamma=10, Q=diag(100,1), "
         f"normalised laws (the literal laws blow up); {args.method}",
         out / "fig2.png",
     )
-    results["runs"]["fig2"] = {
-        "scenario": "paper",
-        "config": asdict(normalised),
-        "solver_success": sol2.success,
-        "t_final": sol2.t_final,
-        "nfev": sol2.nfev,
-        "seconds": time.perf_counter() - t0,
-        "table": table2,
-        "synchronized": bool(sol2.success and max(table2["max_error_last_window"]) < args.sync_tol),
-    }
     results["total_seconds"] = time.perf_counter() - t_start
 
     lit = results["runs"]["fig2_literal"]
@@ -253,13 +251,13 @@ def run(args: Args) -> dict:
     print_table(
         f"Fig. 2 (normalised laws), {args.horizon:g} s, synchronized: "
         f"{results['runs']['fig2']['synchronized']}",
-        table2,
+        results["runs"]["fig2"]["table"],
         args.window,
     )
     print_table(
         f"Fig. 3 (literal laws), {args.horizon:g} s, synchronized: "
         f"{results['runs']['fig3']['synchronized']}",
-        table3,
+        results["runs"]["fig3"]["table"],
         args.window,
     )
     print(
