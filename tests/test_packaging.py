@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
+from importlib import metadata
 from pathlib import Path
 
 import pytest
+from packaging.requirements import Requirement
+from packaging.utils import canonicalize_name
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -48,3 +52,61 @@ def test_ci_runs_the_readme_test_command() -> None:
             assert f"python -m {command.replace('pip install', 'pip install --quiet')}" in ci
         elif command.startswith("python -m pytest"):
             assert command in ci
+
+
+def _quick_start_extras() -> set[str]:
+    """The extras that the README's main-job command installs (``pip install -e ".[a,b]"``)."""
+    readme = (ROOT / "README.md").read_text()
+    line = next(ln for ln in readme.splitlines() if "pip install" in ln and "rollout.py" in ln)
+    match = re.search(r"pip install -e \"?\.(?:\[([\w,-]+)\])?\"?", line)
+    assert match, line
+    return set(match.group(1).split(",")) if match.group(1) else set()
+
+
+def _installed_closure(extras: set[str]) -> set[str]:
+    """Distributions a fresh ``pip install -e .[extras]`` brings (as installed here)."""
+    todo, seen, names = [("platoon-env", frozenset(extras))], set(), set()
+    while todo:
+        name, wanted = todo.pop()
+        key = (canonicalize_name(name), wanted)
+        if key in seen:
+            continue
+        seen.add(key)
+        try:
+            requires = metadata.distribution(name).requires or []
+        except metadata.PackageNotFoundError:
+            continue
+        names.add(canonicalize_name(name))
+        for text in requires:
+            req = Requirement(text)
+            if req.marker is None or any(req.marker.evaluate({"extra": e}) for e in (*wanted, "")):
+                todo.append((req.name, frozenset(req.extras)))
+    return names
+
+
+def test_readme_main_job_runs_with_only_what_its_install_command_installs(tmp_path) -> None:
+    """The quick start on a fresh machine: imports of anything its ``pip install`` would not
+    bring are blocked, then the real ``scripts/rollout.py`` runs (a short horizon)."""
+    allowed = sorted(_installed_closure(_quick_start_extras()))
+    code = f"""
+import importlib.abc, runpy, sys
+from importlib import metadata
+from packaging.utils import canonicalize_name
+allowed = set({allowed!r})
+owners = metadata.packages_distributions()
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        top = name.partition(".")[0]
+        dists = {{canonicalize_name(d) for d in owners.get(top, [])}}
+        if dists and not dists & allowed:
+            raise ModuleNotFoundError(f"No module named {{top!r}} (not in the quick start)")
+        return None
+sys.meta_path.insert(0, Block())
+sys.argv = ["rollout.py", "--horizon", "2", "--output-dir", {str(tmp_path)!r}]
+runpy.run_path({str(ROOT / "scripts" / "rollout.py")!r}, run_name="__main__")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    written = list(tmp_path.glob("rollout_*.json")) + list(tmp_path.glob("rollout_*.png"))
+    assert len(written) == 2, written
+    assert "torch" not in allowed and "stable-baselines3" not in allowed
