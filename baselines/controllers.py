@@ -290,14 +290,12 @@ register_policy(
 def _rllib_checkpoint(path: str, seed: int | None = None) -> PlatoonPolicy:
     """``rllib:<checkpoint>``: imports Ray only when such a policy is asked for."""
     try:
-        from baselines.rllib_policy import RLlibPolicy
+        from baselines.rllib_policy import make_rllib_policy
     except ImportError as err:
         raise ValueError(
             f"policy 'rllib:{path}' needs Ray RLlib: pip install -e '.[rllib]' ({err})"
         ) from None
-    if not path:
-        raise ValueError("an RLlib policy is named 'rllib:<checkpoint path>', got 'rllib:'")
-    return RLlibPolicy(path)
+    return make_rllib_policy(f"rllib:{path}")
 
 
 def _register_learned_agents() -> None:

@@ -249,6 +249,11 @@ class RLlibPolicy(PlatoonPolicy):
             self._counter[index] = 0
             self._held[index] = 0.0
 
+    @property
+    def obs_dim(self) -> int:
+        """Values per follower the agent observes (its training scenario's layout)."""
+        return self.obs_shape[0]
+
     # -- acting -----------------------------------------------------------------------------------
     def _greedy(self, module_id: str, obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():

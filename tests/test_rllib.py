@@ -409,3 +409,33 @@ def test_training_resumes_from_a_checkpoint_and_per_vehicle_policies(
     inputs, episode_return, _ = rollout(policy, env, seed=1)
     assert math.isfinite(episode_return)
     assert np.all(np.abs(inputs) <= env.config.u_max)
+
+
+def test_rllib_agent_appears_in_the_evaluation_table(shared_run, tmp_path):
+    """``scripts/evaluate.py --policies rllib:<run>``: the same table as every other policy; a
+    layout the agent was not trained on (``random``: two neighbour slots) is not applicable."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import evaluate
+    finally:
+        sys.path.pop(0)
+    _, summary = shared_run
+    name = f"rllib:{summary['run_dir']}"
+    argv = ["--policies", "mrac", name, "--scenarios", "paper", "random", "--n-seeds", "2",
+            "--env.horizon", "2.0", "--output-dir", str(tmp_path), "--no-plots"]  # fmt: skip
+    evaluate.main(tyro.cli(evaluate.Args, args=argv))
+    rows = {(r["policy"], r["scenario"]): r for r in evaluate_rows(tmp_path / "table.csv")}
+    assert set(rows) == {(p, s) for p in ("mrac", name) for s in ("paper", "random")}
+    assert rows[(name, "random")]["note"].startswith("n/a")
+    agent = rows[(name, "paper")]
+    assert int(agent["n"]) == 2
+    for key in ("tracking_iae_mean", "return_mean"):
+        assert np.isfinite(float(agent[key])), (key, agent[key])
+    assert name in (tmp_path / "table.md").read_text()
+
+
+def evaluate_rows(path: Path) -> list[dict[str, str]]:
+    import csv
+
+    with path.open() as fh:
+        return list(csv.DictReader(fh))
