@@ -8,6 +8,7 @@ import sys
 from importlib import metadata
 from pathlib import Path
 
+import numpy as np
 import pytest
 from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
@@ -110,3 +111,22 @@ runpy.run_path({str(ROOT / "scripts" / "rollout.py")!r}, run_name="__main__")
     written = list(tmp_path.glob("rollout_*.json")) + list(tmp_path.glob("rollout_*.png"))
     assert len(written) == 2, written
     assert "torch" not in allowed and "stable-baselines3" not in allowed
+
+
+def test_readme_python_examples_run() -> None:
+    """Every ``python`` block of the README runs as written, in order, in one namespace (a
+    later block may use what an earlier one defined, as a reader would)."""
+    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
+    assert len(blocks) >= 3
+    namespace: dict = {}
+    batched_obs = None
+    for i, block in enumerate(blocks):
+        exec(compile(block, f"README.md python block {i}", "exec"), namespace)
+        if "vector_env(" in block:
+            batched_obs = namespace["obs"]
+    # The batched MRAC example ran 1000 steps of 4096 platoons and stayed finite ...
+    assert batched_obs.shape[:2] == (4096, 6) and np.isfinite(batched_obs).all()
+    # ... and the last example (MRAC on paper-estimation) ran its whole episode, synchronized.
+    assert namespace["env"].agents == []
+    final = np.array([info["tracking_error"] for info in namespace["infos"].values()])
+    assert np.abs(final).max() < 2e-2
