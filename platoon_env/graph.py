@@ -333,6 +333,13 @@ def random_graph(
     edge points to a larger index) and then up to ``max_in_degree - 1`` more distinct follower
     senders, each added with probability 1/2.
     """
+    a = random_adjacency(rng, n_followers, max_in_degree)
+    return CommunicationGraph(a, communicated, name="random")
+
+
+def random_adjacency(rng: np.random.Generator, n_followers: int, max_in_degree: int) -> np.ndarray:
+    """The adjacency matrix (N+1, N+1) of :func:`random_graph`, with the same draws from ``rng``
+    (for callers that only need the matrix, e.g. the batched env's fast sampler)."""
     a = np.zeros((n_followers + 1, n_followers + 1))
     for i in range(1, n_followers + 1):
         first = int(rng.integers(0, i))
@@ -346,4 +353,4 @@ def random_graph(
             if rng.random() < 0.5:
                 a[i, j] = 1.0
                 followers_so_far += 1
-    return CommunicationGraph(a, communicated, name="random")
+    return a

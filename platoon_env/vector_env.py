@@ -93,7 +93,7 @@ from gymnasium.vector import AutoresetMode
 from platoon_env.config import EnvConfig
 from platoon_env.dynamics import PlantParameters
 from platoon_env.env import split_env_kwargs
-from platoon_env.graph import CommunicationGraph
+from platoon_env.graph import CommunicationGraph, random_adjacency
 from platoon_env.scenarios import LEADER, ScenarioConfig
 from platoon_env.simulation import KnownParameters, WidePlatoonBatch
 
@@ -148,19 +148,7 @@ class _RandomDraws:
         if topology != "random":
             graph = self.named[topology]
             return self.batch.graph_table(graph), graph
-        a = np.zeros((n + 1, n + 1))  # random_graph's draws
-        for i in range(1, n + 1):
-            first = int(rng.integers(0, i))
-            a[i, first] = 1.0
-            others = [j for j in range(1, i) if j != first]
-            rng.shuffle(others)
-            followers_so_far = int(first != 0)
-            for j in others:
-                if followers_so_far >= cfg.max_in_degree:
-                    break
-                if rng.random() < 0.5:
-                    a[i, j] = 1.0
-                    followers_so_far += 1
+        a = random_adjacency(rng, n, cfg.max_in_degree)
         key = a.tobytes()  # drawn graphs repeat: N = 6 has a few thousand
         table = self.tables.get(key)
         if table is None:
