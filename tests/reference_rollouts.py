@@ -1,0 +1,166 @@
+"""Reference rollouts recorded before a refactor, replayed after it (bitwise).
+
+Every named scenario, the ParallelEnv and the batched env, random actions (episodes that end by
+divergence) and the MRAC baseline (episodes that end at a short horizon), across resets and
+auto-resets. Each case is summarised by a SHA-256 digest of every array the env returned, in
+order, and by the per-step sum of the rewards (to see where two runs part ways).
+
+Regenerate ``tests/data/reference_rollouts.npz`` only on purpose, when the trajectories are meant
+to change (and say why in the commit)::
+
+    python tests/reference_rollouts.py
+
+:data:`LEGACY` holds the env settings under which the fixtures were recorded wherever a later
+default differs, so that the same physics is replayed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FIXTURE = Path(__file__).resolve().parent / "data" / "reference_rollouts.npz"
+
+#: Settings of the recording where a default changed since (none yet).
+LEGACY: dict[str, Any] = {}
+
+SCENARIOS = ("paper", "paper-estimation", "paper-comm-loss", "paper-dag", "random", "random-size")
+STEPS = 350
+MRAC_HORIZON = 1.5  # s: 150 steps per episode, so that 350 steps cross two resets
+
+
+class _Digest:
+    """SHA-256 over arrays (dtype, shape and bytes) and a per-step reward sum."""
+
+    def __init__(self) -> None:
+        self._hash = hashlib.sha256()
+        self.reward_sums: list[float] = []
+
+    def add(self, *arrays: Any) -> None:
+        for x in arrays:
+            x = np.ascontiguousarray(x)
+            self._hash.update(f"{x.dtype.str}{x.shape}".encode())
+            self._hash.update(x.tobytes())
+
+    def hexdigest(self) -> str:
+        return self._hash.hexdigest()
+
+
+def _parallel_case(scenario: str, policy_name: str | None) -> _Digest:
+    from baselines.controllers import make_policy
+    from platoon_env import platoon_v0
+
+    kwargs = dict(LEGACY)
+    if policy_name is not None:
+        kwargs["horizon"] = MRAC_HORIZON
+    env = platoon_v0.parallel_env(scenario=scenario, **kwargs)
+    rng = np.random.default_rng(123)
+    digest = _Digest()
+    policy = None if policy_name is None else make_policy(policy_name)
+
+    def reset(seed: int | None) -> dict:
+        obs, infos = env.reset(seed=seed)
+        digest.add(*obs.values(), *(i["tracking_error"] for i in infos.values()))
+        if policy is not None:
+            policy.reset(env, seed=0)
+        return obs
+
+    obs = reset(7)
+    for _ in range(STEPS):
+        if not env.agents:
+            obs = reset(None)
+        if policy is None:
+            values = rng.uniform(-1.0, 1.0, size=len(env.agents)).astype(np.float32)
+            actions = {a: values[k : k + 1] for k, a in enumerate(env.agents)}
+        else:
+            actions = policy(obs)
+        obs, rewards, terms, truncs, infos = env.step(actions)
+        r = np.array(list(rewards.values()), dtype=np.float64)
+        digest.add(*obs.values(), r, np.array(list(terms.values())))
+        digest.add(np.array(list(truncs.values())))
+        digest.add(*(i["tracking_error"] for i in infos.values()))
+        digest.add(np.array([i["applied_input"] for i in infos.values()]))
+        digest.reward_sums.append(float(r.sum()))
+    return digest
+
+
+def _vector_case(
+    scenario: str,
+    policy_name: str | None,
+    dtype: Any = np.float64,
+    autoreset_mode: str = "SameStep",
+) -> _Digest:
+    from baselines.controllers import make_policy
+    from platoon_env.vector_env import PlatoonVectorEnv
+
+    kwargs = dict(LEGACY)
+    if scenario == "random-size":
+        kwargs["n_followers"] = 5
+    if policy_name is not None:
+        kwargs["horizon"] = MRAC_HORIZON
+    env = PlatoonVectorEnv(
+        3, scenario=scenario, dtype=dtype, autoreset_mode=autoreset_mode, **kwargs
+    )
+    rng = np.random.default_rng(321)
+    digest = _Digest()
+    obs, infos = env.reset(seed=11)
+    digest.add(obs, infos["tracking_error"], infos["reset_mask"])
+    policy = None
+    if policy_name is not None:
+        policy = make_policy(policy_name)
+        env.reset_policy(policy, seed=[0, 1, 2])
+    for _ in range(STEPS):
+        if policy is None:
+            actions = rng.uniform(-1.0, 1.0, size=(3, env.n_agents, 1)).astype(np.float32)
+        else:
+            actions = policy.act(obs)
+        obs, rewards, terms, truncs, infos = env.step(actions)
+        digest.add(obs, rewards, terms, truncs, infos["reset_mask"], infos["tracking_error"])
+        digest.add(infos["applied_input"])
+        if "final_obs" in infos:
+            ended = infos["_final_obs"]
+            digest.add(ended, infos["final_obs"][ended])
+            digest.add(infos["final_info"]["tracking_error"][ended])
+        if policy is not None and infos["reset_mask"].any():
+            env.reset_policy(policy, infos["reset_mask"])
+        digest.reward_sums.append(float(np.sum(rewards, dtype=np.float64)))
+    return digest
+
+
+def cases() -> Iterator[tuple[str, Callable[[], _Digest]]]:
+    """``(name, run)`` of every reference case."""
+    for scenario in SCENARIOS:
+        yield f"parallel/{scenario}/random", lambda s=scenario: _parallel_case(s, None)
+        yield f"parallel/{scenario}/mrac", lambda s=scenario: _parallel_case(s, "mrac")
+        yield f"vector/{scenario}/random", lambda s=scenario: _vector_case(s, None)
+        yield f"vector/{scenario}/mrac", lambda s=scenario: _vector_case(s, "mrac")
+    yield "vector/random/random/float32", lambda: _vector_case("random", None, np.float32)
+    yield "vector/paper/mrac/float32", lambda: _vector_case("paper", "mrac", np.float32)
+    yield (
+        "vector/paper-comm-loss/random/next-step",
+        lambda: _vector_case("paper-comm-loss", None, autoreset_mode="NextStep"),
+    )
+    yield "parallel/oracle", lambda: _parallel_case("random", "oracle")
+    yield "parallel/nominal", lambda: _parallel_case("paper-dag", "nominal")
+
+
+def record() -> dict[str, np.ndarray]:
+    out: dict[str, np.ndarray] = {}
+    for name, run in cases():
+        digest = run()
+        out[f"{name}:sha256"] = np.array(digest.hexdigest())
+        out[f"{name}:reward_sums"] = np.array(digest.reward_sums)
+        print(f"{name}: {digest.hexdigest()[:16]}", flush=True)
+    return out
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    FIXTURE.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(FIXTURE, **record())
+    print(f"wrote {FIXTURE}")
