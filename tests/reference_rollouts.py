@@ -31,6 +31,7 @@ LEGACY: dict[str, Any] = {}
 
 SCENARIOS = ("paper", "paper-estimation", "paper-comm-loss", "paper-dag", "random", "random-size")
 STEPS = 350
+RANDOM_STEPS = 800  # random actions: every scenario reaches a divergence (termination)
 MRAC_HORIZON = 1.5  # s: 150 steps per episode, so that 350 steps cross two resets
 
 
@@ -71,7 +72,7 @@ def _parallel_case(scenario: str, policy_name: str | None) -> _Digest:
         return obs
 
     obs = reset(7)
-    for _ in range(STEPS):
+    for _ in range(STEPS if policy is not None else RANDOM_STEPS):
         if not env.agents:
             obs = reset(None)
         if policy is None:
