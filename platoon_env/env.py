@@ -231,7 +231,7 @@ class PlatoonParallelEnv(ParallelEnv):
         except (KeyError, IndexError, TypeError, ValueError):  # IndexError: an array, no dict
             a = self._checked_actions(actions)  # raises the reason, or scalars mixed with (1,)
         n = len(agents)
-        if len(actions) != n or a.shape not in ((n, 1), (n,)):
+        if a.shape not in ((n, 1), (n,)) or (len(actions) != n and self._action_error(actions)):
             raise self._action_error(actions) or ValueError(f"invalid actions {actions!r}")
         a = a.reshape(n)
         if (
@@ -265,12 +265,13 @@ class PlatoonParallelEnv(ParallelEnv):
             return ValueError(
                 f"no action for live agent(s) {missing}; step() needs one per agent in env.agents"
             )
-        unknown = [a for a in actions if a not in self.agents]
+        # Possible agents that are not in this episode (random-size) are ignored, as PettingZoo's
+        # aec_to_parallel does (TorchRL sends an action for every possible agent).
+        unknown = [a for a in actions if a not in self.possible_agents]
         if unknown:
-            # possible agents that are not live: finished, or not in this episode (random-size)
-            why = "inactive" if all(a in self.possible_agents for a in unknown) else "unknown"
             return ValueError(
-                f"action(s) for {why} agent(s) {unknown}; live agents are {self.agents}"
+                f"action(s) for unknown agent(s) {unknown}; possible agents are "
+                f"{self.possible_agents}"
             )
         for agent in self.agents:
             if actions[agent] is None:  # numpy would make it NaN

@@ -112,14 +112,22 @@ def test_bad_action_is_rejected_and_loses_nothing(name, make, message, scenario,
         same(env.step(actions(rng_a, env.agents)), twin.step(actions(rng_b, twin.agents)))
 
 
-def test_inactive_agent_in_variable_size_episode():
-    env = platoon_v0.parallel_env(scenario="random-size")
+def test_inactive_agent_in_variable_size_episode_is_ignored(same):
+    """An action for a possible agent that is not in the episode (random-size) is ignored, as
+    PettingZoo's aec_to_parallel does; TorchRL's wrapper sends one for every possible agent."""
+    env, twin = (platoon_v0.parallel_env(scenario="random-size") for _ in range(2))
     env.reset(seed=0)
+    twin.reset(seed=0)
     while len(env.agents) == 8:
         env.reset()
+        twin.reset()
     absent = env.possible_agents[-1]
-    with pytest.raises(ValueError, match=rf"inactive agent\(s\) \['{absent}'\]"):
-        env.step({**dict.fromkeys(env.agents, ZERO), absent: ZERO})
+    same(
+        env.step({**dict.fromkeys(env.agents, ZERO), absent: np.array([np.nan])}),
+        twin.step(dict.fromkeys(twin.agents, ZERO)),
+    )
+    with pytest.raises(ValueError, match=r"unknown agent\(s\) \['follower_9'\]"):
+        env.step({**dict.fromkeys(env.agents, ZERO), "follower_9": ZERO})
 
 
 def test_actions_of_mixed_valid_shapes_are_accepted(same):
