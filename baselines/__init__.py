@@ -1,0 +1,32 @@
+"""The baselines of platoon-env: the paper's MRAC and comparison controllers (this package's
+top level) and the adapters to RL libraries (:mod:`baselines.rl`).
+
+Every policy, controller or learned agent, is made by name::
+
+    from baselines import make_policy
+
+    policy = make_policy("mrac", seed=0)       # or "oracle", "ppo-paper", "sb3:runs/<run>", ...
+
+Importing the package registers the controllers (:mod:`baselines.controllers`) and the learned
+agents (:mod:`baselines.rl.agents`, without importing any RL library).
+"""
+
+from baselines import controllers as _controllers  # noqa: F401 (registers the controllers)
+from baselines.policy import PlatoonPolicy
+from baselines.registry import (
+    available_policies,
+    make_policy,
+    register_policy,
+    register_policy_prefix,
+    resolve_policy,
+)
+from baselines.rl import agents as _agents  # noqa: F401 (registers the learned agents)
+
+__all__ = [
+    "PlatoonPolicy",
+    "available_policies",
+    "make_policy",
+    "register_policy",
+    "register_policy_prefix",
+    "resolve_policy",
+]

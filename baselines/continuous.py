@@ -37,9 +37,9 @@ from scipy.integrate import solve_ivp
 from scipy.special import expit
 
 from baselines.mrac import MRACConfig, draw_nn_weights, ideal_gains, lyapunov_matrix, slot_table
-from platoon_env.dynamics import PlantParameters
 from platoon_env.env import PlatoonParallelEnv
 from platoon_env.graph import CommunicationGraph
+from platoon_env.parameters import PlantParameters
 from platoon_env.reference import Reference, make_reference
 from platoon_env.scenarios import ScenarioConfig, make_scenario
 from platoon_env.uncertainty import make_forcing

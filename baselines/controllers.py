@@ -1,4 +1,4 @@
-"""Comparison controllers and the policy registry (``make_policy``).
+"""The comparison controllers and the MRAC baseline, registered by name (``make_policy``).
 
 ============== ================================================================================
 name           policy
@@ -14,28 +14,38 @@ name           policy
 ``mrac-paper`` the same with the paper's literal gains (gamma = 10, Q = diag(100, 1),
                unnormalised laws): unstable at the env's control period (SPEC section 4)
 ``mrac-no-nn`` the default MRAC without the neural network
-``rllib:...``  a checkpoint of ``scripts/train_rllib.py`` (imports Ray only when asked for)
 ============== ================================================================================
 
-Other packages add policies with :func:`register_policy` or, for a family named by a path,
-:func:`register_policy_prefix` (learned agents: ``baselines.sb3_policy`` registers the shipped
-agents and ``sb3:<path>`` on import of this module); scripts look policies up with
-:func:`make_policy` only.
+Each registers into :mod:`baselines.registry` on import; learned agents (the shipped ones,
+``sb3:<path>``, ``rllib:<checkpoint>``) are registered by :mod:`baselines.rl.agents`. Scripts
+look policies up with ``baselines.make_policy`` only.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from baselines.mrac import PAPER_GAINS, MRACConfig, MRACPolicy
 from baselines.policy import PlatoonPolicy, ZeroPolicy
-from platoon_env.dynamics import PlantParameters
-from platoon_env.observations import OWN, SLOT
+from baselines.registry import register_policy
+from platoon_env.observations import (
+    LEADER_P,
+    LEADER_V,
+    LEADER_WEIGHT,
+    OWN,
+    OWN_P,
+    OWN_V,
+    REFERENCE,
+    SLOT,
+    SLOT_V,
+    SLOT_WEIGHT,
+    SYNC_P,
+    SYNC_V,
+)
+from platoon_env.parameters import KnownParameters, PlantParameters, stack_plants
 from platoon_env.scenarios import RandomizationConfig
-from platoon_env.simulation import KnownParameters
 from platoon_env.uncertainty import make_forcing
 
 _DEFAULT_RANGES = RandomizationConfig()
@@ -134,8 +144,6 @@ class OraclePolicy(PlatoonPolicy):
             )
         known = known.batched()
         if np.ndim(plant.a1) == 1:
-            from platoon_env.dynamics import stack_plants
-
             plant = stack_plants([plant])
         b, n = np.shape(known.b1)
         d = known.layout.slots
@@ -170,19 +178,20 @@ class OraclePolicy(PlatoonPolicy):
         obs = np.asarray(obs, dtype=np.float64)
         if obs.shape[:2] != (b, n):
             raise ValueError(f"observations of shape {obs.shape}; the oracle was reset for {b, n}")
-        p, v = obs[..., 0], obs[..., 1]
-        e = obs[..., 3:5]
-        w0 = obs[..., 5]
-        x0 = obs[..., 6:8]
-        r = obs[..., 8]
+        p, v = obs[..., OWN_P], obs[..., OWN_V]
+        e = obs[..., SYNC_P : SYNC_V + 1]
+        w0 = obs[..., LEADER_WEIGHT]
+        x0 = obs[..., LEADER_P : LEADER_V + 1]
+        r = obs[..., REFERENCE]
         slots = obs[..., OWN:].reshape(b, n, d, SLOT)
-        w = slots[..., 0]
-        vj = slots[..., 2]
+        w = slots[..., SLOT_WEIGHT]
+        vj = slots[..., SLOT_V]
         acc_j = np.where(self._have_prev[:, None, None], (vj - self._prev_v) / self._dt, 0.0)
         self._prev_v[...] = vj
         self._have_prev[:] = True
         acc_0 = self._a0[..., 0] * x0[..., 0] + self._a0[..., 1] * x0[..., 1] + self._b0 * r
         degree = w0 + w.sum(axis=-1)
+        degree = np.where(degree > 0, degree, 1.0)  # the padding of a smaller platoon (u ignored)
         ae = self._a0[..., 0] * e[..., 0] + self._a0[..., 1] * e[..., 1]
         target = (ae + w0 * acc_0 + (w * acc_j).sum(axis=-1)) / degree
         own = self._a[..., 0] * p + self._a[..., 1] * v
@@ -197,71 +206,7 @@ class OraclePolicy(PlatoonPolicy):
         return self._u.copy()
 
 
-# -- registry ------------------------------------------------------------------------------------
-_REGISTRY: dict[str, Callable[..., PlatoonPolicy]] = {}
-
-
-def register_policy(
-    name: str, factory: Callable[..., PlatoonPolicy], overwrite: bool = False
-) -> None:
-    """Make ``make_policy(name, **kwargs)`` return ``factory(**kwargs)``.
-
-    Raises ``ValueError`` if the name is taken (unless ``overwrite``) or not a non-empty string.
-    """
-    if not isinstance(name, str) or not name:
-        raise ValueError(f"policy name must be a non-empty string, got {name!r}")
-    if not callable(factory):
-        raise ValueError(f"factory for {name!r} must be callable")
-    if name in _REGISTRY and not overwrite:
-        raise ValueError(f"policy {name!r} is already registered (pass overwrite=True)")
-    _REGISTRY[name] = factory
-
-
-_PREFIXES: dict[str, Callable[..., PlatoonPolicy]] = {}
-
-
-def register_policy_prefix(
-    prefix: str, factory: Callable[..., PlatoonPolicy], overwrite: bool = False
-) -> None:
-    """Make ``make_policy(prefix + rest, **kwargs)`` return ``factory(rest, **kwargs)``.
-
-    For families of policies named by a path or an id, e.g. ``"sb3:runs/ppo/model.zip"``.
-    Exact names registered with :func:`register_policy` win over prefixes.
-    """
-    if not isinstance(prefix, str) or not prefix:
-        raise ValueError(f"policy prefix must be a non-empty string, got {prefix!r}")
-    if not callable(factory):
-        raise ValueError(f"factory for prefix {prefix!r} must be callable")
-    if prefix in _PREFIXES and not overwrite:
-        raise ValueError(f"policy prefix {prefix!r} is already registered (pass overwrite=True)")
-    _PREFIXES[prefix] = factory
-
-
-def available_policies() -> list[str]:
-    """Registered policy names (prefixes end in ``...``)."""
-    return sorted(_REGISTRY) + sorted(f"{p}..." for p in _PREFIXES)
-
-
-def make_policy(name: str, **kwargs: Any) -> PlatoonPolicy:
-    """A new policy by name (see the table above and :func:`register_policy`).
-
-    ``kwargs`` go to the factory: for the MRAC names any :class:`~baselines.mrac.MRACConfig`
-    field and ``seed``; for ``nominal`` ``a1, a2, b1, seed``.
-    """
-    if name in _REGISTRY:
-        factory, args = _REGISTRY[name], ()
-    else:
-        match = [p for p in _PREFIXES if isinstance(name, str) and name.startswith(p)]
-        if not match:
-            raise ValueError(f"unknown policy {name!r}; choose one of {available_policies()}")
-        prefix = max(match, key=len)
-        factory, args = _PREFIXES[prefix], (name[len(prefix) :],)
-    try:
-        return factory(*args, **kwargs)
-    except TypeError as err:
-        raise ValueError(f"bad arguments for policy {name!r}: {err}") from None
-
-
+# -- registration --------------------------------------------------------------------------------
 def _zero(**kwargs: Any) -> PlatoonPolicy:
     kwargs.pop("seed", None)
     if kwargs:
@@ -285,27 +230,3 @@ register_policy(
     "mrac-no-nn",
     lambda seed=0, **kw: MRACPolicy(MRACConfig(neural_network=False), seed=seed, **kw),
 )
-
-
-def _rllib_checkpoint(path: str, seed: int | None = None) -> PlatoonPolicy:
-    """``rllib:<checkpoint>``: imports Ray only when such a policy is asked for."""
-    try:
-        from baselines.rllib_policy import make_rllib_policy
-    except ImportError as err:
-        raise ValueError(
-            f"policy 'rllib:{path}' needs Ray RLlib: pip install -e '.[rllib]' ({err})"
-        ) from None
-    return make_rllib_policy(f"rllib:{path}")
-
-
-def _register_learned_agents() -> None:
-    """Shipped learned agents register themselves when their module is importable."""
-    register_policy_prefix("rllib:", _rllib_checkpoint)
-    try:
-        from baselines.sb3_policy import register_sb3_agents
-    except ImportError:
-        return
-    register_sb3_agents()
-
-
-_register_learned_agents()

@@ -1,7 +1,7 @@
 """The paper's distributed MRAC with NN uncertainty cancellation and input estimation (SPEC 2).
 
 One controller per follower ``i``, computed from that follower's observation and its own adaptive
-state only. What it knows (:class:`platoon_env.simulation.KnownParameters`): its ``b_i`` (hence
+state only. What it knows (:class:`platoon_env.parameters.KnownParameters`): its ``b_i`` (hence
 ``sgn k*_ri = +1``), the reference model ``A_0, b_0`` and the control period. It never reads
 ``A_i``, ``f_i`` or another agent's internals.
 
@@ -89,10 +89,28 @@ from scipy.linalg import solve_continuous_lyapunov
 
 from baselines.policy import PlatoonPolicy
 from platoon_env.config import from_dict
-from platoon_env.dynamics import PlantParameters
 from platoon_env.graph import CommunicationGraph
-from platoon_env.observations import OWN, SLOT
-from platoon_env.simulation import KnownParameters
+from platoon_env.observations import (
+    LEADER_P,
+    LEADER_V,
+    LEADER_WEIGHT,
+    OWN,
+    OWN_P,
+    OWN_V,
+    REFERENCE,
+    SLOT,
+    SLOT_INPUT,
+    SLOT_P,
+    SLOT_RECEIVED,
+    SLOT_WEIGHT,
+    SYNC_P,
+    SYNC_V,
+)
+from platoon_env.parameters import KnownParameters, PlantParameters
+
+# The views of MRACPolicy._make_views read these runs of the observation as blocks.
+assert (OWN_P, OWN_V) == (0, 1) and (SYNC_P, SYNC_V, LEADER_WEIGHT) == (3, 4, 5)
+assert (LEADER_P, LEADER_V, REFERENCE) == (6, 7, 8) and (SLOT_P, SLOT_INPUT) == (1, 4)
 
 
 @dataclass(frozen=True)
@@ -484,13 +502,13 @@ class MRACPolicy(PlatoonPolicy):
                 _BlockViews(
                     agents=slice(lo, hi),
                     ob_in=ob[1:, : hi - lo].T if nb > 1 else ob[1:, :hi].T.reshape(b, n, -1),
-                    lead_state=ob[7:9],
-                    own_state=ob[1:3],
+                    lead_state=ob[1 + LEADER_P : 1 + LEADER_V + 1],
+                    own_state=ob[1 + OWN_P : 1 + OWN_V + 1],
                     p1=self._p1[k],
-                    ob_lead=ob[4:10],
+                    ob_lead=ob[1 + SYNC_P : 1 + REFERENCE + 1],  # e, a_i0, x_0, r
                     mul_lead=self._mul_lead[k],
                     z_lead=z[0:6],
-                    ob_slot=slot_rows[:, 1:5],
+                    ob_slot=slot_rows[:, SLOT_P : SLOT_INPUT + 1],  # x_j, flag, u_j
                     mul_slot=self._mul_slot[k],
                     z_slot=z[6:o_nn].reshape(d, 4, w),
                     z_est=z[8:o_nn:4],
@@ -498,11 +516,11 @@ class MRACPolicy(PlatoonPolicy):
                     w0=self._w[k, 0],
                     w1=self._w[k, 1],
                     w2=self._w[k, 2],
-                    p=ob[1],
-                    v=ob[2],
+                    p=ob[1 + OWN_P],
+                    v=ob[1 + OWN_V],
                     t=self._tmp_m,
                     sig=z[o_nn:o_one],  # -sigma(s_i)
-                    err=ob[4:6],
+                    err=ob[1 + SYNC_P : 1 + SYNC_V + 1],
                     pb=self._pb[k],
                     tmp2=self._tmp2,
                     tmp2_0=self._tmp2[0],
@@ -519,7 +537,7 @@ class MRACPolicy(PlatoonPolicy):
                     b1_ratio=self._b1_ratio[k],
                     q=q,
                     theta_v=th[o_nn:o_one],  # v_i = theta_i[1:]
-                    xbar=ob[0:3][:, None, :],  # [1, p_i, v_i]
+                    xbar=ob[0:3][:, None, :],  # [1, p_i, v_i] (OWN_P, OWN_V = 0, 1)
                     q3=q[None],
                     dw=self._dw,
                     w=self._w[k],
@@ -528,8 +546,8 @@ class MRACPolicy(PlatoonPolicy):
                     tmp_nn=tmp[o_nn:],
                     theta_u=th[9:o_nn:4],
                     theta_est=th[8:o_nn:4],
-                    uraw=slot_rows[:, 4],
-                    recv=slot_rows[:, 3],
+                    uraw=slot_rows[:, SLOT_INPUT],
+                    recv=slot_rows[:, SLOT_RECEIVED],
                     thr=self._thr[k],
                     ts=self._tmp_s,
                     mask=self._recv_mask,
@@ -594,10 +612,19 @@ class MRACPolicy(PlatoonPolicy):
         self._put(self._b1_ratio, index, b1_ratio)
         theta = np.zeros((index.size, n, self._n_omega))
         w = np.zeros((index.size, n, 3, cfg.hidden))
-        if cfg.neural_network:
+        active = known.active_followers[index]
+        if cfg.neural_network and active.all():
             theta[..., self._gain_rows["theta"]], w[...] = draw_nn_weights(
                 self._rng, index.size, n, cfg.hidden, cfg.init_scale
             )
+        elif cfg.neural_network:  # platoons of drawn sizes: weights for their followers only
+            for k, size in enumerate(active.sum(axis=1).tolist()):
+                drawn = draw_nn_weights(self._rng, 1, size, cfg.hidden, cfg.init_scale)
+                theta[k, :size, self._gain_rows["theta"]], w[k, :size] = drawn[0][0], drawn[1][0]
+        self._active = getattr(self, "_active", None)
+        if self._active is None or self._active.shape != (b, n):
+            self._active = np.ones((b, n), dtype=bool)
+        self._active[index] = active
         self._put(self._theta, index, theta)
         self._put(self._w, index, w)
         self._fresh[index] = True
@@ -608,13 +635,17 @@ class MRACPolicy(PlatoonPolicy):
         rows = np.flatnonzero(self._fresh)
         d = self._shape[2]
         o = obs[rows]
-        weight = np.concatenate([o[..., OWN::SLOT][..., :d], o[..., 5:6]], axis=-1)
+        weight = np.concatenate(
+            [o[..., OWN + SLOT_WEIGHT :: SLOT][..., :d], o[..., LEADER_WEIGHT : LEADER_WEIGHT + 1]],
+            axis=-1,
+        )
         if not (np.isfinite(weight).all() and (weight >= 0).all()):
             raise ValueError("observation weights must be finite and >= 0")
         used = weight > 0
         degree = weight.sum(axis=-1)
-        if not (degree > 0).all():
-            bad = np.argwhere(degree <= 0)[0]
+        active = self._active[rows]  # the padding of a smaller platoon: no neighbour, u = 0
+        if not (degree[active] > 0).all():
+            bad = np.argwhere(active & (degree <= 0))[0]
             raise ValueError(
                 f"follower {bad[1] + 1} of platoon {rows[bad[0]]} has no in-neighbour in its "
                 "observation: the graph violates Assumption 3"
@@ -629,11 +660,12 @@ class MRACPolicy(PlatoonPolicy):
         self._put(self._mul_slot, rows, follower_w[..., None] * np.array([1.0, 1.0, -1.0, 1.0]))
         self._put(self._add, rows, follower_w)
         self._put(self._thr, rows, np.where(follower_w > 0, 0.5, np.inf))
-        self._put(self._inv_d, rows, 1.0 / degree)
+        inv_d = np.divide(1.0, degree, out=np.zeros_like(degree), where=active)
+        self._put(self._inv_d, rows, inv_d)
         self._put(self._fresh_agents, rows, True)
         # Estimators track communicated terms only where some input arrives (first observation:
         # the links that carry inputs).
-        self._carries[rows] = (o[..., OWN + 3 :: SLOT][..., :d] > 0.5).any(axis=(1, 2))
+        self._carries[rows] = (o[..., OWN + SLOT_RECEIVED :: SLOT][..., :d] > 0.5).any(axis=(1, 2))
         self._track = bool(self._carries.any())
 
     # -- acting ----------------------------------------------------------------------------------

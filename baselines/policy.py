@@ -12,7 +12,7 @@ of shape (B, N, 1) in [-1, 1] out (the env scales them by ``u_max``). One platoo
         obs, rewards, terminations, truncations, infos = env.step(policy(obs))
 
 A stateful policy (the MRAC baseline) keeps its adaptive state between calls and must be reset
-with the env. What it may read at reset is :class:`platoon_env.simulation.KnownParameters`
+with the env. What it may read at reset is :class:`platoon_env.parameters.KnownParameters`
 (``b_i``, the reference model, the control period); only the ``oracle`` comparison controller
 also reads the true plant.
 """
@@ -23,8 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from platoon_env.dynamics import PlantParameters, stack_plants
-from platoon_env.simulation import KnownParameters
+from platoon_env.parameters import KnownParameters, PlantParameters, stack_plants
 
 
 class PlatoonPolicy:

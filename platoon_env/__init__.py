@@ -7,10 +7,11 @@ et al. The environment package needs only numpy, scipy, gymnasium, pettingzoo an
 from platoon_env import platoon_v0
 from platoon_env.centralized_env import PlatoonCentralizedEnv, register_envs
 from platoon_env.config import EnvConfig
-from platoon_env.dynamics import PlantParameters
+from platoon_env.engine import PlatoonEngine
 from platoon_env.env import PlatoonParallelEnv
 from platoon_env.graph import TOPOLOGIES, CommunicationGraph
 from platoon_env.observations import ObservationLayout
+from platoon_env.parameters import KnownParameters, PlantParameters
 from platoon_env.scenarios import (
     SCENARIOS,
     RandomizationConfig,
@@ -18,7 +19,6 @@ from platoon_env.scenarios import (
     VehicleTable,
     make_scenario,
 )
-from platoon_env.simulation import KnownParameters, PlatoonBatch
 from platoon_env.vector_env import PlatoonVectorEnv
 
 __version__ = "0.1.0"
@@ -33,8 +33,8 @@ __all__ = [
     "KnownParameters",
     "ObservationLayout",
     "PlantParameters",
-    "PlatoonBatch",
     "PlatoonCentralizedEnv",
+    "PlatoonEngine",
     "PlatoonParallelEnv",
     "PlatoonVectorEnv",
     "RandomizationConfig",

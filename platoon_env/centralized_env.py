@@ -109,7 +109,7 @@ class PlatoonCentralizedEnv(gym.Env):
 
     @property
     def known_parameters(self):
-        """What a controller may know (:class:`~platoon_env.simulation.KnownParameters`)."""
+        """What a controller may know (:class:`~platoon_env.parameters.KnownParameters`)."""
         return self.parallel_env.known_parameters
 
     @property

@@ -1,66 +1,26 @@
-"""The platoon as a PettingZoo ``ParallelEnv``."""
+"""The platoon as a PettingZoo ``ParallelEnv``: a dict face over the batched env with one platoon.
+
+Everything but the dicts (seeding, draws, physics, rewards, episode ends) is
+:class:`~platoon_env.vector_env.PlatoonVectorEnv`'s, so the ParallelEnv and platoon ``b`` of a
+batch are the same decision process by construction.
+"""
 
 from __future__ import annotations
 
-import dataclasses
+import warnings
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
-from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode
 from pettingzoo import ParallelEnv
 
-from platoon_env.config import EnvConfig, from_dict
-from platoon_env.dynamics import PlantParameters
+from platoon_env.config import EnvConfig
 from platoon_env.graph import CommunicationGraph
-from platoon_env.observations import ObservationLayout
-from platoon_env.scenarios import LEADER, ScenarioConfig, make_scenario
-from platoon_env.simulation import KnownParameters, PlatoonBatch
-
-_ENV_KEYS = {f.name for f in dataclasses.fields(EnvConfig)}
-# Lowest reward of a terminal step: the most negative float32, so that it stays finite in the
-# float32 buffers of RL libraries.
-_REWARD_FLOOR = float(-np.finfo(np.float32).max)
-
-
-def split_env_kwargs(
-    scenario: str | ScenarioConfig | dict[str, Any],
-    config: EnvConfig | dict[str, Any] | None,
-    kwargs: dict[str, Any],
-) -> tuple[ScenarioConfig, EnvConfig]:
-    """Resolve ``scenario``, ``config`` and keyword overrides of either into typed configs.
-
-    Keywords that name an :class:`EnvConfig` field go to the config, every other keyword is a
-    scenario override (:func:`platoon_env.scenarios.make_scenario`); an unknown keyword is a
-    ``ValueError`` that lists the valid ones.
-    """
-    env_changes = {k: v for k, v in kwargs.items() if k in _ENV_KEYS}
-    scenario_changes = {k: v for k, v in kwargs.items() if k not in _ENV_KEYS}
-    try:
-        scenario_cfg = make_scenario(scenario, **scenario_changes)
-    except ValueError as err:
-        if "unknown scenario key" in str(err):
-            raise ValueError(f"{err}; env keys: {sorted(_ENV_KEYS)}") from None
-        raise
-    if config is None:
-        config = EnvConfig()
-    elif isinstance(config, dict):
-        config = from_dict(EnvConfig, config)
-    elif not isinstance(config, EnvConfig):
-        raise ValueError(f"config must be an EnvConfig or a dict, got {type(config).__name__}")
-    if env_changes:
-        config = from_dict(EnvConfig, {**dataclasses.asdict(config), **env_changes})
-    return scenario_cfg, config
-
-
-def initial_state_bound(scenario: ScenarioConfig) -> float:
-    """Largest ``|p|`` or ``|v|`` an episode of ``scenario`` can start from (leader included)."""
-    if scenario.vehicles is not None:
-        return max(abs(c) for x in scenario.vehicles.x0 for c in x)
-    cfg = scenario.randomization
-    assert cfg is not None
-    return max(*(abs(c) for c in LEADER[3]), *map(abs, (*cfg.position, *cfg.velocity)))
+from platoon_env.parameters import KnownParameters, PlantParameters
+from platoon_env.scenarios import ScenarioConfig
+from platoon_env.vector_env import PlatoonVectorEnv, check_max_cycles
 
 
 class PlatoonParallelEnv(ParallelEnv):
@@ -77,10 +37,25 @@ class PlatoonParallelEnv(ParallelEnv):
     integrated with fixed-step RK4 under inputs held over the control period. Agents are
     ``follower_1 .. follower_N``; all act at once.
 
+    | Import             | `from platoon_env import platoon_v0`                  |
+    |--------------------|-------------------------------------------------------|
+    | Actions            | Continuous                                            |
+    | Parallel API       | Yes                                                   |
+    | Manual Control     | No                                                    |
+    | Agents             | `agents= ['follower_1', ..., 'follower_N']`           |
+    | Agents             | N = 6 (`paper`, `random`), 4 to 8 drawn (`random-size`) |
+    | Action Shape       | (1,)                                                  |
+    | Action Values      | [-1, 1] (input `u_max * a`)                           |
+    | Observation Shape  | (9 + 5 D,), D neighbour slots                         |
+    | Observation Values | finite Box (states within `divergence_bound`)         |
+    | State Shape        | (2 (N_max + 1),)                                      |
+
     ## Action Space
 
     ``Box(-1, 1, (1,), float32)`` per agent: the input is ``u_i = u_max * a_i``. Finite actions
-    outside [-1, 1] are clipped; NaN/inf or wrong-shaped actions raise ``ValueError``.
+    outside [-1, 1] are clipped; NaN/inf or wrong-shaped actions raise ``ValueError``. Actions
+    for possible agents that are not in the episode (``random-size``) are ignored, as
+    PettingZoo's ``aec_to_parallel`` does; an unknown agent name is an error.
 
     ## Observation Space
 
@@ -119,6 +94,11 @@ class PlatoonParallelEnv(ParallelEnv):
     * ``render_mode``: ``None``, ``"rgb_array"`` or ``"human"``.
     * ``max_cycles``: overrides ``config.max_cycles``.
     * any other keyword: a field of ``EnvConfig`` or a scenario override.
+
+    ## Version History
+
+    * v0: the paper's plant and MRAC setting (this release), one engine for the ParallelEnv
+      and the batched env.
     """
 
     metadata = {  # noqa: RUF012 (PettingZoo reads it from the class)
@@ -136,35 +116,30 @@ class PlatoonParallelEnv(ParallelEnv):
         max_cycles: int | None = None,
         **kwargs: Any,
     ):
-        self.scenario, self.config = split_env_kwargs(scenario, config, kwargs)
-        start = initial_state_bound(self.scenario)
-        if not start <= self.config.divergence_bound:
-            raise ValueError(
-                f"scenario {self.scenario.name!r} can start at |x| = {start:g}, beyond "
-                f"divergence_bound {self.config.divergence_bound:g} (episodes would start "
-                "diverged): raise divergence_bound or narrow the initial states"
-            )
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode must be one of {self.metadata['render_modes']} or None, "
                 f"got {render_mode!r}"
             )
+        check_max_cycles(max_cycles)
+        self._core = PlatoonVectorEnv(
+            1,
+            scenario,
+            config,
+            max_cycles=max_cycles,
+            autoreset_mode=AutoresetMode.DISABLED,
+            **kwargs,
+        )
+        core = self._core
+        self._engine = core._engine
+        self.scenario, self.config = core.scenario, core.config
         self.render_mode = render_mode
-        if max_cycles is not None and (
-            isinstance(max_cycles, bool) or not isinstance(max_cycles, int) or max_cycles < 1
-        ):
-            raise ValueError(f"max_cycles must be an integer >= 1, got {max_cycles!r}")
-        self.max_cycles = self.config.max_cycles if max_cycles is None else max_cycles
-        self.layout = ObservationLayout(self.scenario.neighbor_slots)
-        self.possible_agents = [f"follower_{i}" for i in range(1, self.scenario.max_followers + 1)]
+        self.layout = core.layout
+        self.possible_agents = list(core.possible_agents)
         self.agents: list[str] = []
-        self.np_random, self.np_random_seed = seeding.np_random()
-        # A first platoon, so that spaces and the plant exist before reset (no random draw for
-        # fixed scenarios; a throw-away draw otherwise).
-        self._batch = self._new_batch(self.scenario.sample(np.random.default_rng(0)))
-        obs_space = self._batch.observation_space
+        agent_space = core.single_agent_observation_space
         self.observation_spaces = {
-            a: spaces.Box(obs_space.low, obs_space.high, dtype=np.float32)
+            a: spaces.Box(agent_space.low, agent_space.high, dtype=np.float32)
             for a in self.possible_agents
         }
         self.action_spaces = {
@@ -173,10 +148,19 @@ class PlatoonParallelEnv(ParallelEnv):
         n_state = 2 * (self.scenario.max_followers + 1)
         bound = np.float32(self.config.divergence_bound)
         self.state_space = spaces.Box(-bound, bound, (n_state,), dtype=np.float32)
-        self._cycles = 0
+        self._bound = self.config.divergence_bound
+        self._n = self._n_max = len(self.possible_agents)
         self._needs_reset = True
         self._renderer = None
-        self._bound = self.config.divergence_bound
+
+    @property
+    def max_cycles(self) -> int:
+        """Steps per episode (truncation after this many)."""
+        return self._core.max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        self._core.max_cycles = value
 
     # -- spaces ----------------------------------------------------------------------------------
     def observation_space(self, agent: str) -> spaces.Box:
@@ -185,46 +169,57 @@ class PlatoonParallelEnv(ParallelEnv):
     def action_space(self, agent: str) -> spaces.Box:
         return self.action_spaces[agent]
 
-    # -- episode ---------------------------------------------------------------------------------
-    def _new_batch(self, instance) -> PlatoonBatch:
-        return PlatoonBatch(self.scenario, self.config, [instance])
+    # -- seeding ---------------------------------------------------------------------------------
+    @property
+    def np_random(self) -> np.random.Generator:
+        """The generator of the episodes (seeded by ``reset(seed=...)``)."""
+        return self._core.platoon_rng(0)
 
+    @np_random.setter
+    def np_random(self, value: np.random.Generator) -> None:
+        if not isinstance(value, np.random.Generator):
+            raise TypeError(f"np_random must be a numpy Generator, got {type(value).__name__}")
+        self._core._rngs[0] = value
+
+    @property
+    def np_random_seed(self) -> int | None:
+        self._core.platoon_rng(0)
+        return self._core.np_random_seeds[0]
+
+    @np_random_seed.setter
+    def np_random_seed(self, value: int | None) -> None:
+        self._core.np_random_seeds[0] = value
+
+    # -- episode ---------------------------------------------------------------------------------
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
-        if seed is not None:
-            self.np_random, self.np_random_seed = seeding.np_random(seed)
-        loss_key = self.np_random.integers(0, 2**63, dtype=np.uint64, size=1)
-        if self.scenario.randomized:
-            instance = self.scenario.sample(self.np_random)
-            if instance.plant.n_followers == self._batch.n_followers:
-                self._batch.load([instance], np.array([0]), loss_key)
-            else:
-                self._batch = self._new_batch(instance)
-                self._batch.reset(loss_keys=loss_key)
-        else:
-            self._batch.reset(loss_keys=loss_key)
-        self.agents = self.possible_agents[: self._batch.n_followers]
-        self._cycles = 0
+        if options:
+            raise ValueError(f"unknown reset option(s) {sorted(options)}; the env takes none")
+        if seed is not None and (
+            isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer))
+        ):
+            raise ValueError(f"seed must be an int or None, got {seed!r}")
+        obs, _ = self._core.reset(seed=seed)
+        self._n = n = int(self._engine.n_active[0])
+        self.agents = self.possible_agents[:n]
         self._needs_reset = False
-        obs = self._batch.observe()[0]
-        zeros = np.zeros(len(self.agents))
-        infos = self._infos(zeros)
+        infos = self._infos(np.zeros(n))
         if self.render_mode is not None:
             self._ensure_renderer().reset(self)
         if self.render_mode == "human":
             self.render()
-        return dict(zip(self.agents, obs)), infos
+        return dict(zip(self.agents, obs[0])), infos
 
     def _infos(self, applied: np.ndarray) -> dict[str, dict[str, Any]]:
-        errors = self._batch.tracking_error()[0]
+        errors = self._engine.tracking_error()[0]
         return {
             agent: {"tracking_error": err, "applied_input": u}
             for agent, err, u in zip(self.agents, errors, applied.tolist())
         }
 
     def _inputs(self, actions: dict[str, Any]) -> np.ndarray:
-        """Validate the action dict and return the clipped, scaled inputs, shape (N,)."""
+        """Validate the action dict; return the clipped, scaled inputs, shape (1, N_max)."""
         agents = self.agents
         try:
             a = np.array([actions[agent] for agent in agents], dtype=np.float64)
@@ -233,18 +228,11 @@ class PlatoonParallelEnv(ParallelEnv):
         n = len(agents)
         if a.shape not in ((n, 1), (n,)) or (len(actions) != n and self._action_error(actions)):
             raise self._action_error(actions) or ValueError(f"invalid actions {actions!r}")
-        a = a.reshape(n)
-        if (
-            not np.maximum.reduce(np.abs(a)) <= 1.0
-        ):  # rare: out of range or not finite (NaN fails <=)
-            if not np.isfinite(a).all():
-                bad = [agent for agent, value in zip(agents, a) if not np.isfinite(value)]
-                raise ValueError(
-                    f"actions of {bad} are not finite ({a[~np.isfinite(a)].tolist()}); "
-                    "actions must be finite numbers in [-1, 1]"
-                )
-            np.clip(a, -1.0, 1.0, out=a)
-        return a * self.config.u_max
+        if n == self._n_max:
+            return self._core._checked_inputs(a.reshape(1, n), agent_names=True)
+        padded = np.zeros((1, self._n_max))  # the padding of a smaller platoon stays at rest
+        padded[0, :n] = a.reshape(n)
+        return self._core._checked_inputs(padded, agent_names=True)
 
     def _checked_actions(self, actions: Any) -> np.ndarray:
         """Slow path of :meth:`_inputs` when numpy cannot stack the actions: raise the reason,
@@ -292,20 +280,15 @@ class PlatoonParallelEnv(ParallelEnv):
                 "step() called before reset() or after the episode ended; call reset() first"
             )
         u = self._inputs(actions)
-        reward, largest = self._batch.step(u[None])
-        self._cycles += 1
-        terminated = not float(largest[0]) <= self._bound  # NaN fails <= too
-        truncated = not terminated and self._cycles >= self.max_cycles
-        obs = self._batch.observe(clip=terminated)[0]
-        if terminated:  # an overflowed state makes the cost inf or NaN (inf - inf): keep finite
-            reward = np.clip(np.nan_to_num(reward, nan=_REWARD_FLOOR), _REWARD_FLOOR, 0.0)
+        obs, reward, terminated, truncated = self._core._transition(u)
+        term, trunc = bool(terminated[0]), bool(truncated[0])
         agents = self.agents
-        observations = dict(zip(agents, obs))
+        observations = dict(zip(agents, obs[0]))  # zip stops at the episode's agents
         rewards = dict(zip(agents, reward[0].tolist()))
-        terminations = dict.fromkeys(agents, terminated)
-        truncations = dict.fromkeys(agents, truncated)
-        infos = self._infos(u)
-        if terminated or truncated:
+        terminations = dict.fromkeys(agents, term)
+        truncations = dict.fromkeys(agents, trunc)
+        infos = self._infos(u[0])
+        if term or trunc:
             self.agents = []
             self._needs_reset = True
         if self._renderer is not None:
@@ -317,35 +300,33 @@ class PlatoonParallelEnv(ParallelEnv):
     # -- read-outs -------------------------------------------------------------------------------
     def state(self) -> np.ndarray:
         """Global state: ``[p_0, v_0, p_1, v_1, ...]`` of all vehicles (zero-padded), float32."""
-        out = np.zeros(self.state_space.shape, dtype=np.float32)
-        x = self._batch.state[0].ravel()
+        x = self._engine.state[0].ravel()
         # Clipped in float64, before the cast: a diverged state may not fit in float32.
-        out[: x.size] = np.clip(np.nan_to_num(x), -self._bound, self._bound)
-        return out
+        return np.clip(np.nan_to_num(x), -self._bound, self._bound).astype(np.float32)
 
     @property
     def plant(self) -> PlantParameters:
         """The true plant of the current episode (leader at index 0), shapes (N+1,) / (N+1, 2)."""
-        return self._batch.integrator.plant[0]
+        return self._core.plant[0].followers(self._n)
 
     @property
     def graph(self) -> CommunicationGraph:
         """The communication graph of the current episode."""
-        return self._batch.graphs[0]
+        return self._engine.graphs[0]
 
     @property
     def known_parameters(self) -> KnownParameters:
         """What the paper lets a controller know: ``b_i``, the reference model, the period."""
-        return self._batch.known_parameters()[0]
+        return self._engine.known_parameters()[0].followers(self._n)
 
     @property
     def time(self) -> float:
         """Time since reset [s]."""
-        return float(self._batch.time[0])
+        return float(self._engine.time[0])
 
     def vehicle_states(self) -> np.ndarray:
         """True states of every vehicle, leader at index 0, shape (N+1, 2), float64."""
-        return self._batch.state[0]
+        return self._engine.state[0, : self._n + 1]
 
     def split_observation(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         """Named parts of one or more observations (see :mod:`platoon_env.observations`)."""
@@ -354,8 +335,6 @@ class PlatoonParallelEnv(ParallelEnv):
     # -- rendering -------------------------------------------------------------------------------
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
-            import warnings
-
             warnings.warn(
                 "render() called without a render_mode; pass render_mode= to the env", stacklevel=2
             )

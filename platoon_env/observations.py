@@ -34,8 +34,21 @@ from dataclasses import dataclass
 import numpy as np
 from gymnasium import spaces
 
+# Offsets of the table above, by name: writers (the engine) and readers (the controllers) use
+# these, never raw numbers.
+OWN_P, OWN_V, OWN_INPUT = 0, 1, 2
+SYNC_P, SYNC_V = 3, 4
+LEADER_WEIGHT = 5
+LEADER_P, LEADER_V, REFERENCE = 6, 7, 8
 OWN = 9  # entries before the neighbour slots
 SLOT = 5  # entries per neighbour slot
+# Within slot k (entry OWN + SLOT k + offset):
+SLOT_WEIGHT, SLOT_P, SLOT_V, SLOT_RECEIVED, SLOT_INPUT = 0, 1, 2, 3, 4
+
+
+def slot_entry(k: int, offset: int) -> int:
+    """Index of ``offset`` (``SLOT_*``) of neighbour slot ``k`` in the observation."""
+    return OWN + SLOT * k + offset
 
 
 @dataclass(frozen=True)
@@ -63,16 +76,16 @@ class ObservationLayout:
             )
         slots = obs[..., OWN:].reshape(*obs.shape[:-1], self.slots, SLOT)
         return {
-            "own_state": obs[..., 0:2],
-            "own_input": obs[..., 2],
-            "sync_error": obs[..., 3:5],
-            "leader_weight": obs[..., 5],
-            "leader_state": obs[..., 6:8],
-            "reference": obs[..., 8],
-            "neighbor_weight": slots[..., 0],
-            "neighbor_state": slots[..., 1:3],
-            "input_received": slots[..., 3],
-            "neighbor_input": slots[..., 4],
+            "own_state": obs[..., OWN_P : OWN_V + 1],
+            "own_input": obs[..., OWN_INPUT],
+            "sync_error": obs[..., SYNC_P : SYNC_V + 1],
+            "leader_weight": obs[..., LEADER_WEIGHT],
+            "leader_state": obs[..., LEADER_P : LEADER_V + 1],
+            "reference": obs[..., REFERENCE],
+            "neighbor_weight": slots[..., SLOT_WEIGHT],
+            "neighbor_state": slots[..., SLOT_P : SLOT_V + 1],
+            "input_received": slots[..., SLOT_RECEIVED],
+            "neighbor_input": slots[..., SLOT_INPUT],
         }
 
     def names(self) -> list[str]:
@@ -96,20 +109,28 @@ class ObservationLayout:
         self, state_bound: float, input_bound: float, reference_bound: float, weight_bound: float
     ) -> spaces.Box:
         """The Box of one agent's observation (finite bounds, float32)."""
+        low, high = self.bounds(state_bound, input_bound, reference_bound, weight_bound)
+        return spaces.Box(low=low, high=high, dtype=np.float32)
+
+    def bounds(
+        self, state_bound: float, input_bound: float, reference_bound: float, weight_bound: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(low, high)`` of one agent's observation (finite, float32): states within the
+        divergence bound, inputs within ``u_max``, weights and flags within their ranges."""
         degree_bound = weight_bound * (self.slots + 1)
         high = np.empty(self.size, dtype=np.float32)
-        high[0:2] = state_bound
-        high[2] = input_bound
-        high[3:5] = 2.0 * state_bound * degree_bound
-        high[5] = weight_bound
-        high[6:8] = state_bound
-        high[8] = max(reference_bound, 1.0)
+        high[[OWN_P, OWN_V]] = state_bound
+        high[OWN_INPUT] = input_bound
+        high[[SYNC_P, SYNC_V]] = 2.0 * state_bound * degree_bound
+        high[LEADER_WEIGHT] = weight_bound
+        high[[LEADER_P, LEADER_V]] = state_bound
+        high[REFERENCE] = max(reference_bound, 1.0)
         slot_high = high[OWN:].reshape(self.slots, SLOT)
-        slot_high[:, 0] = weight_bound
-        slot_high[:, 1:3] = state_bound
-        slot_high[:, 3] = 1.0
-        slot_high[:, 4] = input_bound
+        slot_high[:, SLOT_WEIGHT] = weight_bound
+        slot_high[:, [SLOT_P, SLOT_V]] = state_bound
+        slot_high[:, SLOT_RECEIVED] = 1.0
+        slot_high[:, SLOT_INPUT] = input_bound
         low = -high
-        low[5] = 0.0
-        low[OWN:].reshape(self.slots, SLOT)[:, [0, 3]] = 0.0
-        return spaces.Box(low=low, high=high, dtype=np.float32)
+        low[LEADER_WEIGHT] = 0.0
+        low[OWN:].reshape(self.slots, SLOT)[:, [SLOT_WEIGHT, SLOT_RECEIVED]] = 0.0
+        return low, high

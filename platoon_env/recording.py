@@ -8,8 +8,9 @@ Two recorders:
 
 * :func:`record_episode` drives a :class:`~platoon_env.env.PlatoonParallelEnv` (one platoon,
   the PettingZoo API, the episode ends where the env ends it);
-* :func:`record_batch` drives a :class:`~platoon_env.simulation.PlatoonBatch` of ``B`` platoons
-  at once (for many seeds); a platoon that diverges is frozen and marked, the others go on.
+* :func:`record_batch` drives a :class:`~platoon_env.vector_env.PlatoonVectorEnv` of ``B``
+  platoons at once (for many seeds); a platoon that diverges is marked and its samples after
+  that are NaN, the others go on.
 
 Both give a :class:`Trajectory` with a leading batch axis (``B = 1`` for an episode). Time
 alignment: ``states`` and ``sync_error`` are sampled at ``time[k] = k dt``, ``k = 0..T``;
@@ -23,11 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from platoon_env.config import EnvConfig
 from platoon_env.env import PlatoonParallelEnv
 from platoon_env.graph import CommunicationGraph
-from platoon_env.scenarios import PlatoonInstance, ScenarioConfig
-from platoon_env.simulation import PlatoonBatch
+from platoon_env.vector_env import PlatoonVectorEnv
 
 
 @dataclass
@@ -99,54 +98,45 @@ def sync_errors(states: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
     return degree[..., None] * states[..., 1:, :] - a @ states
 
 
-def _reset_policy(policy: Any, batch: PlatoonBatch, seed: int | list[int] | None) -> None:
-    known = batch.known_parameters()
-    plant = batch.integrator.plant if getattr(policy, "privileged", False) else None
-    if seed is None or isinstance(seed, (int, np.integer)):
-        policy.reset_platoons(known, plant=plant, index=None, seed=seed)
-        return
-    seeds = list(seed)
-    if len(seeds) != batch.batch_size:
-        raise ValueError(f"got {len(seeds)} policy seeds for {batch.batch_size} platoons")
-    policy.reset_platoons(known, plant=plant, index=None, seed=seeds[0])
-    for k, s in enumerate(seeds):  # each platoon as it would be reset alone
-        policy.reset_platoons(known, plant=plant, index=np.array([k]), seed=s)
-
-
 def record_batch(
-    scenario: ScenarioConfig,
-    config: EnvConfig,
-    instances: list[PlatoonInstance],
+    env: PlatoonVectorEnv,
     policy: Any,
+    seeds: list[int] | np.ndarray,
     steps: int | None = None,
-    seed: int | list[int] | None = 0,
+    policy_seed: int | list[int] | None = 0,
 ) -> Trajectory:
     """Run ``policy`` on a batch of platoons for ``steps`` control periods.
 
     Parameters
     ----------
-    scenario, config : ScenarioConfig, EnvConfig
-        As the env would use them (``config.action_repeat`` must be 1: one action per period).
-    instances : list of PlatoonInstance
-        One per platoon, all with the same number of followers (see :func:`env_instances`).
+    env : PlatoonVectorEnv
+        ``len(seeds)`` platoons with ``action_repeat = 1`` (one action per period) and
+        ``autoreset_mode = NEXT_STEP`` (a platoon's episode ends where it diverges; what the env
+        does with it afterwards is not recorded).
     policy : PlatoonPolicy-like
-        Reset with ``reset_platoons(known, plant, None, seed)`` (``plant`` only if
-        ``policy.privileged``).
+        Reset with ``env.reset_policy(policy, seed=policy_seed)``.
+    seeds : list of int
+        Platoon ``k`` is reset with ``seeds[k]``: the platoon and episode a ParallelEnv
+        ``reset(seed=seeds[k])`` gives.
     steps : int or None
-        Control periods (default: ``config.max_cycles``).
-    seed : int, list of int, or None
+        Control periods (default: the env's ``max_cycles``).
+    policy_seed : int, list of int, or None
         Passed to the policy's reset; a list gives each platoon its own seed (platoon ``k`` then
-        starts as it would in a single-platoon run with ``seeds[k]``).
+        starts as it would in a single-platoon run with ``policy_seed[k]``).
     """
-    if config.action_repeat != 1:
+    if env.config.action_repeat != 1:
         raise ValueError("record_batch records one action per control period: use action_repeat=1")
-    steps = config.max_cycles if steps is None else int(steps)
-    if steps < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}")
-    batch = PlatoonBatch(scenario, config, instances)
-    batch.reset()
-    _reset_policy(policy, batch, seed)
-    b, n = batch.batch_size, batch.n_followers
+    if env.autoreset_mode.name != "NEXT_STEP":
+        raise ValueError("record_batch needs an env with autoreset_mode='NextStep'")
+    seeds = [int(s) for s in seeds]
+    if len(seeds) != env.num_envs:
+        raise ValueError(f"got {len(seeds)} seeds for {env.num_envs} platoons")
+    steps = env.max_cycles if steps is None else int(steps)
+    if steps < 1 or steps > env.max_cycles:
+        raise ValueError(f"steps must be in [1, max_cycles={env.max_cycles}], got {steps}")
+    obs, _ = env.reset(seed=seeds)
+    env.reset_policy(policy, seed=policy_seed)
+    b, n = env.num_envs, env.n_agents
     states = np.full((b, steps + 1, n + 1, 2), np.nan)
     inputs = np.zeros((b, steps, n))
     rewards = np.zeros((b, steps, n))
@@ -156,26 +146,24 @@ def record_batch(
         commanded = np.zeros((b, steps, n))
     end = np.full(b, steps, dtype=np.int64)
     alive = np.ones(b, dtype=bool)
-    states[:, 0] = batch.state
-    u_max = config.u_max
+    states[:, 0] = env.vehicle_states()
+    graphs = env.graphs
     with np.errstate(all="ignore"):
         for k in range(steps):
-            a = np.asarray(policy.act(batch.observe()), dtype=np.float64)[..., 0]
-            u = np.clip(np.nan_to_num(a, nan=0.0), -1.0, 1.0) * u_max
-            u[~alive] = 0.0
-            reward, largest = batch.step(u)
-            inputs[:, k] = u
-            rewards[:, k] = reward
+            actions = np.nan_to_num(np.asarray(policy.act(obs), dtype=np.float64), nan=0.0)
+            obs, reward, terminated, _, infos = env.step(actions)
+            inputs[alive, k] = infos["applied_input"][alive]
+            rewards[alive, k] = reward[alive]
             if report:
-                commanded[:, k] = policy.input()
-            states[alive, k + 1] = batch.state[alive]
-            died = alive & ~(largest <= config.divergence_bound)
+                commanded[alive, k] = policy.input()[alive]
+            states[alive, k + 1] = env.vehicle_states()[alive]
+            died = alive & terminated
             if died.any():
                 end[died] = k + 1
                 alive &= ~died
-    adjacency = np.stack([g.adjacency for g in batch.graphs])
+    adjacency = np.stack([g.adjacency for g in graphs])
     return Trajectory(
-        time=np.arange(steps + 1) * config.control_period,
+        time=np.arange(steps + 1) * env.config.control_period,
         states=states,
         sync_error=sync_errors(states, adjacency[:, None]),
         inputs=inputs,
@@ -183,19 +171,24 @@ def record_batch(
         rewards=rewards,
         end_step=end,
         horizon_steps=steps,
-        graphs=list(batch.graphs),
-        control_period=config.control_period,
-        labels={"scenario": scenario.name},
+        graphs=list(graphs),
+        control_period=env.config.control_period,
+        labels={"scenario": env.scenario.name, "seeds": seeds},
     )
 
 
-def env_instances(env: PlatoonParallelEnv, seeds: list[int] | np.ndarray) -> list[PlatoonInstance]:
-    """The platoons ``env.reset(seed=s)`` draws for each seed (same plant and graph)."""
-    instances = []
-    for s in seeds:
-        env.reset(seed=int(s))
-        instances.append(PlatoonInstance(env.plant, env.graph))
-    return instances
+def record_seeds(
+    scenario: Any,
+    seeds: list[int] | np.ndarray,
+    policy: Any,
+    policy_seed: int | list[int] | None = 0,
+    steps: int | None = None,
+    **env_kwargs: Any,
+) -> Trajectory:
+    """:func:`record_batch` of a new batched env: one platoon per seed of ``scenario``
+    (``env_kwargs``: ``EnvConfig`` fields and scenario overrides, as the env takes them)."""
+    env = PlatoonVectorEnv(len(seeds), scenario=scenario, autoreset_mode="NextStep", **env_kwargs)
+    return record_batch(env, policy, seeds, steps=steps, policy_seed=policy_seed)
 
 
 def record_episode(

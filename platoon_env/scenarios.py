@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 
 from platoon_env.config import from_dict
-from platoon_env.dynamics import PlantParameters
-from platoon_env.graph import TOPOLOGIES, CommunicationGraph, random_graph
+from platoon_env.graph import TOPOLOGIES, CommunicationGraph, random_adjacency
+from platoon_env.parameters import PlantParameters
 from platoon_env.reference import Constant, Reference, make_reference
 from platoon_env.uncertainty import get_uncertainty_family
 
@@ -148,7 +148,7 @@ class RandomizationConfig:
         Range of each uncertainty coefficient ``c1, c2``.
     topologies : tuple of str
         Graphs to draw from: names of :data:`platoon_env.graph.TOPOLOGIES` and ``"random"``
-        (:func:`platoon_env.graph.random_graph`).
+        (:func:`platoon_env.graph.random_adjacency`).
     max_in_degree : int
         Largest number of follower in-neighbours (observation slots); draws with more are
         rejected.
@@ -359,56 +359,138 @@ class ScenarioConfig:
 
     # -- sampling --------------------------------------------------------------------------------
     def sample(self, rng: np.random.Generator) -> PlatoonInstance:
-        """The platoon of the next episode (fixed scenarios use no random numbers)."""
-        family = get_uncertainty_family(self.uncertainty)
-        if self.vehicles is not None:
-            v = self.vehicles
+        """The platoon of the next episode (fixed scenarios use no random numbers).
+
+        The draws of :class:`PlatoonDraws`, the path every env draws through, returned as a
+        validated :class:`PlantParameters` and :class:`CommunicationGraph`.
+        """
+        draws = platoon_draws(self)
+        arrays = draws.arrays(1)
+        n, graph = draws.draw(rng, 0, arrays)
+        a1, a2, b1, x0, coefficients = (x[0, : n + 1] for x in arrays)
+        plant = PlantParameters(a1, a2, b1, x0, draws.family, coefficients)
+        return PlatoonInstance(plant, graph if isinstance(graph, CommunicationGraph) else graph())
+
+
+class DrawnGraph:
+    """A drawn random graph as its matrix, made into a :class:`CommunicationGraph` on demand.
+
+    Drawn graphs are valid by construction (:func:`platoon_env.graph.random_adjacency`), so an
+    env that only needs the matrix skips the validation; calling the object builds the graph.
+    """
+
+    __slots__ = ("adjacency", "communicated", "key")
+
+    def __init__(self, adjacency: np.ndarray, communicated: bool):
+        self.adjacency = adjacency
+        self.communicated = bool(communicated)
+        self.key = (adjacency.tobytes(), self.communicated)
+
+    def __call__(self) -> CommunicationGraph:
+        return CommunicationGraph(self.adjacency, self.communicated, name="random")
+
+
+class PlatoonDraws:
+    """Draws platoons of a scenario into batch arrays: the one random-draw path of the package.
+
+    :meth:`draw` writes one platoon into a row of arrays shaped for the scenario's largest
+    platoon (``N_max`` followers; a smaller platoon's trailing followers are padding: ``a1 =
+    a2 = 0``, ``b1 = 1``, zero state and coefficients, so that they stay at rest and take part in
+    nothing) and returns its size and its graph. Every env draws through it, and
+    :meth:`ScenarioConfig.sample` too, so the same generator state gives the same platoon
+    everywhere. Nothing is validated per draw: the ranges were, when the scenario was made.
+    Fixed scenarios use no random numbers.
+    """
+
+    def __init__(self, scenario: ScenarioConfig):
+        self.scenario = scenario
+        self.family = get_uncertainty_family(scenario.uncertainty)
+        self.n_max = scenario.max_followers
+        comm = scenario.inputs_communicated
+        self.communicated = True if comm is None else bool(comm)
+        self._fixed: tuple | None = None
+        self._usable: dict[int, list[str]] = {}
+        if scenario.vehicles is not None:
+            v = scenario.vehicles
             n = v.n_followers
-            if self.coefficients is not None:
-                followers = np.array(self.coefficients)
+            if scenario.coefficients is not None:
+                followers = np.array(scenario.coefficients)
             elif n == len(PAPER_COEFFICIENTS):
                 followers = np.array(PAPER_COEFFICIENTS)
             else:
                 followers = np.zeros((n, 2))
             coefficients = np.vstack([np.zeros((1, 2)), followers])
-            plant = PlantParameters(
-                np.array(v.a1), np.array(v.a2), np.array(v.b1), np.array(v.x0), family, coefficients
+            self._fixed = (
+                (np.array(v.a1), np.array(v.a2), np.array(v.b1), np.array(v.x0), coefficients),
+                scenario.fixed_graph(),
             )
-            return PlatoonInstance(plant, self.fixed_graph())
-        return self._sample_random(rng, family)
 
-    def _sample_random(self, rng: np.random.Generator, family) -> PlatoonInstance:
-        cfg = self.randomization
+    def arrays(self, k: int) -> tuple[np.ndarray, ...]:
+        """Buffers ``(a1, a2, b1, x0, coefficients)`` for ``k`` platoons, shapes (k, N_max+1)
+        and (k, N_max+1, 2): the leader's entries filled in, followers as padding."""
+        nv = self.n_max + 1
+        la1, la2, lb1, lx0 = LEADER
+        a1, a2, b1 = np.zeros((k, nv)), np.zeros((k, nv)), np.ones((k, nv))
+        x0, coefficients = np.zeros((k, nv, 2)), np.zeros((k, nv, 2))
+        a1[:, 0], a2[:, 0], b1[:, 0] = la1, la2, lb1
+        x0[:, 0] = lx0
+        return a1, a2, b1, x0, coefficients
+
+    def usable_topologies(self, n: int) -> list[str]:
+        """The topologies of the randomization that fit ``n`` followers in its slots."""
+        usable = self._usable.get(n)
+        if usable is None:
+            cfg = self.scenario.randomization
+            assert cfg is not None
+            usable = self._usable[n] = [
+                t
+                for t in cfg.topologies
+                if t == "random" or _named_graph(t, n, True).max_in_degree <= cfg.max_in_degree
+            ]
+        return usable
+
+    def draw(
+        self, rng: np.random.Generator, row: int, arrays: tuple[np.ndarray, ...]
+    ) -> tuple[int, CommunicationGraph | DrawnGraph]:
+        """Draw one platoon into row ``row`` of ``arrays``; return ``(N, graph)``."""
+        a1, a2, b1, x0, coefficients = arrays
+        if self._fixed is not None:
+            values, graph = self._fixed
+            for out, x in zip(arrays, values):
+                out[row] = x
+            return self.n_max, graph
+        cfg = self.scenario.randomization
         assert cfg is not None
         n = int(rng.integers(cfg.n_followers[0], cfg.n_followers[1] + 1))
-        a1 = rng.uniform(*cfg.a1, size=n)
-        a2 = rng.uniform(*cfg.a2, size=n)
-        b1 = rng.uniform(*cfg.b1, size=n)
-        x0 = np.stack(
-            [rng.uniform(*cfg.position, size=n), rng.uniform(*cfg.velocity, size=n)], axis=-1
-        )
-        coefficients = rng.uniform(*cfg.coefficient, size=(n, 2))
-        usable = [
-            t
-            for t in cfg.topologies
-            if t == "random" or _named_graph(t, n, True).max_in_degree <= cfg.max_in_degree
-        ]
+        followers = slice(1, n + 1)
+        if n < self.n_max:  # padding of a smaller platoon (the row may hold a larger one)
+            a1[row, n + 1 :] = a2[row, n + 1 :] = 0.0
+            b1[row, n + 1 :] = 1.0
+            x0[row, n + 1 :] = coefficients[row, n + 1 :] = 0.0
+        a1[row, followers] = rng.uniform(*cfg.a1, size=n)
+        a2[row, followers] = rng.uniform(*cfg.a2, size=n)
+        b1[row, followers] = rng.uniform(*cfg.b1, size=n)
+        x0[row, followers, 0] = rng.uniform(*cfg.position, size=n)
+        x0[row, followers, 1] = rng.uniform(*cfg.velocity, size=n)
+        coefficients[row, followers] = rng.uniform(*cfg.coefficient, size=(n, 2))
+        usable = self.usable_topologies(n)
         topology = usable[int(rng.integers(len(usable)))]
-        comm = True if self.inputs_communicated is None else self.inputs_communicated
         if topology == "random":
-            graph = random_graph(rng, n, cfg.max_in_degree, comm)
-        else:
-            graph = _named_graph(topology, n, bool(comm))
-        la1, la2, lb1, lx0 = LEADER
-        plant = PlantParameters(
-            np.concatenate([[la1], a1]),
-            np.concatenate([[la2], a2]),
-            np.concatenate([[lb1], b1]),
-            np.vstack([np.array(lx0)[None], x0]),
-            family,
-            np.vstack([np.zeros((1, 2)), coefficients]),
-        )
-        return PlatoonInstance(plant, graph)
+            return n, DrawnGraph(random_adjacency(rng, n, cfg.max_in_degree), self.communicated)
+        return n, _named_graph(topology, n, self.communicated)
+
+
+def platoon_draws(scenario: ScenarioConfig) -> PlatoonDraws:
+    """The :class:`PlatoonDraws` of a scenario (made once per scenario)."""
+    try:
+        return _cached_draws(scenario)
+    except TypeError:  # a scenario with an unhashable field
+        return PlatoonDraws(scenario)
+
+
+@functools.lru_cache(maxsize=64)
+def _cached_draws(scenario: ScenarioConfig) -> PlatoonDraws:
+    return PlatoonDraws(scenario)
 
 
 SCENARIOS: dict[str, ScenarioConfig] = {

@@ -146,10 +146,10 @@ class Forcing:
         self.family = family
         self.k1 = gain * coefficients[..., 0]
         self.k2 = gain * coefficients[..., 1]
-        self._default = family.name == "sin_tanh"
+        self.default = family.name == "sin_tanh"  # the kernels inline this family
 
     def __call__(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
-        if self._default:  # skip the tuple of the generic path
+        if self.default:  # skip the tuple of the generic path
             return self.k1 * np.sin(p) + self.k2 * np.tanh(v)
         g1, g2 = self.family.basis(p, v)
         return self.k1 * g1 + self.k2 * g2

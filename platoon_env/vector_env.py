@@ -1,11 +1,12 @@
 """``B`` platoons stepped together: the batched environment, for RL and large evaluations.
 
-:class:`PlatoonVectorEnv` steps ``num_envs`` platoons of the same size ``N`` in one set of numpy
-calls (:class:`~platoon_env.simulation.WidePlatoonBatch`). Each platoon has its own vehicles,
-uncertainty coefficients, graph, communication losses and random generator, and platoon ``b``
-follows exactly (bitwise, in float64) the trajectory of a
-:class:`~platoon_env.env.PlatoonParallelEnv` seeded with ``seed + b`` and given the same
-actions, across auto-resets too::
+:class:`PlatoonVectorEnv` steps ``num_envs`` platoons in one set of numpy calls (the engine,
+:class:`~platoon_env.engine.PlatoonEngine`) and puts the episodes around them: seeding, action
+validation, the horizon, terminal rewards, auto-reset. Each platoon has its own vehicles,
+uncertainty coefficients, graph, communication losses and random generator. The PettingZoo
+:class:`~platoon_env.env.PlatoonParallelEnv` is a dict face over this env with one platoon, so
+platoon ``b`` follows exactly the trajectory of a ParallelEnv seeded with ``seed + b`` and given
+the same actions, across auto-resets too, by construction::
 
     from platoon_env.vector_env import PlatoonVectorEnv
 
@@ -28,6 +29,11 @@ Gymnasium's vector wrappers (rewards of shape ``(num_envs,)``) would mis-handle.
 and truncations are per platoon (every agent of a platoon ends together, as in the
 ParallelEnv). Per-agent views (``single_agent_observation_space``, ...) are given for
 parameter-sharing adapters that flatten ``B N`` agents.
+
+Platoons of drawn sizes (``random-size``) share one batch: every platoon has ``N`` = the
+scenario's largest size agent entries, and those beyond its own size are padding:
+``infos["active"]`` (B, N) marks the followers of each episode; padding has zero observations,
+rewards and tracking errors, and its actions are ignored.
 
 Autoreset
 ---------
@@ -79,7 +85,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import sys
-import warnings
 from collections.abc import Sequence
 from functools import cached_property
 from typing import Any
@@ -90,118 +95,67 @@ from gymnasium.error import ResetNeeded
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode
 
-from platoon_env.config import EnvConfig
-from platoon_env.dynamics import PlantParameters
-from platoon_env.env import split_env_kwargs
-from platoon_env.graph import CommunicationGraph, random_adjacency
-from platoon_env.scenarios import LEADER, ScenarioConfig
-from platoon_env.simulation import KnownParameters, WidePlatoonBatch
+from platoon_env.config import EnvConfig, from_dict
+from platoon_env.engine import PlatoonEngine
+from platoon_env.parameters import KnownParameters, PlantParameters
+from platoon_env.scenarios import LEADER, ScenarioConfig, make_scenario
 
-#: Lowest reward of a terminal step (float32's lowest), as in the ParallelEnv.
+#: Lowest reward of a terminal step: the most negative float32, so that it stays finite in the
+#: float32 buffers of RL libraries.
 REWARD_FLOOR = float(-np.finfo(np.float32).max)
 
+_ENV_KEYS = {f.name for f in dataclasses.fields(EnvConfig)}
+_max, _min = np.maximum.reduce, np.minimum.reduce  # without the wrappers of ndarray.max/min
 
-class _RandomDraws:
-    """The draws of :meth:`ScenarioConfig.sample` for a randomized scenario, as arrays.
 
-    Draw for draw the same generator calls as ``ScenarioConfig._sample_random`` and
-    :func:`platoon_env.graph.random_graph` (so the same platoon from the same generator state),
-    written straight into the batch's arrays: no :class:`PlantParameters` or
-    :class:`CommunicationGraph` is built or validated per platoon (drawn graphs are made on
-    first access of ``env.graphs``). That is what makes an auto-reset of a randomized platoon
-    cheap (about 25 us instead of 150). :meth:`matches` checks it against ``sample`` itself;
-    the env uses it only when that check passes.
+def split_env_kwargs(
+    scenario: str | ScenarioConfig | dict[str, Any],
+    config: EnvConfig | dict[str, Any] | None,
+    kwargs: dict[str, Any],
+) -> tuple[ScenarioConfig, EnvConfig]:
+    """Resolve ``scenario``, ``config`` and keyword overrides of either into typed configs.
+
+    Keywords that name an :class:`EnvConfig` field go to the config, every other keyword is a
+    scenario override (:func:`platoon_env.scenarios.make_scenario`); an unknown keyword is a
+    ``ValueError`` that lists the valid ones.
     """
-
-    def __init__(self, scenario: ScenarioConfig, batch: WidePlatoonBatch):
-        self.scenario = scenario
-        self.cfg = scenario.randomization
-        self.batch = batch
-        self.comm = True if scenario.inputs_communicated is None else scenario.inputs_communicated
-        self.n = scenario.n_followers_range[0]
-        n, cfg = self.n, self.cfg
-        self.usable = [
-            t
-            for t in cfg.topologies
-            if t == "random"
-            or CommunicationGraph.named(t, n, True).max_in_degree <= cfg.max_in_degree
-        ]
-        self.named = {
-            t: CommunicationGraph.named(t, n, bool(self.comm)) for t in self.usable if t != "random"
-        }
-        self.comm_matrix = np.full((n + 1, n + 1), bool(self.comm))
-        self.tables: dict[bytes, tuple] = {}
-
-    def draw(self, rng: np.random.Generator, row: int, arrays: tuple) -> tuple:
-        """Draw one platoon into row ``row`` of ``arrays`` = (a1, a2, b1, x0, coefficients);
-        return its (slot table, graph or graph factory)."""
-        cfg = self.cfg
-        a1, a2, b1, x0, coefficients = arrays
-        n = int(rng.integers(cfg.n_followers[0], cfg.n_followers[1] + 1))
-        a1[row, 1:] = rng.uniform(*cfg.a1, size=n)
-        a2[row, 1:] = rng.uniform(*cfg.a2, size=n)
-        b1[row, 1:] = rng.uniform(*cfg.b1, size=n)
-        x0[row, 1:, 0] = rng.uniform(*cfg.position, size=n)
-        x0[row, 1:, 1] = rng.uniform(*cfg.velocity, size=n)
-        coefficients[row, 1:] = rng.uniform(*cfg.coefficient, size=(n, 2))
-        topology = self.usable[int(rng.integers(len(self.usable)))]
-        if topology != "random":
-            graph = self.named[topology]
-            return self.batch.graph_table(graph), graph
-        a = random_adjacency(rng, n, cfg.max_in_degree)
-        key = a.tobytes()  # drawn graphs repeat: N = 6 has a few thousand
-        table = self.tables.get(key)
-        if table is None:
-            if len(self.tables) > 16384:
-                self.tables.clear()
-            table = self.tables[key] = self.batch.adjacency_table(a, self.comm_matrix)
-        return table, functools.partial(CommunicationGraph, a, self.comm, name="random")
-
-    def arrays(self, k: int) -> tuple:
-        """Buffers for ``k`` draws, the leaders' entries (and zero coefficients) filled in."""
-        nv = self.n + 1
-        la1, la2, lb1, lx0 = LEADER
-        a1, a2, b1 = np.empty((k, nv)), np.empty((k, nv)), np.empty((k, nv))
-        x0, coefficients = np.empty((k, nv, 2)), np.zeros((k, nv, 2))
-        a1[:, 0], a2[:, 0], b1[:, 0] = la1, la2, lb1
-        x0[:, 0] = lx0
-        return a1, a2, b1, x0, coefficients
-
-    def matches(self, trials: int = 24) -> bool:
-        """Whether :meth:`draw` gives what ``scenario.sample`` gives (and leaves the generator
-        in the same state), for ``trials`` seeds, also with only drawn (random) graphs."""
-        scenarios = [self.scenario]
-        if "random" in self.usable and len(self.usable) > 1:
-            only = dataclasses.replace(self.cfg, topologies=("random",))
-            scenarios.append(dataclasses.replace(self.scenario, randomization=only))
-        for scenario in scenarios:
-            draws = self if scenario is self.scenario else _RandomDraws(scenario, self.batch)
-            for seed in range(trials):
-                rng_a, rng_b = np.random.default_rng(seed), np.random.default_rng(seed)
-                inst = scenario.sample(rng_a)
-                arrays = draws.arrays(1)
-                _, graph = draws.draw(rng_b, 0, arrays)
-                graph = graph if isinstance(graph, CommunicationGraph) else graph()
-                plant = inst.plant
-                same = all(
-                    np.array_equal(np.asarray(getattr(plant, k))[None], x)
-                    for k, x in zip(("a1", "a2", "b1", "x0", "coefficients"), arrays)
-                )
-                if not (
-                    same
-                    and graph == inst.graph
-                    and rng_a.bit_generator.state == rng_b.bit_generator.state
-                ):
-                    return False
-        return True
+    env_changes = {k: v for k, v in kwargs.items() if k in _ENV_KEYS}
+    scenario_changes = {k: v for k, v in kwargs.items() if k not in _ENV_KEYS}
+    try:
+        scenario_cfg = make_scenario(scenario, **scenario_changes)
+    except ValueError as err:
+        if "unknown scenario key" in str(err):
+            raise ValueError(f"{err}; env keys: {sorted(_ENV_KEYS)}") from None
+        raise
+    if config is None:
+        config = EnvConfig()
+    elif isinstance(config, dict):
+        config = from_dict(EnvConfig, config)
+    elif not isinstance(config, EnvConfig):
+        raise ValueError(f"config must be an EnvConfig or a dict, got {type(config).__name__}")
+    if env_changes:
+        config = from_dict(EnvConfig, {**dataclasses.asdict(config), **env_changes})
+    return scenario_cfg, config
 
 
-_MATCHED: dict[Any, bool] = {}
+def initial_state_bound(scenario: ScenarioConfig) -> float:
+    """Largest ``|p|`` or ``|v|`` an episode of ``scenario`` can start from (leader included)."""
+    if scenario.vehicles is not None:
+        return max(abs(c) for x in scenario.vehicles.x0 for c in x)
+    cfg = scenario.randomization
+    assert cfg is not None
+    return max(*(abs(c) for c in LEADER[3]), *map(abs, (*cfg.position, *cfg.velocity)))
+
+
+def check_max_cycles(max_cycles: Any) -> None:
+    if max_cycles is not None and (
+        isinstance(max_cycles, bool) or not isinstance(max_cycles, int) or max_cycles < 1
+    ):
+        raise ValueError(f"max_cycles must be an integer >= 1, got {max_cycles!r}")
 
 
 def _loss_key(rng: np.random.Generator) -> np.uint64:
-    """``rng.integers(0, 2**63, dtype=np.uint64, size=1)[0]``: the loss key the ParallelEnv
-    draws at reset."""
+    """``rng.integers(0, 2**63, dtype=np.uint64, size=1)[0]``: an episode's loss key."""
     return rng.integers(0, 2**63, dtype=np.uint64, size=1)[0]
 
 
@@ -224,27 +178,15 @@ def _raw_keys_match() -> bool:
     return True
 
 
-def _draws_match(draws: _RandomDraws) -> bool:
-    """:meth:`_RandomDraws.matches`, once per scenario."""
-    try:
-        return _MATCHED[draws.scenario]
-    except KeyError:
-        result = _MATCHED[draws.scenario] = draws.matches()
-    except TypeError:  # unhashable scenario
-        result = draws.matches()
-    return result
-
-
 class PlatoonVectorEnv:
-    """``num_envs`` platoons of ``N`` followers as one batched environment.
+    """``num_envs`` platoons as one batched environment.
 
     Parameters
     ----------
     num_envs : int
         Number of platoons ``B``.
     scenario : str, ScenarioConfig or dict
-        As :class:`~platoon_env.env.PlatoonParallelEnv`; every platoon must have the same
-        number of followers (``random-size`` is rejected unless ``n_followers`` fixes it).
+        As :class:`~platoon_env.env.PlatoonParallelEnv`.
     config : EnvConfig, dict or None
         As the ParallelEnv.
     max_cycles : int or None
@@ -275,18 +217,15 @@ class PlatoonVectorEnv:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         self.num_envs = int(num_envs)
         self.scenario, self.config = split_env_kwargs(scenario, config, kwargs)
-        low, high = self.scenario.n_followers_range
-        if low != high:
+        start = initial_state_bound(self.scenario)
+        if not start <= self.config.divergence_bound:
             raise ValueError(
-                f"scenario {self.scenario.name!r} draws platoons of {low} to {high} followers, "
-                "but a batch needs one size: fix it, e.g. "
-                f"PlatoonVectorEnv({self.num_envs}, scenario={self.scenario.name!r}, "
-                f"n_followers={high}), or step platoons of different sizes in separate envs"
+                f"scenario {self.scenario.name!r} can start at |x| = {start:g}, beyond "
+                f"divergence_bound {self.config.divergence_bound:g} (episodes would start "
+                "diverged): raise divergence_bound or narrow the initial states"
             )
-        if max_cycles is not None and (
-            isinstance(max_cycles, bool) or not isinstance(max_cycles, int) or max_cycles < 1
-        ):
-            raise ValueError(f"max_cycles must be an integer >= 1, got {max_cycles!r}")
+        check_max_cycles(max_cycles)
+        self._horizon = np.empty(self.num_envs, dtype=np.int64)
         self.max_cycles = self.config.max_cycles if max_cycles is None else max_cycles
         try:
             self.dtype = np.dtype(dtype)
@@ -304,44 +243,40 @@ class PlatoonVectorEnv:
         self.metadata = {"autoreset_mode": self.autoreset_mode, "render_modes": []}
         self.render_mode = None
         self.closed = False
-        self.n_agents = high
-        self.possible_agents = [f"follower_{i}" for i in range(1, high + 1)]
-        # Placeholder platoons until reset (a fixed scenario uses no random numbers; a
-        # randomized one draws a single throw-away platoon, as the ParallelEnv does).
-        first = self.scenario.sample(np.random.default_rng(0))
-        self._batch = WidePlatoonBatch(
-            self.scenario, self.config, [first] * self.num_envs, dtype=self.dtype
-        )
-        agent_space = self._batch.observation_space
+        n = self.n_agents = self.scenario.max_followers
+        self.possible_agents = [f"follower_{i}" for i in range(1, n + 1)]
+        self.variable_size = self.scenario.n_followers_range[0] != n
+        self._engine = PlatoonEngine(self.scenario, self.config, self.num_envs, self.dtype)
+        engine = self._engine
+        self.layout = engine.layout
+        agent_space = spaces.Box(engine.observation_low, engine.observation_high, dtype=np.float32)
         self.single_agent_observation_space = agent_space
         self.single_agent_action_space = spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
-        n, b = self.n_agents, self.num_envs
         self.single_observation_space = spaces.Box(
             np.tile(agent_space.low, (n, 1)), np.tile(agent_space.high, (n, 1)), dtype=np.float32
         )
         self.single_action_space = spaces.Box(-1.0, 1.0, (n, 1), dtype=np.float32)
-        self.layout = self._batch.layout
-        self._draws = None
-        if self.scenario.randomized and type(self.scenario) is ScenarioConfig:
-            draws = _RandomDraws(self.scenario, self._batch)
-            if _draws_match(draws):
-                self._draws = draws
-            else:  # scenarios.py draws differently now: stay exact, use its sample()
-                warnings.warn(
-                    "PlatoonVectorEnv: the fast per-platoon draws no longer match "
-                    "ScenarioConfig.sample; using sample() (slower resets)",
-                    RuntimeWarning,
-                    stacklevel=2,
-                )
-        self._rngs: list[np.random.Generator] | None = None
+        b = self.num_envs
+        self._rngs: list[np.random.Generator | None] = [None] * b
         self.np_random_seeds: list[int | None] = [None] * b
         self._cycles = np.zeros(b, dtype=np.int64)
+        self._ones = np.ones(b, dtype=np.int64)
         self._ended = np.zeros(b, dtype=bool)  # ended, not reset yet (NEXT_STEP, DISABLED)
         self._needs_reset = True
         self._finals: dict[str, list] = {}  # reusable final_obs / final_info buffers
         self._u_max = float(self.config.u_max)
-        self._obs_low = agent_space.low
-        self._obs_high = agent_space.high
+        self._input_dtype = np.float32 if self.dtype == np.float32 else np.float64
+
+    @property
+    def max_cycles(self) -> int:
+        """Steps per episode: a platoon truncates after this many steps of its episode."""
+        return self._max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        check_max_cycles(value)
+        self._max_cycles = int(value)
+        self._horizon[:] = value
 
     @cached_property
     def observation_space(self) -> spaces.Box:
@@ -381,7 +316,8 @@ class PlatoonVectorEnv:
         -------
         obs : float32 ndarray, shape (B, N, obs_dim)
         infos : dict
-            ``tracking_error`` (B, N, 2) and ``reset_mask`` (B,).
+            ``tracking_error`` (B, N, 2), ``reset_mask`` (B,) (and ``active`` (B, N) when
+            platoon sizes are drawn).
         """
         b = self.num_envs
         options = dict(options or {})
@@ -400,22 +336,23 @@ class PlatoonVectorEnv:
             if self._needs_reset and not mask.all():
                 raise ValueError("the first reset must reset every platoon (no reset_mask)")
         seeds = self._seed_list(seed)
-        if self._rngs is None:
-            self._rngs = [None] * b  # type: ignore[list-item]
         index = np.flatnonzero(mask)
         for k in index.tolist():
             if seeds[k] is not None or self._rngs[k] is None:
                 self._rngs[k], self.np_random_seeds[k] = seeding.np_random(seeds[k])
         self._reset_platoons(index)
         self._needs_reset = False
-        obs = self._batch.observe()
-        return obs, {"tracking_error": self._batch.tracking_error(), "reset_mask": mask.copy()}
+        obs = self._engine.observe()
+        infos = {"tracking_error": self._engine.tracking_error(), "reset_mask": mask.copy()}
+        if self.variable_size:
+            infos["active"] = self._engine.active.copy()
+        return obs, infos
 
     def _seed_list(self, seed: Any) -> list[int | None]:
         b = self.num_envs
         if seed is None:
             return [None] * b
-        if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+        if isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)):
             return [int(seed) + k for k in range(b)]
         try:
             seeds = list(seed)
@@ -426,41 +363,69 @@ class PlatoonVectorEnv:
         if len(seeds) != b:
             raise ValueError(f"seed list must have num_envs={b} entries, got {len(seeds)}")
         for s in seeds:
-            if s is not None and (isinstance(s, bool) or not isinstance(s, (int, np.integer))):
+            if s is not None and (
+                isinstance(s, (bool, np.bool_)) or not isinstance(s, (int, np.integer))
+            ):
                 raise ValueError(f"seeds must be ints or None, got {s!r}")
         return [None if s is None else int(s) for s in seeds]
 
+    def platoon_rng(self, b: int) -> np.random.Generator:
+        """Platoon ``b``'s generator (made from fresh entropy if it was never seeded)."""
+        if self._rngs[b] is None:
+            self._rngs[b], self.np_random_seeds[b] = seeding.np_random()
+        return self._rngs[b]  # type: ignore[return-value]
+
     def _reset_platoons(self, index: np.ndarray) -> None:
-        """New episodes for platoons ``index``, drawn from their own generators."""
+        """New episodes for platoons ``index``, drawn from their own generators: the loss key,
+        then (randomized scenarios) the platoon."""
         if index.size == 0:
             return
-        rngs = self._rngs
+        engine = self._engine
         keys = np.empty(index.size, dtype=np.uint64)
         key = _loss_key_raw if _raw_keys_match() else _loss_key
-        randomized = self.scenario.randomized
-        draws = self._draws
-        if draws is not None:
+        if self.scenario.randomized:
+            draws = engine.draws
             arrays = draws.arrays(index.size)
-            tables, graphs = [], []
-        instances = []
-        for j, k in enumerate(index.tolist()):
-            rng = rngs[k]
-            # The draws of PlatoonParallelEnv.reset, in its order: the loss key, then the platoon.
-            keys[j] = key(rng)
-            if draws is not None:
-                table, graph = draws.draw(rng, j, arrays)
-                tables.append(table)
+            graphs, sizes = [], []
+            for j, k in enumerate(index.tolist()):
+                rng = self._rngs[k]
+                keys[j] = key(rng)
+                n, graph = draws.draw(rng, j, arrays)
+                sizes.append(n)
                 graphs.append(graph)
-            elif randomized:
-                instances.append(self.scenario.sample(rng))
-        if draws is not None:
-            self._batch.load_rows(index, *arrays, tables, graphs, keys)
-        elif randomized:
-            self._batch.load(instances, index, keys)
+            engine.load(index, arrays, graphs, sizes, keys)
         else:
-            self._batch.reset(index, keys)
+            for j, k in enumerate(index.tolist()):
+                keys[j] = key(self._rngs[k])
+            engine.reset(index, keys)
         self._cycles[index] = 0
         self._ended[index] = False
+
+    def _checked_inputs(self, a: np.ndarray, agent_names: bool = False) -> np.ndarray:
+        """Inputs (B, N) [physical units] from actions ``a`` (B, N) in [-1, 1]: the one place
+        actions are checked. Finite values out of range are clipped; NaN or inf is a
+        ``ValueError`` naming the platoon and agent; actions of the padding of a smaller
+        platoon are ignored."""
+        engine = self._engine
+        if self.variable_size and not engine.active.all():
+            a = np.where(engine.active, a, 0.0)
+        if not (_max(a, axis=None) <= 1.0 and _min(a, axis=None) >= -1.0):  # rare: out of range
+            bad = ~np.isfinite(a)
+            if bad.any():
+                if agent_names:  # one platoon: the ParallelEnv's message
+                    names = [self.possible_agents[j] for j in np.flatnonzero(bad[0])]
+                    raise ValueError(
+                        f"actions of {names} are not finite ({a[bad].tolist()}); actions must "
+                        "be finite numbers in [-1, 1]"
+                    )
+                platoon, agent = np.argwhere(bad)[0]
+                raise ValueError(
+                    f"{int(bad.sum())} action(s) are not finite, e.g. platoon {platoon}, "
+                    f"{self.possible_agents[agent]}: {a[platoon, agent]}; actions must be "
+                    "finite numbers in [-1, 1]"
+                )
+            a = np.clip(a, -1.0, 1.0)
+        return a.astype(self._input_dtype, copy=False) * self._u_max
 
     def _inputs(self, actions: Any) -> np.ndarray:
         """Validate actions (B, N, 1) or (B, N) and return the clipped inputs (B, N)."""
@@ -471,20 +436,44 @@ class PlatoonVectorEnv:
                 f"actions must have shape ({b}, {n}, 1) (or ({b}, {n})), got {a.shape}"
             )
         if a.dtype.kind not in "fiu":
-            raise ValueError(f"actions must be numeric, got dtype {a.dtype}")
-        u = a.reshape(b, n).astype(self.dtype if self.dtype == np.float32 else np.float64)
-        if not (u.max() <= 1.0 and u.min() >= -1.0):  # rare: out of range, or NaN/inf
-            bad = ~np.isfinite(u)
-            if bad.any():
-                platoon, agent = np.argwhere(bad)[0]
-                raise ValueError(
-                    f"{int(bad.sum())} action(s) are not finite, e.g. platoon {platoon}, "
-                    f"{self.possible_agents[agent]}: {u[platoon, agent]}; actions must be "
-                    "finite numbers in [-1, 1]"
-                )
-            np.clip(u, -1.0, 1.0, out=u)
-        u *= self._u_max
-        return u
+            raise ValueError(f"actions must be real numbers, got dtype {a.dtype}")
+        return self._checked_inputs(a.reshape(b, n))
+
+    def _transition(
+        self, u: np.ndarray, pending: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """One decision period of every platoon with inputs ``u`` (B, N): the MDP's transition.
+
+        ``pending`` (NEXT_STEP): platoons that ended at the previous step, reset here. Returns
+        ``obs`` (B, N, obs_dim), ``reward`` (B, N), ``terminated`` and ``truncated`` (B,): a
+        terminal step's reward is finite (floored) and its observation within bounds.
+        """
+        engine = self._engine
+        if pending is None:
+            reward, terminated = engine.advance(u)
+        else:
+            with np.errstate(all="ignore"):  # ended platoons may hold inf/NaN: stepped, dropped
+                reward, terminated = engine.advance(u)
+        cycles = self._cycles
+        np.add(cycles, self._ones, out=cycles)
+        truncated = np.greater_equal(cycles, self._horizon)
+        any_terminated = engine.any_diverged
+        if any_terminated:
+            truncated &= ~terminated
+        if pending is not None:
+            index = np.flatnonzero(pending)
+            self._reset_platoons(index)
+            reward[index] = 0.0
+            terminated[index] = False
+            truncated[index] = False
+        if self.variable_size:  # the padding of smaller platoons: zero, not -0.0
+            np.copyto(reward, 0.0, where=~engine.active)
+        obs = engine.observe()
+        if any_terminated and terminated.any():  # finite rewards, observations in their Box
+            rows = np.flatnonzero(terminated)
+            reward[rows] = np.clip(np.nan_to_num(reward[rows], nan=REWARD_FLOOR), REWARD_FLOOR, 0.0)
+            obs[rows] = engine.clip_observation(obs[rows])
+        return obs, reward, terminated, truncated
 
     def step(
         self, actions: np.ndarray
@@ -500,7 +489,8 @@ class PlatoonVectorEnv:
             ``applied_input`` (B, N): the clipped, scaled inputs; ``tracking_error``
             (B, N, 2): ``x_i - x_0`` of the returned observation's state; ``reset_mask`` (B,);
             with ``SAME_STEP``, when a platoon ended: ``final_obs``, ``_final_obs`` and
-            ``final_info`` (``tracking_error``, ``_tracking_error``) (see the module docs).
+            ``final_info`` (``tracking_error``, ``_tracking_error``) (see the module docs);
+            ``active`` (B, N) when platoon sizes are drawn.
         """
         if self._needs_reset:
             raise ResetNeeded("step() called before reset(); call reset() first")
@@ -512,30 +502,10 @@ class PlatoonVectorEnv:
                 f"platoon(s) {np.flatnonzero(self._ended).tolist()} ended; with autoreset_mode "
                 "DISABLED reset them first: env.reset(options={'reset_mask': mask})"
             )
-        batch = self._batch
-        if pending is None:
-            reward, terminated = batch.advance(u)
-        else:
-            with np.errstate(all="ignore"):  # ended platoons may hold inf/NaN: stepped, dropped
-                reward, terminated = batch.advance(u)
-        self._cycles += 1
-        truncated = self._cycles >= self.max_cycles
-        truncated &= ~terminated
-        reset_mask = None
-        if pending is not None:
-            reset_mask = pending.copy()
-            index = np.flatnonzero(reset_mask)
-            self._reset_platoons(index)
-            reward[index] = 0.0
-            terminated[index] = False
-            truncated[index] = False
-        obs = batch.observe()
-        any_terminated = terminated.any()
-        if any_terminated:  # as the ParallelEnv: finite rewards, observations in their Box
-            rows = np.flatnonzero(terminated)
-            reward[rows] = np.clip(np.nan_to_num(reward[rows], nan=REWARD_FLOOR), REWARD_FLOOR, 0.0)
-            obs[rows] = batch.clip_observation(obs[rows])
-        ended = (terminated | truncated) if (any_terminated or truncated.any()) else None
+        reset_mask = None if pending is None else pending.copy()
+        obs, reward, terminated, truncated = self._transition(u, pending)
+        engine = self._engine
+        ended = (terminated | truncated) if (terminated.any() or truncated.any()) else None
         infos: dict[str, Any] = {"applied_input": u}
         if ended is not None and mode is AutoresetMode.SAME_STEP:
             index = np.flatnonzero(ended)
@@ -544,19 +514,23 @@ class PlatoonVectorEnv:
             final_error = self._final_buffer(
                 "error", (self.num_envs, self.n_agents, 2), self.dtype, index
             )
-            final_error[index] = batch.tracking_error(index)
+            final_error[index] = engine.tracking_error(index)
             infos["final_obs"] = final_obs
             infos["_final_obs"] = ended
             infos["final_info"] = {"tracking_error": final_error, "_tracking_error": ended}
+            if self.variable_size:
+                infos["final_info"]["active"] = engine.active.copy()
             self._reset_platoons(index)
-            obs[index] = batch.observe(index)
+            obs[index] = engine.observe(index)
             reset_mask = ended
         elif ended is not None:
             self._ended |= ended
-        infos["tracking_error"] = batch.tracking_error()
+        infos["tracking_error"] = engine.tracking_error()
         infos["reset_mask"] = (
             np.zeros(self.num_envs, dtype=bool) if reset_mask is None else reset_mask
         )
+        if self.variable_size:
+            infos["active"] = engine.active.copy()
         return obs, reward, terminated, truncated, infos
 
     def _final_buffer(self, name: str, shape: tuple, dtype: Any, index: np.ndarray) -> np.ndarray:
@@ -601,7 +575,15 @@ class PlatoonVectorEnv:
             index = np.arange(self.num_envs)
         else:
             mask = np.asarray(mask)
-            index = np.flatnonzero(mask) if mask.dtype == np.bool_ else mask.astype(np.intp)
+            if mask.dtype == np.bool_:
+                if mask.shape != (self.num_envs,):
+                    raise ValueError(
+                        f"mask must be a bool array of shape ({self.num_envs},) or platoon "
+                        f"indices, got shape {mask.shape}"
+                    )
+                index = np.flatnonzero(mask)
+            else:
+                index = mask.astype(np.intp)
             if index.size == 0:
                 return
         if seed is None or isinstance(seed, (int, np.integer)):
@@ -620,13 +602,15 @@ class PlatoonVectorEnv:
     # -- read-outs -------------------------------------------------------------------------------
     @property
     def known_parameters(self) -> KnownParameters:
-        """What a controller may know, batched: ``b1`` (B, N), reference model (B,)."""
-        return self._batch.known_parameters()
+        """What a controller may know, batched: ``b1`` (B, N), reference model (B,), which
+        followers exist (``active``)."""
+        return self._engine.known_parameters()
 
     @property
     def plant(self) -> PlantParameters:
-        """True plants of the current episodes (leader at index 0), shapes (B, N+1) (a copy)."""
-        plant = self._batch.integrator.plant
+        """True plants of the current episodes (leader at index 0), shapes (B, N+1) (a copy;
+        the padding of smaller platoons included)."""
+        plant = self._engine.integrator.plant
         return PlantParameters(
             *(np.array(getattr(plant, k), dtype=np.float64) for k in ("a1", "a2", "b1", "x0")),
             family=plant.family,
@@ -636,12 +620,17 @@ class PlatoonVectorEnv:
     @property
     def graphs(self) -> list:
         """Communication graph of every platoon's current episode."""
-        return list(self._batch.graphs)
+        return list(self._engine.graphs)
+
+    @property
+    def active_agents(self) -> np.ndarray:
+        """Which followers exist in each platoon's episode, shape (B, N) (a copy)."""
+        return self._engine.active.copy()
 
     @property
     def time(self) -> np.ndarray:
         """Time since each platoon's reset [s], shape (B,)."""
-        return self._batch.time
+        return self._engine.time
 
     @property
     def episode_steps(self) -> np.ndarray:
@@ -650,7 +639,7 @@ class PlatoonVectorEnv:
 
     def vehicle_states(self) -> np.ndarray:
         """True states of every vehicle, leader at index 0, shape (B, N+1, 2)."""
-        return self._batch.state
+        return self._engine.state
 
     def split_observation(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         """Named parts of observations (see :mod:`platoon_env.observations`)."""

@@ -41,15 +41,15 @@ from typing import Any
 import numpy as np
 import tyro
 
+from baselines import make_policy
 from baselines.continuous import ContinuousMRAC
-from baselines.controllers import make_policy
 from baselines.mrac import MRACConfig, MRACPolicy, ideal_gains
 from platoon_env import platoon_v0
 from platoon_env.config import EnvConfig
-from platoon_env.dynamics import PlantParameters
 from platoon_env.graph import CommunicationGraph
 from platoon_env.metrics import final_error, iae
-from platoon_env.recording import env_instances, record_batch, record_episode
+from platoon_env.parameters import PlantParameters
+from platoon_env.recording import record_episode, record_seeds
 from platoon_env.reference import MultiSine
 from platoon_env.scenarios import make_scenario
 from platoon_env.uncertainty import get_uncertainty_family
@@ -90,9 +90,8 @@ def batch_final_error(
 ):
     """Final errors (B,) (inf if diverged), peak commanded |u| (B,), saturated share (B,)."""
     sc = make_scenario(scenario, **overrides)
-    env = platoon_v0.parallel_env(scenario=sc, control_period=dt)
     conf = EnvConfig(control_period=dt, horizon=horizon)
-    tr = record_batch(sc, conf, env_instances(env, seeds), MRACPolicy(config, seed=0))
+    tr = record_seeds(sc, seeds, MRACPolicy(config, seed=0), control_period=dt, horizon=horizon)
     window = final_error(tr.time, tr.tracking_error, 5.0)
     # A diverged run has no final window (all NaN): it counts as inf, without nanmax's warning.
     window = np.where(np.isnan(window), np.inf, window)
@@ -178,12 +177,10 @@ def check_consistency(args: Args) -> dict[str, Any]:
         t0 = time.perf_counter()
         ref = cl.solve(horizon, t_eval=grid, method="DOP853", rtol=1e-10, atol=1e-12)
         ref_seconds = time.perf_counter() - t0
-        sc = make_scenario(sc_name)
-        env = platoon_v0.parallel_env(scenario=sc)
         rows = []
         for dt in args.consistency_periods:
-            conf = EnvConfig(control_period=dt, horizon=horizon, u_max=1e6)
-            tr = record_batch(sc, conf, env_instances(env, [0]), MRACPolicy(cfg, seed=0))
+            conf = {"control_period": dt, "horizon": horizon, "u_max": 1e6}
+            tr = record_seeds(sc_name, [0], MRACPolicy(cfg, seed=0), **conf)
             stride = round(0.01 / dt)
             x = tr.states[0, ::stride]
             u = tr.commanded[0, ::stride]

@@ -276,7 +276,7 @@ def bench_batched(args: Args, report: Report) -> None:
 
 def bench_mrac(args: Args, report: Report) -> None:
     try:
-        from baselines.controllers import make_policy
+        from baselines import make_policy
     except ImportError as err:
         report.say(f"mrac: skipped, the MRAC baseline is missing ({err})")
         return

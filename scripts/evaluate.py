@@ -4,11 +4,11 @@ Every policy, learned or not, runs in the env at its control period (``action_re
 the same physical horizon (40 s by default) with the same seeds, and every metric is computed at
 that control period from the recorded trajectory (:mod:`platoon_env.metrics`). A learned agent
 decides every ``decision_period`` control periods (its own, from its ``agent.json``) and holds its
-action in between (:class:`baselines.sb3_policy.SB3Policy`). The default seeds (20000 +) are
+action in between (:class:`baselines.rl.sb3_policy.SB3Policy`). The default seeds (20000 +) are
 never used in training (:mod:`scripts.train` seeds platoon ``b`` with ``seed + b`` for small
 seeds and evaluates on 10000 +).
 
-Policies are registry names (:func:`baselines.controllers.make_policy`): the comparison
+Policies are registry names (:func:`baselines.make_policy`): the comparison
 controllers (``zero``, ``nominal``, ``mrac``, ``oracle``, ...), the shipped agents
 (``ppo-paper``, ``sac-random``, ``residual-ppo-paper``, ...) and ``sb3:<run directory>``. A
 learned agent trained with more neighbour slots than a scenario has (``random``: two; the
@@ -41,8 +41,7 @@ from typing import Any
 import numpy as np
 import tyro
 
-from baselines.env_options import EnvOptions
-from baselines.sb3_adapter import env_kwargs
+from baselines.rl.env_options import EnvOptions, env_kwargs
 from platoon_env.env import PlatoonParallelEnv
 from platoon_env.observations import OWN, SLOT
 from platoon_env.recording import Trajectory, record_episode
@@ -144,7 +143,7 @@ def episode_metrics(trajectory: Trajectory) -> dict[str, float]:
 
 def run_cell(name: str, scenario: str, seeds: list[int], options: EnvOptions) -> Cell:
     """Run policy ``name`` on ``scenario`` for every seed."""
-    from baselines.controllers import make_policy
+    from baselines import make_policy
 
     cell = Cell(name, scenario)
     env_options = EnvOptions.from_dict({**options.to_dict(), "scenario": scenario})
@@ -315,7 +314,7 @@ def plot(cells: list[Cell], summaries: list[dict[str, Any]], args: Args, out: Pa
 
 def write_agent_rows(cells: list[Cell], args: Args, seeds: list[int]) -> None:
     """``agents/<name>/eval.json``: the episodes of each shipped agent in this evaluation."""
-    from baselines.sb3_policy import AGENTS_DIR, shipped_agents
+    from baselines.rl.sb3_policy import AGENTS_DIR, shipped_agents
 
     for name in shipped_agents():
         rows = [row for c in cells if c.policy == name for row in c.rows]

@@ -7,9 +7,9 @@ With no arguments: the ``paper`` scenario with the MRAC baseline (``make_policy(
     python scripts/rollout.py --scenario random --seed 3 --env control_period=0.005 u_max=100
     python scripts/rollout.py --policy mrac --policy-kwargs gamma=0.3 normalized=true
 
-Policies are looked up in the registry of :mod:`baselines.controllers` (``zero``, ``nominal``,
+Policies are looked up in the registry (:func:`baselines.make_policy`): ``zero``, ``nominal``,
 ``oracle``, ``mrac``, ``mrac-paper``, ``mrac-no-nn``, and whatever else is registered, e.g.
-learned agents). ``--env`` takes ``key=value`` overrides of the scenario or of
+learned agents. ``--env`` takes ``key=value`` overrides of the scenario or of
 :class:`~platoon_env.config.EnvConfig` (values are parsed as JSON when they can be: numbers,
 ``true``, lists, objects; otherwise kept as strings). Outputs go to ``--output-dir``:
 ``rollout_<scenario>_<policy>_seed<seed>.png`` and ``.json``.
@@ -30,7 +30,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import tyro
 
-from baselines.controllers import make_policy
+from baselines import make_policy
 from platoon_env import platoon_v0
 from platoon_env.metrics import compute_metrics, error_norm, format_table
 from platoon_env.recording import Trajectory, record_episode
@@ -43,7 +43,7 @@ class Args:
     scenario: str = "paper"
     """A named scenario (platoon_env.scenarios.SCENARIOS)."""
     policy: str = "mrac"
-    """A registered policy name (baselines.controllers.make_policy)."""
+    """A registered policy name (baselines.make_policy)."""
     seed: int = 0
     """Seed of the env reset and of the policy."""
     horizon: float | None = None

@@ -2,7 +2,7 @@
 
 CleanRL style: every setting is a field of :class:`Args` (``tyro`` turns them into flags), one
 seeding block, a run name, TensorBoard logs under ``runs/<run_name>/``, a progress bar. Every
-follower of ``n_platoons`` platoons is one slot of the VecEnv (:mod:`baselines.sb3_adapter`): one
+follower of ``n_platoons`` platoons is one slot of the VecEnv (:mod:`baselines.rl.sb3_adapter`): one
 policy, shared by all followers, trained on all their transitions. Observations and rewards are
 normalised by SB3's ``VecNormalize`` (its statistics are saved with the model and used at
 evaluation). Periodically the agent and the MRAC baseline are run on fixed evaluation seeds and
@@ -40,10 +40,11 @@ import tyro
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
 from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
-from baselines.env_options import EnvOptions
-from baselines.residual import ResidualOptions, resolve_policy
-from baselines.sb3_adapter import PlatoonVecEnv, env_kwargs, make_vec_env
-from baselines.sb3_policy import (
+from baselines import resolve_policy
+from baselines.rl.env_options import EnvOptions, env_kwargs
+from baselines.rl.residual import ResidualOptions
+from baselines.rl.sb3_adapter import PlatoonVecEnv, make_vec_env
+from baselines.rl.sb3_policy import (
     METADATA_FILE,
     MODEL_FILE,
     NORMALIZE_FILE,
@@ -75,8 +76,6 @@ class Args:
     """seed of everything (platoon b of the VecEnv starts from seed + b)"""
     n_platoons: int = 8
     """platoons simulated in parallel (n_platoons * N VecEnv slots)"""
-    backend: Literal["auto", "batched", "parallel"] = "auto"
-    """VecEnv back end: the batched env (fast) or ParallelEnvs"""
     exp_name: str = "train"
     """experiment name (part of the run name)"""
     run_name: str | None = None
@@ -395,7 +394,6 @@ def main(args: Args) -> Path:
         args.env,
         args.n_platoons,
         residual=residual,
-        backend=args.backend,
         termination_penalty=args.termination_penalty,
         reward_scale=args.reward_scale,
         divergence_bound=args.divergence_bound,

@@ -1,7 +1,7 @@
 """Train followers with PPO on Ray RLlib (new API stack), locally or on a Ray cluster.
 
 CleanRL-style: a dataclass of arguments parsed by ``tyro`` (the env flags are the shared
-:class:`baselines.env_options.EnvOptions`, ``--env.scenario``, ``--env.action-repeat``, ... as in
+:class:`baselines.rl.env_options.EnvOptions`, ``--env.scenario``, ``--env.action-repeat``, ... as in
 ``scripts/train.py``), a seeding block, a run name, TensorBoard scalars and a progress bar.
 
 Outputs under ``<output-dir>/<run-name>/``:
@@ -15,8 +15,8 @@ Outputs under ``<output-dir>/<run-name>/``:
 
 Evaluate a checkpoint with the project's tools: its policy name is ``rllib:<path>`` (a run
 directory or a checkpoint), e.g. ``python scripts/evaluate.py --policies mrac
-rllib:runs/<run-name>``; in code :func:`baselines.controllers.make_policy` or
-:func:`baselines.rllib_policy.load_rllib_policy` (a :class:`~baselines.policy.PlatoonPolicy`).
+rllib:runs/<run-name>``; in code :func:`baselines.make_policy` or
+:func:`baselines.rl.rllib_policy.load_rllib_policy` (a :class:`~baselines.policy.PlatoonPolicy`).
 
 On a cluster every node needs this checkout installed (``pip install -e ".[rllib]"``): env
 runners import ``platoon_env`` and ``baselines``.
@@ -46,15 +46,15 @@ from typing import Any, Literal
 import numpy as np
 import tyro
 
-from baselines.env_options import EnvOptions
-from baselines.rllib_env import (
+from baselines.rl.env_options import EnvOptions
+from baselines.rl.rllib_env import (
     ENV_NAME,
     PlatoonMultiAgentEnv,
     multi_agent_setup,
     observation_filter_connector,
     register,
 )
-from baselines.rllib_policy import METADATA_FILE, resolve_checkpoint
+from baselines.rl.rllib_policy import METADATA_FILE, resolve_checkpoint
 
 
 @dataclass

@@ -53,7 +53,7 @@ class _Digest:
 
 
 def _parallel_case(scenario: str, policy_name: str | None) -> _Digest:
-    from baselines.controllers import make_policy
+    from baselines import make_policy
     from platoon_env import platoon_v0
 
     kwargs = dict(LEGACY)
@@ -96,7 +96,7 @@ def _vector_case(
     dtype: Any = np.float64,
     autoreset_mode: str = "SameStep",
 ) -> _Digest:
-    from baselines.controllers import make_policy
+    from baselines import make_policy
     from platoon_env.vector_env import PlatoonVectorEnv
 
     kwargs = dict(LEGACY)

@@ -18,8 +18,8 @@ from gymnasium.error import ResetNeeded
 
 from platoon_env import EnvConfig, platoon_v0
 from platoon_env.config import from_dict
-from platoon_env.dynamics import PlantParameters
 from platoon_env.graph import CommunicationGraph
+from platoon_env.parameters import PlantParameters
 from platoon_env.reference import (
     Constant,
     MultiSine,

@@ -12,7 +12,6 @@ import pytest
 
 from platoon_env import EnvConfig, ObservationLayout, make_scenario, platoon_v0
 from platoon_env.config import from_dict, replace
-from platoon_env.env import split_env_kwargs
 from platoon_env.graph import TOPOLOGIES, CommunicationGraph
 from platoon_env.reference import (
     REFERENCES,
@@ -26,6 +25,7 @@ from platoon_env.reference import (
 )
 from platoon_env.scenarios import SCENARIOS, RandomizationConfig
 from platoon_env.uncertainty import UNCERTAINTY_FAMILIES, get_uncertainty_family, make_forcing
+from platoon_env.vector_env import split_env_kwargs
 
 # Table I of the paper (SPEC section 1): (a1, a2, b1, p0, v0), row 0 the leader.
 TABLE_I = np.array(

@@ -8,13 +8,10 @@ from scipy.linalg import expm
 
 from baselines.continuous import ContinuousMRAC
 from baselines.mrac import PAPER_GAINS, MRACConfig, MRACPolicy, ideal_gains, lyapunov_matrix
-from platoon_env import platoon_v0
-from platoon_env.config import EnvConfig
-from platoon_env.dynamics import PlantParameters
 from platoon_env.graph import CommunicationGraph
-from platoon_env.recording import env_instances, record_batch
+from platoon_env.parameters import PlantParameters
+from platoon_env.recording import record_seeds
 from platoon_env.reference import MultiSine
-from platoon_env.scenarios import make_scenario
 from platoon_env.uncertainty import get_uncertainty_family
 
 A0 = np.array([[0.0, 1.0], [-0.25, -0.5]])
@@ -123,12 +120,10 @@ def test_sampled_policy_converges_to_the_continuous_reference():
         cl = ContinuousMRAC.from_scenario(name, cfg, seed=0)
         grid = np.linspace(0.0, horizon, round(horizon / 0.01) + 1)
         ref = cl.solve(horizon, t_eval=grid, method="DOP853", rtol=1e-10, atol=1e-12)
-        sc = make_scenario(name)
-        env = platoon_v0.parallel_env(scenario=sc)
         diffs = []
         for dt in (0.01, 0.005, 0.0025):
-            conf = EnvConfig(control_period=dt, horizon=horizon, u_max=1e6)
-            tr = record_batch(sc, conf, env_instances(env, [0]), MRACPolicy(cfg, seed=0))
+            conf = {"control_period": dt, "horizon": horizon, "u_max": 1e6}
+            tr = record_seeds(name, [0], MRACPolicy(cfg, seed=0), **conf)
             diffs.append(np.abs(tr.states[0, :: round(0.01 / dt)] - ref.states).max())
         assert diffs[1] < 0.75 * diffs[0] and diffs[2] < 0.75 * diffs[1], (name, diffs)
 

@@ -6,17 +6,15 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from baselines.controllers import (
-    NOMINAL_VEHICLE,
-    NominalPolicy,
-    OraclePolicy,
+from baselines.controllers import NOMINAL_VEHICLE, NominalPolicy, OraclePolicy
+from baselines.mrac import MRACPolicy
+from baselines.policy import PlatoonPolicy, ZeroPolicy
+from baselines.registry import (
     available_policies,
     make_policy,
     register_policy,
     register_policy_prefix,
 )
-from baselines.mrac import MRACPolicy
-from baselines.policy import PlatoonPolicy, ZeroPolicy
 from platoon_env import platoon_v0
 from platoon_env.metrics import final_error, iae
 from platoon_env.recording import record_episode
@@ -42,10 +40,10 @@ def test_registry_names():
 
 
 def test_register_policy_and_prefix(monkeypatch):
-    import baselines.controllers as controllers
+    import baselines.registry as registry
 
-    monkeypatch.setattr(controllers, "_REGISTRY", dict(controllers._REGISTRY))
-    monkeypatch.setattr(controllers, "_PREFIXES", dict(controllers._PREFIXES))
+    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
+    monkeypatch.setattr(registry, "_PREFIXES", dict(registry._PREFIXES))
     register_policy("test-constant", lambda seed=0, value=0.0: _Constant(value), overwrite=True)
     assert make_policy("test-constant", value=0.5).value == 0.5
     with pytest.raises(ValueError, match="already registered"):

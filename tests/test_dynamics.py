@@ -26,8 +26,10 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from platoon_env import platoon_v0
+from platoon_env.dynamics import RK4Integrator
+from platoon_env.engine import PlatoonEngine
+from platoon_env.parameters import stack_plants
 from platoon_env.scenarios import make_scenario
-from platoon_env.simulation import PlatoonBatch
 
 TOLERANCE = 1e-6
 SINE = {"kind": "sine", "amplitude": 1.0, "frequency": 0.2, "offset": 0.5}
@@ -151,40 +153,52 @@ def test_batched_platoons_follow_their_own_trajectories():
     rng = np.random.default_rng(0)
     instances = [scenario.sample(rng) for _ in range(3)]
     config = platoon_v0.parallel_env(scenario=scenario).config
-    batch = PlatoonBatch(scenario, config, instances)
-    alone = [PlatoonBatch(scenario, config, [inst]) for inst in instances]
+
+    def engine(insts):
+        e = PlatoonEngine(scenario, config, len(insts))
+        e.load_instances(np.arange(len(insts)), [i.plant for i in insts], [i.graph for i in insts])
+        return e
+
+    batch = engine(instances)
+    alone = [engine([inst]) for inst in instances]
     for _ in range(200):
         u = rng.uniform(-5, 5, size=(3, batch.n_followers))
-        batch.step(u)
+        batch.advance(u)
         for b, single in enumerate(alone):
-            single.step(u[b : b + 1])
+            single.advance(u[b : b + 1])
             assert np.array_equal(batch.state[b], single.state[0])
             assert np.array_equal(batch.observe()[b], single.observe()[0])
 
 
-@pytest.mark.parametrize("uncertainty", ["sin_tanh", "saturation", "none"])
 @pytest.mark.parametrize("reference", [None, SINE, {"kind": "square", "period": 0.37}])
 @pytest.mark.parametrize("substeps", [1, 3])
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
-def test_small_and_large_batch_steps_agree_bitwise(uncertainty, reference, substeps, dtype):
-    """``step`` (stacked stages for the default family, for small batches) and ``step_inplace``
-    (chunked, for large ones) are the same arithmetic: equal bitwise, state by state; and a view
-    of the state taken before a ``step`` keeps its values."""
-    overrides = {"uncertainty": uncertainty}
-    if reference is not None:
-        overrides["reference"] = reference
+def test_stacked_and_chunked_kernels_agree_bitwise(reference, substeps, dtype):
+    """The two RK4 kernels are the same arithmetic: equal bitwise, state by state (default
+    family; the stacked kernel integrates no other), and the state stays in its buffer."""
+    overrides = {} if reference is None else {"reference": reference}
     scenario = make_scenario("random", **overrides)
     rng = np.random.default_rng(1)
-    instances = [scenario.sample(rng) for _ in range(4)]
+    plant = stack_plants([scenario.sample(rng).plant for _ in range(4)])
     config = platoon_v0.parallel_env(scenario=scenario, substeps=substeps).config
-    small, large = (PlatoonBatch(scenario, config, instances, dtype=dtype) for _ in range(2))
-    a, b = small.integrator, large.integrator
+    a, b = (
+        RK4Integrator(plant, scenario.reference, 0.01, config.substeps, dtype, kernel)
+        for kernel in ("stacked", "chunked")
+    )
+    assert a._stacked and not b._stacked
+    buffer = a._pv
     for k in range(150):
-        u = rng.uniform(-3, 3, size=(4, small.n_followers)).astype(dtype)
-        before = a.p
-        kept = before.copy()
+        u = rng.uniform(-3, 3, size=(4, plant.n_followers)).astype(dtype)
         a.step(u)
-        b.step_inplace(u)
-        assert np.array_equal(before, kept)
+        b.step(u)
         assert np.array_equal(a.p, b.p) and np.array_equal(a.v, b.v), k
+    assert a._pv is buffer
     assert np.isfinite(a.p).all() and np.abs(a.p).max() > 0.1
+
+
+def test_stacked_kernel_refuses_other_families():
+    scenario = make_scenario("random", uncertainty="gaussian")
+    plant = stack_plants([scenario.sample(np.random.default_rng(0)).plant])
+    with pytest.raises(ValueError, match="default uncertainty family"):
+        RK4Integrator(plant, scenario.reference, 0.01, 1, np.float64, "stacked")
+    assert not RK4Integrator(plant, scenario.reference, 0.01)._stacked  # auto: chunked

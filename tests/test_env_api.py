@@ -90,15 +90,40 @@ def strict_warnings(allow: str | None = None):
     assert all(allow in str(w.message) for w in caught), [str(w.message) for w in caught]
 
 
+PROBE = {"options": 1}
+"""What PettingZoo's ``api_test`` and ``parallel_api_test`` pass to ``reset`` to check that it
+takes ``options``. The env rejects unknown reset options (a typo must not be ignored), so these
+two checkers run with exactly this probe dropped (:func:`pettingzoo_probe_dropped`); every other
+check is theirs, unchanged."""
+
+
+@pytest.fixture
+def pettingzoo_probe_dropped(monkeypatch):
+    reset = PlatoonParallelEnv.reset
+
+    def tolerant(self, seed=None, options=None):
+        return reset(self, seed=seed, options=None if options == PROBE else options)
+
+    monkeypatch.setattr(PlatoonParallelEnv, "reset", tolerant)
+
+
+def test_unknown_reset_options_are_errors_the_probe_too():
+    env = platoon_v0.parallel_env()
+    for options in ({"bogus": 1}, PROBE, {"reset_mask": np.ones(1, bool)}):
+        with pytest.raises(ValueError, match="unknown reset option"):
+            env.reset(seed=0, options=options)
+    env.reset(seed=0, options={})  # empty: nothing to reject
+
+
 # -- PettingZoo's checkers ------------------------------------------------------------------------
 @pytest.mark.parametrize("case", CASES, ids=IDS)
-def test_pettingzoo_parallel_api(case):
+def test_pettingzoo_parallel_api(case, pettingzoo_probe_dropped):
     with strict_warnings():
         pzt.parallel_api_test(parallel_factory(case)(), num_cycles=1000)
 
 
 @pytest.mark.parametrize("case", CASES, ids=IDS)
-def test_pettingzoo_aec_api(case):
+def test_pettingzoo_aec_api(case, pettingzoo_probe_dropped):
     with strict_warnings():
         pzt.api_test(aec_factory(case)(), num_cycles=1000)
 
@@ -129,7 +154,7 @@ def test_pettingzoo_render(case):
 
 
 @pytest.mark.parametrize("shift", [None, 5])
-def test_pettingzoo_checkers_variable_size(shift):
+def test_pettingzoo_checkers_variable_size(shift, pettingzoo_probe_dropped):
     """``random-size`` draws N in [4, 8] out of 8 possible agents, so an episode ends with some
     possible agents never present: PettingZoo warns about exactly that, and only that."""
     case = ("random-size", shift, {})

@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 
 from platoon_env import metrics, platoon_v0
-from platoon_env.config import EnvConfig
 from platoon_env.graph import CommunicationGraph
-from platoon_env.recording import env_instances, record_batch, record_episode, sync_errors
+from platoon_env.recording import record_episode, record_seeds, sync_errors
 
 
 def _exp_error(t: np.ndarray, rates: np.ndarray) -> np.ndarray:
@@ -141,9 +140,7 @@ class _ConstantPolicy:
 def test_episode_and_batch_recorders_agree():
     env = platoon_v0.parallel_env(scenario="random", horizon=2.0)
     episode = record_episode(env, _ConstantPolicy(0.01), seed=5)
-    batch = record_batch(
-        env.scenario, env.config, env_instances(env, [5]), _ConstantPolicy(0.01), seed=5
-    )
+    batch = record_seeds(env.scenario, [5], _ConstantPolicy(0.01), policy_seed=5, horizon=2.0)
     assert episode.states.shape == batch.states.shape == (1, 201, 7, 2)
     np.testing.assert_allclose(episode.states, batch.states, rtol=0, atol=1e-12)
     np.testing.assert_allclose(episode.inputs, 0.01 * env.config.u_max)
@@ -162,8 +159,7 @@ def test_divergence_is_marked_and_metrics_follow():
     episode = record_episode(env, _ConstantPolicy(0.0), seed=0)  # open loop: unstable
     assert episode.diverged[0] and episode.end_time[0] < 20.0
     assert episode.states.shape[1] == episode.inputs.shape[1] + 1
-    cfg = EnvConfig(horizon=20.0)
-    batch = record_batch(env.scenario, cfg, env_instances(env, [0, 1]), _ConstantPolicy(0.0))
+    batch = record_seeds(env.scenario, [0, 1], _ConstantPolicy(0.0), horizon=20.0)
     assert batch.diverged.all()
     assert np.isnan(batch.states[:, -1]).all()
     m = metrics.compute_metrics(batch.time, batch.states, batch.inputs, graph=batch.graphs[0])

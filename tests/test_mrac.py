@@ -18,22 +18,20 @@ from baselines.mrac import (
     slot_table,
 )
 from platoon_env import platoon_v0
-from platoon_env.config import EnvConfig
 from platoon_env.graph import CommunicationGraph
 from platoon_env.metrics import final_error
-from platoon_env.recording import env_instances, record_batch, record_episode
+from platoon_env.recording import record_episode, record_seeds
 from platoon_env.scenarios import make_scenario
-from platoon_env.simulation import PlatoonBatch
+from platoon_env.vector_env import PlatoonVectorEnv
 
 A0 = np.array([[0.0, 1.0], [-0.25, -0.5]])
 
 
 def run_batch(scenario, seeds, config=None, horizon=40.0, dt=0.01, policy_seed=0, **overrides):
     sc = make_scenario(scenario, **overrides)
-    env = platoon_v0.parallel_env(scenario=sc, control_period=dt)
-    conf = EnvConfig(control_period=dt, horizon=horizon)
     policy = MRACPolicy(config, seed=0)
-    return record_batch(sc, conf, env_instances(env, seeds), policy, seed=policy_seed), policy
+    tr = record_seeds(sc, seeds, policy, policy_seed, control_period=dt, horizon=horizon)
+    return tr, policy
 
 
 def final(tr):
@@ -171,25 +169,24 @@ def test_batch_equals_single_platoons():
 
 
 def test_partial_reset_restarts_one_platoon():
-    sc = make_scenario("random")
-    env = platoon_v0.parallel_env(scenario=sc)
-    inst = env_instances(env, [7, 7])
-    conf = EnvConfig()
-    batch = PlatoonBatch(sc, conf, inst)
+    venv = PlatoonVectorEnv(2, scenario="random")
+    obs, _ = venv.reset(seed=[7, 7])
     policy = MRACPolicy()
-    policy.reset_platoons(batch.known_parameters(), seed=11)
+    venv.reset_policy(policy, seed=11)
     for _ in range(100):
-        batch.step(policy.act(batch.observe())[..., 0] * conf.u_max)
-    batch.reset(np.array([1]))
-    policy.reset_platoons(batch.known_parameters(), index=np.array([1]), seed=11)
-    fresh = PlatoonBatch(sc, conf, inst[:1])
+        obs = venv.step(policy.act(obs))[0]
+    obs, _ = venv.reset(seed=[None, 7], options={"reset_mask": np.array([False, True])})
+    venv.reset_policy(policy, np.array([False, True]), seed=11)
+    fresh = PlatoonVectorEnv(1, scenario="random")
+    fresh_obs, _ = fresh.reset(seed=7)
     fresh_policy = MRACPolicy()
-    fresh_policy.reset_platoons(fresh.known_parameters(), seed=11)
+    fresh.reset_policy(fresh_policy, seed=11)
     for _ in range(100):
-        batch.step(policy.act(batch.observe())[..., 0] * conf.u_max)
-        fresh.step(fresh_policy.act(fresh.observe())[..., 0] * conf.u_max)
-    np.testing.assert_allclose(batch.state[1], fresh.state[0], rtol=1e-10, atol=1e-10)
-    assert not np.allclose(batch.state[0], batch.state[1])
+        obs = venv.step(policy.act(obs))[0]
+        fresh_obs = fresh.step(fresh_policy.act(fresh_obs))[0]
+    states = venv.vehicle_states()
+    np.testing.assert_allclose(states[1], fresh.vehicle_states()[0], rtol=1e-10, atol=1e-10)
+    assert not np.allclose(states[0], states[1])
 
 
 def test_lost_input_falls_back_to_its_estimator_without_a_jump():

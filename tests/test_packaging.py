@@ -36,6 +36,50 @@ def test_env_package_imports_no_rl_framework() -> None:
     assert out.stdout.strip() == "[]", out.stdout
 
 
+def test_controllers_import_no_rl_framework() -> None:
+    """The baselines package (controllers, registry, learned-agent names) loads no RL library
+    until a learned agent is made."""
+    code = (
+        "import sys\n"
+        "from baselines import available_policies, make_policy\n"
+        "import baselines.rl.env_options, baselines.rl.residual\n"
+        "assert 'ppo-paper' in available_policies() and 'sb3:...' in available_policies()\n"
+        "make_policy('mrac'); make_policy('oracle'); make_policy('nominal')\n"
+        f"print(sorted(m for m in {HEAVY[:-1]!r} if m in sys.modules))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT
+    )
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+_BLOCKER = """
+import importlib.abc, runpy, sys
+from importlib import metadata
+from packaging.utils import canonicalize_name
+allowed = set({allowed!r})
+owners = metadata.packages_distributions()
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        top = name.partition(".")[0]
+        dists = {{canonicalize_name(d) for d in owners.get(top, [])}}
+        if dists and not dists & allowed:
+            raise ModuleNotFoundError(f"No module named {{top!r}} (not installed)")
+        return None
+sys.meta_path.insert(0, Block())
+sys.argv = {argv!r}
+runpy.run_path({script!r}, run_name="__main__")
+"""
+
+
+def _run_with_only(extras: set[str], script: str, argv: list[str]):
+    """Run a script with imports of anything ``pip install -e .[extras]`` would not bring
+    blocked (a fresh machine with only those installed)."""
+    allowed = sorted(_installed_closure(extras))
+    code = _BLOCKER.format(allowed=allowed, argv=[script, *argv], script=str(ROOT / script))
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+
+
 @pytest.mark.parametrize("module", ["platoon_env", "baselines"])
 def test_package_is_installed_from_this_checkout(module: str) -> None:
     mod = __import__(module)
@@ -88,29 +132,25 @@ def _installed_closure(extras: set[str]) -> set[str]:
 def test_readme_main_job_runs_with_only_what_its_install_command_installs(tmp_path) -> None:
     """The quick start on a fresh machine: imports of anything its ``pip install`` would not
     bring are blocked, then the real ``scripts/rollout.py`` runs (a short horizon)."""
-    allowed = sorted(_installed_closure(_quick_start_extras()))
-    code = f"""
-import importlib.abc, runpy, sys
-from importlib import metadata
-from packaging.utils import canonicalize_name
-allowed = set({allowed!r})
-owners = metadata.packages_distributions()
-class Block(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        top = name.partition(".")[0]
-        dists = {{canonicalize_name(d) for d in owners.get(top, [])}}
-        if dists and not dists & allowed:
-            raise ModuleNotFoundError(f"No module named {{top!r}} (not in the quick start)")
-        return None
-sys.meta_path.insert(0, Block())
-sys.argv = ["rollout.py", "--horizon", "2", "--output-dir", {str(tmp_path)!r}]
-runpy.run_path({str(ROOT / "scripts" / "rollout.py")!r}, run_name="__main__")
-"""
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    extras = _quick_start_extras()
+    argv = ["--horizon", "2", "--output-dir", str(tmp_path)]
+    out = _run_with_only(extras, "scripts/rollout.py", argv)
     assert out.returncode == 0, out.stderr[-2000:]
     written = list(tmp_path.glob("rollout_*.json")) + list(tmp_path.glob("rollout_*.png"))
     assert len(written) == 2, written
+    allowed = _installed_closure(extras)
     assert "torch" not in allowed and "stable-baselines3" not in allowed
+
+
+def test_evaluating_the_baseline_needs_no_rl_framework(tmp_path) -> None:
+    """``scripts/evaluate.py`` of the controllers runs with only the env's and the scripts'
+    dependencies (no torch, stable-baselines3 or Ray)."""
+    argv = ["--policies", "mrac", "oracle", "--scenarios", "paper", "--n-seeds", "1"]
+    argv += ["--env.horizon", "1", "--output-dir", str(tmp_path), "--no-plots"]
+    out = _run_with_only({"scripts"}, "scripts/evaluate.py", argv)
+    assert out.returncode == 0, out.stderr[-2000:]
+    table = (tmp_path / "table.md").read_text()
+    assert "| mrac |" in table and "| oracle |" in table
 
 
 def test_readme_python_examples_run() -> None:

@@ -5,15 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from baselines.env_options import EnvOptions
 from baselines.mrac import MRACPolicy
 from baselines.policy import ZeroPolicy
-from baselines.residual import ResidualOptions, ResidualParallelEnv
-from baselines.sb3_adapter import batched_env_available, make_vec_env
+from baselines.rl.env_options import EnvOptions
+from baselines.rl.residual import ResidualOptions, ResidualParallelEnv
+from baselines.rl.sb3_adapter import make_vec_env
 from platoon_env import PlatoonParallelEnv
 from platoon_env.recording import record_episode
-
-BACKENDS = ["parallel", "batched"] if batched_env_available() else ["parallel"]
 
 
 def test_zero_base_with_full_authority_is_the_env_with_action_repeat():
@@ -89,10 +87,9 @@ def test_wrapper_needs_action_repeat_one_and_finite_residuals():
         wrapped.step({a: np.array([np.nan]) for a in wrapped.agents})
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_residual_vec_env_runs_mrac_inside(backend):
+def test_residual_vec_env_runs_mrac_inside():
     options = EnvOptions(scenario="paper", action_repeat=5, horizon=0.5)
-    venv = make_vec_env(options, 2, residual=ResidualOptions(u_max=5.0), backend=backend)
+    venv = make_vec_env(options, 2, residual=ResidualOptions(u_max=5.0))
     venv.seed(0)
     venv.reset()
     total = np.zeros(venv.num_envs)
@@ -109,7 +106,7 @@ def test_residual_vec_env_runs_mrac_inside(backend):
 
 def test_batched_residual_matches_parallel_residual_across_resets():
     """Both front ends agree episode by episode (base reseeded per episode, see base_seed)."""
-    from baselines.residual import ResidualVectorEnv
+    from baselines.rl.residual import ResidualVectorEnv
     from platoon_env.vector_env import PlatoonVectorEnv
 
     k, horizon = 3, 0.12  # 4 decisions per episode

@@ -25,8 +25,8 @@ import tyro  # noqa: E402
 from ray.rllib.env.env_context import EnvContext  # noqa: E402
 from ray.rllib.env.multi_agent_env import MultiAgentEnv  # noqa: E402
 
-from baselines.env_options import EnvOptions  # noqa: E402
-from baselines.rllib_env import (  # noqa: E402
+from baselines.rl.env_options import EnvOptions  # noqa: E402
+from baselines.rl.rllib_env import (  # noqa: E402
     SHARED_POLICY,
     PlatoonMultiAgentEnv,
     check_rllib_env,
@@ -35,7 +35,7 @@ from baselines.rllib_env import (  # noqa: E402
     per_vehicle_mapping,
     shared_policy_mapping,
 )
-from baselines.rllib_policy import (  # noqa: E402
+from baselines.rl.rllib_policy import (  # noqa: E402
     RLlibPolicy,
     load_rllib_policy,
     make_rllib_policy,
@@ -334,7 +334,7 @@ def test_policy_is_batched_greedy_and_checks_its_input(shared_run):
 
 
 def test_checkpoint_registers_with_the_policy_registry(shared_run):
-    controllers = pytest.importorskip("baselines.controllers")
+    controllers = pytest.importorskip("baselines.registry")
     _, summary = shared_run
     name = register_rllib_policy(summary["run_dir"])
     assert name == f"rllib:{summary['run_dir']}" and name in controllers.available_policies()

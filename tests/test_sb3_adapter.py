@@ -6,13 +6,11 @@ import numpy as np
 import pytest
 from stable_baselines3.common.vec_env import DummyVecEnv, VecCheckNan, VecMonitor, VecNormalize
 
-from baselines.env_options import EnvOptions
-from baselines.sb3_adapter import PlatoonVecEnv, batched_env_available, make_vec_env
-from platoon_env import PlatoonParallelEnv
+from baselines.rl.env_options import EnvOptions
+from baselines.rl.sb3_adapter import PlatoonVecEnv, make_vec_env
+from platoon_env import PlatoonVectorEnv
 from platoon_env.centralized_env import PlatoonCentralizedEnv
 from platoon_env.scenarios import PAPER_TABLE, ScenarioConfig, VehicleTable
-
-BACKENDS = ["parallel", "batched"] if batched_env_available() else ["parallel"]
 
 SHORT = EnvOptions(scenario="paper", action_repeat=5, horizon=0.3)  # 6 steps per episode
 
@@ -39,9 +37,8 @@ def _same(a, b) -> bool:
     return np.array_equal(np.asarray(a), np.asarray(b))
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_shapes_dtypes_and_spaces(backend):
-    venv = make_vec_env(SHORT, 3, backend=backend)
+def test_shapes_dtypes_and_spaces():
+    venv = make_vec_env(SHORT, 3)
     assert venv.num_envs == 3 * 6
     assert venv.observation_space.shape == (14,)
     assert venv.action_space.shape == (1,)
@@ -61,11 +58,10 @@ def test_shapes_dtypes_and_spaces(backend):
     assert all(venv.observation_space.contains(o) for o in obs)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_agent_ordering_matches_independent_parallel_envs(backend):
+def test_agent_ordering_matches_independent_parallel_envs():
     """Slot k is follower k % N + 1 of platoon k // N; platoon b is ParallelEnv(seed + b)."""
     options = EnvOptions(scenario="random", action_repeat=3, horizon=0.12)  # 4 steps
-    venv = make_vec_env(options, 3, backend=backend)
+    venv = make_vec_env(options, 3)
     assert venv.slot_agents[:7] == [(0, f"follower_{i}") for i in range(1, 7)] + [(1, "follower_1")]
     refs = [options.parallel_env() for _ in range(3)]
     seed = 40
@@ -96,9 +92,8 @@ def test_agent_ordering_matches_independent_parallel_envs(backend):
                 ref_obs[b], _ = env.reset()
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_auto_reset_on_truncation(backend):
-    venv = make_vec_env(SHORT, 2, backend=backend)
+def test_auto_reset_on_truncation():
+    venv = make_vec_env(SHORT, 2)
     venv.seed(3)
     first = venv.reset()
     for step in range(6):
@@ -113,10 +108,9 @@ def test_auto_reset_on_truncation(backend):
     assert not done.any() and "terminal_observation" not in infos[0]
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_auto_reset_on_divergence_is_a_termination(backend):
+def test_auto_reset_on_divergence_is_a_termination():
     options = EnvOptions(scenario="paper", action_repeat=5, horizon=40.0)
-    venv = make_vec_env(options, 2, backend=backend, divergence_bound=3.0)
+    venv = make_vec_env(options, 2, divergence_bound=3.0)
     venv.seed(0)
     venv.reset()
     for _ in range(400):
@@ -135,20 +129,19 @@ def test_auto_reset_on_divergence_is_a_termination(backend):
     assert venv.observation_space.contains(infos[k]["terminal_observation"])
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_seeding_same_seed_same_rollout(backend):
+def test_seeding_same_seed_same_rollout():
     options = EnvOptions(scenario="random", action_repeat=4, horizon=0.2)  # 5 steps
-    venv = make_vec_env(options, 2, backend=backend)
+    venv = make_vec_env(options, 2)
     a = _rollout(venv, seed=7, steps=12)
     b = _rollout(venv, seed=7, steps=12)
-    c = _rollout(make_vec_env(options, 2, backend=backend), seed=7, steps=12)
+    c = _rollout(make_vec_env(options, 2), seed=7, steps=12)
     d = _rollout(venv, seed=8, steps=12)
     assert _same(a, b) and _same(a, c)
     assert not np.array_equal(a[0], d[0])
 
 
 def test_seed_returns_platoon_seeds_per_slot():
-    venv = make_vec_env(SHORT, 3, backend="parallel")
+    venv = make_vec_env(SHORT, 3)
     seeds = venv.seed(100)
     assert seeds == [100] * 6 + [101] * 6 + [102] * 6
     venv.reset()
@@ -172,7 +165,7 @@ def test_matches_sb3_dummy_vec_env_semantics():
     terminal_observation, TimeLimit.truncated, seeding)."""
     scenario = _one_follower_scenario()
     kwargs = {"scenario": scenario, "action_repeat": 5, "horizon": 0.25, "divergence_bound": 5.0}
-    ours = PlatoonVecEnv([PlatoonParallelEnv(**kwargs) for _ in range(3)])
+    ours = PlatoonVecEnv(PlatoonVectorEnv(3, **kwargs))
     theirs = DummyVecEnv([lambda: PlatoonCentralizedEnv(**kwargs) for _ in range(3)])
     ours.seed(5)
     theirs.seed(5)
@@ -195,12 +188,11 @@ def test_matches_sb3_dummy_vec_env_semantics():
     assert n_done > 0
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_sb3_wrappers_and_algorithms_run_with_seed(backend):
+def test_sb3_wrappers_and_algorithms_run_with_seed():
     """VecMonitor, VecNormalize, VecCheckNan and PPO/SAC(seed=...) (SuperSuit fails here)."""
     from stable_baselines3 import PPO, SAC
 
-    venv = make_vec_env(SHORT, 2, backend=backend)
+    venv = make_vec_env(SHORT, 2)
     env = VecCheckNan(VecNormalize(VecMonitor(venv)), raise_exception=True)
     model = PPO("MlpPolicy", env, seed=3, n_steps=8, batch_size=48, n_epochs=1, device="cpu")
     model.learn(200)
@@ -211,12 +203,11 @@ def test_sb3_wrappers_and_algorithms_run_with_seed(backend):
     model.learn(120)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_ppo_with_same_seed_is_reproducible(backend):
+def test_ppo_with_same_seed_is_reproducible():
     from stable_baselines3 import PPO
 
     def train():
-        env = VecNormalize(VecMonitor(make_vec_env(SHORT, 2, backend=backend)))
+        env = VecNormalize(VecMonitor(make_vec_env(SHORT, 2)))
         model = PPO("MlpPolicy", env, seed=11, n_steps=8, batch_size=48, n_epochs=1, device="cpu")
         model.learn(192)
         return np.concatenate([p.detach().numpy().ravel() for p in model.policy.parameters()])
@@ -225,19 +216,21 @@ def test_ppo_with_same_seed_is_reproducible(backend):
 
 
 def test_attribute_access_per_slot():
-    venv = make_vec_env(SHORT, 2, backend="parallel")
+    """Every slot's env is the one batched env: attributes read per slot, set once."""
+    venv = make_vec_env(SHORT, 2)
     assert venv.get_attr("max_cycles") == [6] * 12
     assert venv.get_attr("render_mode", indices=[0, 7]) == [None, None]
     venv.set_attr("max_cycles", 3, indices=[7])
-    assert venv.get_attr("max_cycles") == [6] * 6 + [3] * 6
-    calls = venv.env_method("state", indices=[0, 1, 6])
-    assert len(calls) == 3 and calls[0] is calls[1]  # one call per platoon
+    assert venv.get_attr("max_cycles") == [3] * 12
+    calls = venv.env_method("vehicle_states", indices=[0, 1, 6])
+    assert len(calls) == 3 and calls[0] is calls[1] is calls[2]  # one call for all slots
+    assert calls[0].shape == (2, 7, 2)
     assert venv.env_is_wrapped(VecMonitor) == [False] * 12
 
 
 def test_varying_platoon_size_is_a_value_error():
-    with pytest.raises(ValueError, match="fixed platoon size"):
-        venv = make_vec_env(EnvOptions(scenario="random-size", horizon=1.0), 4, backend="parallel")
+    with pytest.raises(ValueError, match="fixed size"):
+        venv = make_vec_env(EnvOptions(scenario="random-size", horizon=1.0), 4)
         venv.seed(0)
         venv.reset()
 
@@ -245,9 +238,7 @@ def test_varying_platoon_size_is_a_value_error():
 def test_bad_arguments_are_value_errors():
     with pytest.raises(ValueError, match="n_platoons"):
         make_vec_env(SHORT, 0)
-    with pytest.raises(ValueError, match="backend"):
-        make_vec_env(SHORT, 1, backend="fast")
-    venv = make_vec_env(SHORT, 1, backend="parallel")
+    venv = make_vec_env(SHORT, 1)
     venv.seed(0)
     venv.reset()
     with pytest.raises(ValueError, match="not finite"):

@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 from stable_baselines3 import PPO
 
-from baselines.env_options import EnvOptions
-from baselines.sb3_adapter import make_vec_env
-from baselines.sb3_policy import AgentMetadata, SB3Policy
+from baselines.rl.env_options import EnvOptions
+from baselines.rl.sb3_adapter import make_vec_env
+from baselines.rl.sb3_policy import AgentMetadata, SB3Policy
 from platoon_env import PlatoonParallelEnv
 from platoon_env.recording import record_episode
 
 
 def _model_and_policy(options: EnvOptions, residual=None):
-    venv = make_vec_env(options, 1, residual=residual, backend="parallel")
+    venv = make_vec_env(options, 1, residual=residual)
     model = PPO("MlpPolicy", venv, seed=0, n_steps=8, batch_size=8, device="cpu")
     dim = venv.observation_space.shape[0]
     rng = np.random.default_rng(0)

@@ -17,7 +17,7 @@ import json
 import numpy as np
 import pytest
 
-from baselines.sb3_policy import AGENTS_DIR, METADATA_FILE, shipped_agents
+from baselines.rl.sb3_policy import AGENTS_DIR, METADATA_FILE, shipped_agents
 
 EXPECTED = ("ppo-paper", "sac-paper", "residual-ppo-paper", "ppo-random", "sac-random")
 RTOL = 1e-3
@@ -48,7 +48,7 @@ def test_agent_files_are_complete_and_small(name):
 
 @pytest.mark.parametrize("name", EXPECTED)
 def test_agent_loads_by_name(name):
-    from baselines.controllers import make_policy
+    from baselines import make_policy
 
     policy = make_policy(name)
     meta = json.loads((AGENTS_DIR / name / METADATA_FILE).read_text())
@@ -66,7 +66,7 @@ def test_agent_reproduces_its_table_row(name):
         from evaluate import run_cell
     finally:
         sys.path.pop(0)
-    from baselines.env_options import EnvOptions
+    from baselines.rl.env_options import EnvOptions
 
     recorded = json.loads((AGENTS_DIR / name / "eval.json").read_text())
     scenario = json.loads((AGENTS_DIR / name / METADATA_FILE).read_text())["env"]["scenario"]

@@ -74,7 +74,7 @@ def test_train_writes_a_loadable_agent(trained, name):
         for key in ("agent_return", "agent_tracking_iae", "baseline_return"):
             assert math.isfinite(row[key]), (key, row)
 
-    from baselines.controllers import make_policy
+    from baselines import make_policy
 
     policy = make_policy(f"sb3:{run}")
     assert policy.decision_period == 5

@@ -5,9 +5,9 @@
   reset masks are bitwise equal for the same actions, across auto-resets (short horizons, and
   divergence with large actions), for several B, fixed and randomized scenarios, communication
   losses, and both auto-reset modes.
-* The engine (:class:`WidePlatoonBatch`) equals :class:`PlatoonBatch` bitwise on what the env
-  tests do not reach: other uncertainty families, a time-varying reference, sub-steps, action
-  repeat, and the read-outs.
+* The engine's large-batch forms equal its small-batch forms bitwise on what the env tests do not
+  reach: other uncertainty families, a time-varying reference, sub-steps, action repeat, and
+  the read-outs.
 * float32 stays within a measured tolerance of float64 over 40 s closed-loop episodes.
 * The batched MRAC closed loop reproduces the single-env baseline run, per-platoon policy resets
   included.
@@ -26,20 +26,25 @@ from pathlib import Path
 import numpy as np
 import pytest
 from gymnasium.error import ResetNeeded
+from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode
 
-from baselines.controllers import make_policy
-from platoon_env import platoon_v0, vector_env
+from baselines import make_policy
+from platoon_env import platoon_v0
 from platoon_env.config import EnvConfig
-from platoon_env.dynamics import PlantParameters
+from platoon_env.engine import PlatoonEngine
 from platoon_env.graph import CommunicationGraph
-from platoon_env.scenarios import PlatoonInstance, ScenarioConfig, make_scenario
-from platoon_env.simulation import PlatoonBatch, WidePlatoonBatch
+from platoon_env.parameters import PlantParameters
+from platoon_env.scenarios import PlatoonInstance, make_scenario
 from platoon_env.vector_env import PlatoonVectorEnv
 
 
-def _joint(obs_dict: dict) -> np.ndarray:
-    return np.stack(list(obs_dict.values()))
+def _joint(obs_dict: dict, n: int | None = None) -> np.ndarray:
+    """A dict's values stacked, zero-padded to ``n`` rows (a batch pads smaller platoons)."""
+    x = np.stack(list(obs_dict.values()))
+    if n is None or n == x.shape[0]:
+        return x
+    return np.concatenate([x, np.zeros((n - x.shape[0], *x.shape[1:]), x.dtype)])
 
 
 def _bitwise(a: np.ndarray, b: np.ndarray, what: str) -> None:
@@ -57,12 +62,13 @@ def compare_with_parallel_envs(
     venv = PlatoonVectorEnv(b, scenario=scenario, autoreset_mode=mode, **kwargs)
     envs = [platoon_v0.parallel_env(scenario=scenario, **kwargs) for _ in range(b)]
     obs, info = venv.reset(seed=seed)
+    n = venv.n_agents
     for k, env in enumerate(envs):
         o, i = env.reset(seed=seed + k)
-        _bitwise(obs[k], _joint(o), f"reset obs {k}")
-        _bitwise(info["tracking_error"][k], np.stack([x["tracking_error"] for x in i.values()]), "")
+        _bitwise(obs[k], _joint(o, n), f"reset obs {k}")
+        error = np.stack([x["tracking_error"] for x in i.values()])
+        _bitwise(info["tracking_error"][k], _joint(dict(enumerate(error)), n), "")
     rng = np.random.default_rng(5)
-    n = venv.n_agents
     counts = {"terminated": 0, "truncated": 0}
     pending = [False] * b
     for t in range(steps):
@@ -74,32 +80,34 @@ def compare_with_parallel_envs(
             if pending[k]:  # NEXT_STEP: this step resets platoon k, its action is ignored
                 o, i = env.reset()
                 pending[k] = False
-                _bitwise(obs[k], _joint(o), f"{where}: next-step reset obs")
+                _bitwise(obs[k], _joint(o, n), f"{where}: next-step reset obs")
                 assert info["reset_mask"][k] and not term[k] and not trunc[k]
                 assert (rewards[k] == 0).all()
                 continue
             o, r, te, tr, i = env.step({a: actions[k, j] for j, a in enumerate(env.agents)})
-            _bitwise(rewards[k], np.array(list(r.values())), f"{where}: rewards")
+            _bitwise(rewards[k], _joint(dict(enumerate(r.values())), n), f"{where}: rewards")
             assert term[k] == te["follower_1"] and trunc[k] == tr["follower_1"], where
-            error = np.stack([x["tracking_error"] for x in i.values()])
-            _bitwise(
-                info["applied_input"][k], np.array([x["applied_input"] for x in i.values()]), ""
-            )
+            error = _joint(dict(enumerate(x["tracking_error"] for x in i.values())), n)
+            applied = np.array([x["applied_input"] for x in i.values()])
+            _bitwise(info["applied_input"][k], _joint(dict(enumerate(applied)), n), where)
             ended = te["follower_1"] or tr["follower_1"]
             if ended:
                 counts["terminated" if te["follower_1"] else "truncated"] += 1
             if ended and mode == "SameStep":
                 assert info["_final_obs"][k] and info["reset_mask"][k], where
-                _bitwise(info["final_obs"][k], _joint(o), f"{where}: final obs")
+                _bitwise(info["final_obs"][k], _joint(o, n), f"{where}: final obs")
                 _bitwise(info["final_info"]["tracking_error"][k], error, f"{where}: final error")
                 o, i = env.reset()  # the auto-reset: no seed, the platoon's generator goes on
-                _bitwise(obs[k], _joint(o), f"{where}: first obs of the next episode")
-                error = np.stack([x["tracking_error"] for x in i.values()])
+                _bitwise(obs[k], _joint(o, n), f"{where}: first obs of the next episode")
+                error = _joint(dict(enumerate(x["tracking_error"] for x in i.values())), n)
             else:
                 assert not info["reset_mask"][k], where
-                _bitwise(obs[k], _joint(o), f"{where}: obs")
+                _bitwise(obs[k], _joint(o, n), f"{where}: obs")
                 pending[k] = ended and mode == "NextStep"
             _bitwise(info["tracking_error"][k], error, f"{where}: tracking error")
+            if venv.variable_size:  # the followers of the episode the returned obs belongs to
+                followers = len(env.agents) if env.agents else len(o)
+                assert info["active"][k].sum() == followers, where
     return counts
 
 
@@ -112,6 +120,8 @@ def compare_with_parallel_envs(
         (3, "paper-comm-loss", 120, 1.0, {"max_cycles": 50, "divergence_bound": 5.0}),
         (4, "paper-dag", 60, 1.0, {"divergence_bound": 2.0}),
         (5, "random", 60, 1.0, {"comm_loss_prob": 0.4, "inputs_communicated": False}),
+        (6, "random-size", 120, 1.0, {"max_cycles": 30, "divergence_bound": 3.0}),
+        (4, "random-size", 60, 1.0, {"comm_loss_prob": 0.3, "max_cycles": 20}),
     ],
 )
 def test_platoons_equal_parallel_envs_bitwise(b, scenario, steps, scale, kwargs):
@@ -171,6 +181,34 @@ def test_divergence_to_overflow_keeps_rewards_finite_and_obs_in_space():
 
 
 # -- the engine ------------------------------------------------------------------------------
+def _engines(sc, cfg, instances, keys, dtype):
+    """One engine of every platoon in the large-batch forms, and one small engine per
+    platoon (the ParallelEnv's forms)."""
+    wide = PlatoonEngine(sc, cfg, len(instances), dtype, kernel="chunked")
+    wide.load_instances(
+        np.arange(len(instances)), [i.plant for i in instances], [i.graph for i in instances], keys
+    )
+    singles = []
+    for inst, key in zip(instances, keys):
+        single = PlatoonEngine(sc, cfg, 1, dtype, kernel="stacked")
+        single.load_instances(np.array([0]), [inst.plant], [inst.graph], np.array([key]))
+        singles.append(single)
+    return wide, singles
+
+
+def _same_platoons(wide, singles, reward, diverged, t):
+    obs = wide.observe()
+    for k, single in enumerate(singles):
+        r, d = single.advance(wide.last_input[k : k + 1])
+        _bitwise(reward[k], r[0], f"reward {t} {k}")
+        _bitwise(diverged[k], d[0], f"diverged {t} {k}")
+        _bitwise(obs[k], single.observe()[0], f"obs {t} {k}")
+        _bitwise(wide.sync_error()[k], single.sync_error()[0], "sync error")
+        _bitwise(wide.tracking_error()[k], single.tracking_error()[0], "tracking error")
+        _bitwise(wide.state[k], single.state[0], "state")
+        _bitwise(wide.time[k], single.time[0], "time")
+
+
 @pytest.mark.parametrize(
     ("scenario", "changes", "config", "dtype"),
     [
@@ -179,39 +217,33 @@ def test_divergence_to_overflow_keeps_rewards_finite_and_obs_in_space():
         ("random", {"reference": {"kind": "sine"}}, {"action_repeat": 3}, np.float64),
         ("random", {"reference": {"kind": "square"}, "comm_loss_prob": 0.3}, {}, np.float64),
         ("random", {}, {"action_repeat": 2}, np.float32),
+        ("random-size", {}, {}, np.float64),
     ],
 )
-def test_wide_batch_equals_platoon_batch(scenario, changes, config, dtype):
+def test_large_batch_forms_equal_small_batch_forms(scenario, changes, config, dtype):
+    """The engine's two forms (chunked RK4 kernel, shared leader trajectory, long-loop
+    read-outs; stacked kernel, leaders integrated, short loops) on what the env tests do not
+    reach: other uncertainty families, a time-varying reference, sub-steps, action repeat,
+    losses, platoons of drawn sizes, platoons replaced mid-run."""
     sc = make_scenario(scenario, **changes)
     cfg = EnvConfig(**config)
     rng = np.random.default_rng(2)
     instances = [sc.sample(rng) for _ in range(5)]
     keys = rng.integers(0, 2**63, dtype=np.uint64, size=5)
-    singles = [PlatoonBatch(sc, cfg, [inst], dtype=dtype) for inst in instances]
-    for single, key in zip(singles, keys):
-        single.reset(loss_keys=np.array([key], dtype=np.uint64))
-    wide = WidePlatoonBatch(sc, cfg, instances, dtype=dtype)
-    wide.reset(loss_keys=keys)
+    wide, singles = _engines(sc, cfg, instances, keys, dtype)
+    assert wide.integrator.kernel == "chunked" and not wide.small_batch
     for t in range(60):
         u = (rng.uniform(-1, 1, size=(5, wide.n_followers)) * 10).astype(dtype)
+        u *= wide.active  # the padding of a smaller platoon stays at rest
         if t == 30:  # replace two platoons mid-run, as an auto-reset does
             fresh = [sc.sample(rng) for _ in range(2)]
-            wide.load(fresh, np.array([1, 3]), keys[[1, 3]])
+            wide.load_instances(
+                np.array([1, 3]), [f.plant for f in fresh], [f.graph for f in fresh], keys[[1, 3]]
+            )
             for k, inst in zip((1, 3), fresh):
-                singles[k] = PlatoonBatch(sc, cfg, [inst], dtype=dtype)
-                singles[k].reset(loss_keys=keys[[k]])
-        reward, largest = wide.step(u)
-        obs = wide.observe()
-        for k, single in enumerate(singles):
-            r, big = single.step(u[k : k + 1])
-            _bitwise(reward[k], r[0], f"reward {t} {k}")
-            _bitwise(largest[k], big[0], f"largest {t} {k}")
-            _bitwise(obs[k], single.observe()[0], f"obs {t} {k}")
-            _bitwise(wide.sync_error()[k], single.sync_error()[0], "sync error")
-            _bitwise(wide.tracking_error()[k], single.tracking_error()[0], "tracking error")
-            _bitwise(wide.state[k], single.state[0], "state")
-            _bitwise(wide.last_input[k], single.last_input[0], "last input")
-            _bitwise(wide.time[k], single.time[0], "time")
+                singles[k] = _engines(sc, cfg, [inst], keys[[k]], dtype)[1][0]
+        reward, diverged = wide.advance(u)
+        _same_platoons(wide, singles, reward, diverged, t)
     known, one = wide.known_parameters(), singles[2].known_parameters()
     _bitwise(known.b1[2], one.b1[0], "known b1")
     assert known.layout == one.layout and known.u_max == one.u_max
@@ -229,10 +261,10 @@ def _with(instance, leader_x0=None, graph=None):
     )
 
 
-def test_wide_batch_mixed_leaders_and_weighted_graphs():
+def test_large_batch_forms_mixed_leaders_and_weighted_graphs():
     """Platoons with different leaders (no shared leader trajectory), a weighted graph (no
     unit-weight shortcut), and a load that brings a different leader into a batch that had a
-    shared one: still bitwise equal to PlatoonBatch."""
+    shared one: still bitwise equal to the small-batch forms."""
     sc = make_scenario("paper-dag")
     cfg = EnvConfig()
     base = sc.sample(np.random.default_rng(0))
@@ -243,45 +275,40 @@ def test_wide_batch_mixed_leaders_and_weighted_graphs():
         [base, _with(base, leader_x0=(0.5, 0.0)), _with(base, graph=weighted)],
         [base, base, base],
     ):
-        instances = list(first)
         keys = np.arange(3, dtype=np.uint64)
-        wide = WidePlatoonBatch(sc, cfg, instances)
-        wide.reset(loss_keys=keys)
+        wide, singles = _engines(sc, cfg, list(first), keys, np.float64)
         shared = first[1] is base
         assert (wide._leader is not None) == shared and wide._all_unit == shared  # the paths
-        singles = []
-        for inst, key in zip(instances, keys):
-            singles.append(PlatoonBatch(sc, cfg, [inst]))
-            singles[-1].reset(loss_keys=np.array([key]))
         rng = np.random.default_rng(1)
         for t in range(40):
             if t == 20:
                 fresh = _with(base, leader_x0=(-1.0, 2.0), graph=weighted)
-                wide.load([fresh], np.array([0]), keys[[0]])
+                wide.load_instances(np.array([0]), [fresh.plant], [fresh.graph], keys[[0]])
                 assert wide._leader is None and not wide._all_unit
-                singles[0] = PlatoonBatch(sc, cfg, [fresh])
-                singles[0].reset(loss_keys=keys[[0]])
-            u = rng.uniform(-5, 5, size=(3, 6))
-            reward, _ = wide.step(u)
-            obs = wide.observe()
-            for k, single in enumerate(singles):
-                r, _ = single.step(u[k : k + 1])
-                _bitwise(reward[k], r[0], f"reward {t} {k}")
-                _bitwise(obs[k], single.observe()[0], f"obs {t} {k}")
-                _bitwise(wide.state[k], single.state[0], f"state {t} {k}")
+                singles[0] = _engines(sc, cfg, [fresh], keys[[0]], np.float64)[1][0]
+            reward, diverged = wide.advance(rng.uniform(-5, 5, size=(3, 6)))
+            _same_platoons(wide, singles, reward, diverged, t)
 
 
-def test_wide_batch_pickles_mid_run():
+def test_engine_pickles_mid_run():
     sc = make_scenario("random", comm_loss_prob=0.2)
     rng = np.random.default_rng(0)
-    wide = WidePlatoonBatch(sc, EnvConfig(), [sc.sample(rng) for _ in range(3)])
-    wide.reset(loss_keys=np.arange(3, dtype=np.uint64))
-    u = rng.uniform(-5, 5, size=(3, 6))
-    wide.advance(u)
-    copy = pickle.loads(pickle.dumps(wide))
-    for _ in range(5):
-        _bitwise(wide.advance(u)[0], copy.advance(u)[0], "reward after unpickling")
-        _bitwise(wide.observe(), copy.observe(), "obs after unpickling")
+    instances = [sc.sample(rng) for _ in range(3)]
+    for kernel in ("stacked", "chunked"):
+        engine = PlatoonEngine(sc, EnvConfig(), 3, kernel=kernel)
+        engine.load_instances(
+            np.arange(3),
+            [i.plant for i in instances],
+            [i.graph for i in instances],
+            np.arange(3, dtype=np.uint64),
+        )
+        u = rng.uniform(-5, 5, size=(3, 6))
+        engine.advance(u)
+        copy = pickle.loads(pickle.dumps(engine))
+        for _ in range(5):
+            _bitwise(engine.advance(u)[0], copy.advance(u)[0], "reward after unpickling")
+            _bitwise(engine.observe(), copy.observe(), "obs after unpickling")
+            _bitwise(engine.state, copy.state, "state after unpickling")
 
 
 @pytest.mark.parametrize(
@@ -291,47 +318,26 @@ def test_wide_batch_pickles_mid_run():
         {"inputs_communicated": False, "comm_loss_prob": 0.2},
         {"topologies": ("random",), "max_in_degree": 3},
         {"n_followers": 9, "topologies": ("chain", "random", "star")},
+        {"n_followers": (2, 7)},
     ],
 )
-def test_fast_random_draws_equal_scenario_sample(changes):
-    """The batched env draws randomized platoons without building objects; they are the
-    platoons ScenarioConfig.sample draws from the same generator, which is left in the same
-    state (the env checks this itself at construction and falls back to sample() if not)."""
+def test_platoon_b_is_the_scenario_sample_of_its_generator(changes):
+    """Platoon ``b`` of ``reset(seed=s)`` is ``ScenarioConfig.sample`` of the generator
+    ``seeding.np_random(s + b)`` after its loss key: the documented draws, one path."""
     scenario = make_scenario("random", **changes)
     env = PlatoonVectorEnv(4, scenario=scenario)
-    draws = env._draws
-    assert draws is not None  # the fast path is on
-    nv = env.n_agents + 1
-    for seed in range(40):
-        rng_a, rng_b = np.random.default_rng(seed), np.random.default_rng(seed)
-        inst = scenario.sample(rng_a)
-        arrays = draws.arrays(1)
-        table, graph = draws.draw(rng_b, 0, arrays)
-        assert rng_a.bit_generator.state == rng_b.bit_generator.state
-        for name, x in zip(("a1", "a2", "b1", "x0", "coefficients"), arrays):
-            _bitwise(x[0], np.asarray(getattr(inst.plant, name)), name)
-        graph = graph if isinstance(graph, CommunicationGraph) else graph()
-        assert graph == inst.graph and x.shape[1] == nv
-        expected = env._batch.graph_table(inst.graph)
-        for got, want in zip(table, expected):
-            _bitwise(np.asarray(got), np.asarray(want), "slot table")
-
-
-def test_fast_draws_fall_back_when_sample_changes(monkeypatch):
-    """If ScenarioConfig.sample drew differently, the env would notice and use it."""
-    original = ScenarioConfig._sample_random
-
-    def shifted(self, rng, family):
-        rng.random()  # one extra draw
-        return original(self, rng, family)
-
-    monkeypatch.setattr(ScenarioConfig, "_sample_random", shifted)
-    monkeypatch.setattr(vector_env, "_MATCHED", {})  # forget the checks made so far
-    with pytest.warns(RuntimeWarning, match="no longer match"):
-        env = PlatoonVectorEnv(3, scenario="random")
-    assert env._draws is None
-    with pytest.warns(RuntimeWarning, match="no longer match"):  # and still exact
-        compare_with_parallel_envs(3, "random", 30, 1.0, max_cycles=10)
+    env.reset(seed=30)
+    plant, graphs = env.plant, env.graphs
+    for b in range(4):
+        rng, _ = seeding.np_random(30 + b)
+        rng.integers(0, 2**63, dtype=np.uint64, size=1)
+        inst = scenario.sample(rng)
+        n = inst.plant.n_followers
+        for name in ("a1", "a2", "b1", "x0", "coefficients"):
+            got = np.asarray(getattr(plant, name))[b, : n + 1]
+            _bitwise(got, np.asarray(getattr(inst.plant, name)), name)
+        assert graphs[b] == inst.graph
+        assert env.active_agents[b].sum() == n and env.active_agents[b, :n].all()
 
 
 # -- float32 ---------------------------------------------------------------------------------
@@ -424,9 +430,8 @@ def test_partial_reset_with_reset_mask():
 
 
 def test_bad_input_is_a_clear_value_error():
-    with pytest.raises(ValueError, match="n_followers=8"):
-        PlatoonVectorEnv(4, scenario="random-size")
     assert PlatoonVectorEnv(2, scenario="random-size", n_followers=5).n_agents == 5
+    assert PlatoonVectorEnv(2, scenario="random-size").n_agents == 8  # padded platoons
     for bad in (0, -1, 2.5, True):
         with pytest.raises(ValueError, match="num_envs"):
             PlatoonVectorEnv(bad)

@@ -31,6 +31,7 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from baselines.policy import PlatoonPolicy
+from baselines.registry import resolve_policy
 
 
 @dataclass(frozen=True)
@@ -40,7 +41,7 @@ class ResidualOptions:
     Attributes
     ----------
     base : str
-        Name of the base controller in the policy registry (``baselines.controllers``).
+        Name of the base controller in the policy registry (:func:`baselines.make_policy`).
     u_max : float
         Authority of the residual [input units]: ``a = +-1`` adds ``+-u_max`` to the base input.
         The sum is clipped to the env's ``u_max``.
@@ -54,17 +55,6 @@ class ResidualOptions:
             raise ValueError(f"residual u_max must be a finite number, got {self.u_max!r}")
         if self.u_max <= 0:
             raise ValueError(f"residual u_max must be > 0, got {self.u_max!r}")
-
-
-def resolve_policy(policy: str | PlatoonPolicy) -> PlatoonPolicy:
-    """A :class:`PlatoonPolicy` from a registry name or an instance (returned as is)."""
-    if isinstance(policy, PlatoonPolicy):
-        return policy
-    if not isinstance(policy, str):
-        raise ValueError(f"base policy must be a registry name or a PlatoonPolicy, got {policy!r}")
-    from baselines.controllers import make_policy
-
-    return make_policy(policy)
 
 
 class ResidualController:

@@ -13,7 +13,7 @@ the same tools as every other controller::
     while env.agents:
         obs, rewards, terminations, truncations, infos = env.step(policy(obs))
 
-As every learned agent of the project (:class:`~baselines.sb3_policy.SB3Policy`), the policy is
+As every learned agent of the project (:class:`~baselines.rl.sb3_policy.SB3Policy`), the policy is
 run at the control period (``action_repeat = 1``, :attr:`RLlibPolicy.evaluation_options`) and
 holds each decision over its training decision period (``action_repeat`` control periods);
 in an env that already repeats actions it holds each decision over
@@ -34,11 +34,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from baselines.env_options import EnvOptions
 from baselines.policy import PlatoonPolicy
-from baselines.rllib_env import SHARED_POLICY
-from platoon_env.dynamics import PlantParameters
-from platoon_env.simulation import KnownParameters
+from baselines.registry import register_policy
+from baselines.rl.env_options import EnvOptions
+from baselines.rl.rllib_env import SHARED_POLICY
+from platoon_env.parameters import KnownParameters, PlantParameters
 
 METADATA_FILE = "platoon_rllib.json"
 """The run record that ``scripts/train_rllib.py`` writes into every checkpoint."""
@@ -333,8 +333,6 @@ def register_rllib_policy(path: str | Path, name: str | None = None) -> str:
     ``make_policy`` call (the factory takes ``seed``, which a greedy policy ignores). Returns
     the name.
     """
-    from baselines.controllers import register_policy
-
     checkpoint = resolve_checkpoint(path)
     name = name or f"{POLICY_PREFIX}{path}"
 

@@ -10,11 +10,11 @@ size is drawn per episode (``random-size``: an episode has 4-8 of 8 possible fol
 the same semantics otherwise (``"__all__"`` flags added to ``terminateds`` / ``truncateds``).
 
 RLlib passes the env's configuration as ``env_config``, a plain dict (an ``EnvContext``); it is
-parsed by :meth:`baselines.env_options.EnvOptions.from_dict`, so an unknown key is a
+parsed by :meth:`baselines.rl.env_options.EnvOptions.from_dict`, so an unknown key is a
 ``ValueError`` on the env runner, never silently ignored::
 
     from ray.rllib.algorithms.ppo import PPOConfig
-    from baselines.rllib_env import ENV_NAME, multi_agent_setup, register
+    from baselines.rl.rllib_env import ENV_NAME, multi_agent_setup, register
 
     register()
     policies, mapping = multi_agent_setup(EnvOptions(scenario="paper"), "shared")
@@ -43,7 +43,7 @@ from ray.rllib.env.multi_agent_env import MultiAgentEnv
 from ray.rllib.utils.pre_checks.env import check_multiagent_environments
 from ray.tune.registry import register_env
 
-from baselines.env_options import EnvOptions
+from baselines.rl.env_options import EnvOptions
 
 ENV_NAME = "platoon_v0"
 """Name under which :func:`register` registers the env with ``ray.tune``."""
@@ -74,7 +74,7 @@ class PlatoonMultiAgentEnv(MultiAgentEnv):
     Parameters
     ----------
     env_config : dict, EnvOptions or None
-        Fields of :class:`~baselines.env_options.EnvOptions` (RLlib's ``env_config``); unknown
+        Fields of :class:`~baselines.rl.env_options.EnvOptions` (RLlib's ``env_config``); unknown
         keys raise ``ValueError``.
 
     Attributes

@@ -15,7 +15,7 @@ reset, and holds its action in between, which reproduces the training env's acti
 step for step. A residual agent adds its held action to its base controller's input (the MRAC
 baseline, acting every period).
 
-Registry names (:func:`register_sb3_agents`): every ``agents/<name>/`` directory, e.g.
+Registry names (:mod:`baselines.rl.agents`): every ``agents/<name>/`` directory, e.g.
 ``ppo-paper``, ``sac-random``, ``residual-ppo-paper``; and ``sb3:<path>`` for any agent
 directory or ``model.zip`` path.
 """
@@ -31,14 +31,14 @@ from typing import Any
 
 import numpy as np
 
-from baselines.env_options import EnvOptions
 from baselines.policy import PlatoonPolicy
-from baselines.residual import ResidualController, ResidualOptions, resolve_policy
+from baselines.registry import resolve_policy
+from baselines.rl.env_options import EnvOptions
+from baselines.rl.residual import ResidualController, ResidualOptions
 from platoon_env.config import from_dict
-from platoon_env.dynamics import PlantParameters
-from platoon_env.simulation import KnownParameters
+from platoon_env.parameters import KnownParameters, PlantParameters
 
-AGENTS_DIR = Path(__file__).resolve().parent.parent / "agents"
+AGENTS_DIR = Path(__file__).resolve().parents[2] / "agents"
 """Where the shipped agents live (``agents/<name>/``)."""
 
 MODEL_FILE = "model.zip"
@@ -55,11 +55,11 @@ class AgentMetadata:
     algo : str
         ``ppo``, ``sac`` or ``td3``.
     env : dict
-        The :class:`~baselines.env_options.EnvOptions` of training. ``env["action_repeat"]``
+        The :class:`~baselines.rl.env_options.EnvOptions` of training. ``env["action_repeat"]``
         is the decision period in control periods (also for residual agents, whose env ran at
         ``action_repeat = 1`` inside the residual wrapper).
     residual : dict or None
-        :class:`~baselines.residual.ResidualOptions` of a residual agent, else ``None``.
+        :class:`~baselines.rl.residual.ResidualOptions` of a residual agent, else ``None``.
     seed : int
         Training seed.
     total_timesteps : int
@@ -287,26 +287,3 @@ def shipped_agents() -> list[str]:
     if not AGENTS_DIR.is_dir():
         return []
     return sorted(p.name for p in AGENTS_DIR.iterdir() if (p / METADATA_FILE).is_file())
-
-
-def register_sb3_agents() -> None:
-    """Register every shipped agent (``agents/<name>/``) and the ``sb3:<path>`` prefix.
-
-    Called by :mod:`baselines.controllers` when it is imported; the factories load the model
-    only when called, so the registry does not import torch or SB3 by itself.
-    """
-    from baselines.controllers import register_policy, register_policy_prefix
-
-    def factory(path: Path):
-        def make(deterministic: bool = True, seed: int | None = None) -> SB3Policy:
-            return SB3Policy.load(path, deterministic)
-
-        return make
-
-    for name in shipped_agents():
-        register_policy(name, factory(AGENTS_DIR / name), overwrite=True)
-
-    def from_path(path: str, deterministic: bool = True, seed: int | None = None) -> SB3Policy:
-        return SB3Policy.load(path, deterministic)
-
-    register_policy_prefix("sb3:", from_path, overwrite=True)

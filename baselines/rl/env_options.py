@@ -16,6 +16,7 @@ import numpy as np
 
 from platoon_env.config import from_dict
 from platoon_env.env import PlatoonParallelEnv
+from platoon_env.vector_env import PlatoonVectorEnv
 
 
 @dataclass(frozen=True)
@@ -80,3 +81,20 @@ class EnvOptions:
         """A ParallelEnv with these options (``changes`` override fields, e.g. ``horizon=5``)."""
         extra = {k: changes.pop(k) for k in ("render_mode", "max_cycles") if k in changes}
         return PlatoonParallelEnv(**self.env_kwargs(**changes), **extra)
+
+    def vector_env(self, num_envs: int, **changes: Any) -> PlatoonVectorEnv:
+        """A batched env of ``num_envs`` platoons with these options (``changes`` override
+        fields, or are other env keywords, as :func:`env_kwargs`)."""
+        own = ("max_cycles", "dtype", "autoreset_mode")
+        extra = {k: changes.pop(k) for k in own if k in changes}
+        return PlatoonVectorEnv(num_envs, **env_kwargs(self, **changes), **extra)
+
+
+def env_kwargs(options: EnvOptions, **changes: Any) -> dict[str, Any]:
+    """Env keyword arguments of ``options`` with ``changes``: fields of :class:`EnvOptions`
+    replace the option, any other keyword (an ``EnvConfig`` field such as
+    ``divergence_bound``, a scenario override) is passed to the env as is."""
+    fields = set(options.to_dict())
+    own = {k: v for k, v in changes.items() if k in fields}
+    other = {k: v for k, v in changes.items() if k not in fields}
+    return {**options.env_kwargs(**own), **other}

@@ -19,39 +19,29 @@ Conventions (as SB3's own ``DummyVecEnv``):
 * **infos**: every slot's info carries its follower's ``tracking_error`` (``x_i - x_0``) and
   ``applied_input`` (and ``base_action`` in residual mode); :attr:`reset_infos` after a reset.
 
-Two back ends, chosen by :func:`make_vec_env`:
+The platoons are one batched env (:class:`platoon_env.vector_env.PlatoonVectorEnv`, or a
+:class:`~baselines.rl.residual.ResidualVectorEnv` around one), stepped as arrays; its auto-reset
+is the one this adapter passes on.
 
-* ``"batched"``, the fast path: one :class:`platoon_env.vector_env.PlatoonVectorEnv` of ``B``
-  platoons stepped as arrays (numpy calls over all ``B * N`` followers at once).
-* ``"parallel"``, generic: ``B`` PettingZoo ParallelEnvs with the platoon API (a
-  :class:`~platoon_env.env.PlatoonParallelEnv` or a
-  :class:`~baselines.residual.ResidualParallelEnv`), stepped one after the other.
-
-The platoon size must be fixed (``random-size`` changes N per episode, hence the number of slots,
-which a VecEnv cannot): that is a ``ValueError``.
+The platoon size must be fixed (``random-size`` changes N per episode: its padded followers
+would be slots with no agent): that is a ``ValueError``.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import time
 from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
 
-from baselines.env_options import EnvOptions
-from baselines.residual import ResidualOptions
-from platoon_env.env import PlatoonParallelEnv
-
-
-def batched_env_available() -> bool:
-    """Whether the batched env (:mod:`platoon_env.vector_env`) is installed."""
-    return importlib.util.find_spec("platoon_env.vector_env") is not None
-
+from baselines.rl.env_options import EnvOptions, env_kwargs
+from baselines.rl.residual import ResidualOptions, ResidualVectorEnv
+from platoon_env.vector_env import PlatoonVectorEnv
 
 # A back end steps B platoons with actions (B, N, 1) and returns, per platoon and follower:
 #   obs (B, N, D) float32 (first observation of the new episode where a platoon ended),
@@ -62,17 +52,20 @@ def batched_env_available() -> bool:
 
 
 class _BatchedBackend:
-    """One batched env of ``B`` platoons (fast path): :class:`PlatoonVectorEnv` API."""
+    """One batched env of ``B`` platoons: the :class:`PlatoonVectorEnv` API."""
 
     kind = "batched"
 
     def __init__(self, env: Any):
-        from gymnasium.vector import AutoresetMode
-
         if env.metadata.get("autoreset_mode") is not AutoresetMode.SAME_STEP:
             raise ValueError(
                 "the SB3 adapter needs a batched env with autoreset_mode=SAME_STEP (SB3 resets "
                 f"in the same step), got {env.metadata.get('autoreset_mode')}"
+            )
+        if getattr(env, "variable_size", False):
+            raise ValueError(
+                f"scenario {env.scenario.name!r} draws the platoon size per episode; the SB3 "
+                "adapter needs a fixed size (give n_followers=...)"
             )
         self.env = env
         self.agents = list(env.possible_agents)
@@ -123,13 +116,9 @@ def make_batched_env(
     **env_changes: Any,
 ) -> Any:
     """The batched env of ``n_platoons`` platoons (residual-wrapped when ``residual``)."""
-    from platoon_env.vector_env import PlatoonVectorEnv
-
     kwargs = env_kwargs(options, **env_changes)
     if residual is None:
         return PlatoonVectorEnv(n_platoons, **kwargs)
-    from baselines.residual import ResidualVectorEnv
-
     period = kwargs.get("action_repeat", 1) if decision_period is None else decision_period
     kwargs["action_repeat"] = 1
     return ResidualVectorEnv(
@@ -137,96 +126,13 @@ def make_batched_env(
     )
 
 
-def _stack_infos(infos: dict[str, dict[str, Any]]) -> dict[str, np.ndarray]:
-    values = list(infos.values())
-    return {key: np.array([v[key] for v in values]) for key in values[0]}
-
-
-class _ParallelBackend:
-    """``B`` ParallelEnvs with the platoon API, stepped in turn (generic path)."""
-
-    kind = "parallel"
-
-    def __init__(self, envs: Sequence[Any]):
-        if len(envs) == 0:
-            raise ValueError("PlatoonVecEnv needs at least one platoon env")
-        self.envs = list(envs)
-        first = self.envs[0]
-        self.agents = list(first.possible_agents)
-        for env in self.envs[1:]:
-            if list(env.possible_agents) != self.agents:
-                raise ValueError("every platoon env of a PlatoonVecEnv needs the same agents")
-        self.num_platoons = len(self.envs)
-        self.n_followers = len(self.agents)
-        self.observation_space = first.observation_space(self.agents[0])
-        self.action_space = first.action_space(self.agents[0])
-        self.obs_dim = int(self.observation_space.shape[0])
-        self._obs = np.zeros((self.num_platoons, self.n_followers, self.obs_dim), np.float32)
-
-    def _store(self, b: int, observations: dict[str, np.ndarray]) -> None:
-        if len(observations) != self.n_followers:
-            raise ValueError(
-                f"platoon {b} has {len(observations)} followers, the VecEnv has "
-                f"{self.n_followers} slots per platoon; the adapter needs a fixed platoon size "
-                "(use n_followers=... with a randomized scenario, not random-size)"
-            )
-        self._obs[b] = np.stack(list(observations.values()))
-
-    def reset(self, seeds: Sequence[int | None], options: Sequence[dict]) -> tuple:
-        infos = []
-        for b, env in enumerate(self.envs):
-            observations, info = env.reset(seed=seeds[b], options=options[b] or None)
-            self._store(b, observations)
-            infos.append(_stack_infos(info))
-        return self._obs.copy(), {k: np.stack([i[k] for i in infos]) for k in infos[0]}
-
-    def step(self, actions: np.ndarray) -> tuple:
-        """Step every platoon with actions (B, N, 1); auto-reset the finished ones."""
-        b_n = (self.num_platoons, self.n_followers)
-        rewards = np.zeros(b_n)
-        terminated = np.zeros(self.num_platoons, dtype=bool)
-        truncated = np.zeros(self.num_platoons, dtype=bool)
-        step_infos = []
-        final_obs = reset_infos = None
-        agents = self.agents
-        for b, env in enumerate(self.envs):
-            observations, reward, term, trunc, info = env.step(dict(zip(agents, actions[b])))
-            rewards[b] = np.fromiter(reward.values(), np.float64, len(reward))
-            terminated[b] = term[agents[0]]
-            truncated[b] = trunc[agents[0]]
-            step_infos.append(_stack_infos(info))
-            self._store(b, observations)
-            if terminated[b] or truncated[b]:
-                if final_obs is None:
-                    final_obs = np.zeros_like(self._obs)
-                final_obs[b] = self._obs[b]
-                observations, info = env.reset()
-                self._store(b, observations)
-                fresh = _stack_infos(info)
-                if reset_infos is None:
-                    reset_infos = {k: np.zeros((*b_n, *v.shape[1:])) for k, v in fresh.items()}
-                for k, v in fresh.items():
-                    reset_infos[k][b] = v
-        infos = {k: np.stack([i[k] for i in step_infos]) for k in step_infos[0]}
-        return self._obs.copy(), rewards, terminated, truncated, infos, final_obs, reset_infos
-
-    def platoon_envs(self) -> list[Any]:
-        return self.envs
-
-    def close(self) -> None:
-        for env in self.envs:
-            env.close()
-
-
 class PlatoonVecEnv(VecEnv):
     """An SB3 VecEnv with one slot per (platoon, follower); see the module docstring.
 
     Parameters
     ----------
-    platoons : sequence of ParallelEnv, or a batched platoon env
-        ``B`` platoon ParallelEnvs (generic path) or one
-        :class:`platoon_env.vector_env.PlatoonVectorEnv` /
-        :class:`baselines.residual.ResidualVectorEnv` (fast path).
+    platoons : PlatoonVectorEnv or ResidualVectorEnv
+        ``B`` platoons as one batched env (``autoreset_mode = SAME_STEP``).
     termination_penalty : float
         Subtracted from every follower's reward on a step that ends in divergence
         (``terminated``, not ``truncated``): rewards are negative costs, so without it ending
@@ -239,7 +145,7 @@ class PlatoonVecEnv(VecEnv):
 
     def __init__(
         self,
-        platoons: Sequence[Any] | Any,
+        platoons: Any,
         termination_penalty: float = 0.0,
         reward_scale: float = 1.0,
     ):
@@ -251,10 +157,7 @@ class PlatoonVecEnv(VecEnv):
             raise ValueError(f"reward_scale must be a finite number > 0, got {reward_scale!r}")
         self.termination_penalty = float(termination_penalty)
         self.reward_scale = float(reward_scale)
-        if isinstance(platoons, Sequence):
-            self.backend: Any = _ParallelBackend(platoons)
-        else:
-            self.backend = _BatchedBackend(platoons)
+        self.backend = _BatchedBackend(platoons)
         be = self.backend
         self.num_platoons = be.num_platoons
         self.n_followers = be.n_followers
@@ -384,21 +287,10 @@ class PlatoonVecEnv(VecEnv):
         return [env.render() for env in envs]
 
 
-def env_kwargs(options: EnvOptions, **changes: Any) -> dict[str, Any]:
-    """Env keyword arguments of ``options`` with ``changes``: fields of :class:`EnvOptions`
-    replace the option, any other keyword (an ``EnvConfig`` field such as
-    ``divergence_bound``, a scenario override) is passed to the env as is."""
-    fields = set(options.to_dict())
-    own = {k: v for k, v in changes.items() if k in fields}
-    other = {k: v for k, v in changes.items() if k not in fields}
-    return {**options.env_kwargs(**own), **other}
-
-
 def make_vec_env(
     options: EnvOptions,
     n_platoons: int,
     residual: ResidualOptions | None = None,
-    backend: str = "auto",
     termination_penalty: float = 0.0,
     reward_scale: float = 1.0,
     **env_changes: Any,
@@ -414,32 +306,16 @@ def make_vec_env(
     residual : ResidualOptions or None
         Residual RL on the base controller: the env then runs at ``action_repeat = 1`` and the
         wrapper holds the agent's action for ``options.action_repeat`` control periods.
-    backend : {"auto", "batched", "parallel"}
-        ``auto``: the batched env when :mod:`platoon_env.vector_env` exists, else ParallelEnvs.
     termination_penalty, reward_scale : float
         Training-time reward transform, see :class:`PlatoonVecEnv`.
     env_changes
         Overrides of ``options`` fields (e.g. ``horizon=5.0``) or other env keywords
-        (:func:`env_kwargs`).
+        (:func:`~baselines.rl.env_options.env_kwargs`).
     """
     if isinstance(n_platoons, bool) or not isinstance(n_platoons, int) or n_platoons < 1:
         raise ValueError(f"n_platoons must be an integer >= 1, got {n_platoons!r}")
-    if backend not in ("auto", "batched", "parallel"):
-        raise ValueError(f"backend must be 'auto', 'batched' or 'parallel', got {backend!r}")
-    if backend == "auto":
-        backend = "batched" if batched_env_available() else "parallel"
     decision_period = int(env_changes.get("action_repeat", options.action_repeat))
     if residual is not None:
         env_changes = {**env_changes, "action_repeat": 1}
-    if backend == "batched":
-        env = make_batched_env(options, n_platoons, residual, decision_period, **env_changes)
-        return PlatoonVecEnv(env, termination_penalty, reward_scale)
-    envs: list[Any] = []
-    for _ in range(n_platoons):
-        env = PlatoonParallelEnv(**env_kwargs(options, **env_changes))
-        if residual is not None:
-            from baselines.residual import ResidualParallelEnv
-
-            env = ResidualParallelEnv(env, residual.base, decision_period, residual.u_max)
-        envs.append(env)
-    return PlatoonVecEnv(envs, termination_penalty, reward_scale)
+    env = make_batched_env(options, n_platoons, residual, decision_period, **env_changes)
+    return PlatoonVecEnv(env, termination_penalty, reward_scale)
