@@ -9,6 +9,9 @@ padded and masked, and last their whole horizon.
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -209,3 +212,17 @@ def test_random_size_needs_the_padding_wrapper() -> None:
         seed=seed,
     )
     assert env.reset(seed=seed)[GROUP, "mask"].sum().item() == len(bare.reset(seed=seed)[0])
+
+
+def test_overhead_benchmark_runs_on_the_same_actions() -> None:
+    """``scripts/bench_torchrl.py`` (a smoke run): its reward check passes, the numbers add up."""
+    path = Path(__file__).resolve().parents[1] / "scripts" / "bench_torchrl.py"
+    spec = importlib.util.spec_from_file_location("bench_torchrl", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    result = bench.measure_overhead(steps=30, repeats=1, check_steps=50)
+    median = result["us_per_step_median"]
+    assert set(median) == {"bare", "torchrl_step", "torchrl_rollout"}
+    assert all(v > 0 for v in median.values())
+    for name, overhead in result["overhead_us_per_step"].items():
+        assert overhead == pytest.approx(median[name] - median["bare"])
