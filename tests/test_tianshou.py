@@ -24,7 +24,7 @@ pytest.importorskip("tianshou", reason="tianshou is not installed (see .ci/const
 
 from tianshou.algorithm.algorithm_base import Policy
 from tianshou.algorithm.multiagent.marl import MultiAgentPolicy
-from tianshou.data import Batch, Collector, VectorReplayBuffer
+from tianshou.data import Batch, Collector, ReplayBuffer
 from tianshou.env import DummyVectorEnv, PettingZooEnv
 
 from platoon_env import platoon_v0
@@ -69,7 +69,7 @@ def collect(scenario: str, seed: int, n_episode: int, wrapper=PettingZooEnv):
     probe = make()
     policy = RecordingRandomPolicy(probe.action_space, seed=seed)
     multi = MultiAgentPolicy({agent: policy for agent in probe.agents})  # one shared policy
-    collector = Collector(multi, DummyVectorEnv([make]), VectorReplayBuffer(10_000, 1))
+    collector = Collector(multi, DummyVectorEnv([make]), ReplayBuffer(10_000))
     collector.reset(gym_reset_kwargs={"seed": seed})
     stats = collector.collect(n_episode=n_episode)
     return collector, policy, stats
