@@ -3,7 +3,8 @@
 The experiments run on the CPU for a few hundred frames, with the CSV logger only, into
 ``tmp_path`` (also the working directory), no evaluation, no checkpoints, no videos. What they
 collected is replayed on the bare ParallelEnv: the rewards BenchMARL trains on are the env's for
-the actions it sent, and the logged returns are those of the collected episodes.
+the actions it sent, and the logged returns are those of the collected episodes. Torch runs on
+one thread in these tests.
 """
 
 from __future__ import annotations
@@ -38,6 +39,17 @@ pytestmark = pytest.mark.filterwarnings(
     "ignore::DeprecationWarning",
     "ignore:No episode terminated this iteration:UserWarning",
 )
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Training on one thread: with the CPU shared (``pytest -n 2``), torch's default of one
+    thread per core made a 200-frame PPO update ~10x slower here."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
 
 # 0.1 s decisions, 2 s episodes: 20 steps; 2 envs x 100 steps per batch = 5 episodes each.
 TASK_CONFIG = {"action_repeat": 10, "horizon": 2.0}
