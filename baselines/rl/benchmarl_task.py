@@ -8,15 +8,20 @@
 
     from baselines.rl.benchmarl_task import PlatoonTask
 
+    config = ExperimentConfig.get_from_yaml()
+    config.loggers = ["csv"]  # BenchMARL's default adds wandb, which is not installed here
     task = PlatoonTask.PAPER.get_task()  # or .get_task(config={"action_repeat": 5, ...})
     experiment = Experiment(
         task=task,
         algorithm_config=IppoConfig.get_from_yaml(),
         model_config=MlpConfig.get_from_yaml(),
         seed=0,
-        config=ExperimentConfig.get_from_yaml(),
+        config=config,
     )
     experiment.run()
+
+On a small shared CPU, ``torch.set_num_threads(1)`` first: a PPO update on two busy cores was
+~10x slower with torch's default of one thread per core.
 
 **Tasks.** ``PlatoonTask`` is a BenchMARL :class:`~benchmarl.environments.Task` enum built from
 :data:`platoon_env.scenarios.SCENARIOS`: ``PAPER``, ``PAPER_ESTIMATION``, ``PAPER_COMM_LOSS``,
