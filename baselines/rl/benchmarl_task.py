@@ -31,7 +31,7 @@ On a small shared CPU, ``torch.set_num_threads(1)`` first: a PPO update on two b
 TorchRL's ``PettingZooWrapper`` around ``platoon_v0.parallel_env`` and the specs are read off it
 the same way.
 
-**Config.** A task's config is the env options of :class:`baselines.env_options.EnvOptions`
+**Config.** A task's config is the env options of :class:`baselines.rl.env_options.EnvOptions`
 without ``scenario`` (``action_repeat``, ``control_period``, ``horizon``, ``u_max``, the reward
 weights, ``n_followers``), the same flat options as the SB3 and RLlib training scripts; an
 unknown key is a ``ValueError``. :data:`DEFAULT_CONFIG` is what ``get_task()`` (and
@@ -78,7 +78,7 @@ from benchmarl.utils import DEVICE_TYPING, _read_yaml_config
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
-from baselines.env_options import EnvOptions
+from baselines.rl.env_options import EnvOptions
 from baselines.rl.torchrl_env import GROUP, make_torchrl_env
 from platoon_env.config import EnvConfig
 from platoon_env.scenarios import SCENARIOS
