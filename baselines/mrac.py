@@ -620,7 +620,9 @@ class MRACPolicy(PlatoonPolicy):
         elif cfg.neural_network:  # platoons of drawn sizes: weights for their followers only
             for k, size in enumerate(active.sum(axis=1).tolist()):
                 drawn = draw_nn_weights(self._rng, 1, size, cfg.hidden, cfg.init_scale)
-                theta[k, :size, self._gain_rows["theta"]], w[k, :size] = drawn[0][0], drawn[1][0]
+                platoon = theta[k]  # a view: the rows of its followers get their weights
+                platoon[:size, self._gain_rows["theta"]] = drawn[0][0]
+                w[k, :size] = drawn[1][0]
         self._active = getattr(self, "_active", None)
         if self._active is None or self._active.shape != (b, n):
             self._active = np.ones((b, n), dtype=bool)

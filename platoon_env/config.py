@@ -1,25 +1,35 @@
-"""Typed configuration of the environment (the MDP around the plant).
+"""Typed configuration of the environment (the MDP around the plant), and the checks of every
+value a user gives.
 
-Configs are frozen dataclasses: every field has a default, every value is range-checked, and an
-unknown key is a ``ValueError`` (never silently ignored). :func:`from_dict` builds any config
-dataclass from a plain dict (RLlib's ``env_config``, a JSON file, keyword arguments).
+Configs are frozen dataclasses: every field has a default, every value is type- and
+range-checked, and an unknown key is a ``ValueError`` (never silently ignored). :func:`from_dict`
+builds any config dataclass from a plain dict (RLlib's ``env_config``, a JSON file, keyword
+arguments). :func:`real`, :func:`integer` and :func:`boolean` are the checks every public entry
+of the package uses: a boolean only from a real boolean, a number only from a real number (numpy
+scalars welcome, ``True`` and strings not), finite and in range, or a ``TypeError`` /
+``ValueError`` naming the field, the value and what is valid.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass
 from typing import Any, TypeVar
+
+import numpy as np
 
 T = TypeVar("T")
 
 
 def from_dict(cls: type[T], values: dict[str, Any] | None = None, **kwargs: Any) -> T:
     """``cls(**values, **kwargs)`` with unknown keys reported as a ``ValueError``."""
+    if values is not None and not isinstance(values, dict):
+        raise TypeError(f"{cls.__name__} needs a dict of its fields, got {type(values).__name__}")
     merged = {**(values or {}), **kwargs}
     valid = [f.name for f in dataclasses.fields(cls) if f.init]  # type: ignore[arg-type]
-    unknown = sorted(set(merged) - set(valid))
+    unknown = sorted(set(merged) - set(valid), key=str)
     if unknown:
         raise ValueError(f"unknown {cls.__name__} key(s) {unknown}; valid keys: {valid}")
     return cls(**merged)
@@ -30,20 +40,70 @@ def replace(config: T, **changes: Any) -> T:
     return from_dict(type(config), {**dataclasses.asdict(config), **changes})  # type: ignore[call-overload]
 
 
-def _positive(name: str, value: float, *, allow_zero: bool = False) -> None:
-    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    if value < 0 or (value == 0 and not allow_zero):
-        raise ValueError(f"{name} must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+def _is_bool(value: Any) -> bool:
+    return isinstance(value, (bool, np.bool_))
 
 
-def _positive_int(name: str, value: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+def real(
+    name: str,
+    value: Any,
+    low: float | None = None,
+    high: float | None = None,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+) -> float:
+    """``value`` as a float, if it is a real number (int, float or a numpy scalar of either, not
+    a bool), finite and in ``[low, high]`` (open ends where asked); else a ``TypeError`` or
+    ``ValueError`` naming ``name``, the value and the valid range."""
+    if _is_bool(value) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a real number, got {value!r} ({type(value).__name__})")
+    x = float(value)
+    if not math.isfinite(x):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    if (low is not None and (x < low or (low_open and x == low))) or (
+        high is not None and (x > high or (high_open and x == high))
+    ):
+        left = "(" if low_open else "["
+        right = ")" if high_open else "]"
+        lo = "-inf" if low is None else f"{low:g}"
+        hi = "inf" if high is None else f"{high:g}"
+        raise ValueError(f"{name} must be in {left}{lo}, {hi}{right}, got {value!r}")
+    return x
+
+
+def integer(name: str, value: Any, low: int | None = None, high: int | None = None) -> int:
+    """``value`` as an int, if it is an integer (int or numpy integer, not a bool) in
+    ``[low, high]``; else a ``TypeError`` or ``ValueError`` naming ``name``."""
+    if _is_bool(value) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer, got {value!r} ({type(value).__name__})")
+    k = int(value)
+    if (low is not None and k < low) or (high is not None and k > high):
+        lo = "-inf" if low is None else str(low)
+        hi = "inf" if high is None else str(high)
+        raise ValueError(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
+    return k
+
+
+def boolean(name: str, value: Any) -> bool:
+    """``value`` as a bool, if it is one (``bool`` or ``numpy.bool_``: no string, no number)."""
+    if not _is_bool(value):
+        raise TypeError(
+            f"{name} must be True or False, got {value!r} ({type(value).__name__}); strings "
+            "and numbers are not booleans"
+        )
+    return bool(value)
+
+
+def _set(obj: Any, name: str, value: Any) -> None:
+    object.__setattr__(obj, name, value)
 
 
 MAX_MAGNITUDE = 1e30
 """Largest ``u_max`` and ``divergence_bound`` [SI units]: float32 observations hold them."""
+
+TERMINATION_PENALTIES = ("horizon",)
+"""Named termination penalties (:attr:`EnvConfig.termination_penalty`); else a number."""
 
 
 @dataclass(frozen=True)
@@ -73,6 +133,20 @@ class EnvConfig:
         Weight of ``u_i^2`` in the running cost.
     divergence_bound : float
         The episode terminates when any ``|p|`` or ``|v|`` exceeds this (or is not finite).
+        Default 50: the MRAC baseline's largest excursion on the tasks where it synchronizes
+        is about 11 (measured, README), so a controller that keeps the platoon together never
+        meets it.
+    termination_penalty : "horizon" or float
+        The reward of a step that terminates (divergence). ``"horizon"`` (default): the most
+        the rest of the episode could cost within the bound, ``-c_i (T - t)`` for agent ``i``,
+        where ``t`` is the step's start, ``T`` the horizon and ``c_i = (w_p + w_v)
+        (2 bound d_i)^2 + w_u u_max^2`` the largest running cost the bound allows (``|e_i| <=
+        2 bound d_i``, ``d_i`` the in-degree): from any step on, diverging returns no more than
+        any way of staying within the bound, so ending an episode early never pays. A number
+        ``p >= 0``: the step's own reward (floored at float32's lowest) minus ``p`` (``0``: no
+        penalty, the first release's MDP).
+    reward_scale : float
+        Multiplies every reward (the penalty included); > 0.
     """
 
     control_period: float = 0.01
@@ -83,23 +157,37 @@ class EnvConfig:
     position_weight: float = 1.0
     velocity_weight: float = 1.0
     effort_weight: float = 1e-3
-    divergence_bound: float = 1e3
+    divergence_bound: float = 50.0
+    termination_penalty: float | str = "horizon"
+    reward_scale: float = 1.0
 
     def __post_init__(self) -> None:
-        _positive("control_period", self.control_period)
-        _positive_int("substeps", self.substeps)
-        _positive_int("action_repeat", self.action_repeat)
-        _positive("horizon", self.horizon)
-        _positive("u_max", self.u_max)
+        _set(
+            self,
+            "control_period",
+            real("control_period", self.control_period, 0, 1e6, low_open=True),
+        )
+        _set(self, "substeps", integer("substeps", self.substeps, 1, 10_000))
+        _set(self, "action_repeat", integer("action_repeat", self.action_repeat, 1, 100_000))
+        _set(self, "horizon", real("horizon", self.horizon, 0, 1e7, low_open=True))
+        _set(self, "u_max", real("u_max", self.u_max, 0, MAX_MAGNITUDE, low_open=True))
         for name in ("position_weight", "velocity_weight", "effort_weight"):
-            _positive(name, getattr(self, name), allow_zero=True)
-        _positive("divergence_bound", self.divergence_bound)
-        for name in ("u_max", "divergence_bound"):  # both are observed, in float32
-            if getattr(self, name) > MAX_MAGNITUDE:
+            _set(self, name, real(name, getattr(self, name), 0, 1e12))
+        _set(
+            self,
+            "divergence_bound",
+            real("divergence_bound", self.divergence_bound, 0, MAX_MAGNITUDE, low_open=True),
+        )
+        penalty = self.termination_penalty
+        if isinstance(penalty, str):
+            if penalty not in TERMINATION_PENALTIES:
                 raise ValueError(
-                    f"{name} must be <= {MAX_MAGNITUDE:g} (observations are float32), "
-                    f"got {getattr(self, name)!r}"
+                    f"termination_penalty must be one of {list(TERMINATION_PENALTIES)} or a "
+                    f"number >= 0, got {penalty!r}"
                 )
+        else:
+            _set(self, "termination_penalty", real("termination_penalty", penalty, 0, 1e30))
+        _set(self, "reward_scale", real("reward_scale", self.reward_scale, 0, 1e12, low_open=True))
         if self.horizon < self.decision_period:
             raise ValueError(
                 f"horizon {self.horizon} s is shorter than one decision period "
@@ -115,3 +203,12 @@ class EnvConfig:
     def max_cycles(self) -> int:
         """Env steps in an episode of ``horizon`` seconds."""
         return max(1, round(self.horizon / self.decision_period))
+
+    def running_cost_bound(self, degree: np.ndarray) -> np.ndarray:
+        """The largest running cost per second within the divergence bound, per agent of
+        in-degree ``degree`` (sum of its link weights): ``(w_p + w_v) (2 bound d)^2 + w_u
+        u_max^2`` (``|x| <= bound`` gives ``|e_i| <= 2 bound d_i``, ``|u| <= u_max``)."""
+        e = 2.0 * self.divergence_bound * np.asarray(degree, dtype=np.float64)
+        return (self.position_weight + self.velocity_weight) * e * e + (
+            self.effort_weight * self.u_max * self.u_max
+        )

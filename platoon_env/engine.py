@@ -616,6 +616,12 @@ class PlatoonEngine:
             self.active.copy(),
         )
 
+    @property
+    def degree(self) -> np.ndarray:
+        """In-degree ``d_i`` (sum of the link weights, leader included) of every follower,
+        shape (B, N), float64 (0 for the padding of smaller platoons)."""
+        return self._degree.astype(np.float64)
+
     def sync_error(self) -> np.ndarray:
         """``e_i = sum_j a_ij (x_i - x_j)`` of every follower, shape (B, N, 2) (a copy)."""
         return np.moveaxis(self._e, 0, -1).copy()

@@ -67,10 +67,15 @@ class PlatoonParallelEnv(ParallelEnv):
 
     ## Rewards
 
-    ``-sum_k tau (w_p e_p^2 + w_v e_v^2 + w_u u_i^2)`` over the ``action_repeat`` control
-    periods of the step (``tau`` the control period, ``e`` at the end of each period): an episode
-    return is minus the integral of the running cost, comparable across decision periods. On a
-    terminal step whose state overflowed, the reward is clipped to ``-3.4e38`` (float32's lowest).
+    ``-scale sum_k tau (w_p e_p^2 + w_v e_v^2 + w_u u_i^2)`` over the ``action_repeat`` control
+    periods of the step (``tau`` the control period, ``e`` the true local synchronization error
+    at the end of each period): an episode return is minus the integral of the running cost,
+    comparable across decision periods. A terminal step (divergence) instead returns
+    ``-scale c_i (T - t)``: the most the rest of the horizon could cost within the divergence
+    bound (``c_i = (w_p + w_v)(2 bound d_i)^2 + w_u u_max^2``, ``t`` the step's start), so that
+    ending an episode early never pays, for any learner (``termination_penalty``). With the
+    defaults a synchronizing controller returns about -5 per agent on ``paper`` (the MRAC),
+    one that diverges at 3 s about -7e5.
 
     ## Starting State
 
@@ -79,7 +84,7 @@ class PlatoonParallelEnv(ParallelEnv):
     ## Episode End
 
     Truncation after ``max_cycles`` steps (``horizon`` seconds); termination of every agent when
-    a state leaves ``[-divergence_bound, divergence_bound]`` or stops being finite.
+    a state leaves ``[-divergence_bound, divergence_bound]`` (default 50) or stops being finite.
 
     ## Info
 
@@ -97,8 +102,10 @@ class PlatoonParallelEnv(ParallelEnv):
 
     ## Version History
 
-    * v0: the paper's plant and MRAC setting (this release), one engine for the ParallelEnv
-      and the batched env.
+    * v0: the paper's plant and MRAC setting. Since the first release: the termination
+      penalty (remaining horizon at the bound's largest running cost) and ``divergence_bound``
+      50 by default (``termination_penalty=0, divergence_bound=1e3`` give the first release's
+      MDP, bitwise); one engine for the ParallelEnv and the batched env.
     """
 
     metadata = {  # noqa: RUF012 (PettingZoo reads it from the class)

@@ -265,6 +265,7 @@ class PlatoonVectorEnv:
         self._needs_reset = True
         self._finals: dict[str, list] = {}  # reusable final_obs / final_info buffers
         self._u_max = float(self.config.u_max)
+        self._reward_scale = self.config.reward_scale
         self._input_dtype = np.float32 if self.dtype == np.float32 else np.float64
 
     @property
@@ -466,14 +467,31 @@ class PlatoonVectorEnv:
             reward[index] = 0.0
             terminated[index] = False
             truncated[index] = False
-        if self.variable_size:  # the padding of smaller platoons: zero, not -0.0
-            np.copyto(reward, 0.0, where=~engine.active)
+        if self._reward_scale != 1.0:
+            reward *= self._reward_scale
         obs = engine.observe()
         if any_terminated and terminated.any():  # finite rewards, observations in their Box
             rows = np.flatnonzero(terminated)
-            reward[rows] = np.clip(np.nan_to_num(reward[rows], nan=REWARD_FLOOR), REWARD_FLOOR, 0.0)
+            reward[rows] = self._terminal_reward(rows, reward[rows])
             obs[rows] = engine.clip_observation(obs[rows])
+        if self.variable_size:  # the padding of smaller platoons: zero, not -0.0
+            np.copyto(reward, 0.0, where=~engine.active)
         return obs, reward, terminated, truncated
+
+    def _terminal_reward(self, rows: np.ndarray, reward: np.ndarray) -> np.ndarray:
+        """Rewards (k, N) of the terminal step of platoons ``rows`` (:attr:`EnvConfig.
+        termination_penalty`): the remaining horizon at the largest running cost the bound
+        allows, or the step's own reward (floored) minus a fixed penalty."""
+        config = self.config
+        if config.termination_penalty == "horizon":
+            start = (self._cycles[rows] - 1) * config.decision_period
+            remaining = self._max_cycles * config.decision_period - start
+            rate = config.running_cost_bound(self._engine.degree[rows])
+            return (-config.reward_scale * rate * remaining[:, None]).astype(reward.dtype)
+        floored = np.clip(np.nan_to_num(reward, nan=REWARD_FLOOR), REWARD_FLOOR, 0.0)
+        if config.termination_penalty:
+            floored -= config.reward_scale * config.termination_penalty
+        return floored
 
     def step(
         self, actions: np.ndarray

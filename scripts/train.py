@@ -93,14 +93,6 @@ class Args:
     verbose: int = 0
     """SB3 verbosity"""
 
-    # training-time episode end and reward (evaluation always uses the env's defaults)
-    divergence_bound: float = 20.0
-    """end training episodes when a state leaves +-divergence_bound (the env's default: 1e3)"""
-    termination_penalty: float = 1000.0
-    """subtracted from each follower's (scaled) reward when a training episode diverges"""
-    reward_scale: float = 1.0
-    """multiplies the env's rewards in training (useful without reward normalisation)"""
-
     # normalisation
     norm_obs: bool = True
     """normalise observations (VecNormalize running mean/std)"""
@@ -344,10 +336,9 @@ def write_agent_card(path: Path, name: str, metadata: AgentMetadata) -> None:
         f"- scenario: `{env.scenario}`",
         f"- decision period: {env.action_repeat} control periods = "
         f"{env.action_repeat * env.control_period:g} s (control period {env.control_period} s)",
-        f"- training reward weights: position {env.position_weight:g}, velocity "
-        f"{env.velocity_weight:g}, effort {env.effort_weight:g}; training episodes end at "
-        f"|x| > {metadata.hyperparameters.get('divergence_bound', 'n/a')} (penalty "
-        f"{metadata.hyperparameters.get('termination_penalty', 'n/a')})",
+        f"- reward weights: position {env.position_weight:g}, velocity {env.velocity_weight:g}, "
+        f"effort {env.effort_weight:g}; episodes end at |x| > {env.divergence_bound:g} "
+        f"(termination penalty {env.termination_penalty}, reward scale {env.reward_scale:g})",
         f"- seed: {metadata.seed}",
         f"- budget: {metadata.total_timesteps} agent-steps ({metadata.n_platoons} platoons in "
         "parallel)",
@@ -394,9 +385,6 @@ def main(args: Args) -> Path:
         args.env,
         args.n_platoons,
         residual=residual,
-        termination_penalty=args.termination_penalty,
-        reward_scale=args.reward_scale,
-        divergence_bound=args.divergence_bound,
     )
     env = VecNormalize(
         VecMonitor(vec_env),
@@ -420,9 +408,6 @@ def main(args: Args) -> Path:
             "norm_obs": args.norm_obs,
             "norm_reward": args.norm_reward,
             "clip_obs": args.clip_obs,
-            "divergence_bound": args.divergence_bound,
-            "termination_penalty": args.termination_penalty,
-            "reward_scale": args.reward_scale,
         },
         command=command,
     )

@@ -306,15 +306,24 @@ def test_unknown_topology():
         ("position_weight", [-1.0, math.nan, math.inf]),
         ("velocity_weight", [-1e-9]),
         ("effort_weight", [-0.1, "1e-3"]),
-        ("divergence_bound", [0.0, -5.0, math.nan, 1e31]),
+        ("divergence_bound", [0.0, -5.0, math.nan, 1e31, "50"]),
+        ("termination_penalty", [-1.0, math.nan, "remaining", True, None]),
+        ("reward_scale", [0.0, -1.0, math.inf, "1", False]),
     ],
 )
 def test_env_config_out_of_range(field, values):
+    """A wrong type is a TypeError, a value out of range a ValueError; both name the field."""
     for value in values:
-        with pytest.raises(ValueError, match=field):
+        with pytest.raises((ValueError, TypeError), match=field):
             EnvConfig(**{field: value})
-        with pytest.raises(ValueError, match=field):  # through the env's keywords too
+        with pytest.raises((ValueError, TypeError), match=field):  # through the env's keywords
             platoon_v0.parallel_env(**{field: value})
+
+
+def test_env_config_takes_numpy_scalars():
+    config = EnvConfig(control_period=np.float32(0.02), substeps=np.int64(2), u_max=np.float64(10))
+    assert type(config.control_period) is float and config.control_period == float(np.float32(0.02))
+    assert type(config.substeps) is int and config.substeps == 2
 
 
 def test_env_config_horizon_shorter_than_a_decision():

@@ -52,7 +52,7 @@ def one_torch_thread():
 
 
 # 0.1 s decisions, 2 s episodes: 20 steps; 2 envs x 100 steps per batch = 5 episodes each.
-TASK_CONFIG = {"action_repeat": 10, "horizon": 2.0}
+TASK_CONFIG = {"action_repeat": 10, "horizon": 2.0, "divergence_bound": 1e3}  # no divergence
 EPISODE = 20
 
 

@@ -214,7 +214,7 @@ def test_comm_loss_seeded_and_different_seeds_differ(actions):
     """Lost inputs are drawn from the seed: same seed, same losses; other seed, other losses."""
 
     def received(seed):
-        env = platoon_v0.parallel_env(scenario="paper-comm-loss")
+        env = platoon_v0.parallel_env(scenario="paper-comm-loss", divergence_bound=1e3)
         env.reset(seed=seed)
         rng = np.random.default_rng(0)
         flags = []
@@ -420,8 +420,8 @@ def test_observation_reward_info_contents(scenario, overrides, actions):
 def test_action_repeat_is_the_same_as_repeating_the_action(actions):
     """``action_repeat=3``: one step equals three single-period steps with the same action
     (state bitwise, reward the sum of the three)."""
-    slow = platoon_v0.parallel_env(scenario="paper-dag", action_repeat=3)
-    fast = platoon_v0.parallel_env(scenario="paper-dag")
+    slow = platoon_v0.parallel_env(scenario="paper-dag", action_repeat=3, divergence_bound=1e3)
+    fast = platoon_v0.parallel_env(scenario="paper-dag", divergence_bound=1e3)
     slow.reset(seed=0)
     fast.reset(seed=0)
     rng = np.random.default_rng(0)

@@ -138,9 +138,10 @@ class _ConstantPolicy:
 
 
 def test_episode_and_batch_recorders_agree():
-    env = platoon_v0.parallel_env(scenario="random", horizon=2.0)
+    wide = {"horizon": 2.0, "divergence_bound": 1e3}  # open loop: no divergence within 2 s
+    env = platoon_v0.parallel_env(scenario="random", **wide)
     episode = record_episode(env, _ConstantPolicy(0.01), seed=5)
-    batch = record_seeds(env.scenario, [5], _ConstantPolicy(0.01), policy_seed=5, horizon=2.0)
+    batch = record_seeds(env.scenario, [5], _ConstantPolicy(0.01), policy_seed=5, **wide)
     assert episode.states.shape == batch.states.shape == (1, 201, 7, 2)
     np.testing.assert_allclose(episode.states, batch.states, rtol=0, atol=1e-12)
     np.testing.assert_allclose(episode.inputs, 0.01 * env.config.u_max)

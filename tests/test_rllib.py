@@ -422,7 +422,8 @@ def test_rllib_agent_appears_in_the_evaluation_table(shared_run, tmp_path):
     _, summary = shared_run
     name = f"rllib:{summary['run_dir']}"
     argv = ["--policies", "mrac", name, "--scenarios", "paper", "random", "--n-seeds", "2",
-            "--env.horizon", "2.0", "--output-dir", str(tmp_path), "--no-plots"]  # fmt: skip
+            "--env.horizon", "2.0", "--env.divergence-bound", "1000",
+            "--output-dir", str(tmp_path), "--no-plots"]  # fmt: skip
     evaluate.main(tyro.cli(evaluate.Args, args=argv))
     rows = {(r["policy"], r["scenario"]): r for r in evaluate_rows(tmp_path / "table.csv")}
     assert set(rows) == {(p, s) for p in ("mrac", name) for s in ("paper", "random")}

@@ -33,7 +33,8 @@ pytestmark = pytest.mark.filterwarnings(
     "ignore:Sequence has shape:UserWarning", "ignore::DeprecationWarning"
 )
 
-SHORT = {"action_repeat": 10, "horizon": 1.0}  # 10 steps of the ParallelEnv per episode
+# 10 steps of the ParallelEnv per episode, ending at the horizon (a wide bound: no divergence)
+SHORT = {"action_repeat": 10, "horizon": 1.0, "divergence_bound": 1e3}
 
 
 class FreshRewardsPettingZooEnv(PettingZooEnv):

@@ -33,7 +33,8 @@ pytestmark = pytest.mark.filterwarnings(
 )
 
 # 0.1 s decision period, 1 s episodes: 10 steps per episode.
-SHORT = {"action_repeat": 10, "horizon": 1.0}
+# Random actions over episodes that end at the horizon (a wide bound: no divergence).
+SHORT = {"action_repeat": 10, "horizon": 1.0, "divergence_bound": 1e3}
 STEPS = 25  # two whole episodes and part of a third
 
 

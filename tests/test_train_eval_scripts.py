@@ -88,6 +88,7 @@ def test_evaluate_tables_the_trained_agents(trained, tmp_path):
         "--scenarios", "paper", "random",
         "--n-seeds", "2",
         "--env.horizon", "2.0",
+        "--env.divergence-bound", "1000",  # barely trained agents and zero: finite for 2 s
         "--output-dir", str(tmp_path),
         cwd=tmp_path,
     )  # fmt: skip

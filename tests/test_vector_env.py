@@ -503,11 +503,12 @@ def test_reset_policy_follows_auto_resets():
 # -- the MRAC baseline -----------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("scenario", ["paper", "random"])
+@pytest.mark.parametrize("scenario", ["paper", "random", "random-size"])
 def test_batched_mrac_reproduces_single_env_runs(scenario):
     """B platoons under one batched MRAC policy = B single-env MRAC runs (same seeds), over
     three episodes each (truncated by a short horizon), the policy reset per platoon at every
-    auto-reset with the seed the single run uses for that episode."""
+    auto-reset with the seed the single run uses for that episode; platoons of drawn sizes are
+    padded in the batch (their actions there: zero)."""
     b, horizon = 3, 70
     seeds = [[100 * k + e for e in range(3)] for k in range(b)]  # platoon k, episode e
     venv = PlatoonVectorEnv(b, scenario=scenario, max_cycles=horizon)
@@ -525,16 +526,17 @@ def test_batched_mrac_reproduces_single_env_runs(scenario):
     for t in range(3 * horizon - 1):
         actions = policy.act(obs)
         obs, rewards, _, _, info = venv.step(actions)
+        n = venv.n_agents
         for k, (env, single, o) in enumerate(runs):
             a = single(o)
-            _bitwise(actions[k], np.stack(list(a.values())), f"MRAC actions {t} {k}")
+            _bitwise(actions[k], _joint(a, n), f"MRAC actions {t} {k}")
             o, r, _, tr, _ = env.step(a)
-            _bitwise(rewards[k], np.array(list(r.values())), f"rewards {t} {k}")
+            _bitwise(rewards[k], _joint(dict(enumerate(r.values())), n), f"rewards {t} {k}")
             if tr["follower_1"]:
                 o, _ = env.reset()
                 episode[k] += 1
                 single.reset(env, seed=seeds[k][episode[k]])
-            _bitwise(obs[k], _joint(o), f"obs {t} {k}")
+            _bitwise(obs[k], _joint(o, n), f"obs {t} {k}")
             runs[k] = (env, single, o)
         if info["reset_mask"].any():
             index = np.flatnonzero(info["reset_mask"])

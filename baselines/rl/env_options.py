@@ -39,8 +39,16 @@ class EnvOptions:
         Input bound (actions in [-1, 1] are scaled by it).
     position_weight, velocity_weight, effort_weight : float
         Reward weights (see :class:`platoon_env.config.EnvConfig`).
+    divergence_bound : float
+        Episodes terminate when a state leaves it.
+    termination_penalty : "horizon" or float
+        Reward of a terminal step (:class:`~platoon_env.config.EnvConfig`).
+    reward_scale : float
+        Multiplies every reward.
     n_followers : int or None
         Platoon size of randomized scenarios (None: the scenario's default).
+    observation_slots : int or None
+        Neighbour slots of the observation (None: the scenario's; a benchmark suite fixes it).
     """
 
     scenario: str = "paper"
@@ -51,7 +59,11 @@ class EnvOptions:
     position_weight: float = 1.0
     velocity_weight: float = 1.0
     effort_weight: float = 1e-3
+    divergence_bound: float = 50.0
+    termination_penalty: float | str = "horizon"
+    reward_scale: float = 1.0
     n_followers: int | None = None
+    observation_slots: int | None = None
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> EnvOptions:

@@ -21,7 +21,8 @@ Conventions (as SB3's own ``DummyVecEnv``):
 
 The platoons are one batched env (:class:`platoon_env.vector_env.PlatoonVectorEnv`, or a
 :class:`~baselines.rl.residual.ResidualVectorEnv` around one), stepped as arrays; its auto-reset
-is the one this adapter passes on.
+is the one this adapter passes on, and its rewards (the env's MDP: termination penalty, reward
+scale) go to the learner as they are.
 
 The platoon size must be fixed (``random-size`` changes N per episode: its padded followers
 would be slots with no agent): that is a ``ValueError``.
@@ -133,30 +134,12 @@ class PlatoonVecEnv(VecEnv):
     ----------
     platoons : PlatoonVectorEnv or ResidualVectorEnv
         ``B`` platoons as one batched env (``autoreset_mode = SAME_STEP``).
-    termination_penalty : float
-        Subtracted from every follower's reward on a step that ends in divergence
-        (``terminated``, not ``truncated``): rewards are negative costs, so without it ending
-        the episode early would look attractive to the learner.
-    reward_scale : float
-        Multiplies the env's rewards (before the penalty): slot reward =
-        ``reward_scale * r - termination_penalty * terminated``. The defaults (1, 0) pass the
-        env's rewards through untouched; ``infos`` are never changed.
     """
 
     def __init__(
         self,
         platoons: Any,
-        termination_penalty: float = 0.0,
-        reward_scale: float = 1.0,
     ):
-        if not (np.isfinite(termination_penalty) and termination_penalty >= 0):
-            raise ValueError(
-                f"termination_penalty must be a finite number >= 0, got {termination_penalty!r}"
-            )
-        if not (np.isfinite(reward_scale) and reward_scale > 0):
-            raise ValueError(f"reward_scale must be a finite number > 0, got {reward_scale!r}")
-        self.termination_penalty = float(termination_penalty)
-        self.reward_scale = float(reward_scale)
         self.backend = _BatchedBackend(platoons)
         be = self.backend
         self.num_platoons = be.num_platoons
@@ -220,11 +203,6 @@ class PlatoonVecEnv(VecEnv):
             actions
         )
         slot_infos = self._slot_infos(infos)
-        if self.reward_scale != 1.0:
-            rewards = rewards * self.reward_scale
-        if self.termination_penalty and terminated.any():
-            rewards = rewards.copy()
-            rewards[terminated] -= self.termination_penalty
         ended = terminated | truncated
         dones = np.repeat(ended, self.n_followers)
         if final_obs is not None:
@@ -291,8 +269,6 @@ def make_vec_env(
     options: EnvOptions,
     n_platoons: int,
     residual: ResidualOptions | None = None,
-    termination_penalty: float = 0.0,
-    reward_scale: float = 1.0,
     **env_changes: Any,
 ) -> PlatoonVecEnv:
     """A :class:`PlatoonVecEnv` of ``n_platoons`` platoons with the given env options.
@@ -306,8 +282,6 @@ def make_vec_env(
     residual : ResidualOptions or None
         Residual RL on the base controller: the env then runs at ``action_repeat = 1`` and the
         wrapper holds the agent's action for ``options.action_repeat`` control periods.
-    termination_penalty, reward_scale : float
-        Training-time reward transform, see :class:`PlatoonVecEnv`.
     env_changes
         Overrides of ``options`` fields (e.g. ``horizon=5.0``) or other env keywords
         (:func:`~baselines.rl.env_options.env_kwargs`).
@@ -318,4 +292,4 @@ def make_vec_env(
     if residual is not None:
         env_changes = {**env_changes, "action_repeat": 1}
     env = make_batched_env(options, n_platoons, residual, decision_period, **env_changes)
-    return PlatoonVecEnv(env, termination_penalty, reward_scale)
+    return PlatoonVecEnv(env)
