@@ -236,18 +236,10 @@ class FrameRecorder:
         Control periods between frames.
     on_frame : callable
         Called with each frame, an RGB uint8 array (H, W, 3).
-    on_step : callable or None
-        Called after every step (a progress bar).
     """
 
-    def __init__(
-        self,
-        env: Any,
-        stride: int,
-        on_frame: Callable[[np.ndarray], None],
-        on_step: Callable[[], None] | None = None,
-    ):
-        self.env, self.stride, self.on_frame, self.on_step = env, stride, on_frame, on_step
+    def __init__(self, env: Any, stride: int, on_frame: Callable[[np.ndarray], None]):
+        self.env, self.stride, self.on_frame = env, stride, on_frame
         self.steps = 0
         self.frames = 0
         self.seconds = 0.0  # drawing and writing frames
@@ -272,8 +264,6 @@ class FrameRecorder:
         self.steps += 1
         if self.steps % self.stride == 0 or not self.env.agents:
             self._frame()
-        if self.on_step is not None:
-            self.on_step()
         return out
 
 
@@ -290,9 +280,12 @@ def record_with_video(env: Any, policy: Any, args: Args, path: Path, stride: int
     try:
         with Progress(*columns, console=Console(stderr=True), transient=True) as progress:
             task = progress.add_task("periods", total=env.max_cycles)
-            recorder = FrameRecorder(
-                env, stride, writer.append_data, lambda: progress.advance(task)
-            )
+
+            def write(frame: np.ndarray) -> None:
+                writer.append_data(frame)
+                progress.update(task, completed=recorder.steps)
+
+            recorder = FrameRecorder(env, stride, write)
             trajectory = record_episode(recorder, policy, seed=args.seed)
     finally:
         t0 = time.perf_counter()
