@@ -87,7 +87,7 @@ class PlatoonRenderer:
             for k in range(n_vehicles - 1)
         ]
         road, traces = self.road, self.traces
-        road.clear()
+        _remove_drawn(road)
         drawn = positions[-1] - GAP * np.arange(n_vehicles)
         finite = np.isfinite(drawn)
         center = float(np.nanmean(drawn[finite])) if finite.any() else 0.0
@@ -110,7 +110,7 @@ class PlatoonRenderer:
         road.set_yticks([])
         road.set_xlabel("p_i - i * gap [m]")
         road.set_title(f"{env.scenario.name}  t = {env.time:6.2f} s")
-        traces.clear()
+        _remove_drawn(traces)
         t = np.array(self.times)
         for k in range(n_vehicles):
             traces.plot(
@@ -120,6 +120,7 @@ class PlatoonRenderer:
                 linewidth=2.5 if k == 0 else 1.2,
                 label="leader" if k == 0 else None,
             )
+        traces.relim()  # autoscale to this frame's lines only, as after ax.clear()
         traces.set_xlabel("t [s]")
         traces.set_ylabel("position p_i [m]")
         traces.set_xlim(0.0, max(env.max_cycles * env.config.decision_period, t[-1]))
@@ -132,6 +133,15 @@ class PlatoonRenderer:
             import matplotlib.pyplot as plt
 
             plt.close(self.figure)
+
+
+def _remove_drawn(ax) -> None:
+    """Remove what the last frame drew on ``ax``: as ``ax.clear()`` for :meth:`_draw`, which sets
+    everything else again, but keeps the axes' ticks (rebuilding them was a quarter of a frame)."""
+    for artist in [*ax.lines, *ax.patches, *ax.texts, *ax.collections]:
+        artist.remove()
+    if ax.legend_ is not None:
+        ax.legend_.remove()
 
 
 def _interactive_backend() -> bool:
