@@ -81,3 +81,21 @@ def test_render_after_divergence_and_size_change():
     assert len(sizes) > 1
     env.close()
     check_image(env.render())  # a closed env draws again on demand
+
+
+def test_a_new_episode_draws_as_a_new_renderer():
+    """Frames are redrawn on the same axes: nothing of an earlier episode (its lines' data
+    limits) is left in a later one's frames."""
+    env = platoon_v0.parallel_env(scenario="paper", render_mode="rgb_array")
+    env.reset(seed=0)
+    for _ in range(150):  # full input: positions far beyond the next episode's
+        env.step(dict.fromkeys(env.agents, np.ones(1, np.float32)))
+        if env.agents == []:
+            break
+    env.render()
+    fresh = platoon_v0.parallel_env(scenario="paper", render_mode="rgb_array")
+    for e in (env, fresh):
+        e.reset(seed=1)
+        for _ in range(20):
+            e.step(dict.fromkeys(e.agents, np.zeros(1, np.float32)))
+    assert np.array_equal(env.render(), fresh.render())
