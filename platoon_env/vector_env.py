@@ -376,6 +376,22 @@ class PlatoonVectorEnv:
             self._rngs[b], self.np_random_seeds[b] = seeding.np_random()
         return self._rngs[b]  # type: ignore[return-value]
 
+    def rng_states(self) -> list[dict | None]:
+        """The state of every platoon's generator (JSON-able; ``None`` if never made): with
+        :meth:`set_rng_states`, a later process continues the episodes' draws."""
+        return [None if r is None else r.bit_generator.state for r in self._rngs]
+
+    def set_rng_states(self, states: Sequence[dict | None]) -> None:
+        """Put every platoon's generator in a state of :meth:`rng_states`."""
+        if len(states) != self.num_envs:
+            raise ValueError(f"got {len(states)} generator states for {self.num_envs} platoons")
+        for k, state in enumerate(states):
+            if state is None:
+                continue
+            rng = np.random.Generator(np.random.PCG64())
+            rng.bit_generator.state = state
+            self._rngs[k] = rng
+
     def _reset_platoons(self, index: np.ndarray) -> None:
         """New episodes for platoons ``index``, drawn from their own generators: the loss key,
         then (randomized scenarios) the platoon."""

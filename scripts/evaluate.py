@@ -38,8 +38,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cli
 import numpy as np
-import tyro
 
 from baselines.rl.env_options import EnvOptions, env_kwargs
 from platoon_env.env import PlatoonParallelEnv
@@ -90,6 +90,8 @@ class Args:
     """where the table and plots go"""
     plots: bool = True
     """write the plots"""
+    trust_checkpoint: bool = False
+    """load SB3-native or RLlib checkpoints (their pickles run code: only files you trust)"""
     agent_rows: bool = False
     """also write agents/<name>/eval.json (this run's episodes of each shipped agent: the
     reference that tests/test_shipped_agents.py reproduces)"""
@@ -141,7 +143,9 @@ def episode_metrics(trajectory: Trajectory) -> dict[str, float]:
     return out
 
 
-def run_cell(name: str, scenario: str, seeds: list[int], options: EnvOptions) -> Cell:
+def run_cell(
+    name: str, scenario: str, seeds: list[int], options: EnvOptions, trust: bool = False
+) -> Cell:
     """Run policy ``name`` on ``scenario`` for every seed."""
     from baselines import make_policy
 
@@ -152,7 +156,8 @@ def run_cell(name: str, scenario: str, seeds: list[int], options: EnvOptions) ->
             "evaluate at the control period: --env.action-repeat must be 1 (learned agents hold "
             "their own decision period)"
         )
-    policy = make_policy(name)
+    trusted = {"trust_checkpoint": True} if trust and name.startswith(("sb3:", "rllib:")) else {}
+    policy = make_policy(name, **trusted)
     env = env_options.parallel_env()
     slots = env.layout.slots
     wanted = getattr(policy, "obs_dim", None)  # a learned agent's observation size
@@ -314,7 +319,7 @@ def plot(cells: list[Cell], summaries: list[dict[str, Any]], args: Args, out: Pa
 
 def write_agent_rows(cells: list[Cell], args: Args, seeds: list[int]) -> None:
     """``agents/<name>/eval.json``: the episodes of each shipped agent in this evaluation."""
-    from baselines.rl.sb3_policy import AGENTS_DIR, shipped_agents
+    from baselines.rl.cards import AGENTS_DIR, shipped_agents
 
     for name in shipped_agents():
         rows = [row for c in cells if c.policy == name for row in c.rows]
@@ -340,7 +345,7 @@ def main(args: Args) -> list[dict[str, Any]]:
     for scenario in args.scenarios:
         for name in args.policies:
             t0 = time.perf_counter()
-            cell = run_cell(name, scenario, seeds, args.env)
+            cell = run_cell(name, scenario, seeds, args.env, args.trust_checkpoint)
             cells.append(cell)
             print(
                 f"{scenario:>18} {name:>20}: "
@@ -363,4 +368,4 @@ def main(args: Args) -> list[dict[str, Any]]:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    cli.run(main, Args)

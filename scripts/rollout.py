@@ -42,9 +42,9 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
+import cli
 import matplotlib.pyplot as plt
 import numpy as np
-import tyro
 
 from baselines import make_policy
 from platoon_env import platoon_v0
@@ -79,6 +79,8 @@ class Args:
     """Frames per second of the animation (at most 50 for a GIF)."""
     video_stride: int | None = None
     """Draw a frame every this many control periods (default: real time at --video-fps)."""
+    trust_checkpoint: bool = False
+    """Load an SB3-native or RLlib checkpoint (their pickles run code: only files you trust)."""
 
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
@@ -303,7 +305,8 @@ def run(args: Args) -> dict[str, Any]:
     stem = f"rollout_{args.scenario}_{args.policy}_seed{args.seed}".replace("/", "_")
     if args.video is not None:  # checked before the rollout
         video_path, stride = video_settings(args, stem, env.config.control_period)
-    policy = make_policy(args.policy, seed=args.seed, **parse_overrides(args.policy_kwargs))
+    policy_kwargs = {**parse_overrides(args.policy_kwargs), **cli.trust(args.policy, args)}
+    policy = make_policy(args.policy, seed=args.seed, **policy_kwargs)
     t0 = time.perf_counter()
     video = None
     if args.video is None:
@@ -385,4 +388,4 @@ def run(args: Args) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    run(tyro.cli(Args))
+    cli.run(run, Args)

@@ -1,24 +1,31 @@
-"""Train a parameter-shared RL agent on the platoon with stable-baselines3 (PPO, SAC, TD3).
+"""Train a parameter-shared RL agent on the platoon with stable-baselines3 (PPO, SAC, TD3, and
+sb3-contrib's RecurrentPPO).
 
 CleanRL style: every setting is a field of :class:`Args` (``tyro`` turns them into flags), one
 seeding block, a run name, TensorBoard logs under ``runs/<run_name>/``, a progress bar. Every
-follower of ``n_platoons`` platoons is one slot of the VecEnv (:mod:`baselines.rl.sb3_adapter`): one
-policy, shared by all followers, trained on all their transitions. Observations and rewards are
-normalised by SB3's ``VecNormalize`` (its statistics are saved with the model and used at
-evaluation). Periodically the agent and the MRAC baseline are run on fixed evaluation seeds and
-both scores are logged (``eval/*``).
+follower of ``n_platoons`` platoons is one slot of the VecEnv (:mod:`baselines.rl.sb3_adapter`):
+one policy, shared by all followers, trained on all their transitions, on the env's own reward
+(its MDP: the termination penalty is the env's). Observations (and by default rewards) are
+normalized by SB3's ``VecNormalize``. ``--suite PlatoonSuite-v0`` trains on a suite's training
+distribution (drawn plants and graphs, communicated, estimated and lossy inputs, the suite's
+observation layout) with training seeds that never meet its evaluation seeds. Periodically the
+agent and the MRAC baseline run on fixed evaluation seeds and both scores are logged.
 
 Examples::
 
-    python scripts/train.py --algo ppo --env.scenario paper --env.action-repeat 10
+    python scripts/train.py --algo ppo --suite PlatoonSuite-v0 --seed 1
     python scripts/train.py --algo sac --env.scenario random --total-timesteps 500000
     python scripts/train.py --algo ppo --residual --env.scenario paper
+    python scripts/train.py --resume-from runs/<run>      # after Ctrl-C: continue it
     tensorboard --logdir runs
 
-Output (``runs/<run_name>/``): ``model.zip``, ``vecnormalize.pkl``, ``agent.json`` (how it was
-trained: command, seed, budget, decision period, wall time, throughput), ``agent.md``,
-``checkpoints/`` and the TensorBoard events. ``--save-to agents/<name>`` also copies the final
-agent there (how the shipped agents were made).
+Output (``runs/<run_name>/``): the agent in the safe format (``agent.json``,
+``weights.safetensors``, ``agent.md``: :mod:`baselines.rl.cards`), ``resume/`` (optimizer,
+normalization statistics, step counter, random generators, replay buffer), ``status.json``
+(progress), ``checkpoints/step_<n>/`` (agents, loadable with ``sb3:``), ``eval.jsonl`` and the
+TensorBoard events. Ctrl-C or SIGTERM stops the run at the next step and saves all of it, the
+card saying it was interrupted and at which step. ``--save-to agents/<name>`` also copies the
+final agent there.
 """
 
 from __future__ import annotations
@@ -28,32 +35,42 @@ import json
 import random
 import shlex
 import shutil
+import signal
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import cli
 import numpy as np
-import torch
-import tyro
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
-from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
-from baselines import resolve_policy
-from baselines.rl.env_options import EnvOptions, env_kwargs
-from baselines.rl.residual import ResidualOptions
-from baselines.rl.sb3_adapter import PlatoonVecEnv, make_vec_env
-from baselines.rl.sb3_policy import (
-    METADATA_FILE,
-    MODEL_FILE,
-    NORMALIZE_FILE,
-    AgentMetadata,
-    SB3Policy,
-    algorithm_class,
-)
+try:
+    import torch
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+    from torch import nn
+
+    from baselines import resolve_policy
+    from baselines.rl.cards import CARD_FILE, README_FILE, WEIGHTS_FILE, AgentCard
+    from baselines.rl.checkpoint import (
+        algorithm_class,
+        load_training_state,
+        policy_kwargs_to_json,
+        save_agent,
+        save_training_state,
+    )
+    from baselines.rl.env_options import EnvOptions, env_kwargs
+    from baselines.rl.residual import ResidualOptions
+    from baselines.rl.sb3_adapter import make_vec_env
+    from baselines.rl.sb3_policy import SB3Policy
+except ModuleNotFoundError as _err:
+    cli.missing_dependency(_err)
 from platoon_env.env import PlatoonParallelEnv
 from platoon_env.recording import Trajectory, record_episode
+from platoon_env.suite import check_training_seed, get_suite
+
+ALGOS = ("ppo", "sac", "td3", "recurrent-ppo")
 
 
 @dataclass
@@ -61,9 +78,11 @@ class Args:
     """Training settings. Budgets count agent-steps: one follower's decision (a VecEnv slot)."""
 
     env: EnvOptions = field(default_factory=lambda: EnvOptions(action_repeat=10))
-    """scenario, decision period (action_repeat control periods), reward weights"""
-    algo: Literal["ppo", "sac", "td3"] = "ppo"
-    """the SB3 algorithm"""
+    """scenario, decision period (action_repeat control periods), reward, observation slots"""
+    suite: str | None = None
+    """train on this suite's training distribution (replaces env.scenario and its slots)"""
+    algo: Literal["ppo", "sac", "td3", "recurrent-ppo"] = "ppo"
+    """the algorithm (recurrent-ppo: sb3-contrib's RecurrentPPO, an LSTM policy)"""
     residual: bool = False
     """learn a residual on the base controller (u = u_base + residual_u_max * a, clipped)"""
     residual_base: str = "mrac"
@@ -73,7 +92,7 @@ class Args:
     total_timesteps: int = 2_000_000
     """training budget in agent-steps"""
     seed: int = 1
-    """seed of everything (platoon b of the VecEnv starts from seed + b)"""
+    """seed of everything (platoon b of the VecEnv starts from seed + b; below 2**31)"""
     n_platoons: int = 8
     """platoons simulated in parallel (n_platoons * N VecEnv slots)"""
     exp_name: str = "train"
@@ -84,6 +103,8 @@ class Args:
     """where runs are written"""
     save_to: str | None = None
     """also copy the final agent into this directory (e.g. agents/ppo-paper)"""
+    resume_from: str | None = None
+    """continue the run of this directory (every other setting is the run's)"""
     torch_threads: int = 1
     """torch.set_num_threads"""
     torch_deterministic: bool = True
@@ -110,6 +131,8 @@ class Args:
     """learning rate constant, or decayed linearly to 0 over the budget"""
     net_arch: tuple[int, ...] = (64, 64)
     """hidden layers of the actor and of the critic"""
+    activation: Literal["Tanh", "ReLU"] | None = None
+    """hidden activation (default: SB3's, Tanh for PPO, ReLU for SAC and TD3)"""
 
     # PPO
     n_steps: int = 128
@@ -128,6 +151,10 @@ class Args:
     """PPO: gradient clipping"""
     log_std_init: float = -0.5
     """PPO: initial log std of the Gaussian policy"""
+    lstm_hidden_size: int = 64
+    """RecurrentPPO: LSTM units"""
+    n_lstm_layers: int = 1
+    """RecurrentPPO: LSTM layers"""
 
     # SAC / TD3
     buffer_size: int = 1_000_000
@@ -149,7 +176,7 @@ class Args:
     eval_freq: int = 250_000
     """agent-steps between evaluations against the baseline (0: off)"""
     eval_seeds: tuple[int, ...] = (10_000, 10_001, 10_002)
-    """evaluation seeds (never used for training)"""
+    """evaluation seeds of training (training-range seeds, never a suite's evaluation seeds)"""
     eval_baseline: str = "mrac"
     """registry name of the baseline to compare with"""
     eval_horizon: float | None = None
@@ -158,27 +185,39 @@ class Args:
     """agent-steps between checkpoints (0: off)"""
 
 
+def check_args(args: Args) -> None:
+    """``ValueError`` naming the setting for a bad combination (before anything is built)."""
+    if isinstance(args.total_timesteps, bool) or args.total_timesteps < 1:
+        raise ValueError(f"--total-timesteps must be >= 1 agent-step, got {args.total_timesteps}")
+    if args.n_platoons < 1:
+        raise ValueError(f"--n-platoons must be >= 1, got {args.n_platoons}")
+    check_training_seed(args.seed, args.n_platoons)
+    for seed in args.eval_seeds:
+        check_training_seed(seed)
+    if args.residual and args.algo == "recurrent-ppo":
+        raise ValueError("--residual is for feed-forward agents (ppo, sac, td3)")
+    if args.suite is not None:
+        get_suite(args.suite)
+
+
 def default_run_name(args: Args) -> str:
     algo = f"residual-{args.algo}" if args.residual else args.algo
-    return f"{args.env.scenario}__{algo}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    where = args.suite or args.env.scenario
+    return f"{where}__{algo}__{args.exp_name}__{args.seed}__{int(time.time())}"
 
 
-def vecnormalize_of(env: Any) -> VecNormalize | None:
-    while env is not None:
-        if isinstance(env, VecNormalize):
-            return env
-        env = getattr(env, "venv", None)
-    return None
-
-
-def policy_from_model(model: Any, metadata: AgentMetadata, vecnorm: VecNormalize | None):
-    """The current model as an :class:`SB3Policy` (with the current normalisation statistics)."""
-    if vecnorm is None or not vecnorm.norm_obs:
-        return SB3Policy(model, metadata)
-    rms = vecnorm.obs_rms
-    return SB3Policy(
-        model, metadata, rms.mean.copy(), rms.var.copy(), vecnorm.clip_obs, vecnorm.epsilon
+def training_options(args: Args) -> tuple[EnvOptions, list[dict[str, Any]] | None]:
+    """The env options of training and, with ``--suite``, the mixture of its training tasks."""
+    if args.suite is None:
+        return args.env, None
+    suite = get_suite(args.suite)
+    scenarios = {t.scenario for t in suite.training}
+    if len(scenarios) != 1:
+        raise ValueError(f"suite {suite.name} trains on several base scenarios {scenarios}")
+    options = dataclasses.replace(
+        args.env, scenario=scenarios.pop(), observation_slots=suite.observation_slots
     )
+    return options, [dict(t.overrides) for t in suite.training]
 
 
 def run_episodes(
@@ -193,7 +232,7 @@ def score(episodes: list[Trajectory]) -> dict[str, float]:
     """Mean return, tracking-error IAE and divergence fraction of evaluation episodes."""
     from platoon_env.metrics import iae
 
-    def tracking_iae(ep: Trajectory) -> float:  # mean over followers, as scripts/evaluate.py
+    def tracking_iae(ep: Trajectory) -> float:  # mean over followers
         return float(np.mean(iae(ep.time, ep.tracking_error[0])))
 
     return {
@@ -201,71 +240,6 @@ def score(episodes: list[Trajectory]) -> dict[str, float]:
         "tracking_iae": float(np.mean([tracking_iae(ep) for ep in episodes])),
         "diverged": float(np.mean([ep.diverged.mean() for ep in episodes])),
     }
-
-
-class EvalAgainstBaselineCallback(BaseCallback):
-    """Every ``eval_freq`` agent-steps, run the agent and the baseline on the eval seeds.
-
-    Logs ``eval/agent_*`` and ``eval/baseline_*`` (return, tracking-error IAE, divergence
-    fraction). The baseline is deterministic, so its score is computed once.
-    """
-
-    def __init__(self, args: Args, metadata: AgentMetadata, log_path: Path):
-        super().__init__()
-        self.args = args
-        self.metadata = metadata
-        self.log_path = log_path
-        self.options = args.env
-        self.changes = {} if args.eval_horizon is None else {"horizon": args.eval_horizon}
-        self.baseline: dict[str, float] | None = None
-        self.history: list[dict[str, float]] = []
-        self._next = 0
-
-    def _evaluate(self) -> None:
-        seeds = list(self.args.eval_seeds)
-        if self.baseline is None:
-            baseline = resolve_policy(self.args.eval_baseline)
-            self.baseline = score(run_episodes(baseline, self.options, seeds, **self.changes))
-        policy = policy_from_model(self.model, self.metadata, vecnormalize_of(self.training_env))
-        agent = score(run_episodes(policy, self.options, seeds, **self.changes))
-        for key, value in agent.items():
-            self.logger.record(f"eval/agent_{key}", value)
-        for key, value in self.baseline.items():
-            self.logger.record(f"eval/baseline_{key}", value)
-        row = {"timesteps": self.num_timesteps, **{f"agent_{k}": v for k, v in agent.items()}}
-        row.update({f"baseline_{k}": v for k, v in self.baseline.items()})
-        self.history.append(row)
-        with self.log_path.open("a") as fh:
-            fh.write(json.dumps(row) + "\n")
-
-    def _on_step(self) -> bool:
-        if self.args.eval_freq > 0 and self.num_timesteps >= self._next:
-            self._evaluate()
-            self._next = self.num_timesteps + self.args.eval_freq
-        return True
-
-    def _on_training_end(self) -> None:
-        if self.args.eval_freq > 0:
-            self._evaluate()
-
-
-class EnvTimeCallback(BaseCallback):
-    """Logs ``perf/env_share``: time inside the VecEnv's ``step_wait`` over total wall time."""
-
-    def __init__(self, vec_env: PlatoonVecEnv):
-        super().__init__()
-        self.vec_env = vec_env
-        self.start = time.perf_counter()
-
-    def _on_rollout_end(self) -> None:
-        elapsed = time.perf_counter() - self.start
-        self.logger.record("perf/env_share", self.vec_env.step_time / max(elapsed, 1e-9))
-        self.logger.record("perf/agent_steps_per_s", self.num_timesteps / max(elapsed, 1e-9))
-
-    def _on_step(self) -> bool:
-        if self.model.__class__.__name__ != "PPO" and self.n_calls % 1000 == 0:
-            self._on_rollout_end()
-        return True
 
 
 @dataclass(frozen=True)
@@ -281,32 +255,46 @@ class LinearSchedule:
 def _jsonable(value: Any) -> Any:
     if isinstance(value, LinearSchedule):
         return f"linear({value.initial:g} -> 0)"
+    if isinstance(value, type):
+        return value.__name__
     if isinstance(value, dict):
         return {k: _jsonable(v) for k, v in value.items()}
     return value
 
 
-def algorithm_kwargs(args: Args, n_slots: int) -> dict[str, Any]:
-    """Keyword arguments of the SB3 constructor (recorded in ``agent.json``)."""
+def policy_kwargs(args: Args) -> dict[str, Any]:
+    """The policy architecture (recorded on the card, rebuilt from it at load)."""
     arch = list(args.net_arch)
+    default = "Tanh" if args.algo in ("ppo", "recurrent-ppo") else "ReLU"
+    activation = {"Tanh": nn.Tanh, "ReLU": nn.ReLU}[args.activation or default]
+    if args.algo in ("ppo", "recurrent-ppo"):
+        kwargs: dict[str, Any] = {
+            "net_arch": {"pi": arch, "vf": arch},
+            "activation_fn": activation,
+            "log_std_init": args.log_std_init,
+        }
+        if args.algo == "recurrent-ppo":
+            kwargs.update(lstm_hidden_size=args.lstm_hidden_size, n_lstm_layers=args.n_lstm_layers)
+        return kwargs
+    return {"net_arch": arch, "activation_fn": activation}
+
+
+def algorithm_kwargs(args: Args, n_slots: int) -> dict[str, Any]:
+    """Keyword arguments of the SB3 constructor (recorded on the card)."""
     common: dict[str, Any] = {"gamma": args.gamma, "learning_rate": args.learning_rate}
     if args.lr_schedule == "linear":
         common["learning_rate"] = LinearSchedule(args.learning_rate)
-    if args.algo == "ppo":
-        batch = min(args.batch_size, args.n_steps * n_slots)
+    common["policy_kwargs"] = policy_kwargs(args)
+    if args.algo in ("ppo", "recurrent-ppo"):
         return {
             **common,
             "n_steps": args.n_steps,
-            "batch_size": batch,
+            "batch_size": min(args.batch_size, args.n_steps * n_slots),
             "n_epochs": args.n_epochs,
             "gae_lambda": args.gae_lambda,
             "clip_range": args.clip_range,
             "ent_coef": args.ent_coef,
             "max_grad_norm": args.max_grad_norm,
-            "policy_kwargs": {
-                "net_arch": {"pi": arch, "vf": arch},
-                "log_std_init": args.log_std_init,
-            },
         }
     off_policy = {}
     if args.algo == "sac" and args.target_entropy is not None:
@@ -320,42 +308,266 @@ def algorithm_kwargs(args: Args, n_slots: int) -> dict[str, Any]:
         "tau": args.tau,
         "train_freq": args.train_freq,
         "gradient_steps": args.gradient_steps,
-        "policy_kwargs": {"net_arch": arch},
     }
 
 
-def write_agent_card(path: Path, name: str, metadata: AgentMetadata) -> None:
-    """``agent.md``: a human-readable summary of ``agent.json``."""
-    env = metadata.env_options
-    extra = metadata.extra
+class Run:
+    """One training run: its env, model, card and files, and how they are saved."""
+
+    def __init__(self, args: Args, run_dir: Path, command: str, resumed: bool):
+        self.args, self.run_dir, self.command = args, run_dir, command
+        self.options, mixture = training_options(args)
+        residual = (
+            ResidualOptions(base=args.residual_base, u_max=args.residual_u_max)
+            if args.residual
+            else None
+        )
+        self.residual = residual
+        self.vec_env = make_vec_env(self.options, args.n_platoons, residual, mixture)
+        self.env = VecNormalize(
+            VecMonitor(self.vec_env),
+            norm_obs=args.norm_obs,
+            norm_reward=args.norm_reward,
+            clip_obs=args.clip_obs,
+            gamma=args.gamma,
+        )
+        self.kwargs = algorithm_kwargs(args, self.vec_env.num_envs)
+        policy = "MlpLstmPolicy" if args.algo == "recurrent-ppo" else "MlpPolicy"
+        self.model = algorithm_class(args.algo)(
+            policy,
+            self.env,
+            seed=args.seed,
+            device="cpu",
+            verbose=args.verbose,
+            tensorboard_log=str(run_dir),
+            **self.kwargs,
+        )
+        self.card = AgentCard(
+            algo=args.algo,
+            env=self.options.to_dict(),
+            policy_kwargs=policy_kwargs_to_json(self.kwargs["policy_kwargs"]),
+            residual=None if residual is None else dataclasses.asdict(residual),
+            normalize_observations=args.norm_obs,
+            clip_obs=args.clip_obs,
+            epsilon=float(self.env.epsilon),
+            seed=args.seed,
+            total_timesteps=args.total_timesteps,
+            n_platoons=args.n_platoons,
+            hyperparameters={
+                **_jsonable({k: v for k, v in self.kwargs.items() if k != "policy_kwargs"}),
+                "norm_obs": args.norm_obs,
+                "norm_reward": args.norm_reward,
+                "mixture": mixture,
+                "args": _args_json(args),
+            },
+            command=command,
+        )
+        self.wall_before = 0.0  # wall time of earlier sessions of a resumed run
+        if resumed:
+            plain = load_training_state(run_dir, self.model, self.env)
+            self.vec_env.set_rng_states(plain["env_rngs"])
+            previous = AgentCard.load(run_dir)
+            self.wall_before = previous.wall_time_s
+            self.card = dataclasses.replace(
+                self.card, command=previous.command, extra={"resumed_by": [command]}
+            )
+
+    def policy(self) -> SB3Policy:
+        """The current model as a policy (with the current normalization statistics)."""
+        rms = self.env.obs_rms
+        mean, var = (rms.mean.copy(), rms.var.copy()) if self.args.norm_obs else (None, None)
+        return SB3Policy(self.model.policy, self.card, mean, var)
+
+    def save(self, directory: Path, wall: float, interrupted: bool, extra: dict) -> AgentCard:
+        """The agent (card and weights) into ``directory``."""
+        rms = self.env.obs_rms
+        card = dataclasses.replace(
+            self.card,
+            agent_steps=int(self.model.num_timesteps),
+            interrupted=interrupted,
+            wall_time_s=self.wall_before + wall,
+            extra={**self.card.extra, **extra},
+        )
+        if self.args.norm_obs:
+            card = save_agent(directory, self.model.policy, card, rms.mean, rms.var)
+        else:
+            card = save_agent(directory, self.model.policy, card)
+        write_agent_md(directory / README_FILE, directory.name, card)
+        return card
+
+
+def _args_json(args: Args) -> dict[str, Any]:
+    data = dataclasses.asdict(args)
+    data["net_arch"] = list(args.net_arch)
+    data["eval_seeds"] = list(args.eval_seeds)
+    return data
+
+
+def args_from_json(data: dict[str, Any]) -> Args:
+    data = dict(data)
+    data["env"] = EnvOptions.from_dict(data["env"])
+    data["net_arch"] = tuple(data["net_arch"])
+    data["eval_seeds"] = tuple(data["eval_seeds"])
+    return Args(**data)
+
+
+class StopOnSignal(BaseCallback):
+    """Ends training at the next step after SIGINT (Ctrl-C) or SIGTERM, so that the run is saved
+    (a second Ctrl-C interrupts at once)."""
+
+    def __init__(self):
+        super().__init__()
+        self.signal: int | None = None
+        self.trained_steps: int | None = None  # on-policy: steps of the rollouts trained on
+        self._previous: dict[int, Any] = {}
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        if self.signal is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.signal = signum
+        print(f"\nsignal {signum}: stopping at the next step and saving the run", flush=True)
+
+    def _on_training_start(self) -> None:
+        self.trained_steps = self.model.num_timesteps
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handler)
+
+    def _on_rollout_end(self) -> None:  # the rollout is complete: it is trained on next
+        self.trained_steps = self.model.num_timesteps
+
+    def _on_training_end(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+    def _on_step(self) -> bool:
+        return self.signal is None
+
+
+class StatusCallback(BaseCallback):
+    """``status.json`` (agent-steps, wall time, throughput) and TensorBoard ``perf/*`` after
+    every rollout (every 1000 steps off-policy)."""
+
+    def __init__(self, run: Run):
+        super().__init__()
+        self.run = run
+        self.start = time.perf_counter()
+
+    def _on_rollout_end(self) -> None:
+        elapsed = time.perf_counter() - self.start
+        steps = self.model.num_timesteps
+        status = {
+            "agent_steps": int(steps),
+            "total_timesteps": self.run.args.total_timesteps,
+            "wall_time_s": elapsed,
+            "env_share": self.run.vec_env.step_time / max(elapsed, 1e-9),
+        }
+        self.logger.record("perf/env_share", status["env_share"])
+        (self.run.run_dir / "status.json").write_text(json.dumps(status) + "\n")
+
+    def _on_step(self) -> bool:
+        if self.model.__class__.__name__ in ("SAC", "TD3") and self.n_calls % 1000 == 0:
+            self._on_rollout_end()
+        return True
+
+
+class CheckpointCallback(BaseCallback):
+    """Every ``checkpoint_freq`` agent-steps, the agent into ``checkpoints/step_<n>/`` (safe
+    format, loadable with ``sb3:``)."""
+
+    def __init__(self, run: Run):
+        super().__init__()
+        self.run = run
+        self.start = time.perf_counter()
+        self._next = run.args.checkpoint_freq
+
+    def _on_step(self) -> bool:
+        freq = self.run.args.checkpoint_freq
+        if freq > 0 and self.model.num_timesteps >= self._next:
+            steps = self.model.num_timesteps
+            target = self.run.run_dir / "checkpoints" / f"step_{steps}"
+            self.run.save(target, time.perf_counter() - self.start, False, {})
+            self._next = steps + freq
+        return True
+
+
+class EvalAgainstBaselineCallback(BaseCallback):
+    """Every ``eval_freq`` agent-steps, run the agent and the baseline on the eval seeds.
+
+    Logs ``eval/agent_*`` and ``eval/baseline_*`` (return, tracking-error IAE, divergence
+    fraction). The baseline is deterministic, so its score is computed once.
+    """
+
+    def __init__(self, run: Run):
+        super().__init__()
+        self.run = run
+        args = run.args
+        self.changes = {} if args.eval_horizon is None else {"horizon": args.eval_horizon}
+        self.baseline: dict[str, float] | None = None
+        self.history: list[dict[str, float]] = []
+        self._next = 0
+
+    def evaluate(self) -> None:
+        args, options = self.run.args, self.run.options
+        seeds = list(args.eval_seeds)
+        if self.baseline is None:
+            baseline = resolve_policy(args.eval_baseline)
+            self.baseline = score(run_episodes(baseline, options, seeds, **self.changes))
+        agent = score(run_episodes(self.run.policy(), options, seeds, **self.changes))
+        for key, value in agent.items():
+            self.logger.record(f"eval/agent_{key}", value)
+        for key, value in self.baseline.items():
+            self.logger.record(f"eval/baseline_{key}", value)
+        row = {"timesteps": self.num_timesteps, **{f"agent_{k}": v for k, v in agent.items()}}
+        row.update({f"baseline_{k}": v for k, v in self.baseline.items()})
+        self.history.append(row)
+        with (self.run.run_dir / "eval.jsonl").open("a") as fh:
+            fh.write(json.dumps(row) + "\n")
+
+    def _on_step(self) -> bool:
+        if self.run.args.eval_freq > 0 and self.num_timesteps >= self._next:
+            self.evaluate()
+            self._next = self.num_timesteps + self.run.args.eval_freq
+        return True
+
+
+def write_agent_md(path: Path, name: str, card: AgentCard) -> None:
+    """``agent.md``: a human-readable summary of the card."""
+    env = card.env_options
+    extra = card.extra
+    status = (
+        f"interrupted at {card.agent_steps} of {card.total_timesteps} agent-steps"
+        if card.interrupted
+        else f"{card.agent_steps} agent-steps (budget {card.total_timesteps})"
+    )
+    mixture = card.hyperparameters.get("mixture")
+    trained_on = f"`{env.scenario}`" + (f" mixture {mixture}" if mixture else "")
     lines = [
         f"# {name}",
         "",
-        f"- algorithm: {metadata.algo.upper()}"
-        + (f", residual on `{metadata.residual['base']}`" if metadata.residual else ""),
-        f"- scenario: `{env.scenario}`",
+        f"- algorithm: {card.algo.upper()}"
+        + (f", residual on `{card.residual['base']}`" if card.residual else ""),
+        f"- trained on: {trained_on}, {env.observation_slots} neighbour slots",
         f"- decision period: {env.action_repeat} control periods = "
         f"{env.action_repeat * env.control_period:g} s (control period {env.control_period} s)",
         f"- reward weights: position {env.position_weight:g}, velocity {env.velocity_weight:g}, "
         f"effort {env.effort_weight:g}; episodes end at |x| > {env.divergence_bound:g} "
         f"(termination penalty {env.termination_penalty}, reward scale {env.reward_scale:g})",
-        f"- seed: {metadata.seed}",
-        f"- budget: {metadata.total_timesteps} agent-steps ({metadata.n_platoons} platoons in "
-        "parallel)",
-        f"- wall time: {metadata.wall_time_s:.0f} s",
+        f"- seed: {card.seed}",
+        f"- budget: {status} ({card.n_platoons} platoons in parallel)",
+        f"- wall time: {card.wall_time_s:.0f} s",
         f"- training throughput: {extra.get('agent_steps_per_s', float('nan')):.0f} agent-steps/s"
         f" (env share {extra.get('env_share', float('nan')):.1%})",
         "",
         "Reproduce:",
         "",
         "```",
-        metadata.command,
+        card.command,
         "```",
         "",
         "Hyperparameters:",
         "",
         "```json",
-        json.dumps(metadata.hyperparameters, indent=2),
+        json.dumps({k: v for k, v in card.hyperparameters.items() if k != "args"}, indent=2),
         "```",
         "",
     ]
@@ -363,10 +575,18 @@ def write_agent_card(path: Path, name: str, metadata: AgentMetadata) -> None:
 
 
 def main(args: Args) -> Path:
-    run_name = args.run_name or default_run_name(args)
-    run_dir = Path(args.output_dir) / run_name
-    run_dir.mkdir(parents=True, exist_ok=True)
     command = "python scripts/train.py " + shlex.join(sys.argv[1:])
+    resumed = args.resume_from is not None
+    if resumed:
+        run_dir = Path(args.resume_from)
+        if not (run_dir / CARD_FILE).is_file():
+            raise ValueError(f"--resume-from {run_dir}: no {CARD_FILE} there (not a run)")
+        args = args_from_json(AgentCard.load(run_dir).hyperparameters["args"])
+    check_args(args)
+    if not resumed:
+        run_name = args.run_name or default_run_name(args)
+        run_dir = Path(args.output_dir) / run_name
+        run_dir.mkdir(parents=True, exist_ok=True)
 
     # Seeding ------------------------------------------------------------------------------------
     random.seed(args.seed)
@@ -375,80 +595,38 @@ def main(args: Args) -> Path:
     torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.set_num_threads(args.torch_threads)
 
-    # Env ----------------------------------------------------------------------------------------
-    residual = (
-        ResidualOptions(base=args.residual_base, u_max=args.residual_u_max)
-        if args.residual
-        else None
-    )
-    vec_env = make_vec_env(
-        args.env,
-        args.n_platoons,
-        residual=residual,
-    )
-    env = VecNormalize(
-        VecMonitor(vec_env),
-        norm_obs=args.norm_obs,
-        norm_reward=args.norm_reward,
-        clip_obs=args.clip_obs,
-        gamma=args.gamma,
-    )
-
-    # Agent --------------------------------------------------------------------------------------
-    kwargs = algorithm_kwargs(args, vec_env.num_envs)
-    metadata = AgentMetadata(
-        algo=args.algo,
-        env=args.env.to_dict(),
-        residual=None if residual is None else dataclasses.asdict(residual),
-        seed=args.seed,
-        total_timesteps=args.total_timesteps,
-        n_platoons=args.n_platoons,
-        hyperparameters={
-            **_jsonable(kwargs),
-            "norm_obs": args.norm_obs,
-            "norm_reward": args.norm_reward,
-            "clip_obs": args.clip_obs,
-        },
-        command=command,
-    )
-    model = algorithm_class(args.algo)(
-        "MlpPolicy",
-        env,
-        seed=args.seed,
-        device="cpu",
-        verbose=args.verbose,
-        tensorboard_log=str(run_dir),
-        **kwargs,
-    )
-    callbacks: list[BaseCallback] = [EnvTimeCallback(vec_env)]
-    if args.checkpoint_freq > 0:
-        callbacks.append(
-            CheckpointCallback(
-                save_freq=max(1, args.checkpoint_freq // vec_env.num_envs),
-                save_path=str(run_dir / "checkpoints"),
-                name_prefix="model",
-                save_vecnormalize=True,
-            )
-        )
-    evaluator = EvalAgainstBaselineCallback(args, metadata, run_dir / "eval.jsonl")
-    callbacks.append(evaluator)
+    run = Run(args, run_dir, command, resumed)
+    done = run.model.num_timesteps
+    remaining = args.total_timesteps - done
+    if remaining <= 0:
+        raise ValueError(f"{run_dir} already ran its {args.total_timesteps} agent-steps")
+    stopper = StopOnSignal()
+    evaluator = EvalAgainstBaselineCallback(run)
+    callbacks = [stopper, StatusCallback(run), CheckpointCallback(run), evaluator]
 
     start = time.perf_counter()
-    model.learn(
-        total_timesteps=args.total_timesteps,
+    run.model.learn(
+        total_timesteps=remaining,
         callback=CallbackList(callbacks),
         tb_log_name="tb",
+        reset_num_timesteps=not resumed,
         progress_bar=args.progress_bar,
     )
     wall = time.perf_counter() - start
+    interrupted = stopper.signal is not None
+    if interrupted and args.algo in ("ppo", "recurrent-ppo"):
+        # The rollout in progress was not trained on: the run stands where the last one ended,
+        # so that a resumed run makes the same rollouts as one never interrupted.
+        run.model.num_timesteps = stopper.trained_steps
+    if args.eval_freq > 0 and not interrupted:
+        evaluator.evaluate()
 
     # Save ---------------------------------------------------------------------------------------
+    steps = run.model.num_timesteps - done
     extra: dict[str, Any] = {
-        "agent_steps": int(model.num_timesteps),
-        "agent_steps_per_s": model.num_timesteps / wall,
-        "env_share": vec_env.step_time / wall,
-        "backend": vec_env.backend.kind,
-        "run_name": run_name,
+        "agent_steps_per_s": steps / wall,
+        "env_share": run.vec_env.step_time / wall,
+        "run_name": run_dir.name,
         "versions": {
             "stable_baselines3": __import__("stable_baselines3").__version__,
             "torch": torch.__version__,
@@ -457,26 +635,25 @@ def main(args: Args) -> Path:
     }
     if evaluator.history:
         extra["final_eval"] = evaluator.history[-1]
-    metadata = dataclasses.replace(metadata, wall_time_s=wall, extra=extra)
-    model.save(run_dir / MODEL_FILE)
-    env.save(str(run_dir / NORMALIZE_FILE))
-    metadata.save(run_dir / METADATA_FILE)
-    write_agent_card(run_dir / "agent.md", run_name, metadata)
-    env.close()
+    card = run.save(run_dir, wall, interrupted, extra)
+    save_training_state(run_dir, run.model, run.env, run.vec_env.rng_states())
+    run.env.close()
+    state = "interrupted" if interrupted else "done"
     print(
-        f"{run_name}: {model.num_timesteps} agent-steps in {wall:.1f} s "
+        f"{run_dir.name}: {state} at {card.agent_steps} agent-steps in {wall:.1f} s "
         f"({extra['agent_steps_per_s']:.0f}/s, env share {extra['env_share']:.1%}) -> {run_dir}"
+        + (f"; continue with --resume-from {run_dir}" if interrupted else "")
     )
     if evaluator.history:
         print("final eval:", json.dumps(evaluator.history[-1]))
-    if args.save_to:
+    if args.save_to and not interrupted:
         target = Path(args.save_to)
         target.mkdir(parents=True, exist_ok=True)
-        for name in (MODEL_FILE, NORMALIZE_FILE, METADATA_FILE):
+        for name in (CARD_FILE, WEIGHTS_FILE):
             shutil.copy2(run_dir / name, target / name)
-        write_agent_card(target / "agent.md", target.name, metadata)
+        write_agent_md(target / README_FILE, target.name, card)
     return run_dir
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    cli.run(main, Args)

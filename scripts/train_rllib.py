@@ -43,18 +43,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import cli
 import numpy as np
-import tyro
 
-from baselines.rl.env_options import EnvOptions
-from baselines.rl.rllib_env import (
-    ENV_NAME,
-    PlatoonMultiAgentEnv,
-    multi_agent_setup,
-    observation_filter_connector,
-    register,
-)
-from baselines.rl.rllib_policy import METADATA_FILE, resolve_checkpoint
+try:
+    from baselines.rl.cards import require_trust
+    from baselines.rl.env_options import EnvOptions
+    from baselines.rl.rllib_env import (
+        ENV_NAME,
+        PlatoonMultiAgentEnv,
+        multi_agent_setup,
+        observation_filter_connector,
+        register,
+    )
+    from baselines.rl.rllib_policy import METADATA_FILE, resolve_checkpoint
+except ModuleNotFoundError as _err:
+    cli.missing_dependency(_err)
 
 
 @dataclass
@@ -93,6 +97,8 @@ class Args:
     resume_from: str | None = None
     """continue training from this checkpoint (or run directory) of a run with the same env and
     policy options; the budget counts the agent-steps of the restored run"""
+    trust_checkpoint: bool = False
+    """required with --resume-from: RLlib checkpoints hold pickles, which run code when loaded"""
     torch_threads: int = 1
     """torch.set_num_threads of the driver (the learner)"""
     progress_bar: bool = True
@@ -211,6 +217,12 @@ def check_args(args: Args) -> None:
     if any(n < 0 for n in args.bench_runners):
         raise ValueError(f"--bench-runners must be >= 0, got {args.bench_runners}")
     PlatoonMultiAgentEnv(args.env).close()  # the env options are valid
+    if args.resume_from is not None:
+        require_trust(
+            f"--resume-from {args.resume_from}",
+            "RLlib checkpoints hold pickles, which run code when loaded",
+            args.trust_checkpoint,
+        )
 
 
 def run_record(args: Args) -> dict[str, Any]:
@@ -618,4 +630,4 @@ def main(args: Args) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    cli.run(main, Args)

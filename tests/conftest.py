@@ -1,10 +1,15 @@
-"""Shared test set-up: a headless matplotlib backend and helpers to compare env transitions."""
+"""Shared test set-up: a headless matplotlib backend, the scripts importable, and helpers to
+compare env transitions."""
 
 from __future__ import annotations
 
 import os
+import sys
+from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")  # before anything imports matplotlib
+# The scripts import their shared module (scripts/cli.py) as `python scripts/<name>.py` lets them.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
 import numpy as np
 import pytest

@@ -67,6 +67,7 @@ class Block(importlib.abc.MetaPathFinder):
             raise ModuleNotFoundError(f"No module named {{top!r}} (not installed)")
         return None
 sys.meta_path.insert(0, Block())
+sys.path.insert(0, {script_dir!r})  # as `python scripts/<script>.py` does
 sys.argv = {argv!r}
 runpy.run_path({script!r}, run_name="__main__")
 """
@@ -76,7 +77,10 @@ def _run_with_only(extras: set[str], script: str, argv: list[str]):
     """Run a script with imports of anything ``pip install -e .[extras]`` would not bring
     blocked (a fresh machine with only those installed)."""
     allowed = sorted(_installed_closure(extras))
-    code = _BLOCKER.format(allowed=allowed, argv=[script, *argv], script=str(ROOT / script))
+    path = ROOT / script
+    code = _BLOCKER.format(
+        allowed=allowed, argv=[script, *argv], script=str(path), script_dir=str(path.parent)
+    )
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
 
 

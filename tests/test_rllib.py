@@ -25,6 +25,7 @@ import tyro  # noqa: E402
 from ray.rllib.env.env_context import EnvContext  # noqa: E402
 from ray.rllib.env.multi_agent_env import MultiAgentEnv  # noqa: E402
 
+from baselines.rl.cards import TrustedCheckpointWarning, UntrustedCheckpointError  # noqa: E402
 from baselines.rl.env_options import EnvOptions  # noqa: E402
 from baselines.rl.rllib_env import (  # noqa: E402
     SHARED_POLICY,
@@ -35,13 +36,23 @@ from baselines.rl.rllib_env import (  # noqa: E402
     per_vehicle_mapping,
     shared_policy_mapping,
 )
-from baselines.rl.rllib_policy import (  # noqa: E402
-    RLlibPolicy,
-    load_rllib_policy,
-    make_rllib_policy,
-    register_rllib_policy,
-    resolve_checkpoint,
-)
+from baselines.rl.rllib_policy import RLlibPolicy, resolve_checkpoint  # noqa: E402
+from baselines.rl.rllib_policy import load_rllib_policy as _load  # noqa: E402
+
+# RLlib checkpoints hold pickles: every load here opts in (the tests made them) and the warning
+# that comes with it is expected.
+pytestmark = pytest.mark.filterwarnings("ignore::baselines.rl.cards.TrustedCheckpointWarning")
+
+
+def load_rllib_policy(path):
+    return _load(path, trust_checkpoint=True)
+
+
+def make_rllib_policy(spec):
+    from baselines import make_policy
+
+    return make_policy(spec, trust_checkpoint=True)
+
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "train_rllib.py"
@@ -333,19 +344,20 @@ def test_policy_is_batched_greedy_and_checks_its_input(shared_run):
         make_rllib_policy("rllib:")
 
 
-def test_checkpoint_registers_with_the_policy_registry(shared_run):
-    controllers = pytest.importorskip("baselines.registry")
+def test_checkpoint_loads_through_the_registry_only_with_the_opt_in(shared_run):
+    from baselines import make_policy
+
     _, summary = shared_run
-    name = register_rllib_policy(summary["run_dir"])
-    assert name == f"rllib:{summary['run_dir']}" and name in controllers.available_policies()
-    policy = controllers.make_policy(name, seed=0)
+    name = f"rllib:{summary['run_dir']}"
+    with pytest.raises(UntrustedCheckpointError, match="trust_checkpoint=True"):
+        make_policy(name)
+    with pytest.warns(TrustedCheckpointWarning, match="arbitrary code"):
+        policy = make_policy(name, seed=0, trust_checkpoint=True)
     assert isinstance(policy, RLlibPolicy) and policy.checkpoint == Path(summary["checkpoint"])
-    # Unregistered paths work through the registry's ``rllib:`` prefix.
-    by_prefix = controllers.make_policy(f"rllib:{summary['checkpoint']}")
-    assert isinstance(by_prefix, RLlibPolicy)
-    assert by_prefix.checkpoint == Path(summary["checkpoint"])
+    by_checkpoint = make_rllib_policy(f"rllib:{summary['checkpoint']}")
+    assert by_checkpoint.checkpoint == Path(summary["checkpoint"])
     with pytest.raises(ValueError, match="rllib:<checkpoint path>"):
-        controllers.make_policy("rllib:")
+        make_policy("rllib:")
 
 
 def test_policy_normalizes_as_rllibs_filter(shared_run):
@@ -390,7 +402,14 @@ def test_training_resumes_from_a_checkpoint_and_per_vehicle_policies(
     resumed = train_rllib.main(
         tyro.cli(
             train_rllib.Args,
-            args=[*argv, "--run-name", "resumed", "--resume-from", summary["run_dir"]],
+            args=[
+                *argv,
+                "--run-name",
+                "resumed",
+                "--resume-from",
+                summary["run_dir"],
+                "--trust-checkpoint",
+            ],
         )
     )
     assert resumed["metrics"]["iteration"] == 3  # continued from iteration 2
@@ -422,7 +441,7 @@ def test_rllib_agent_appears_in_the_evaluation_table(shared_run, tmp_path):
     _, summary = shared_run
     name = f"rllib:{summary['run_dir']}"
     argv = ["--policies", "mrac", name, "--scenarios", "paper", "random", "--n-seeds", "2",
-            "--env.horizon", "2.0", "--env.divergence-bound", "1000",
+            "--env.horizon", "2.0", "--env.divergence-bound", "1000", "--trust-checkpoint",
             "--output-dir", str(tmp_path), "--no-plots"]  # fmt: skip
     evaluate.main(tyro.cli(evaluate.Args, args=argv))
     rows = {(r["policy"], r["scenario"]): r for r in evaluate_rows(tmp_path / "table.csv")}

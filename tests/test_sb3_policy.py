@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 from stable_baselines3 import PPO
 
+from baselines.rl.cards import AgentCard
+from baselines.rl.checkpoint import load_agent_policy, policy_kwargs_to_json, save_agent
 from baselines.rl.env_options import EnvOptions
 from baselines.rl.sb3_adapter import make_vec_env
-from baselines.rl.sb3_policy import AgentMetadata, SB3Policy
+from baselines.rl.sb3_policy import SB3Policy
 from platoon_env import PlatoonParallelEnv
 from platoon_env.recording import record_episode
 
@@ -20,15 +22,15 @@ def _model_and_policy(options: EnvOptions, residual=None):
     rng = np.random.default_rng(0)
     mean = rng.normal(size=dim).astype(np.float32)
     var = rng.uniform(0.5, 2.0, size=dim)
-    metadata = AgentMetadata(
+    kwargs = {**model.policy_kwargs, "activation_fn": model.policy.activation_fn}
+    card = AgentCard(
         algo="ppo",
         env=options.to_dict(),
+        policy_kwargs=policy_kwargs_to_json(kwargs),
         residual=None if residual is None else {"base": residual.base, "u_max": residual.u_max},
-        seed=0,
-        total_timesteps=0,
-        n_platoons=1,
+        clip_obs=5.0,
     )
-    return venv, model, SB3Policy(model, metadata, mean, var, clip_obs=5.0), (mean, var)
+    return venv, model, SB3Policy(model.policy, card, mean, var), (mean, var)
 
 
 def test_holds_its_action_over_the_decision_period_as_in_training():
@@ -91,4 +93,21 @@ def test_mismatched_env_is_a_value_error():
     with pytest.raises(ValueError, match="u_max"):
         policy.reset(PlatoonParallelEnv(scenario="paper", u_max=20.0))
     with pytest.raises(ValueError, match="reset"):
-        SB3Policy(policy.model, policy.metadata).act(np.zeros((1, 6, 14), np.float32))
+        SB3Policy(policy.policy, policy.card).act(np.zeros((1, 6, 14), np.float32))
+
+
+def test_saved_agent_is_the_same_policy_bitwise(tmp_path):
+    """save_agent / load_agent_policy: the rebuilt policy acts exactly as the trained one."""
+    options = EnvOptions(scenario="random", action_repeat=3, horizon=0.3)
+    _, model, policy, (mean, var) = _model_and_policy(options)
+    card = save_agent(tmp_path, model.policy, policy.card, mean, var)
+    loaded = load_agent_policy(tmp_path)
+    assert loaded.card == card and loaded.card.files
+    np.testing.assert_array_equal(loaded.obs_mean, mean)
+    again = SB3Policy(loaded.policy, loaded.card, loaded.obs_mean, loaded.obs_var)
+    obs = np.random.default_rng(2).normal(size=(5, 6, 19)).astype(np.float32)
+    np.testing.assert_array_equal(
+        again.decide(obs.reshape(-1, 19)), policy.decide(obs.reshape(-1, 19))
+    )
+    for key, value in model.policy.state_dict().items():
+        assert loaded.policy.state_dict()[key].equal(value), key

@@ -17,8 +17,9 @@ import json
 import numpy as np
 import pytest
 
-from baselines.rl.sb3_policy import AGENTS_DIR, METADATA_FILE, shipped_agents
+from baselines.rl.cards import AGENTS_DIR, CARD_FILE, FORMAT, WEIGHTS_FILE, manifest, shipped_agents
 
+METADATA_FILE = CARD_FILE
 EXPECTED = ("ppo-paper", "sac-paper", "residual-ppo-paper", "ppo-random", "sac-random")
 RTOL = 1e-3
 
@@ -28,22 +29,25 @@ def test_the_expected_agents_are_shipped():
 
 
 @pytest.mark.parametrize("name", EXPECTED)
-def test_agent_files_are_complete_and_small(name):
+def test_agent_files_are_complete_small_and_safe(name):
     directory = AGENTS_DIR / name
-    for file in ("model.zip", "vecnormalize.pkl", METADATA_FILE, "agent.md", "eval.json"):
+    for file in (WEIGHTS_FILE, METADATA_FILE, "agent.md", "eval.json"):
         path = directory / file
         assert path.is_file(), path
         assert path.stat().st_size < 2_000_000, f"{path} is {path.stat().st_size} bytes"
+    assert not list(directory.glob("*.zip")) and not list(directory.glob("*.pkl"))  # no pickles
     meta = json.loads((directory / METADATA_FILE).read_text())
+    assert meta["format"] == FORMAT
     for key in ("algo", "env", "seed", "total_timesteps", "command", "wall_time_s"):
         assert key in meta, key
     assert meta["command"].startswith("python scripts/train.py")
     assert f"--save-to agents/{name}" in meta["command"]
     assert meta["env"]["action_repeat"] >= 1 and meta["decision_period_s"] > 0
-    assert meta["wall_time_s"] > 0 and meta["extra"]["agent_steps"] >= meta["total_timesteps"]
+    assert meta["wall_time_s"] > 0 and meta["agent_steps"] >= meta["total_timesteps"]
     assert (meta["residual"] is not None) == name.startswith("residual")
     card = (directory / "agent.md").read_text()
     assert meta["command"] in card and "decision period" in card
+    assert set(manifest()[name]) == {METADATA_FILE, WEIGHTS_FILE}
 
 
 @pytest.mark.parametrize("name", EXPECTED)

@@ -27,6 +27,7 @@ class Block(importlib.abc.MetaPathFinder):
             raise ModuleNotFoundError(f"No module named {{name!r}} (blocked by the test)")
         return None
 sys.meta_path.insert(0, Block())
+sys.path.insert(0, {scripts!r})  # as `python scripts/rollout.py` does
 sys.argv = {argv!r}
 runpy.run_path({script!r}, run_name="__main__")
 """
@@ -34,7 +35,9 @@ runpy.run_path({script!r}, run_name="__main__")
 
 def rollout(*args: str, blocked: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
     argv = [str(SCRIPT), *args]
-    code = _BLOCKED_RUN.format(blocked=set(blocked), argv=argv, script=str(SCRIPT))
+    code = _BLOCKED_RUN.format(
+        blocked=set(blocked), argv=argv, script=str(SCRIPT), scripts=str(SCRIPT.parent)
+    )
     return subprocess.run(
         [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300
     )

@@ -1,49 +1,70 @@
 """Learned agents in the policy registry: the shipped agents by name, ``sb3:<run>`` and
 ``rllib:<checkpoint>``.
 
+The shipped agents are those listed in ``agents/manifest.json`` with their files' SHA-256
+(checked when one is made): a folder dropped into ``agents/`` registers nothing. ``sb3:<run>``
+loads a run directory in the safe format; an SB3-native one (``model.zip``) and every RLlib
+checkpoint hold pickles, so they load only with ``trust_checkpoint=True``.
+
 Registering imports no RL library: the factories load an agent (and import stable-baselines3,
 torch or Ray) only when :func:`baselines.make_policy` asks for one.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 from baselines.policy import PlatoonPolicy
 from baselines.registry import register_policy, register_policy_prefix
-from baselines.rl.sb3_policy import AGENTS_DIR, SB3Policy, shipped_agents
+from baselines.rl.cards import shipped_agents
 
 
-def _shipped(path: Path):
-    def make(deterministic: bool = True, seed: int | None = None) -> SB3Policy:
-        return SB3Policy.load(path, deterministic)
+def _sb3_loader() -> Any:
+    try:
+        from baselines.rl.sb3_policy import load_agent
+    except ImportError as err:
+        raise ModuleNotFoundError(
+            f"learned agents need stable-baselines3 and torch: pip install -e '.[rl]' ({err})"
+        ) from err
+    return load_agent
+
+
+def _shipped(name: str):
+    def make(deterministic: bool = True, seed: int | None = None) -> PlatoonPolicy:
+        return _sb3_loader()(name, deterministic)
 
     return make
 
 
-def _sb3_run(path: str, deterministic: bool = True, seed: int | None = None) -> SB3Policy:
-    return SB3Policy.load(path, deterministic)
+def _sb3_run(
+    path: str,
+    deterministic: bool = True,
+    seed: int | None = None,
+    trust_checkpoint: bool = False,
+) -> PlatoonPolicy:
+    if not path:
+        raise ValueError("an SB3 run is named 'sb3:<run directory>', got 'sb3:'")
+    return _sb3_loader()(f"sb3:{path}", deterministic, trust_checkpoint)
 
 
-def _rllib_checkpoint(path: str, seed: int | None = None, **kwargs: Any) -> PlatoonPolicy:
+def _rllib_checkpoint(
+    path: str, seed: int | None = None, trust_checkpoint: bool = False
+) -> PlatoonPolicy:
     if not path:
         raise ValueError("an RLlib policy is named 'rllib:<checkpoint path>', got 'rllib:'")
-    if kwargs:
-        raise ValueError(f"an RLlib policy takes no arguments, got {sorted(kwargs)}")
     try:
         from baselines.rl.rllib_policy import RLlibPolicy
     except ImportError as err:
-        raise ValueError(
+        raise ModuleNotFoundError(
             f"policy 'rllib:{path}' needs Ray RLlib: pip install -e '.[rllib]' ({err})"
-        ) from None
-    return RLlibPolicy(path)
+        ) from err
+    return RLlibPolicy(path, trust_checkpoint=trust_checkpoint)
 
 
 def register_learned_agents() -> None:
-    """Register every shipped agent (``agents/<name>/``) and the ``sb3:`` / ``rllib:`` prefixes."""
+    """Register every shipped agent of the manifest and the ``sb3:`` / ``rllib:`` prefixes."""
     for name in shipped_agents():
-        register_policy(name, _shipped(AGENTS_DIR / name), overwrite=True)
+        register_policy(name, _shipped(name), overwrite=True)
     register_policy_prefix("sb3:", _sb3_run, overwrite=True)
     register_policy_prefix("rllib:", _rllib_checkpoint, overwrite=True)
 

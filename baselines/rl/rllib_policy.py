@@ -6,7 +6,7 @@ run normalized observations, the running mean/std of RLlib's ``MeanStdFilter`` c
 (``env_runner/env_to_module_connector/MeanStdFilter``), so that an RLlib agent is evaluated with
 the same tools as every other controller::
 
-    policy = load_rllib_policy("runs/<run>/checkpoint")        # or the run directory
+    policy = load_rllib_policy("runs/<run>/checkpoint", trust_checkpoint=True)  # or the run
     env = policy.evaluation_options.parallel_env()              # action_repeat = 1
     obs, infos = env.reset(seed=0)
     policy.reset(env, seed=0)
@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from baselines.policy import PlatoonPolicy
-from baselines.registry import register_policy
+from baselines.rl.cards import require_trust
 from baselines.rl.env_options import EnvOptions
 from baselines.rl.rllib_env import SHARED_POLICY
 from platoon_env.parameters import KnownParameters, PlantParameters
@@ -43,8 +43,6 @@ from platoon_env.parameters import KnownParameters, PlantParameters
 METADATA_FILE = "platoon_rllib.json"
 """The run record that ``scripts/train_rllib.py`` writes into every checkpoint."""
 
-POLICY_PREFIX = "rllib:"
-"""Spec prefix of RLlib checkpoints: ``rllib:<checkpoint path>`` (:func:`make_rllib_policy`)."""
 
 _MODULE_DIR = Path("learner_group", "learner", "rl_module")
 _CONNECTOR_DIR = Path("env_runner", "env_to_module_connector")
@@ -122,6 +120,8 @@ class RLlibPolicy(PlatoonPolicy):
     ----------
     checkpoint : str or Path
         An algorithm checkpoint of ``scripts/train_rllib.py`` (or its run directory).
+    trust_checkpoint : bool
+        Required: RLlib checkpoints hold pickles, which run code when loaded.
 
     Attributes
     ----------
@@ -136,11 +136,17 @@ class RLlibPolicy(PlatoonPolicy):
         Control periods per decision in training (``action_repeat``; 1 without a record).
     """
 
-    def __init__(self, checkpoint: str | Path):
+    def __init__(self, checkpoint: str | Path, trust_checkpoint: bool = False):
         from ray.rllib.core import Columns
         from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
 
         self.checkpoint = resolve_checkpoint(checkpoint)
+        require_trust(
+            f"RLlib checkpoint {str(self.checkpoint)!r}",
+            "RLlib checkpoints hold pickles (module classes and their arguments, connector "
+            "states), which run code when loaded",
+            trust_checkpoint,
+        )
         meta = self.checkpoint / METADATA_FILE
         self.record: dict[str, Any] = json.loads(meta.read_text()) if meta.exists() else {}
         self._modules = MultiRLModule.from_checkpoint(str(self.checkpoint / _MODULE_DIR))
@@ -321,30 +327,7 @@ def _agent_index(agent: str) -> tuple[int, str]:
     return (int(tail), agent) if tail.isdigit() else (1 << 30, agent)
 
 
-def load_rllib_policy(path: str | Path) -> RLlibPolicy:
-    """Load a checkpoint (or run directory) of ``scripts/train_rllib.py`` as a policy."""
-    return RLlibPolicy(path)
-
-
-def register_rllib_policy(path: str | Path, name: str | None = None) -> str:
-    """Register a checkpoint with the baselines' registry (``make_policy(name)``).
-
-    ``name`` defaults to ``rllib:<path>``. The checkpoint is checked now and loaded anew by every
-    ``make_policy`` call (the factory takes ``seed``, which a greedy policy ignores). Returns
-    the name.
-    """
-    checkpoint = resolve_checkpoint(path)
-    name = name or f"{POLICY_PREFIX}{path}"
-
-    def factory(seed: int | None = None) -> RLlibPolicy:
-        return RLlibPolicy(checkpoint)
-
-    register_policy(name, factory, overwrite=True)
-    return name
-
-
-def make_rllib_policy(spec: str) -> RLlibPolicy:
-    """The policy of a spec ``rllib:<checkpoint path>`` (for the baselines' policy registry)."""
-    if not spec.startswith(POLICY_PREFIX) or len(spec) == len(POLICY_PREFIX):
-        raise ValueError(f"an RLlib policy spec is 'rllib:<checkpoint path>', got {spec!r}")
-    return RLlibPolicy(spec[len(POLICY_PREFIX) :])
+def load_rllib_policy(path: str | Path, trust_checkpoint: bool = False) -> RLlibPolicy:
+    """Load a checkpoint (or run directory) of ``scripts/train_rllib.py`` as a policy (RLlib
+    checkpoints hold pickles: ``trust_checkpoint=True`` is required)."""
+    return RLlibPolicy(path, trust_checkpoint=trust_checkpoint)

@@ -102,11 +102,83 @@ class _BatchedBackend:
     def platoon_envs(self) -> list[Any]:
         return [self.env] * self.num_platoons
 
+    def rng_states(self) -> list:
+        return list(self.env.rng_states())
+
+    def set_rng_states(self, states: list) -> None:
+        self.env.set_rng_states(states)
+
     def close(self) -> None:
         self.env.close()
 
 
 _STEP_INFO_KEYS = ("tracking_error", "applied_input", "base_action")
+
+
+class _MixtureBackend:
+    """Several batched envs (e.g. one per scenario of a training distribution) as one: their
+    platoons one after the other, the same observation layout and platoon size."""
+
+    kind = "mixture"
+
+    def __init__(self, envs: Sequence[Any]):
+        self.parts = [_BatchedBackend(env) for env in envs]
+        first = self.parts[0]
+        for part in self.parts[1:]:
+            if part.n_followers != first.n_followers:
+                raise ValueError("every env of a mixture needs the same platoon size")
+            if part.observation_space != first.observation_space:
+                raise ValueError(
+                    "every env of a mixture needs the same observation space (give them the "
+                    "same observation_slots and divergence bound)"
+                )
+        self.agents = first.agents
+        self.n_followers = first.n_followers
+        self.observation_space = first.observation_space
+        self.action_space = first.action_space
+        self.num_platoons = sum(p.num_platoons for p in self.parts)
+        self._bounds = np.cumsum([0] + [p.num_platoons for p in self.parts])
+
+    def _split(self, x: Sequence | np.ndarray) -> list:
+        return [x[lo:hi] for lo, hi in zip(self._bounds[:-1], self._bounds[1:])]
+
+    def reset(self, seeds: Sequence[int | None], options: Sequence[dict]) -> tuple:
+        outs = [
+            p.reset(s, o) for p, s, o in zip(self.parts, self._split(seeds), self._split(options))
+        ]
+        return np.concatenate([o[0] for o in outs]), _concat([o[1] for o in outs])
+
+    def step(self, actions: np.ndarray) -> tuple:
+        outs = [p.step(a) for p, a in zip(self.parts, self._split(actions))]
+        obs, rewards, terminated, truncated = (
+            np.concatenate([o[k] for o in outs]) for k in range(4)
+        )
+        infos = _concat([o[4] for o in outs])
+        final_obs = reset_infos = None
+        if any(o[5] is not None for o in outs):
+            final_obs = np.concatenate(
+                [o[5] if o[5] is not None else np.zeros_like(o[0]) for o in outs]
+            )
+            reset_infos = _concat([o[6] if o[6] is not None else o[4] for o in outs])
+        return obs, rewards, terminated, truncated, infos, final_obs, reset_infos
+
+    def platoon_envs(self) -> list[Any]:
+        return [env for p in self.parts for env in p.platoon_envs()]
+
+    def rng_states(self) -> list:
+        return [s for p in self.parts for s in p.rng_states()]
+
+    def set_rng_states(self, states: list) -> None:
+        for p, part in zip(self.parts, self._split(states)):
+            p.set_rng_states(list(part))
+
+    def close(self) -> None:
+        for p in self.parts:
+            p.close()
+
+
+def _concat(dicts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: np.concatenate([d[k] for d in dicts]) for k in dicts[0]}
 
 
 def make_batched_env(
@@ -132,15 +204,20 @@ class PlatoonVecEnv(VecEnv):
 
     Parameters
     ----------
-    platoons : PlatoonVectorEnv or ResidualVectorEnv
-        ``B`` platoons as one batched env (``autoreset_mode = SAME_STEP``).
+    platoons : PlatoonVectorEnv, ResidualVectorEnv, or a list of them
+        ``B`` platoons as one batched env (``autoreset_mode = SAME_STEP``), or several (a
+        mixture of scenarios, e.g. a training distribution): their platoons one after the
+        other.
     """
 
     def __init__(
         self,
         platoons: Any,
     ):
-        self.backend = _BatchedBackend(platoons)
+        if isinstance(platoons, (list, tuple)):
+            self.backend: Any = _MixtureBackend(platoons)
+        else:
+            self.backend = _BatchedBackend(platoons)
         be = self.backend
         self.num_platoons = be.num_platoons
         self.n_followers = be.n_followers
@@ -227,6 +304,16 @@ class PlatoonVecEnv(VecEnv):
     def close(self) -> None:
         self.backend.close()
 
+    def rng_states(self) -> list:
+        """The platoons' generator states (for a resumed run to continue their draws)."""
+        return self.backend.rng_states()
+
+    def set_rng_states(self, states: list) -> None:
+        """Continue the platoons' generators from :meth:`rng_states` at the next reset (no
+        reseeding: the seeds given by :meth:`seed` are dropped)."""
+        self.backend.set_rng_states(states)
+        self._seeds = [None] * self.num_envs
+
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         """Attribute of the platoon env of each slot (a platoon's followers share one env; the
         batched back end has one env for all platoons)."""
@@ -269,6 +356,7 @@ def make_vec_env(
     options: EnvOptions,
     n_platoons: int,
     residual: ResidualOptions | None = None,
+    mixture: Sequence[dict[str, Any]] | None = None,
     **env_changes: Any,
 ) -> PlatoonVecEnv:
     """A :class:`PlatoonVecEnv` of ``n_platoons`` platoons with the given env options.
@@ -282,6 +370,10 @@ def make_vec_env(
     residual : ResidualOptions or None
         Residual RL on the base controller: the env then runs at ``action_repeat = 1`` and the
         wrapper holds the agent's action for ``options.action_repeat`` control periods.
+    mixture : list of dict or None
+        Env overrides of each part of a mixture (e.g. a training distribution: ``[{},
+        {"inputs_communicated": False}, {"comm_loss_prob": 0.3}]``): the platoons are split
+        between the parts in equal shares (the first ones take the remainder).
     env_changes
         Overrides of ``options`` fields (e.g. ``horizon=5.0``) or other env keywords
         (:func:`~baselines.rl.env_options.env_kwargs`).
@@ -291,5 +383,17 @@ def make_vec_env(
     decision_period = int(env_changes.get("action_repeat", options.action_repeat))
     if residual is not None:
         env_changes = {**env_changes, "action_repeat": 1}
-    env = make_batched_env(options, n_platoons, residual, decision_period, **env_changes)
-    return PlatoonVecEnv(env)
+    if not mixture:
+        return PlatoonVecEnv(
+            make_batched_env(options, n_platoons, residual, decision_period, **env_changes)
+        )
+    if n_platoons < len(mixture):
+        raise ValueError(f"a mixture of {len(mixture)} parts needs at least as many platoons")
+    shares = [
+        n_platoons // len(mixture) + (k < n_platoons % len(mixture)) for k in range(len(mixture))
+    ]
+    envs = [
+        make_batched_env(options, share, residual, decision_period, **{**env_changes, **part})
+        for share, part in zip(shares, mixture)
+    ]
+    return PlatoonVecEnv(envs)
