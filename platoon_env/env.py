@@ -7,6 +7,7 @@ batch are the same decision process by construction.
 
 from __future__ import annotations
 
+import operator
 import warnings
 from typing import Any
 
@@ -21,6 +22,27 @@ from platoon_env.graph import CommunicationGraph
 from platoon_env.parameters import KnownParameters, PlantParameters
 from platoon_env.scenarios import ScenarioConfig
 from platoon_env.vector_env import PlatoonVectorEnv, check_max_cycles
+
+_DTYPE = operator.attrgetter("dtype")
+
+
+def _all_real(values: list) -> bool:
+    """Every action value of a real type (:func:`_is_real`); fast when all are numpy arrays."""
+    try:
+        return all(d.kind in "fiu" for d in set(map(_DTYPE, values)))
+    except AttributeError:  # Python numbers or lists among them
+        return all(map(_is_real, values))
+
+
+def _is_real(value: Any) -> bool:
+    """An action value of a real type: float or int (not bool), or a numpy array/scalar of a
+    float or integer dtype."""
+    dtype = getattr(value, "dtype", None)
+    if dtype is None:
+        if type(value) in (list, tuple):
+            return all(map(_is_real, value))
+        return type(value) in (float, int)
+    return dtype.kind in "fiu"
 
 
 class PlatoonParallelEnv(ParallelEnv):
@@ -204,9 +226,11 @@ class PlatoonParallelEnv(ParallelEnv):
         if options:
             raise ValueError(f"unknown reset option(s) {sorted(options)}; the env takes none")
         if seed is not None and (
-            isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer))
+            isinstance(seed, (bool, np.bool_))
+            or not isinstance(seed, (int, np.integer))
+            or seed < 0
         ):
-            raise ValueError(f"seed must be an int or None, got {seed!r}")
+            raise ValueError(f"seed must be an integer >= 0 or None, got {seed!r}")
         obs, _ = self._core.reset(seed=seed)
         self._n = n = int(self._engine.n_active[0])
         self.agents = self.possible_agents[:n]
@@ -229,12 +253,20 @@ class PlatoonParallelEnv(ParallelEnv):
         """Validate the action dict; return the clipped, scaled inputs, shape (1, N_max)."""
         agents = self.agents
         try:
-            a = np.array([actions[agent] for agent in agents], dtype=np.float64)
-        except (KeyError, IndexError, TypeError, ValueError):  # IndexError: an array, no dict
+            values = [actions[agent] for agent in agents]
+            a = np.asarray(values)
+        except (KeyError, IndexError, TypeError, ValueError, OverflowError):  # IndexError: no dict
+            values = None
             a = self._checked_actions(actions)  # raises the reason, or scalars mixed with (1,)
         n = len(agents)
-        if a.shape not in ((n, 1), (n,)) or (len(actions) != n and self._action_error(actions)):
+        if (
+            a.dtype.kind not in "fiu"  # no bools, strings, bytes, complex or objects
+            or (values is not None and not _all_real(values))  # no bool hid in a mix
+            or a.shape not in ((n, 1), (n,))
+            or (len(actions) != n and self._action_error(actions))
+        ):
             raise self._action_error(actions) or ValueError(f"invalid actions {actions!r}")
+        a = a.astype(np.float64, copy=False)
         if n == self._n_max:
             return self._core._checked_inputs(a.reshape(1, n), agent_names=True)
         padded = np.zeros((1, self._n_max))  # the padding of a smaller platoon stays at rest
@@ -247,7 +279,7 @@ class PlatoonParallelEnv(ParallelEnv):
         error = self._action_error(actions)
         if error is not None:
             raise error from None
-        return np.array([np.asarray(actions[a], dtype=np.float64).reshape(()) for a in self.agents])
+        return np.array([np.asarray(actions[a]).reshape(()) for a in self.agents], np.float64)
 
     def _action_error(self, actions: Any) -> ValueError | None:
         """The reason an action dict is invalid, or None (off the hot path)."""
@@ -272,9 +304,14 @@ class PlatoonParallelEnv(ParallelEnv):
             if actions[agent] is None:  # numpy would make it NaN
                 return ValueError(f"action of {agent} is None; a live agent needs one in [-1, 1]")
             try:
-                value = np.asarray(actions[agent], dtype=np.float64)
-            except (TypeError, ValueError):
+                value = np.asarray(actions[agent])
+            except (TypeError, ValueError, OverflowError):
                 return ValueError(f"action of {agent} is not numeric: {actions[agent]!r}")
+            if value.dtype.kind not in "fiu":
+                return ValueError(
+                    f"action of {agent} is not a real number: {actions[agent]!r} "
+                    f"({value.dtype}); actions are finite numbers in [-1, 1]"
+                )
             if value.shape not in ((1,), ()):
                 return ValueError(
                     f"action of {agent} has shape {value.shape}; expected (1,) (or a scalar)"

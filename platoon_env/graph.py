@@ -25,6 +25,8 @@ Named topologies (``N`` followers):
 
 from __future__ import annotations
 
+import math
+import numbers
 from collections.abc import Iterable, Sequence
 from functools import cached_property
 
@@ -79,8 +81,14 @@ class CommunicationGraph:
         communicated: bool | np.typing.ArrayLike = True,
         name: str = "custom",
     ):
-        a = np.array(adjacency, dtype=float, copy=True)
-        if a.ndim != 2 or a.shape[0] != a.shape[1] or a.shape[0] < 2:
+        raw = np.asarray(adjacency)
+        if raw.dtype.kind not in "fiu":  # no bools, strings or objects for weights
+            raise ValueError(
+                f"adjacency must be a matrix of real weights, got dtype {raw.dtype} "
+                f"({type(adjacency).__name__})"
+            )
+        a = np.array(raw, dtype=float, copy=True)
+        if a.ndim != 2 or a.shape[0] != a.shape[1] or not 2 <= a.shape[0] <= 513:
             raise ValueError(
                 f"adjacency must be a square (N+1, N+1) matrix with N >= 1 followers and the "
                 f"leader as node 0, got shape {a.shape}"
@@ -106,7 +114,7 @@ class CommunicationGraph:
                 f"edge(s) from vehicle(s) {senders} into the leader (node 0): the leader is the "
                 "reference model and has no in-neighbours (row 0 must be zero)"
             )
-        comm = np.broadcast_to(np.asarray(communicated, dtype=bool), a.shape).copy()
+        comm = _communication_flags(communicated, a.shape)
         comm[:, 0] = True  # the leader's "input" is r, known to its neighbours
         comm &= a > 0
         _check_assumption_3(a)
@@ -140,21 +148,27 @@ class CommunicationGraph:
             j, i = edge[0], edge[1]
             w = edge[2] if len(edge) == 3 else 1.0
             for node in (j, i):
-                if int(node) != node or not 0 <= node <= n_followers:
+                if not _is_node(node, n_followers):
                     raise ValueError(
                         f"edge {tuple(edge)!r}: vehicle {node!r} is not in 0..{n_followers} "
                         "(0 is the leader)"
                     )
             if a[int(i), int(j)]:
                 raise ValueError(f"edge {int(j)} -> {int(i)} is given twice")
-            if not w > 0:
+            if isinstance(w, (bool, np.bool_)) or not isinstance(w, numbers.Real) or not w > 0:
                 raise ValueError(f"edge {int(j)} -> {int(i)} has weight {w}; weights must be > 0")
             a[int(i), int(j)] = w
         if isinstance(communicated, (bool, np.bool_)):
             comm: bool | np.ndarray = bool(communicated)
         else:
             comm = np.zeros_like(a, dtype=bool)
-            for j, i in communicated:
+            for link in communicated:
+                if len(link) != 2 or not all(_is_node(k, n_followers) for k in link):
+                    raise ValueError(
+                        f"communicated link {link!r} must be (sender, receiver) with vehicles in "
+                        f"0..{n_followers}"
+                    )
+                j, i = int(link[0]), int(link[1])
                 if not a[i, j]:
                     raise ValueError(f"communicated link {j} -> {i} is not an edge of the graph")
                 comm[i, j] = True
@@ -264,9 +278,29 @@ class CommunicationGraph:
 
 
 def _check_n_followers(n_followers: int) -> int:
-    if isinstance(n_followers, bool) or int(n_followers) != n_followers or n_followers < 1:
+    if not _is_node(n_followers, 10**6) or n_followers < 1:
         raise ValueError(f"n_followers must be a positive integer, got {n_followers!r}")
     return int(n_followers)
+
+
+def _is_node(value: object, n_followers: int) -> bool:
+    """An integer (or a float of integral value) in ``0..n_followers`` (no bool, no inf)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        return False
+    return math.isfinite(value) and int(value) == value and 0 <= value <= n_followers
+
+
+def _communication_flags(communicated: object, shape: tuple[int, int]) -> np.ndarray:
+    """``communicated`` (a bool, or a bool array of the adjacency's shape) as an array."""
+    if isinstance(communicated, (bool, np.bool_)):
+        return np.full(shape, bool(communicated))
+    flags = np.asarray(communicated)
+    if flags.dtype != np.bool_ or flags.shape != shape:
+        raise ValueError(
+            f"communicated must be True/False or a bool array of shape {shape} (the "
+            f"adjacency's), got {flags.dtype} of shape {flags.shape}"
+        )
+    return flags.copy()
 
 
 def _check_assumption_3(a: np.ndarray) -> None:

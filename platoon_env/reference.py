@@ -9,18 +9,21 @@ persistent excitation in the ideal-gain checks.
 from __future__ import annotations
 
 import itertools
-import math
+import numbers
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
 import numpy as np
 
+from platoon_env.config import real
 
-def _finite(name: str, value: float) -> float:
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be finite, got {value}")
-    return value
+MAX_REFERENCE = 1e6
+"""Largest magnitude of any reference parameter (values reach the float32 observations)."""
+
+
+def _finite(name: str, value: Any) -> float:
+    """A real number within ``+-MAX_REFERENCE`` (``TypeError``/``ValueError`` naming it)."""
+    return real(name, value, -MAX_REFERENCE, MAX_REFERENCE)
 
 
 @dataclass(frozen=True)
@@ -31,7 +34,7 @@ class Constant:
     value: float = 1.0
 
     def __post_init__(self) -> None:
-        _finite("Constant.value", self.value)
+        object.__setattr__(self, "value", _finite("Constant.value", self.value))
 
     is_constant: ClassVar[bool] = True
 
@@ -55,7 +58,7 @@ class Step:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            _finite(f"Step.{f.name}", getattr(self, f.name))
+            object.__setattr__(self, f.name, _finite(f"Step.{f.name}", getattr(self, f.name)))
 
     def __call__(self, t: np.ndarray) -> np.ndarray:
         return np.where(np.asarray(t) < self.time, float(self.before), float(self.after))
@@ -77,7 +80,8 @@ class SquareWave:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            _finite(f"SquareWave.{f.name}", getattr(self, f.name))
+            value = _finite(f"SquareWave.{f.name}", getattr(self, f.name))
+            object.__setattr__(self, f.name, value)
         if self.period <= 0:
             raise ValueError(f"SquareWave.period must be > 0 s, got {self.period}")
 
@@ -105,7 +109,7 @@ class Sine:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            _finite(f"Sine.{f.name}", getattr(self, f.name))
+            object.__setattr__(self, f.name, _finite(f"Sine.{f.name}", getattr(self, f.name)))
         if self.frequency < 0:
             raise ValueError(f"Sine.frequency must be >= 0 Hz, got {self.frequency}")
 
@@ -138,7 +142,7 @@ class MultiSine:
             "frequencies",
             tuple(_finite("MultiSine.frequencies", f) for f in self.frequencies),
         )
-        _finite("MultiSine.offset", self.offset)
+        object.__setattr__(self, "offset", _finite("MultiSine.offset", self.offset))
         if len(self.amplitudes) != len(self.frequencies) or not self.amplitudes:
             raise ValueError("MultiSine needs as many amplitudes as frequencies (at least one)")
 
@@ -199,15 +203,17 @@ def make_reference(spec: Reference | str | float | dict[str, Any]) -> Reference:
     """
     if isinstance(spec, tuple(REFERENCES.values())):
         return spec
-    if isinstance(spec, (int, float)) and not isinstance(spec, bool):
-        return Constant(float(spec))
+    if isinstance(spec, numbers.Real) and not isinstance(spec, (bool, np.bool_)):
+        return Constant(_finite("reference", spec))
     if isinstance(spec, str):
         spec = {"kind": spec}
     if not isinstance(spec, dict):
-        raise ValueError(f"cannot make a reference signal from {spec!r}")
+        raise TypeError(
+            f"reference must be a number, a kind name, a dict or a signal, got {spec!r}"
+        )
     spec = dict(spec)
     kind = spec.pop("kind", "constant")
-    if kind not in REFERENCES:
+    if not isinstance(kind, str) or kind not in REFERENCES:
         raise ValueError(f"unknown reference kind {kind!r}; choose one of {sorted(REFERENCES)}")
     cls = REFERENCES[kind]
     valid = [f.name for f in fields(cls) if f.init]

@@ -28,17 +28,21 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from platoon_env.config import from_dict
+from platoon_env.config import boolean, from_dict, integer, real
 from platoon_env.graph import TOPOLOGIES, CommunicationGraph, random_adjacency
 from platoon_env.parameters import PlantParameters
 from platoon_env.reference import Constant, Reference, make_reference
 from platoon_env.uncertainty import get_uncertainty_family
+
+MAX_FOLLOWERS = 512
+"""Largest platoon a scenario may describe."""
+MAX_PARAMETER = 1e6
+"""Largest magnitude of a plant parameter, initial state or uncertainty coefficient."""
 
 
 @dataclass(frozen=True)
@@ -59,24 +63,36 @@ class VehicleTable:
     x0: tuple[tuple[float, float], ...]
 
     def __post_init__(self) -> None:
+        for name in ("a1", "a2", "b1", "x0"):
+            if not isinstance(getattr(self, name), (tuple, list, np.ndarray)):
+                raise TypeError(
+                    f"VehicleTable.{name} must be a sequence (one entry per vehicle), got "
+                    f"{getattr(self, name)!r}"
+                )
         n = len(self.a1)
         if n < 2:
             raise ValueError("a VehicleTable needs the leader and at least one follower")
+        if n > MAX_FOLLOWERS + 1:
+            raise ValueError(f"a VehicleTable has at most {MAX_FOLLOWERS} followers, got {n - 1}")
         for name in ("a2", "b1", "x0"):
             if len(getattr(self, name)) != n:
                 raise ValueError(
                     f"VehicleTable.{name} has {len(getattr(self, name))} entries, a1 has {n}"
                 )
-        object.__setattr__(self, "a1", tuple(float(a) for a in self.a1))
-        object.__setattr__(self, "a2", tuple(float(a) for a in self.a2))
-        object.__setattr__(self, "b1", tuple(float(b) for b in self.b1))
-        x0 = tuple(tuple(float(c) for c in x) for x in self.x0)
-        if any(len(x) != 2 for x in x0):
+
+        def numbers_of(name: str, values: Any) -> tuple[float, ...]:
+            return tuple(
+                real(f"VehicleTable.{name}[{k}]", v, -MAX_PARAMETER, MAX_PARAMETER)
+                for k, v in enumerate(values)
+            )
+
+        object.__setattr__(self, "a1", numbers_of("a1", self.a1))
+        object.__setattr__(self, "a2", numbers_of("a2", self.a2))
+        object.__setattr__(self, "b1", numbers_of("b1", self.b1))
+        if any(not isinstance(x, (tuple, list, np.ndarray)) or len(x) != 2 for x in self.x0):
             raise ValueError("every VehicleTable.x0 entry must be (position, velocity)")
+        x0 = tuple(numbers_of(f"x0[{k}]", x) for k, x in enumerate(self.x0))
         object.__setattr__(self, "x0", x0)
-        values = [*self.a1, *self.a2, *self.b1, *(c for x in x0 for c in x)]
-        if not all(math.isfinite(v) for v in values):
-            raise ValueError("VehicleTable entries must be finite")
         bad = [i for i, b in enumerate(self.b1) if b <= 0]
         if bad:
             raise ValueError(
@@ -110,17 +126,17 @@ PAPER_COEFFICIENTS: tuple[tuple[float, float], ...] = (
 LEADER = (PAPER_TABLE.a1[0], PAPER_TABLE.a2[0], PAPER_TABLE.b1[0], PAPER_TABLE.x0[0])
 
 
-def _check_range(name: str, value: tuple[float, float], *, integer: bool = False) -> tuple:
-    try:
-        low, high = value
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a (low, high) pair, got {value!r}") from None
-    if integer:
-        if int(low) != low or int(high) != high:
-            raise ValueError(f"{name} must be integers, got {value!r}")
-        low, high = int(low), int(high)
-    elif not (math.isfinite(low) and math.isfinite(high)):
-        raise ValueError(f"{name} must be finite, got {value!r}")
+def _check_range(name: str, value: Any, *, whole: bool = False) -> tuple:
+    """A ``(low, high)`` pair of real numbers (integers when ``whole``), ``low <= high``."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
+        raise ValueError(f"{name} must be a (low, high) pair, got {value!r}")
+    low, high = value
+    if whole:
+        low = integer(f"{name}[0]", low, 0, MAX_FOLLOWERS)
+        high = integer(f"{name}[1]", high, 0, MAX_FOLLOWERS)
+    else:
+        low = real(f"{name}[0]", low, -MAX_PARAMETER, MAX_PARAMETER)
+        high = real(f"{name}[1]", high, -MAX_PARAMETER, MAX_PARAMETER)
     if low > high:
         raise ValueError(f"{name} must have low <= high, got {value!r}")
     return (low, high)
@@ -169,7 +185,7 @@ class RandomizationConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(
-            self, "n_followers", _check_range("n_followers", self.n_followers, integer=True)
+            self, "n_followers", _check_range("n_followers", self.n_followers, whole=True)
         )
         if self.n_followers[0] < 1:
             raise ValueError(f"n_followers must be >= 1, got {self.n_followers}")
@@ -177,21 +193,22 @@ class RandomizationConfig:
             object.__setattr__(self, name, _check_range(name, getattr(self, name)))
         if self.b1[0] <= 0:
             raise ValueError(f"b1 range must be > 0 (sgn k*_r = +1 is known), got {self.b1}")
+        object.__setattr__(
+            self, "require_unstable", boolean("require_unstable", self.require_unstable)
+        )
         if self.require_unstable and not (self.a2[0] > 0 or self.a1[0] > 0):
             raise ValueError(
                 f"ranges a1={self.a1}, a2={self.a2} can draw an open-loop stable follower; "
                 "use a2 > 0 (or a1 > 0), or set require_unstable=False"
             )
+        if isinstance(self.topologies, str) or not hasattr(self.topologies, "__iter__"):
+            raise TypeError(f"topologies must be a sequence of names, got {self.topologies!r}")
         object.__setattr__(self, "topologies", tuple(self.topologies))
         unknown = [t for t in self.topologies if t not in (*TOPOLOGIES, "random")]
         if unknown or not self.topologies:
             raise ValueError(f"unknown topologies {unknown}; choose from {[*TOPOLOGIES, 'random']}")
-        if (
-            isinstance(self.max_in_degree, bool)
-            or not isinstance(self.max_in_degree, int)
-            or self.max_in_degree < 1
-        ):
-            raise ValueError(f"max_in_degree must be an integer >= 1, got {self.max_in_degree!r}")
+        degree = integer("max_in_degree", self.max_in_degree, 1, MAX_FOLLOWERS)
+        object.__setattr__(self, "max_in_degree", degree)
         usable = [
             t for t in self.topologies if _topology_fits(t, self.n_followers, self.max_in_degree)
         ]
@@ -269,6 +286,8 @@ class ScenarioConfig:
     observation_slots: int | None = None
 
     def __post_init__(self) -> None:
+        if not isinstance(self.name, str):
+            raise TypeError(f"scenario name must be a string, got {self.name!r}")
         if (self.vehicles is None) == (self.randomization is None):
             raise ValueError("a scenario needs exactly one of vehicles (fixed) or randomization")
         if isinstance(self.vehicles, dict):
@@ -277,12 +296,32 @@ class ScenarioConfig:
             object.__setattr__(
                 self, "randomization", from_dict(RandomizationConfig, self.randomization)
             )
+        if self.vehicles is not None and not isinstance(self.vehicles, VehicleTable):
+            raise TypeError(
+                f"vehicles must be a VehicleTable or a dict of its fields, got {self.vehicles!r}"
+            )
+        if self.randomization is not None and not isinstance(
+            self.randomization, RandomizationConfig
+        ):
+            raise TypeError(
+                "randomization must be a RandomizationConfig or a dict of its fields, got "
+                f"{self.randomization!r}"
+            )
         object.__setattr__(self, "reference", make_reference(self.reference))
         get_uncertainty_family(self.uncertainty)
-        if not (
-            isinstance(self.comm_loss_prob, (int, float)) and 0.0 <= self.comm_loss_prob <= 1.0
-        ):
-            raise ValueError(f"comm_loss_prob must be in [0, 1], got {self.comm_loss_prob!r}")
+        loss = real("comm_loss_prob", self.comm_loss_prob, 0.0, 1.0)
+        object.__setattr__(self, "comm_loss_prob", loss)
+        if self.inputs_communicated is not None:
+            flag = boolean("inputs_communicated", self.inputs_communicated)
+            object.__setattr__(self, "inputs_communicated", flag)
+        if not isinstance(self.graph, (str, CommunicationGraph)):  # a matrix: a custom graph
+            try:
+                comm = True if self.inputs_communicated is None else self.inputs_communicated
+                graph = CommunicationGraph(self.graph, comm)
+            except (TypeError, ValueError) as err:
+                raise type(err)(f"graph: {err}") from None
+            object.__setattr__(self, "graph", graph)
+            object.__setattr__(self, "inputs_communicated", None)
         if isinstance(self.graph, CommunicationGraph):
             if self.inputs_communicated is not None:
                 raise ValueError(
@@ -301,11 +340,21 @@ class ScenarioConfig:
         if self.vehicles is not None:
             n = self.vehicles.n_followers
             if self.coefficients is not None:
-                coeffs = tuple(tuple(float(c) for c in pair) for pair in self.coefficients)
-                if len(coeffs) != n or any(len(pair) != 2 for pair in coeffs):
+                pairs = self.coefficients
+                if (
+                    not isinstance(pairs, (tuple, list, np.ndarray))
+                    or len(pairs) != n
+                    or any(
+                        not isinstance(p, (tuple, list, np.ndarray)) or len(p) != 2 for p in pairs
+                    )
+                ):
                     raise ValueError(f"coefficients must be {n} (c1, c2) pairs, one per follower")
-                if not all(math.isfinite(c) for pair in coeffs for c in pair):
-                    raise ValueError("coefficients must be finite")
+                coeffs = tuple(
+                    tuple(
+                        real(f"coefficients[{k}]", c, -MAX_PARAMETER, MAX_PARAMETER) for c in pair
+                    )
+                    for k, pair in enumerate(pairs)
+                )
                 object.__setattr__(self, "coefficients", coeffs)
         elif self.coefficients is not None:
             raise ValueError(
@@ -313,8 +362,8 @@ class ScenarioConfig:
             )
         slots = self.observation_slots
         if slots is not None:
-            if isinstance(slots, bool) or not isinstance(slots, int) or slots < 0:
-                raise ValueError(f"observation_slots must be an integer >= 0, got {slots!r}")
+            slots = integer("observation_slots", slots, 0, MAX_FOLLOWERS)
+            object.__setattr__(self, "observation_slots", slots)
             if slots < self._graph_in_degree():
                 raise ValueError(
                     f"observation_slots={slots} is smaller than the graph's largest "

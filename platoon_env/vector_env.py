@@ -354,6 +354,8 @@ class PlatoonVectorEnv:
         if seed is None:
             return [None] * b
         if isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)):
+            if seed < 0:
+                raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
             return [int(seed) + k for k in range(b)]
         try:
             seeds = list(seed)
@@ -365,9 +367,9 @@ class PlatoonVectorEnv:
             raise ValueError(f"seed list must have num_envs={b} entries, got {len(seeds)}")
         for s in seeds:
             if s is not None and (
-                isinstance(s, (bool, np.bool_)) or not isinstance(s, (int, np.integer))
+                isinstance(s, (bool, np.bool_)) or not isinstance(s, (int, np.integer)) or s < 0
             ):
-                raise ValueError(f"seeds must be ints or None, got {s!r}")
+                raise ValueError(f"seeds must be integers >= 0 or None, got {s!r}")
         return [None if s is None else int(s) for s in seeds]
 
     def platoon_rng(self, b: int) -> np.random.Generator:
@@ -616,8 +618,17 @@ class PlatoonVectorEnv:
                         f"indices, got shape {mask.shape}"
                     )
                 index = np.flatnonzero(mask)
-            else:
+            elif mask.dtype.kind in "iu" and mask.ndim == 1:
                 index = mask.astype(np.intp)
+                if index.size and not (0 <= index.min() and index.max() < self.num_envs):
+                    raise ValueError(
+                        f"platoon indices must be in [0, {self.num_envs}), got {index.tolist()}"
+                    )
+            else:
+                raise ValueError(
+                    f"mask must be a bool array of shape ({self.num_envs},) or platoon indices, "
+                    f"got {mask.dtype} {mask.shape}"
+                )
             if index.size == 0:
                 return
         if seed is None or isinstance(seed, (int, np.integer)):

@@ -70,7 +70,13 @@ BAD_ACTIONS = [
     ("shape (1, 1)", bad_value("follower_5", np.zeros((1, 1))), r"follower_5 has shape \(1, 1\)"),
     ("shape (0,)", bad_value("follower_1", np.zeros(0)), r"follower_1 has shape \(0,\)"),
     ("ragged", bad_value("follower_4", [0.1, [0.2]]), r"follower_4 is not numeric"),
-    ("text", bad_value("follower_1", "fast"), r"follower_1 is not numeric"),
+    ("text", bad_value("follower_1", "fast"), r"follower_1 is not a real number"),
+    ("numeric text", bad_value("follower_2", "0.5"), r"follower_2 is not a real number: '0.5'"),
+    ("bytes", bad_value("follower_2", b"0.5"), r"follower_2 is not a real number: b'0.5'"),
+    ("bool", bad_value("follower_4", True), r"follower_4 is not a real number: True"),
+    ("bool array", bad_value("follower_5", np.array([True])), r"follower_5 is not a real number"),
+    ("complex", bad_value("follower_6", 0.5 + 1j), r"follower_6 is not a real number: \(0.5\+1j\)"),
+    ("huge int", bad_value("follower_3", 10**400), r"follower_3 is not a real number: 1000"),
     ("None", bad_value("follower_2", None), r"follower_2 is None"),
     (
         "missing",
@@ -340,8 +346,18 @@ def test_env_config_horizon_shorter_than_a_decision():
         ({"randomization": RandomizationConfig()}, r"exactly one of vehicles"),
         ({"comm_loss_prob": -0.1}, r"comm_loss_prob must be in \[0, 1\]"),
         ({"comm_loss_prob": 1.5}, r"comm_loss_prob must be in \[0, 1\]"),
-        ({"comm_loss_prob": math.nan}, r"comm_loss_prob must be in \[0, 1\]"),
-        ({"comm_loss_prob": "0.3"}, r"comm_loss_prob must be in \[0, 1\]"),
+        ({"comm_loss_prob": math.nan}, r"comm_loss_prob must be finite"),
+        ({"comm_loss_prob": "0.3"}, r"comm_loss_prob must be a real number, got '0.3'"),
+        ({"comm_loss_prob": True}, r"comm_loss_prob must be a real number, got True"),
+        ({"inputs_communicated": "false"}, r"inputs_communicated must be True or False"),
+        ({"inputs_communicated": "no"}, r"inputs_communicated must be True or False"),
+        ({"inputs_communicated": 0}, r"inputs_communicated must be True or False"),
+        ({"vehicles": 5}, r"vehicles must be a VehicleTable or a dict"),
+        ({"graph": [[0, 0], [1, 0]]}, r"cannot be reached|has 1 followers|as many followers"),
+        ({"graph": np.eye(7)}, r"self-loop"),
+        ({"graph": 3.0}, r"graph: adjacency must be a square"),
+        ({"reference": 1e300}, r"reference must be in \[-1e\+06, 1e\+06\]"),
+        ({"reference": {"kind": "constant", "value": "1"}}, r"Constant.value must be a real"),
         ({"uncertainty": "cubic"}, r"unknown uncertainty family 'cubic'; choose one of \["),
         ({"graph": "ring"}, r"unknown graph 'ring'; choose one of \["),
         ({"graph": "random"}, r'graph="random" needs a randomization'),
@@ -352,15 +368,15 @@ def test_env_config_horizon_shorter_than_a_decision():
         ({"graph": CommunicationGraph.named("chain", 4)}, r"needs fixed vehicles with as many"),
         ({"coefficients": ((0.1, 0.2),) * 5}, r"coefficients must be 6 \(c1, c2\) pairs"),
         ({"coefficients": ((0.1, 0.2, 0.3),) * 6}, r"coefficients must be 6 \(c1, c2\) pairs"),
-        ({"coefficients": ((math.nan, 0.2),) * 6}, r"coefficients must be finite"),
-        ({"observation_slots": -1}, r"observation_slots must be an integer >= 0"),
-        ({"observation_slots": 1.5}, r"observation_slots must be an integer >= 0"),
+        ({"coefficients": ((math.nan, 0.2),) * 6}, r"coefficients\[0\] must be finite"),
+        ({"observation_slots": -1}, r"observation_slots must be an integer in \[0, 512\]"),
+        ({"observation_slots": 1.5}, r"observation_slots must be an integer, got 1.5"),
         ({"graph": "dag", "observation_slots": 1}, r"observation_slots=1 is smaller than .* 2"),
         ({"reference": "ramp"}, r"unknown reference kind 'ramp'"),
     ],
 )
 def test_scenario_config_invalid(kwargs, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises((ValueError, TypeError), match=message):
         ScenarioConfig(**kwargs)
 
 
@@ -371,7 +387,7 @@ def test_scenario_overrides_invalid():
         make_scenario("random", coefficients=((0.1, 0.1),) * 6)
     with pytest.raises(ValueError, match=r"unknown ScenarioConfig key\(s\) \['vehicle'\]"):
         make_scenario({"vehicle": None})
-    with pytest.raises(ValueError, match=r"max_in_degree must be an integer >= 1"):
+    with pytest.raises(ValueError, match=r"max_in_degree must be an integer in \[1, 512\]"):
         make_scenario("random", max_in_degree=0)
 
 
@@ -379,13 +395,16 @@ def test_scenario_overrides_invalid():
     "kwargs, message",
     [
         ({"n_followers": (0, 3)}, r"n_followers must be >= 1"),
-        ({"n_followers": (2.5, 3)}, r"n_followers must be integers"),
+        ({"n_followers": (2.5, 3)}, r"n_followers\[0\] must be an integer, got 2.5"),
+        ({"n_followers": (4, math.inf)}, r"n_followers\[1\] must be an integer, got inf"),
         ({"n_followers": (5, 3)}, r"n_followers must have low <= high"),
         ({"n_followers": 6}, r"n_followers must be a \(low, high\) pair"),
-        ({"a1": (math.nan, 1.0)}, r"a1 must be finite"),
+        ({"a1": (math.nan, 1.0)}, r"a1\[0\] must be finite"),
         ({"a2": (1.0, 2.0, 3.0)}, r"a2 must be a \(low, high\) pair"),
         ({"position": (1.0, -1.0)}, r"position must have low <= high"),
-        ({"velocity": (0.0, math.inf)}, r"velocity must be finite"),
+        ({"velocity": (0.0, math.inf)}, r"velocity\[1\] must be finite"),
+        ({"velocity": (0.0, "1")}, r"velocity\[1\] must be a real number"),
+        ({"require_unstable": "no"}, r"require_unstable must be True or False"),
         ({"coefficient": "small"}, r"coefficient must be a \(low, high\) pair"),
         ({"b1": (0.0, 1.0)}, r"b1 range must be > 0"),
         ({"b1": (-1.0, 1.0)}, r"b1 range must be > 0"),
@@ -393,14 +412,14 @@ def test_scenario_overrides_invalid():
         ({"a1": (-1.0, -0.5), "a2": (0.0, 1.0)}, r"can draw an open-loop stable follower"),
         ({"topologies": ("ring",)}, r"unknown topologies \['ring'\]"),
         ({"topologies": ()}, r"unknown topologies \[\]"),
-        ({"max_in_degree": 0}, r"max_in_degree must be an integer >= 1"),
-        ({"max_in_degree": 1.5}, r"max_in_degree must be an integer >= 1"),
-        ({"max_in_degree": True}, r"max_in_degree must be an integer >= 1"),
+        ({"max_in_degree": 0}, r"max_in_degree must be an integer in \[1, 512\]"),
+        ({"max_in_degree": 1.5}, r"max_in_degree must be an integer, got 1.5"),
+        ({"max_in_degree": True}, r"max_in_degree must be an integer, got True"),
         ({"topologies": ("dag",), "max_in_degree": 1}, r"no topology of \('dag',\) has .* <= 1"),
     ],
 )
 def test_randomization_config_invalid(kwargs, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises((ValueError, TypeError), match=message):
         RandomizationConfig(**kwargs)
 
 
@@ -416,12 +435,14 @@ def test_stable_ranges_allowed_when_asked():
         ({"a2": (0.0,) * 6}, r"VehicleTable.a2 has 6 entries, a1 has 7"),
         ({"b1": (1.0, 0.5, -0.75, 1.5, 0.0, 1.0, 0.5)}, r"vehicle\(s\) \[2, 4\] have b1 <= 0"),
         ({"x0": ((1.0, 0.0, 2.0),) * 7}, r"x0 entry must be \(position, velocity\)"),
-        ({"a1": (math.nan,) * 7}, r"VehicleTable entries must be finite"),
+        ({"a1": (math.nan,) * 7}, r"VehicleTable.a1\[0\] must be finite"),
+        ({"a1": 5}, r"VehicleTable.a1 must be a sequence"),
+        ({"x0": (("1", 0.0),) * 7}, r"VehicleTable.x0\[0\]\[0\] must be a real number"),
     ],
 )
 def test_vehicle_table_invalid(kwargs, message):
     fields = {k: getattr(PAPER_TABLE, k) for k in ("a1", "a2", "b1", "x0")}
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises((ValueError, TypeError), match=message):
         VehicleTable(**{**fields, **kwargs})
 
 
@@ -463,11 +484,82 @@ def test_plant_parameters_invalid():
         (lambda: PiecewiseLinear((0.0, 1.0), (0.0,)), r"as many times as values"),
         (lambda: make_reference("ramp"), r"unknown reference kind 'ramp'; choose one of \["),
         (lambda: make_reference({"kind": "sine", "amp": 1}), r"unknown key\(s\) \['amp'\]"),
-        (lambda: make_reference([1.0]), r"cannot make a reference signal from \[1.0\]"),
-        (lambda: make_reference(True), r"cannot make a reference signal from True"),
+        (lambda: make_reference([1.0]), r"reference must be a number, a kind name, a dict"),
+        (lambda: make_reference(True), r"reference must be a number, a kind name, a dict"),
         (lambda: get_uncertainty_family("cubic"), r"unknown uncertainty family 'cubic'"),
     ],
 )
 def test_invalid_signals_and_families(make, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises((ValueError, TypeError), match=message):
         make()
+
+
+# -- strict types at every public entry (numbers from real numbers, booleans from booleans) ------
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda: CommunicationGraph.from_edges([(0, 1), (math.inf, 2)], 2), r"vehicle inf is not"),
+        (
+            lambda: CommunicationGraph.from_edges([(0, 1), (1, 2)], 2, communicated=[(5, 9)]),
+            r"communicated link \(5, 9\) must be \(sender, receiver\) with vehicles in 0..2",
+        ),
+        (
+            lambda: CommunicationGraph(adjacency(2, [(0, 1), (1, 2)]), np.ones((2, 2), bool)),
+            r"communicated must be True/False or a bool array of shape \(3, 3\)",
+        ),
+        (
+            lambda: CommunicationGraph(adjacency(2, [(0, 1), (1, 2)]), "yes"),
+            r"communicated must be True/False",
+        ),
+        (lambda: CommunicationGraph(np.eye(3, dtype=bool)), r"adjacency must be a matrix of real"),
+        (lambda: CommunicationGraph.named("chain", math.inf), r"n_followers must be a positive"),
+        (lambda: make_scenario("random", n_followers=(4, math.inf)), r"n_followers\[1\] must be"),
+        (lambda: platoon_v0.parallel_env(inputs_communicated="no"), r"inputs_communicated must be"),
+        (lambda: platoon_v0.parallel_env(comm_loss_prob=True), r"comm_loss_prob must be a real"),
+        (lambda: platoon_v0.parallel_env().reset(seed=True), r"seed must be an integer >= 0"),
+        (lambda: platoon_v0.parallel_env().reset(seed=-1), r"seed must be an integer >= 0"),
+        (lambda: platoon_v0.parallel_env().reset(seed=1.0), r"seed must be an integer >= 0"),
+        (lambda: platoon_v0.vector_env(2).reset(seed=True), r"seed must be an int"),
+        (lambda: platoon_v0.vector_env(2).reset(seed=[0, False]), r"seeds must be integers"),
+    ],
+)
+def test_strict_types_and_ranges(make, message):
+    with pytest.raises((ValueError, TypeError), match=message):
+        make()
+
+
+def test_numpy_scalars_and_arrays_are_welcome(same):
+    """np.float32 settings, np.int64 seeds and adjacency matrices: the same env as plain ones."""
+    plain = platoon_v0.parallel_env(scenario="paper-dag", comm_loss_prob=0.3)
+    numpy = platoon_v0.parallel_env(
+        scenario="paper",
+        graph=CommunicationGraph.named("dag", 6).adjacency,
+        comm_loss_prob=np.float32(0.3),
+        control_period=np.float64(0.01),
+    )
+    same(plain.reset(seed=3), numpy.reset(seed=np.int64(3)))
+    for _ in range(20):
+        actions = dict.fromkeys(plain.agents, np.full(1, 0.1, np.float32))
+        same(plain.step(actions), numpy.step(actions))
+
+
+def test_reset_policy_mask_is_checked():
+    from baselines import make_policy
+
+    env = platoon_v0.vector_env(3)
+    env.reset(seed=0)
+    policy = make_policy("mrac")
+    env.reset_policy(policy)
+    with pytest.raises(ValueError, match=r"mask must be a bool array of shape \(3,\)"):
+        env.reset_policy(policy, np.array([True, False]))
+    with pytest.raises(ValueError, match=r"platoon indices must be in \[0, 3\)"):
+        env.reset_policy(policy, np.array([0, 5]))
+
+
+def test_float32_batch_clips_large_finite_actions():
+    env = platoon_v0.vector_env(2, dtype=np.float32)
+    env.reset(seed=0)
+    actions = np.zeros((2, 6, 1))
+    actions[1, 2] = 1e39  # finite in float64, inf in float32: still a large finite action
+    _, _, _, _, info = env.step(actions)
+    assert info["applied_input"][1, 2] == env.config.u_max
