@@ -93,6 +93,7 @@ class RK4Integrator:
         self._inplace_stop: int | None = None
         size = self.batch_size * self.n_vehicles
         self._pv = np.zeros((2, size), dtype=self.dtype)
+        self._lag: np.ndarray | None = None  # 1 / tau of every follower when lagged
         self.steps = np.zeros(self.batch_size, dtype=np.int64)  # control periods since reset
         self._one_step = np.ones(self.batch_size, dtype=np.int64)
         self.set_plant(plant)
@@ -228,6 +229,8 @@ class RK4Integrator:
         for k, x in enumerate((self._p, self._v)):
             self._followers(x)[sel] = x0[sel, 1:, k]
             self._leaders(x)[sel] = x0[sel, 0, k]
+        if self._lag is not None:
+            self._ua[sel] = 0.0
         self.steps[sel] = 0
 
     # -- read-outs -------------------------------------------------------------------------------
@@ -258,13 +261,46 @@ class RK4Integrator:
         self._leaders(drive)[...] = self._b1_leader * self.reference(t)
         return drive
 
+    # -- actuator lag ------------------------------------------------------------------------------
+    def set_lag(self, tau: np.ndarray | None) -> None:
+        """First-order actuators between command and plant (SPEC section 6):
+        ``tau_i du_a/dt = u_i - u_a``, the plant driven by ``u_a``; ``tau`` (B, N) [s] per
+        follower (> 0), or ``None``: none (the plant sees ``u`` at once). The applied inputs
+        ``u_a`` (:attr:`applied`) are a third state component, integrated in the same RK4 step;
+        they start at 0 at every reset."""
+        if tau is None:
+            self._lag = None
+            return
+        tau = np.asarray(tau, dtype=np.float64)
+        if tau.shape != (self.batch_size, self.n_vehicles - 1) or not (tau > 0).all():
+            raise ValueError(f"tau must be > 0 with shape {(self.batch_size, self.n_vehicles - 1)}")
+        if self._lag is None:
+            size = self._pv.shape[1]
+            b, n = self.batch_size, self.n_vehicles - 1
+            self._ua = np.zeros((b, n), dtype=self.dtype)
+            self._lag_buffers = [np.zeros(size, dtype=self.dtype) for _ in range(9)]
+            self._ua_buffers = [np.zeros((b, n), dtype=self.dtype) for _ in range(6)]
+        self._lag = (1.0 / tau).astype(self.dtype)
+
+    def set_lag_rows(self, index: np.ndarray, tau: np.ndarray) -> None:
+        """:meth:`set_lag` for platoons ``index`` only (the lag must be on)."""
+        self._lag[index] = (1.0 / np.asarray(tau, dtype=np.float64)).astype(self.dtype)
+
+    @property
+    def applied(self) -> np.ndarray:
+        """Inputs the actuators apply, ``u_a`` (B, N) (a view; with no lag, not defined)."""
+        return self._ua
+
     def step(self, u: np.ndarray) -> None:
         """Advance every platoon by one control period with followers' inputs ``u`` (B, N) held."""
-        np.multiply(self._b1_followers, u, out=self._drive_followers)
-        if self._stacked:
-            self._step_stacked()
+        if self._lag is not None:
+            self._step_lagged(u)
         else:
-            self._step_chunked()
+            np.multiply(self._b1_followers, u, out=self._drive_followers)
+            if self._stacked:
+                self._step_stacked()
+            else:
+                self._step_chunked()
         # t = steps * period exactly: no drift from adding h again and again
         np.add(self.steps, self._one_step, out=self.steps)
 
@@ -399,6 +435,71 @@ class RK4Integrator:
                 add(q, k4, out=q)
                 mul(h6, q, out=q)
                 add(v, q, out=v)
+
+    def _step_lagged(self, u: np.ndarray) -> None:
+        """RK4 of the plant with first-order actuators (:meth:`set_lag`): the state is
+        ``(p, v)`` of every vehicle and ``u_a`` of every follower; the followers' drive at a
+        stage is ``b1 u_a`` of that stage, the leaders' ``b1_0 r``. Accelerations are summed as
+        in the other kernels, ``(((a1 p + a2 v) + d) + c1 sin p) + c2 tanh v``."""
+        h = self.control_period / self.substeps
+        hh, h6 = 0.5 * h, h / 6.0
+        mul, add, sub = np.multiply, np.add, np.subtract
+        p, v, ua, inv_tau = self._p, self._v, self._ua, self._lag
+        k1, k2, k3, k4, v2, v3, v4, q, s = self._lag_buffers
+        w1, w2, w3, w4, ub, acc = self._ua_buffers  # du_a/dt of each stage, u_a of a stage
+        drive = self._drive_held
+        followers = self._drive_followers  # the followers' entries of the drive
+        a1, a2, b1f = self._a1, self._a2, self._b1_followers
+        forcing = self._forcing
+        c1 = c2 = None
+        if forcing is not None and forcing.default:
+            c1, c2 = forcing.k1, forcing.k2
+        sl = slice(None)
+        constant_r = self.reference.is_constant
+        t = None if constant_r else self.t
+        for _ in range(self.substeps):
+            drives = None
+            if not constant_r:
+                drives = self._stage_drives(t, h)
+                t = t + h
+            stages = ((k1, w1, 0), (k2, w2, 1), (k3, w3, 1), (k4, w4, 2))
+            for n, (k, w, which) in enumerate(stages):
+                if drives is not None:
+                    np.copyto(drive, drives[which])
+                if n == 0:
+                    p_s, v_s, u_s = p, v, ua
+                mul(b1f, u_s, out=followers)
+                self._accel(p_s, v_s, drive, k, a1, a2, c1, c2, sl, s)
+                sub(u, u_s, out=w)
+                mul(w, inv_tau, out=w)
+                if n < 3:  # the next stage's state: x + step * derivative
+                    step = h if n == 2 else hh
+                    p_s = add(p, mul(step, v_s if n else v, out=q), out=q)
+                    nxt_v = (v2, v3, v4)[n]
+                    mul(step, k, out=nxt_v)
+                    add(v, nxt_v, out=nxt_v)
+                    v_s = nxt_v
+                    mul(step, w, out=ub)
+                    u_s = add(ua, ub, out=ub)
+            # p + h6 (v + 2 (v2 + v3) + v4); v and u_a alike with their derivatives
+            add(v2, v3, out=q)
+            mul(2.0, q, out=q)
+            add(v, q, out=q)
+            add(q, v4, out=q)
+            mul(h6, q, out=q)
+            add(p, q, out=p)
+            add(k2, k3, out=q)
+            mul(2.0, q, out=q)
+            add(k1, q, out=q)
+            add(q, k4, out=q)
+            mul(h6, q, out=q)
+            add(v, q, out=v)
+            add(w2, w3, out=acc)
+            mul(2.0, acc, out=acc)
+            add(w1, acc, out=acc)
+            add(acc, w4, out=acc)
+            mul(h6, acc, out=acc)
+            add(ua, acc, out=ua)
 
     def _accel(self, p, v, d, out, a1, a2, c1, c2, sl, s) -> None:
         """``out = a1 p + a2 v + d + b1 f(p, v)`` (``s``: scratch)."""

@@ -81,6 +81,16 @@ def splitmix64(z: np.ndarray, tmp: np.ndarray | None = None) -> np.ndarray:
     return z
 
 
+def _lowbias32(x: np.ndarray) -> np.ndarray:
+    """A 32-bit integer hash (C. Wellons' lowbias32), in place: counter-based noise."""
+    x ^= x >> np.uint32(16)
+    x *= np.uint32(0x7FEB352D)
+    x ^= x >> np.uint32(15)
+    x *= np.uint32(0x846CA68B)
+    x ^= x >> np.uint32(16)
+    return x
+
+
 def scenario_weight_bound(scenario: ScenarioConfig) -> float:
     """Largest edge weight a scenario can produce (drawn graphs have unit weights)."""
     if scenario.vehicles is None:
@@ -222,6 +232,7 @@ class PlatoonEngine:
         self.integrator.bind_state(self.signals[:2, :size])
         # Graph tables, slot-major (D follower slots, then the leader slot).
         self._gather = np.full((d + 1, b, n), size, dtype=np.intp)
+        self._local = np.full((d + 1, b, n), -1, dtype=np.intp)  # node per slot, -1 empty
         self._weight = np.zeros((d + 1, b, n), dtype=dt)
         self._degree = np.zeros((b, n), dtype=dt)
         self._comm = np.zeros((d, b, n), dtype=bool)
@@ -261,6 +272,7 @@ class PlatoonEngine:
         )
         self._leader: LeaderTrajectory | None = None
         self.any_diverged = False
+        self._setup_realism()
         self._views()
         self._setup_leaders()
         if self._constant_r:
@@ -326,6 +338,7 @@ class PlatoonEngine:
         index = np.asarray(index)
         local = np.stack([t.local for t in tables], axis=1)  # (D+1, k, N)
         rows = index[None, :, None]
+        self._local[:, index] = local
         self._gather[:, index] = np.where(
             local > 0, rows * n + local - 1, np.where(local == 0, b * n + rows, self._size)
         )
@@ -441,6 +454,152 @@ class PlatoonEngine:
         if loss_keys is not None:
             self.loss_keys[sel] = loss_keys
         self._refresh(None if index is None else np.asarray(index))
+        if self._delay_on:  # before a link carried k periods, it delivers the initial state
+            entries = self._entries(None if index is None else np.asarray(index))
+            self._hist[:, :, entries] = self.signals[None, :, entries]
+
+    # -- realism (SPEC section 6) ------------------------------------------------------------------
+    def _setup_realism(self) -> None:
+        """Buffers of the effects the scenario has (none by default: the paths stay as they are)."""
+        sc, b, n, d = self.scenario, self.batch_size, self.n_followers, self.layout.slots
+        self._delay_on = sc.max_delay > 0
+        self._noise_on = sc.has_noise
+        self._lag_on = sc.has_lag
+        self._effects = self._delay_on or self._noise_on or self._lag_on
+        self._period = 0  # control periods since the engine was made: the delay ring's clock
+        if self._delay_on:
+            self._ring = sc.max_delay + 1
+            self._hist = np.zeros((self._ring, 3, self._size + 1), dtype=self.dtype)
+            self._delay = np.zeros((d + 1, b, n), dtype=np.int64)
+            self._hist_offsets = (np.arange(3) * (self._size + 1))[:, None, None, None]
+        if self._noise_on:
+            self._noise_std = np.array(sc.measurement_noise, dtype=np.float64)
+            self._noise_keys = np.zeros((2, b), dtype=np.uint32)
+        if self._lag_on:
+            h = self.config.control_period / self.config.substeps
+            if h > 2.0 * sc.min_lag:  # RK4 of du_a/dt = (u - u_a) / tau is stable for h < 2.8 tau
+                raise ValueError(
+                    f"actuator_lag {sc.actuator_lag} s needs an RK4 step <= 2 tau: control_period "
+                    f"/ substeps = {h:g} s; raise substeps to at least "
+                    f"{int(np.ceil(self.config.control_period / (2.0 * sc.min_lag)))}"
+                )
+            tau = sc.min_lag if isinstance(sc.actuator_lag, float) else sc.actuator_lag[0]
+            self.integrator.set_lag(np.full((b, n), tau))
+
+    def _entries(self, rows: np.ndarray | None) -> np.ndarray | slice:
+        """Flat entries of the vehicles of platoons ``rows`` (followers, then leaders)."""
+        if rows is None:
+            return slice(None)
+        b, n = self.batch_size, self.n_followers
+        followers = (rows[:, None] * n + np.arange(n)).ravel()
+        return np.concatenate([followers, b * n + rows])
+
+    def realism_arrays(self, k: int) -> dict[str, np.ndarray]:
+        """Buffers of the per-episode draws of :meth:`draw_realism` for ``k`` platoons."""
+        d, n = self.layout.slots, self.n_followers
+        return {
+            "delay": np.zeros((k, d + 1, n), dtype=np.int64),
+            "tau": np.ones((k, n)),
+            "noise_key": np.zeros(k, dtype=np.uint64),
+        }
+
+    def draw_realism(
+        self, rng: np.random.Generator, row: int, arrays: dict[str, np.ndarray], size: int
+    ) -> None:
+        """The episode's draws of the effects, into row ``row`` of :meth:`realism_arrays`, from
+        the platoon's generator (after its loss key and platoon): link delays drawn from a range,
+        actuator time constants drawn from a range, the noise key. Nothing is drawn for an
+        effect that is off or fixed, so that scenarios without effects draw as before."""
+        sc, d = self.scenario, self.layout.slots
+        delay = sc.comm_delay
+        if isinstance(delay, tuple) and len(delay) == 2 and isinstance(delay[0], int):
+            arrays["delay"][row, :, :size] = rng.integers(
+                delay[0], delay[1] + 1, size=(d + 1, size)
+            )
+        lag = sc.actuator_lag
+        if isinstance(lag, tuple):
+            arrays["tau"][row, :size] = rng.uniform(lag[0], lag[1], size=size)
+        elif lag:
+            arrays["tau"][row] = lag
+        if self._noise_on:
+            arrays["noise_key"][row] = rng.bit_generator.random_raw()
+
+    def load_realism(self, index: np.ndarray, arrays: dict[str, np.ndarray]) -> None:
+        """Install the draws of platoons ``index`` (after :meth:`load` or :meth:`reset`)."""
+        index = np.asarray(index)
+        sc = self.scenario
+        if self._delay_on:
+            delay = sc.comm_delay
+            used = self._weight[:, index] > 0  # (D+1, k, N)
+            if isinstance(delay, int):
+                self._delay[:, index] = np.where(used, delay, 0)
+            elif len(delay) == 2 and isinstance(delay[0], int):
+                self._delay[:, index] = np.where(used, arrays["delay"].transpose(1, 0, 2), 0)
+            else:  # a matrix [receiver, sender] of a fixed graph
+                matrix = np.asarray(delay)
+                n = self.n_followers
+                local = self._local[:, index]  # node per slot, -1 empty
+                receiver = np.arange(1, n + 1)[None, None, :]
+                self._delay[:, index] = np.where(
+                    local >= 0, matrix[receiver, np.maximum(local, 0)], 0
+                )
+        if self._lag_on:
+            self.integrator.set_lag_rows(index, arrays["tau"])
+        if self._noise_on:
+            keys = arrays["noise_key"]
+            self._noise_keys[0, index] = (keys & np.uint64(0xFFFFFFFF)).astype(np.uint32)
+            self._noise_keys[1, index] = (keys >> np.uint64(32)).astype(np.uint32)
+
+    def _noise(self, rows: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The measurement noise of the current period: ``(own (2, k, N), received (2, D+1, k,
+        N))``, a counter-based draw of (episode key, period, measurement): the same numbers for
+        a platoon whatever the batch."""
+        sel = slice(None) if rows is None else rows
+        d, n = self.layout.slots, self.n_followers
+        steps = self.integrator.steps[sel].astype(np.uint32)
+        pairs = np.uint32((d + 2) * n)
+        m = np.arange((d + 2) * n, dtype=np.uint32).reshape(d + 2, 1, n)
+        with np.errstate(over="ignore"):
+            x = steps[None, :, None] * pairs + m  # (D+2, k, N), wraps mod 2**32
+            x ^= self._noise_keys[0, sel][None, :, None]
+            _lowbias32(x)
+            y = x ^ self._noise_keys[1, sel][None, :, None]
+            _lowbias32(y)
+        radius = ((x >> np.uint32(8)).astype(np.float64) + 0.5) * 2.0**-24
+        np.log(radius, out=radius)
+        radius *= -2.0
+        np.sqrt(radius, out=radius)
+        angle = (y >> np.uint32(8)).astype(np.float64) * (2.0 * np.pi * 2.0**-24)
+        noise = np.stack([np.cos(angle), np.sin(angle)])  # (2, D+2, k, N)
+        noise *= radius
+        noise *= self._noise_std[:, None, None, None]
+        return noise[:, 0], noise[:, 1:]
+
+    def _measured(self, rows: np.ndarray | None = None) -> tuple:
+        """What the followers measure and receive this period: own ``(p, v, u)`` (3, k, N) (the
+        applied input under actuator lag), neighbours' ``(p, v, u)`` per slot (3, D+1, k, N)
+        (delayed, noisy states) and the synchronization error they make (2, k, N)."""
+        sel = slice(None) if rows is None else rows
+        own = np.array(self._own[:, sel])
+        if self._lag_on:
+            own[2] = self.integrator.applied[sel]
+        if self._delay_on:
+            pos = (self._period - self._delay[:, sel]) % self._ring  # (D+1, k, N)
+            index = self._gather[None, :, sel] + self._hist_offsets + pos * (3 * (self._size + 1))
+            nb = np.take(self._hist.reshape(-1), index)
+        else:
+            nb = np.array(self._nb[:, :, sel])
+        if not (self._delay_on or self._noise_on):
+            return own, nb, self._e[:, sel]
+        weight = self._weight[:, sel]
+        if self._noise_on:
+            own_noise, nb_noise = self._noise(rows)
+            own[:2] += own_noise
+            nb[:2] += nb_noise * (weight > 0)  # empty slots stay zero
+        e = self._degree[sel] * own[:2]
+        for w, x in zip(weight, np.moveaxis(nb[:2], 1, 0)):
+            e -= w * x
+        return own, nb, e
 
     # -- hot path --------------------------------------------------------------------------------
     def _refresh(self, rows: np.ndarray | None = None) -> None:
@@ -512,6 +671,9 @@ class PlatoonEngine:
                 np.take(leader.p, steps, out=lead[0])
                 np.take(leader.v, steps, out=lead[1])
             self._refresh()
+            if self._delay_on:
+                self._period += 1
+                self._hist[self._period % self._ring] = self.signals
             mul(e, e, out=sq)
             mul(sq, w_pv, out=sq)
             period = add(sq_p, sq_v)
@@ -547,7 +709,7 @@ class PlatoonEngine:
         """
         mul = np.multiply
         lossy = self.loss_prob > 0.0
-        if rows is not None:
+        if rows is not None or self._effects:
             return self._observe_rows(rows, lossy)
         for dst, src in self._obs_copies:
             dst[...] = src  # (setitem: fewer instructions than copyto)
@@ -565,14 +727,21 @@ class PlatoonEngine:
         obs[...] = self._obs_t
         return obs
 
-    def _observe_rows(self, rows: np.ndarray, lossy: bool) -> np.ndarray:
-        """:meth:`observe` of platoons ``rows`` (the same values, off the hot path)."""
+    def _observe_rows(self, rows: np.ndarray | None, lossy: bool) -> np.ndarray:
+        """:meth:`observe` of platoons ``rows`` (the same values, off the hot path), and of
+        every platoon when an effect of SPEC section 6 is on."""
         d = self.layout.slots
-        cols = self._cols[:, rows]
-        nb = self._nb[:, :, rows]
-        received_f, received = self._received_f[:, rows], self.received[:, rows]
-        cols[OWN_P : OWN_P + 3] = self._own[:, rows]
-        cols[SYNC_P : SYNC_P + 2] = self._e[:, rows]
+        sel = slice(None) if rows is None else rows
+        cols = self._cols[:, sel]
+        if rows is None:
+            cols = cols.copy()
+        if self._effects:
+            own, nb, e = self._measured(rows)
+        else:
+            own, nb, e = self._own[:, rows], self._nb[:, :, rows], self._e[:, rows]
+        received_f, received = self._received_f[:, sel], self.received[:, sel]
+        cols[OWN_P : OWN_P + 3] = own
+        cols[SYNC_P : SYNC_P + 2] = e
         cols[LEADER_P : LEADER_P + 3] = nb[:, d]
         for k in range(d):
             c = OWN + SLOT * k

@@ -17,6 +17,12 @@ Named scenarios (:func:`make_scenario`):
                      states, uncertainty coefficients and topology drawn per episode, N = 6.
 ``random-size``      ``random`` with the platoon size drawn too, N in [4, 8]
                      (``possible_agents`` has 8; an episode has N of them).
+``paper-delay``      ``paper`` with every link 5 control periods (50 ms) late (SPEC section 6).
+``random-delay``     ``random`` with each link's delay drawn per episode in 0..10 periods.
+``paper-noise``      ``paper`` with measurement noise of std 0.05 m and 0.05 m/s.
+``paper-lag``        ``paper`` with a first-order actuator lag of 0.1 s (Ploeg et al. 2011).
+``realistic``        ``random`` with 10 % losses, delays of 2..5 periods, noise of std 0.02,
+                     and actuator lags drawn in [0.05, 0.2] s.
 ==================== ==========================================================================
 
 Assumptions where the paper is silent (SPEC section 3): the uncertainty is
@@ -43,6 +49,12 @@ MAX_FOLLOWERS = 512
 """Largest platoon a scenario may describe."""
 MAX_PARAMETER = 1e6
 """Largest magnitude of a plant parameter, initial state or uncertainty coefficient."""
+MAX_DELAY = 100
+"""Longest communication delay [control periods]."""
+MAX_NOISE = 10.0
+"""Largest measurement-noise standard deviation [m, m/s]."""
+MAX_LAG = 10.0
+"""Longest actuator time constant [s]."""
 
 
 @dataclass(frozen=True)
@@ -272,6 +284,24 @@ class ScenarioConfig:
     observation_slots : int or None
         Observation slots for follower neighbours; default: the graph's largest follower
         in-degree (or ``randomization.max_in_degree``).
+    comm_delay : int, (int, int) or matrix
+        Communication delay (SPEC section 6) in control periods: what a follower receives from
+        a neighbour (state, and input where communicated) is that many periods old. An int: every
+        link; ``(low, high)``: drawn per link and episode, uniformly in ``[low, high]``; an
+        ``(N+1, N+1)`` integer matrix (fixed vehicles only): ``[i, j]`` for the link ``j -> i``.
+        At most :data:`MAX_DELAY`; 0 (default): none. Before a link has carried ``k`` periods
+        of an episode, it delivers the initial state.
+    measurement_noise : float or (float, float)
+        Standard deviation ``(s_p [m], s_v [m/s])`` of additive Gaussian noise on the follower's
+        own measured state and, independently, on every state it receives, drawn per control
+        period; the true state drives the plant, the reward and the metrics. One number: both.
+        0 (default): none.
+    actuator_lag : float or (float, float)
+        First-order engine lag ``tau_i du_a/dt = u_i - u_a`` [s] between the command ``u_i``
+        and the input the plant sees, per follower: a number, or ``(low, high)`` drawn per
+        follower and episode. The observation's own input is then ``u_a``; communicated inputs
+        are the commands. 0 (default): none. The plant is then third order, outside the paper's
+        matching conditions.
     """
 
     name: str = "custom"
@@ -284,6 +314,9 @@ class ScenarioConfig:
     coefficients: tuple[tuple[float, float], ...] | None = None
     reference: Reference = field(default_factory=lambda: Constant(1.0))
     observation_slots: int | None = None
+    comm_delay: Any = 0
+    measurement_noise: Any = 0.0
+    actuator_lag: Any = 0.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str):
@@ -360,6 +393,7 @@ class ScenarioConfig:
             raise ValueError(
                 "coefficients are drawn in a randomized scenario; set randomization.coefficient"
             )
+        self._check_realism()
         slots = self.observation_slots
         if slots is not None:
             slots = integer("observation_slots", slots, 0, MAX_FOLLOWERS)
@@ -370,7 +404,87 @@ class ScenarioConfig:
                     f"follower in-degree {self._graph_in_degree()}"
                 )
 
+    def _check_realism(self) -> None:
+        delay = self.comm_delay
+        if (
+            isinstance(delay, (tuple, list))
+            and len(delay) == 2
+            and not hasattr(delay[0], "__len__")
+        ):
+            delay = _check_range("comm_delay", delay, whole=True)
+            if delay[1] > MAX_DELAY:
+                raise ValueError(
+                    f"comm_delay range must be in [0, {MAX_DELAY}] periods, got {delay}"
+                )
+        elif isinstance(delay, (list, tuple, np.ndarray)):
+            if self.vehicles is None:
+                raise ValueError(
+                    "a comm_delay matrix needs fixed vehicles (a (low, high) range "
+                    "draws delays in a randomized scenario)"
+                )
+            matrix = np.asarray(delay)
+            n = self.vehicles.n_followers + 1
+            if matrix.shape != (n, n) or matrix.dtype.kind not in "iu":
+                raise ValueError(
+                    f"a comm_delay matrix must be ({n}, {n}) integers, got {matrix.dtype} of "
+                    f"shape {matrix.shape}"
+                )
+            if matrix.min() < 0 or matrix.max() > MAX_DELAY:
+                raise ValueError(f"comm_delay entries must be in [0, {MAX_DELAY}] periods")
+            delay = tuple(tuple(int(k) for k in row) for row in matrix)
+        else:
+            delay = integer("comm_delay", delay, 0, MAX_DELAY)
+        object.__setattr__(self, "comm_delay", delay)
+        noise = self.measurement_noise
+        if isinstance(noise, (tuple, list)):
+            if len(noise) != 2:
+                raise ValueError(f"measurement_noise must be a number or (s_p, s_v), got {noise}")
+            noise = tuple(
+                real(f"measurement_noise[{k}]", s, 0.0, MAX_NOISE) for k, s in enumerate(noise)
+            )
+        else:
+            noise = real("measurement_noise", noise, 0.0, MAX_NOISE)
+            noise = (noise, noise)
+        object.__setattr__(self, "measurement_noise", noise)
+        lag = self.actuator_lag
+        if isinstance(lag, (tuple, list)):
+            lag = _check_range("actuator_lag", lag)
+            if not (0.0 < lag[0] and lag[1] <= MAX_LAG):
+                raise ValueError(f"actuator_lag range must be in (0, {MAX_LAG:g}] s, got {lag}")
+        else:
+            lag = real("actuator_lag", lag, 0.0, MAX_LAG)
+        object.__setattr__(self, "actuator_lag", lag)
+
     # -- derived ---------------------------------------------------------------------------------
+    @property
+    def max_delay(self) -> int:
+        """The longest communication delay [control periods] the scenario can have."""
+        delay = self.comm_delay
+        if isinstance(delay, int):
+            return delay
+        if len(delay) == 2 and isinstance(delay[0], int):
+            return delay[1]
+        return max(max(row) for row in delay)
+
+    @property
+    def has_noise(self) -> bool:
+        return self.measurement_noise != (0.0, 0.0)
+
+    @property
+    def has_lag(self) -> bool:
+        return self.actuator_lag != 0.0
+
+    @property
+    def min_lag(self) -> float:
+        """The shortest actuator time constant [s] the scenario can draw (0: no lag)."""
+        lag = self.actuator_lag
+        return lag[0] if isinstance(lag, tuple) else lag
+
+    @property
+    def realistic(self) -> bool:
+        """Whether any effect of SPEC section 6 (delay, noise, lag) is on."""
+        return self.max_delay > 0 or self.has_noise or self.has_lag
+
     @property
     def randomized(self) -> bool:
         return self.randomization is not None
@@ -555,6 +669,28 @@ SCENARIOS: dict[str, ScenarioConfig] = {
         vehicles=None,
         randomization=RandomizationConfig(n_followers=(4, 8)),
         graph="random",
+    ),
+    # Beyond the paper's idealizations (SPEC section 6): values from the CACC literature, set
+    # before the baseline was measured on them.
+    "paper-delay": ScenarioConfig(name="paper-delay", comm_delay=5),
+    "random-delay": ScenarioConfig(
+        name="random-delay",
+        vehicles=None,
+        randomization=RandomizationConfig(),
+        graph="random",
+        comm_delay=(0, 10),
+    ),
+    "paper-noise": ScenarioConfig(name="paper-noise", measurement_noise=(0.05, 0.05)),
+    "paper-lag": ScenarioConfig(name="paper-lag", actuator_lag=0.1),
+    "realistic": ScenarioConfig(
+        name="realistic",
+        vehicles=None,
+        randomization=RandomizationConfig(),
+        graph="random",
+        comm_loss_prob=0.1,
+        comm_delay=(2, 5),
+        measurement_noise=(0.02, 0.02),
+        actuator_lag=(0.05, 0.2),
     ),
 }
 

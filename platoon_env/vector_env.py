@@ -402,6 +402,7 @@ class PlatoonVectorEnv:
         engine = self._engine
         keys = np.empty(index.size, dtype=np.uint64)
         key = _loss_key_raw if _raw_keys_match() else _loss_key
+        realism = engine.realism_arrays(index.size) if self.scenario.realistic else None
         if self.scenario.randomized:
             draws = engine.draws
             arrays = draws.arrays(index.size)
@@ -412,11 +413,18 @@ class PlatoonVectorEnv:
                 n, graph = draws.draw(rng, j, arrays)
                 sizes.append(n)
                 graphs.append(graph)
+                if realism is not None:
+                    engine.draw_realism(rng, j, realism, n)
             engine.load(index, arrays, graphs, sizes, keys)
         else:
+            n = self.n_agents
             for j, k in enumerate(index.tolist()):
                 keys[j] = key(self._rngs[k])
+                if realism is not None:
+                    engine.draw_realism(self._rngs[k], j, realism, n)
             engine.reset(index, keys)
+        if realism is not None:
+            engine.load_realism(index, realism)
         self._cycles[index] = 0
         self._ended[index] = False
 
