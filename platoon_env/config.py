@@ -127,8 +127,16 @@ class EnvConfig:
         Input bound: an action ``a`` in [-1, 1] is the input ``u = u_max * a``; at most
         :data:`MAX_MAGNITUDE`, like ``divergence_bound`` (both appear in float32 observations).
     position_weight, velocity_weight : float
-        Weights of the squared local synchronization error ``e_i = sum_j a_ij (x_i - x_j)`` in
-        the running cost.
+        Weights of the local synchronization error ``e_i = sum_j a_ij (x_i - x_j)`` in the
+        running cost, each component through :meth:`error_cost`.
+    error_scale : float or None
+        Where the running cost of an error saturates [m and m/s]: a component ``e`` costs
+        ``rho(e) = e^2 s^2 / (s^2 + e^2)`` (Geman-McClure), about ``e^2`` for ``|e| << s``, at
+        least ``e^2 / 2`` up to ``|e| = s``, and never more than ``s^2``. Default 5, about half the
+        MRAC's largest excursion, so that a synchronizing transient is costed almost
+        quadratically while the costliest step within the bound, and with it the termination
+        penalty, stays within a few hundred times a good policy's return (rewards bounded
+        like dm_control's). ``None``: the plain quadratic ``e^2`` of the first release.
     effort_weight : float
         Weight of ``u_i^2`` in the running cost.
     divergence_bound : float
@@ -140,7 +148,7 @@ class EnvConfig:
         The reward of a step that terminates (divergence). ``"horizon"`` (default): the most
         the rest of the episode could cost within the bound, ``-c_i (T - t)`` for agent ``i``,
         where ``t`` is the step's start, ``T`` the horizon and ``c_i = (w_p + w_v)
-        (2 bound d_i)^2 + w_u u_max^2`` the largest running cost the bound allows (``|e_i| <=
+        rho(2 bound d_i) + w_u u_max^2`` the largest running cost the bound allows (``|e_i| <=
         2 bound d_i``, ``d_i`` the in-degree): from any step on, diverging returns no more than
         any way of staying within the bound, so ending an episode early never pays. A number
         ``p >= 0``: the step's own reward (floored at float32's lowest) minus ``p`` (``0``: no
@@ -157,6 +165,7 @@ class EnvConfig:
     position_weight: float = 1.0
     velocity_weight: float = 1.0
     effort_weight: float = 1e-3
+    error_scale: float | None = 5.0
     divergence_bound: float = 50.0
     termination_penalty: float | str = "horizon"
     reward_scale: float = 1.0
@@ -173,6 +182,12 @@ class EnvConfig:
         _set(self, "u_max", real("u_max", self.u_max, 0, MAX_MAGNITUDE, low_open=True))
         for name in ("position_weight", "velocity_weight", "effort_weight"):
             _set(self, name, real(name, getattr(self, name), 0, 1e12))
+        if self.error_scale is not None:
+            _set(
+                self,
+                "error_scale",
+                real("error_scale", self.error_scale, 0, MAX_MAGNITUDE, low_open=True),
+            )
         _set(
             self,
             "divergence_bound",
@@ -204,11 +219,21 @@ class EnvConfig:
         """Env steps in an episode of ``horizon`` seconds."""
         return max(1, round(self.horizon / self.decision_period))
 
+    def error_cost(self, error: np.ndarray) -> np.ndarray:
+        """The running cost ``rho(e)`` of an error component (before its weight): ``e^2 s^2 /
+        (s^2 + e^2)`` with ``s = error_scale``, or ``e^2`` when ``error_scale`` is None."""
+        sq = np.square(np.asarray(error, dtype=np.float64))
+        if self.error_scale is None:
+            return sq
+        s2 = self.error_scale * self.error_scale
+        return sq * s2 / (s2 + sq)
+
     def running_cost_bound(self, degree: np.ndarray) -> np.ndarray:
         """The largest running cost per second within the divergence bound, per agent of
-        in-degree ``degree`` (sum of its link weights): ``(w_p + w_v) (2 bound d)^2 + w_u
-        u_max^2`` (``|x| <= bound`` gives ``|e_i| <= 2 bound d_i``, ``|u| <= u_max``)."""
+        in-degree ``degree`` (sum of its link weights): ``(w_p + w_v) rho(2 bound d) + w_u
+        u_max^2`` (``|x| <= bound`` gives ``|e_i| <= 2 bound d_i``, ``|u| <= u_max``, and
+        ``rho`` grows with ``|e|``)."""
         e = 2.0 * self.divergence_bound * np.asarray(degree, dtype=np.float64)
-        return (self.position_weight + self.velocity_weight) * e * e + (
+        return (self.position_weight + self.velocity_weight) * self.error_cost(e) + (
             self.effort_weight * self.u_max * self.u_max
         )

@@ -263,6 +263,10 @@ class PlatoonEngine:
         self._w_pv = np.array([-tau * config.position_weight, -tau * config.velocity_weight], dt)
         self._w_pv = self._w_pv[:, None, None]
         self._w_u = -tau * config.effort_weight
+        self._error_scale2 = None if config.error_scale is None else config.error_scale**2
+        if self._error_scale2 is not None:  # rho(e) = e^2 s^2 / (s^2 + e^2): weights carry s^2
+            self._w_pv = self._w_pv * self._error_scale2
+            self._sq_den = np.zeros_like(self._sq)
         self._bound = config.divergence_bound
         self.observation_low, self.observation_high = self.layout.bounds(
             state_bound=config.divergence_bound,
@@ -650,8 +654,8 @@ class PlatoonEngine:
         Returns
         -------
         reward : ndarray, shape (B, N), new
-            ``-sum over periods of tau (w_p e_p^2 + w_v e_v^2 + w_u u^2)`` (``e`` at the end of
-            each period).
+            ``-sum over periods of tau (w_p rho(e_p) + w_v rho(e_v) + w_u u^2)`` (``e`` at the
+            end of each period, ``rho`` :meth:`EnvConfig.error_cost`).
         diverged : bool ndarray, shape (B,)
             :meth:`diverged` after the step (:attr:`any_diverged` tells whether any is true).
         """
@@ -663,6 +667,7 @@ class PlatoonEngine:
         e, sq, sq_p, sq_v, w_pv = self._e, self._sq, self._sq_p, self._sq_v, self._w_pv
         leader = self._leader
         lead = self._lead
+        s2 = self._error_scale2
         for _ in range(self.config.action_repeat):
             self.integrator.step(u)
             if leader is not None:  # leaders from their shared trajectory, by time since reset
@@ -675,6 +680,9 @@ class PlatoonEngine:
                 self._period += 1
                 self._hist[self._period % self._ring] = self.signals
             mul(e, e, out=sq)
+            if s2 is not None:
+                den = add(sq, s2, out=self._sq_den)
+                np.divide(sq, den, out=sq)
             mul(sq, w_pv, out=sq)
             period = add(sq_p, sq_v)
             add(period, effort, out=period)

@@ -89,15 +89,17 @@ class PlatoonParallelEnv(ParallelEnv):
 
     ## Rewards
 
-    ``-scale sum_k tau (w_p e_p^2 + w_v e_v^2 + w_u u_i^2)`` over the ``action_repeat`` control
-    periods of the step (``tau`` the control period, ``e`` the true local synchronization error
-    at the end of each period): an episode return is minus the integral of the running cost,
-    comparable across decision periods. A terminal step (divergence) instead returns
-    ``-scale c_i (T - t)``: the most the rest of the horizon could cost within the divergence
-    bound (``c_i = (w_p + w_v)(2 bound d_i)^2 + w_u u_max^2``, ``t`` the step's start), so that
-    ending an episode early never pays, for any learner (``termination_penalty``). With the
-    defaults a synchronizing controller returns about -5 per agent on ``paper`` (the MRAC),
-    one that diverges at 3 s about -7e5.
+    ``-scale sum_k tau (w_p rho(e_p) + w_v rho(e_v) + w_u u_i^2)`` over the ``action_repeat``
+    control periods of the step (``tau`` the control period, ``e`` the true local
+    synchronization error at the end of each period, ``rho(e) = e^2 s^2 / (s^2 + e^2)`` with
+    ``s = error_scale``, 5 by default: quadratic for small errors, never more than ``s^2``): an
+    episode return is minus the integral of the running cost, comparable across decision
+    periods. A terminal step (divergence) instead returns ``-scale c_i (T - t)``: the most the
+    rest of the horizon could cost within the divergence bound (``c_i = (w_p + w_v) rho(2 bound
+    d_i) + w_u u_max^2``, ``t`` the step's start), so that ending an episode early never pays,
+    for any learner (``termination_penalty``). With the defaults the MRAC returns about -5 per
+    agent on ``paper`` (-5.3 with the plain quadratic); the zero input, which diverges at
+    1.7 s, about -2.0e3 (measured over the 40 s episode, seed 0).
 
     ## Starting State
 
@@ -125,9 +127,12 @@ class PlatoonParallelEnv(ParallelEnv):
     ## Version History
 
     * v0: the paper's plant and MRAC setting. Since the first release: the termination
-      penalty (remaining horizon at the bound's largest running cost) and ``divergence_bound``
-      50 by default (``termination_penalty=0, divergence_bound=1e3`` give the first release's
-      MDP, bitwise); one engine for the ParallelEnv and the batched env.
+      penalty (remaining horizon at the bound's largest running cost), the saturating error
+      cost (``error_scale`` 5) and ``divergence_bound`` 50 by default
+      (``termination_penalty=0, error_scale=None, divergence_bound=1e3`` give the first
+      release's MDP, bitwise); one engine for the ParallelEnv and the batched env; the
+      realism models of SPEC section 6 (``comm_delay``, ``measurement_noise``,
+      ``actuator_lag``, off by default).
     """
 
     metadata = {  # noqa: RUF012 (PettingZoo reads it from the class)

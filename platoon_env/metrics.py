@@ -212,6 +212,29 @@ def max_string_ratio(ratios: dict[tuple[int, ...], np.ndarray]) -> np.ndarray:
     return np.max(np.concatenate(parts, axis=-1), axis=-1)
 
 
+def _string_ratio_per_vehicle(
+    t: np.ndarray, x: np.ndarray, graph: CommunicationGraph
+) -> np.ndarray:
+    """Per follower ``i``, the largest ratio of :func:`string_stability` ending at ``i``, over
+    every path: ``max |x_i - x_j|_L2 / |x_j - x_k|_L2`` over the two-edge paths ``k -> j -> i``
+    (``j`` a follower). Every such pair of edges lies on a path from the leader (the graph has a
+    spanning tree rooted at it), so this is the same as going through every path, without
+    enumerating them (their number grows exponentially with the platoon on a DAG)."""
+    a = graph.adjacency
+    receivers, senders = np.nonzero(a)
+    z = x[..., receivers, 0] - x[..., senders, 0]  # position spacing of every edge (..., T, E)
+    l2 = np.sqrt(integrate(t, z * z, axis=-2))  # (..., E)
+    out = np.full((*x.shape[:-3], graph.n_followers), np.nan)
+    for e, (i, j) in enumerate(zip(receivers, senders)):
+        upstream = np.flatnonzero(receivers == j)  # edges k -> j (none for the leader)
+        if upstream.size == 0:
+            continue
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ratio = np.max(l2[..., e : e + 1] / l2[..., upstream], axis=-1)
+        out[..., i - 1] = np.fmax(out[..., i - 1], ratio)
+    return out
+
+
 @dataclass
 class RolloutMetrics:
     """Per-vehicle metrics of one or more rollouts; every field has shape (..., N).
@@ -279,13 +302,9 @@ def compute_metrics(
             raise ValueError("compute_metrics needs graph= or sync_error=")
         a = graph.adjacency[1:]
         sync_error = a.sum(axis=1)[:, None] * x[..., 1:, :] - np.einsum("ij,...jc->...ic", a, x)
-    nan = np.full((*x.shape[:-3], n), np.nan)
-    string = nan.copy()
+    string = np.full((*x.shape[:-3], n), np.nan)
     if graph is not None:
-        for path, r in string_stability(t, x, graph).items():
-            for m, vehicle in enumerate(path[2:]):
-                cur = string[..., vehicle - 1]
-                string[..., vehicle - 1] = np.fmax(cur, r[..., m])
+        string = _string_ratio_per_vehicle(t, x, graph)
     return RolloutMetrics(
         tracking_iae=iae(t, tracking),
         tracking_ise=ise(t, tracking),

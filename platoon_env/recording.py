@@ -56,6 +56,9 @@ class Trajectory:
         The graph of each platoon.
     control_period : float
         ``dt`` [s].
+    active : ndarray of bool, shape (B, N), or None
+        Which followers exist in each platoon (platoons of drawn size are padded to the
+        largest, ``random-size``); None: all of them.
     labels : dict
         Free-form description (scenario, policy, seed).
     """
@@ -70,6 +73,7 @@ class Trajectory:
     horizon_steps: int
     graphs: list[CommunicationGraph]
     control_period: float
+    active: np.ndarray | None = None
     labels: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -148,6 +152,7 @@ def record_batch(
     alive = np.ones(b, dtype=bool)
     states[:, 0] = env.vehicle_states()
     graphs = env.graphs
+    active = env.active_agents
     with np.errstate(all="ignore"):
         for k in range(steps):
             actions = np.nan_to_num(np.asarray(policy.act(obs), dtype=np.float64), nan=0.0)
@@ -161,7 +166,11 @@ def record_batch(
             if died.any():
                 end[died] = k + 1
                 alive &= ~died
-    adjacency = np.stack([g.adjacency for g in graphs])
+    # Graphs of drawn-size platoons are padded (no links) to the batch's N + 1 vehicles.
+    adjacency = np.zeros((b, n + 1, n + 1))
+    for k, graph in enumerate(graphs):
+        m = graph.adjacency.shape[0]
+        adjacency[k, :m, :m] = graph.adjacency
     return Trajectory(
         time=np.arange(steps + 1) * env.config.control_period,
         states=states,
@@ -173,6 +182,7 @@ def record_batch(
         horizon_steps=steps,
         graphs=list(graphs),
         control_period=env.config.control_period,
+        active=None if active.all() else active,
         labels={"scenario": env.scenario.name, "seeds": seeds},
     )
 

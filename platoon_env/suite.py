@@ -58,8 +58,9 @@ class Task:
         Scenario overrides and env settings (``make_scenario`` / ``EnvConfig`` keywords).
     kind : str
         ``in-distribution`` (its platoons are in the support of the training distribution),
-        ``generalization`` (outside it: other sizes) or ``robustness`` (effects the training
-        distribution does not have).
+        ``generalization`` (outside it: other sizes) or ``robustness`` (one effect alone, at a
+        level or on a plant the training distribution does not have: it sees delay, noise and
+        lag only together, on drawn plants, in its ``realistic`` share).
     description : str
         One line.
     """
@@ -88,6 +89,10 @@ class Suite:
         Neighbour slots of every task's observation.
     training : tuple of Task
         The training distribution: platoons are drawn from these scenarios in equal shares.
+    divergence_bound : float
+        The env's divergence bound in every task (a run beyond it scores 0).
+    score_cap : float
+        The largest normalized score of an episode (:mod:`platoon_env.scoring`).
     """
 
     name: str
@@ -96,6 +101,8 @@ class Suite:
     horizon: float
     observation_slots: int
     training: tuple[Task, ...]
+    divergence_bound: float = 50.0
+    score_cap: float = 10.0
 
     def __post_init__(self) -> None:
         names = [t.name for t in self.tasks]
@@ -124,6 +131,7 @@ class Suite:
             "scenario": task.scenario,
             "horizon": self.horizon,
             "observation_slots": self.observation_slots,
+            "divergence_bound": self.divergence_bound,
             **task.overrides,
         }
 
@@ -146,7 +154,8 @@ class Suite:
             f"{self.name}: {len(self.tasks)} tasks x {len(self.eval_seeds)} evaluation seeds "
             f"({self.eval_seeds[0]}..{self.eval_seeds[-1]}), {self.horizon:g} s episodes, "
             f"{self.observation_slots} neighbour slots (observation size "
-            f"{9 + 5 * self.observation_slots}), sha256 {self.content_hash()[:16]}",
+            f"{9 + 5 * self.observation_slots}), divergence bound {self.divergence_bound:g}, "
+            f"scores capped at {self.score_cap:g}, sha256 {self.content_hash()[:16]}",
             "",
             f"{'task':22s} {'kind':16s} description",
         ]
@@ -156,6 +165,15 @@ class Suite:
         for task in self.training:
             lines.append(f"  {task.name:20s} {task.description}")
         return "\n".join(lines)
+
+
+REALISTIC_EFFECTS: dict[str, Any] = {
+    "comm_loss_prob": 0.1,
+    "comm_delay": (2, 5),
+    "measurement_noise": (0.02, 0.02),
+    "actuator_lag": (0.05, 0.2),
+}
+"""The effects of the ``realistic`` scenario, as overrides of ``random`` (a training share)."""
 
 
 def _random_training() -> tuple[Task, ...]:
@@ -172,6 +190,12 @@ def _random_training() -> tuple[Task, ...]:
             "random",
             {"comm_loss_prob": 0.3},
             description="drawn plants and graphs, 30 % of inputs lost",
+        ),
+        Task(
+            "random-realistic",
+            "random",
+            dict(REALISTIC_EFFECTS),
+            description="drawn plants and graphs with losses, delays, noise and actuator lag",
         ),
     )
 
@@ -208,6 +232,30 @@ SUITE_V0 = Suite(
             {"n_followers": 24},
             kind="generalization",
             description="a large drawn platoon, N = 24",
+        ),
+        Task(
+            "paper-delay",
+            "paper-delay",
+            kind="robustness",
+            description="Table I, chain, every link 5 periods (50 ms) late",
+        ),
+        Task(
+            "paper-noise",
+            "paper-noise",
+            kind="robustness",
+            description="Table I, chain, measured states with noise s_p = s_v = 0.05",
+        ),
+        Task(
+            "paper-lag",
+            "paper-lag",
+            kind="robustness",
+            description="Table I, chain, actuator lag tau = 0.1 s (a third-order plant)",
+        ),
+        Task(
+            "realistic",
+            "realistic",
+            description="unseen drawn platoons: 10 % losses, 2-5 period delays, noise 0.02, "
+            "lag 0.05-0.2 s",
         ),
     ),
     eval_seeds=tuple(range(EVAL_SEED_BASE, EVAL_SEED_BASE + 10)),

@@ -28,7 +28,11 @@ FIXTURE = Path(__file__).resolve().parent / "data" / "reference_rollouts.npz"
 
 #: Settings of the recording where a default changed since: the first release's divergence bound
 #: and no termination penalty (the reward of a diverging step floored at float32's lowest).
-LEGACY: dict[str, Any] = {"divergence_bound": 1e3, "termination_penalty": 0.0}
+LEGACY: dict[str, Any] = {
+    "divergence_bound": 1e3,
+    "termination_penalty": 0.0,
+    "error_scale": None,
+}
 
 SCENARIOS = ("paper", "paper-estimation", "paper-comm-loss", "paper-dag", "random", "random-size")
 STEPS = 350

@@ -98,8 +98,14 @@ def test_terminal_reward_is_the_remaining_horizon_at_the_bound():
     degree = np.array([env.graph.adjacency[i].sum() for i in range(1, 7)])
     expected = -config.running_cost_bound(degree) * (10.0 - (t - 1) * config.decision_period)
     np.testing.assert_allclose(list(rewards.values()), expected, rtol=1e-12)
-    # vehicle 4 has two in-neighbours (d = 2): four times the others' rate, minus effort
-    assert rewards["follower_4"] < 3.9 * rewards["follower_1"]
+    # Written out: |e| <= 2 * 50 * d, rho(e) = e^2 25 / (25 + e^2), effort 1e-3 * 50^2;
+    # vehicle 4 has two in-neighbours (d = 2).
+    e = 100.0 * degree
+    rate = 2.0 * e**2 * 25.0 / (25.0 + e**2) + 2.5
+    np.testing.assert_allclose(-np.array(list(rewards.values())) / rate, 10.0 - (t - 1) * 0.01)
+    quadratic = platoon_v0.parallel_env(scenario="paper-dag", horizon=10.0, error_scale=None)
+    e2 = 2.0 * e**2 + 2.5
+    np.testing.assert_allclose(quadratic.unwrapped.config.running_cost_bound(degree), e2)
 
 
 def test_sensible_returns_are_of_order_one_to_a_hundred_per_agent():
@@ -129,3 +135,32 @@ def test_default_bound_and_penalty_are_documented_values():
     assert config.divergence_bound == 50.0 and config.termination_penalty == "horizon"
     with pytest.raises(ValueError, match="termination_penalty"):
         EnvConfig(termination_penalty="sometimes")
+
+
+@pytest.mark.parametrize("error_scale", [5.0, 0.3, None])
+def test_running_cost_is_the_saturated_error_of_the_true_states(error_scale):
+    """The reward of a step, rebuilt from the states: ``-tau (rho(e_p) + rho(e_v) + w_u u^2)``
+    with ``e_i = sum_j a_ij (x_i - x_j)`` and ``rho(e) = e^2 s^2 / (s^2 + e^2)`` (``e^2``
+    without a scale)."""
+    env = platoon_v0.parallel_env(scenario="paper-dag", error_scale=error_scale)
+    env.reset(seed=1)
+    adjacency = env.unwrapped.graph.adjacency
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        actions = {a: rng.uniform(-0.4, 0.4, size=1).astype(np.float32) for a in env.agents}
+        _, rewards, terms, _, infos = env.step(actions)
+        assert not any(terms.values())
+        x = env.unwrapped.vehicle_states()
+        e = (adjacency[1:, :, None] * (x[1:, None, :] - x[None, :, :])).sum(axis=1)
+        sq = e**2
+        rho = sq if error_scale is None else sq * error_scale**2 / (error_scale**2 + sq)
+        u = np.array([infos[a]["applied_input"] for a in env.agents]).reshape(-1)
+        expected = -0.01 * (rho.sum(axis=1) + 1e-3 * u**2)
+        np.testing.assert_allclose(list(rewards.values()), expected, rtol=1e-9, atol=1e-15)
+
+
+def test_error_scale_is_checked():
+    with pytest.raises(ValueError, match=r"error_scale must be in \(0, "):
+        EnvConfig(error_scale=0.0)
+    with pytest.raises(TypeError, match="error_scale must be a real number"):
+        EnvConfig(error_scale="5")

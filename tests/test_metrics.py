@@ -165,3 +165,24 @@ def test_divergence_is_marked_and_metrics_follow():
     assert np.isnan(batch.states[:, -1]).all()
     m = metrics.compute_metrics(batch.time, batch.states, batch.inputs, graph=batch.graphs[0])
     assert np.isnan(m.tracking_iae).all()  # a run's samples after its end are NaN
+
+
+def test_per_vehicle_string_ratio_is_the_largest_over_every_path():
+    """``compute_metrics`` finds each follower's worst ratio from the edges; the same as going
+    through every path of :func:`string_stability`, on DAGs with many paths."""
+    from platoon_env.vector_env import PlatoonVectorEnv
+
+    rng = np.random.default_rng(3)
+    for n in (6, 10):
+        env = PlatoonVectorEnv(2, scenario="random", n_followers=n, observation_slots=4)
+        env.reset(seed=[11, 12])
+        t = np.linspace(0.0, 3.0, 61)
+        for graph in env.graphs:
+            states = rng.normal(size=(2, t.size, n + 1, 2)).cumsum(axis=1)
+            per_path = np.full((2, n), np.nan)
+            for path, r in metrics.string_stability(t, states, graph).items():
+                for m, vehicle in enumerate(path[2:]):
+                    per_path[:, vehicle - 1] = np.fmax(per_path[:, vehicle - 1], r[..., m])
+            got = metrics.compute_metrics(t, states, np.zeros((2, t.size, n)), graph=graph)
+            np.testing.assert_allclose(got.string_ratio, per_path, rtol=1e-12)
+            assert np.isfinite(per_path).any()

@@ -88,13 +88,15 @@ def test_train_writes_a_loadable_agent(trained, name):
 
 TRAIN = str(ROOT / "scripts" / "train.py")
 TINY = ["--n-platoons", "3", "--env.horizon", "1.0", "--eval-freq", "0", "--no-progress-bar"]
+# The suite's training mixture has four shares: a platoon each at least.
+SUITE_TINY = ["--n-platoons", "4", *TINY[2:], "--suite", "PlatoonSuite-v0"]
 
 
 def test_interrupted_run_is_saved_and_resumes_to_the_same_step_count(tmp_path):
     """Ctrl-C saves a loadable agent whose card says it was interrupted and at which step;
     --resume-from continues it (optimizer, normalization, step counter, generators) to the
     step count of a run that was never interrupted."""
-    common = [*TINY, "--suite", "PlatoonSuite-v0", "--n-steps", "32", "--checkpoint-freq", "0"]
+    common = [*SUITE_TINY, "--n-steps", "32", "--checkpoint-freq", "0"]
     budget = ["--total-timesteps", "200000", "--output-dir", str(tmp_path)]
     proc = subprocess.Popen(
         [sys.executable, TRAIN, *common, *budget, "--run-name", "cut"],
@@ -113,7 +115,7 @@ def test_interrupted_run_is_saved_and_resumes_to_the_same_step_count(tmp_path):
     card = json.loads((tmp_path / "cut" / "agent.json").read_text())
     assert card["interrupted"] and 0 < card["agent_steps"] < 200_000
     assert f"interrupted at {card['agent_steps']}" in (tmp_path / "cut" / "agent.md").read_text()
-    rollout = 32 * 3 * 6  # n_steps x slots: PPO trains on whole rollouts
+    rollout = 32 * 4 * 6  # n_steps x slots: PPO trains on whole rollouts
     assert card["agent_steps"] % rollout == 0
     from baselines import make_policy
 
@@ -151,7 +153,7 @@ def test_zero_budget_and_eval_range_seeds_are_one_line_errors(tmp_path):
 
 def test_recurrent_ppo_on_the_suite_trains_and_loads(tmp_path):
     _run(
-        TRAIN, *TINY, "--algo", "recurrent-ppo", "--suite", "PlatoonSuite-v0",
+        TRAIN, *SUITE_TINY, "--algo", "recurrent-ppo",
         "--total-timesteps", "1200", "--n-steps", "32", "--lstm-hidden-size", "16",
         "--checkpoint-freq", "0", "--output-dir", str(tmp_path), "--run-name", "lstm",
         cwd=tmp_path,

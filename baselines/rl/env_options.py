@@ -39,6 +39,9 @@ class EnvOptions:
         Input bound (actions in [-1, 1] are scaled by it).
     position_weight, velocity_weight, effort_weight : float
         Reward weights (see :class:`platoon_env.config.EnvConfig`).
+    error_scale : float or None
+        Where the running cost of an error saturates (``EnvConfig.error_scale``; None: the
+        plain quadratic).
     divergence_bound : float
         Episodes terminate when a state leaves it.
     termination_penalty : "horizon" or float
@@ -59,6 +62,7 @@ class EnvOptions:
     position_weight: float = 1.0
     velocity_weight: float = 1.0
     effort_weight: float = 1e-3
+    error_scale: float | None = 5.0
     divergence_bound: float = 50.0
     termination_penalty: float | str = "horizon"
     reward_scale: float = 1.0
@@ -76,8 +80,12 @@ class EnvOptions:
     def env_kwargs(self, **changes: Any) -> dict[str, Any]:
         """Keyword arguments of :class:`~platoon_env.env.PlatoonParallelEnv` (and batched env)."""
         options = dataclasses.replace(self, **changes) if changes else self
-        kwargs = {k: v for k, v in options.to_dict().items() if v is not None}
-        return kwargs
+        # None means "the scenario's default" for these two, and is passed on for the others.
+        return {
+            k: v
+            for k, v in options.to_dict().items()
+            if v is not None or k not in ("n_followers", "observation_slots")
+        }
 
     def require_plant_settings(self, u_max: float, control_period: float) -> None:
         """Raise a ``ValueError`` unless an env's ``u_max`` and control period are these (an agent

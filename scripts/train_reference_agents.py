@@ -1,0 +1,135 @@
+"""Train the shipped reference agents: several independent runs of each algorithm on the suite's
+training distribution, each saved to ``agents/<algo>-<k>`` (safe format, with its card).
+
+The commands are listed here once (:func:`commands`) and each run's exact command is on its
+card. Runs differ only in ``--seed`` (1..``runs``): independent training runs of one
+configuration, as the benchmark protocol asks (``scripts/benchmark.py`` groups
+``agents/<algo>-<k>`` under ``<algo>``). The hyperparameters were chosen before the final runs
+from pilot runs on the training distribution and the training-range evaluation seeds
+(10000 +), never on the suite's evaluation seeds.
+
+Examples::
+
+    python scripts/train_reference_agents.py --dry-run           # print the commands
+    python scripts/train_reference_agents.py --jobs 2            # all of them, two at a time
+    python scripts/train_reference_agents.py --algos ppo --runs 5
+
+Then ``python scripts/train_reference_agents.py --manifest`` writes ``agents/manifest.json``
+for every agent directory with a card.
+"""
+
+from __future__ import annotations
+
+import shlex
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+
+COMMON = [
+    "--suite", "PlatoonSuite-v0", "--env.action-repeat", "5", "--eval-freq", "1000000",
+    "--checkpoint-freq", "0", "--no-progress-bar", "--torch-threads", "1",
+]  # fmt: skip
+"""Every run: the suite's training mixture, a 0.05 s decision period (5 control periods)."""
+
+ALGORITHMS: dict[str, list[str]] = {
+    "ppo": ["--algo", "ppo", "--n-platoons", "32", "--total-timesteps", "6000000"],
+    "residual-ppo": [
+        "--algo", "ppo", "--residual", "--residual-base", "mrac", "--residual-u-max", "10",
+        "--n-platoons", "32", "--total-timesteps", "3000000",
+    ],
+    "recurrent-ppo": [
+        "--algo", "recurrent-ppo", "--n-platoons", "32", "--n-epochs", "5",
+        "--total-timesteps", "2000000",
+    ],
+    "sac": [
+        "--algo", "sac", "--n-platoons", "8", "--gradient-steps", "8",
+        "--total-timesteps", "1000000",
+    ],
+}  # fmt: skip
+"""Per algorithm, the settings beyond :data:`COMMON` (budgets in agent-steps)."""
+
+
+@dataclass
+class Args:
+    """Which reference runs to train."""
+
+    algos: tuple[str, ...] = tuple(ALGORITHMS)
+    """algorithms to train"""
+    runs: int = 5
+    """independent runs per algorithm (seeds 1..runs)"""
+    jobs: int = 1
+    """runs trained at once (one torch thread each)"""
+    output_dir: str = "runs/reference"
+    """where the full runs go (logs, evaluations); the agents go to agents/<algo>-<k>"""
+    dry_run: bool = False
+    """print the commands only"""
+    manifest: bool = False
+    """write agents/manifest.json for every agent directory with a card, and stop"""
+
+
+def commands(args: Args) -> list[tuple[str, list[str]]]:
+    """``(agent name, command)`` of every requested run."""
+    out = []
+    for algo in args.algos:
+        if algo not in ALGORITHMS:
+            raise ValueError(f"unknown algorithm {algo!r}; choose from {list(ALGORITHMS)}")
+    for seed in range(1, args.runs + 1):  # seed by seed: a cut-short batch has every algorithm
+        for algo in args.algos:
+            name = f"{algo}-{seed}"
+            command = [
+                "python", "scripts/train.py", *ALGORITHMS[algo], *COMMON, "--seed", str(seed),
+                "--output-dir", args.output_dir, "--run-name", name,
+                "--save-to", f"agents/{name}",
+            ]  # fmt: skip
+            out.append((name, command))
+    return out
+
+
+def _train(name: str, command: list[str], log_dir: Path) -> tuple[str, int, float]:
+    start = time.perf_counter()
+    log = log_dir / f"{name}.log"
+    with log.open("w") as f:
+        code = subprocess.call(
+            [sys.executable, *command[1:]], cwd=ROOT, stdout=f, stderr=subprocess.STDOUT
+        )
+    return name, code, time.perf_counter() - start
+
+
+def main(args: Args) -> int:
+    if args.manifest:
+        from baselines.rl.cards import AGENTS_DIR, write_manifest
+
+        names = sorted(d.name for d in AGENTS_DIR.iterdir() if (d / "agent.json").is_file())
+        write_manifest(names)
+        print(f"wrote {AGENTS_DIR / 'manifest.json'}: {len(names)} agents")
+        return 0
+    if args.runs < 1 or args.jobs < 1:
+        raise ValueError(f"runs and jobs must be >= 1, got runs={args.runs}, jobs={args.jobs}")
+    todo = commands(args)
+    if args.dry_run:
+        for _, command in todo:
+            print(shlex.join(command))
+        return 0
+    log_dir = ROOT / args.output_dir
+    log_dir.mkdir(parents=True, exist_ok=True)
+    failed = []
+    with ThreadPoolExecutor(args.jobs) as pool:
+        futures = [pool.submit(_train, name, command, log_dir) for name, command in todo]
+        for k, future in enumerate(futures, 1):
+            name, code, seconds = future.result()
+            status = "done" if code == 0 else f"FAILED (exit {code}, see {log_dir}/{name}.log)"
+            print(f"[{k}/{len(todo)}] {name}: {status} in {seconds:.0f} s", flush=True)
+            if code:
+                failed.append(name)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli.run(main, Args))
