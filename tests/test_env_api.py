@@ -409,7 +409,9 @@ def test_observation_reward_info_contents(scenario, overrides, actions):
         e = np.array(
             [sum(adjacency[i, j] * (x[i] - x[j]) for j in range(n + 1)) for i in range(1, n + 1)]
         )
-        cost = cfg.position_weight * e[:, 0] ** 2 + cfg.velocity_weight * e[:, 1] ** 2
+        sq = e**2  # the running cost saturates at error_scale (Geman-McClure)
+        rho = sq if cfg.error_scale is None else sq * cfg.error_scale**2 / (cfg.error_scale**2 + sq)
+        cost = cfg.position_weight * rho[:, 0] + cfg.velocity_weight * rho[:, 1]
         cost += cfg.effort_weight * applied**2
         np.testing.assert_allclose(
             [rewards[a] for a in env.agents], -cfg.control_period * cost, rtol=1e-10

@@ -137,3 +137,22 @@ def test_batched_residual_matches_parallel_residual_across_resets():
                     infos["final_obs"][b], np.stack(list(ref[b].values()))
                 )
                 ref[b], _ = env.reset()
+
+
+def test_residual_mixture_steps_through_a_reset_of_one_part_only():
+    """A residual mixture whose parts end at different times (a regression: the part that did
+    not reset lent its step infos, with ``base_action``, to the reset infos of the other)."""
+    options = EnvOptions(scenario="paper", action_repeat=5, horizon=0.5)
+    venv = make_vec_env(
+        options, 2, residual=ResidualOptions(u_max=5.0), mixture=[{"horizon": 1.0}, {}]
+    )
+    venv.seed(0)
+    venv.reset()
+    for step in range(20):
+        _, _, dones, infos = venv.step(np.zeros((venv.num_envs, 1), np.float32))
+        long, short = dones[:6], dones[6:]
+        assert long.all() == (step == 19) and short.all() == (step in (9, 19))
+        assert not (short.any() and not short.all())
+        assert all("base_action" in info for info in infos)
+        if short.all():
+            assert all("terminal_observation" in info for info in infos[6:])

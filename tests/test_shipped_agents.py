@@ -76,7 +76,8 @@ def test_agent_reproduces_its_table_row(name):
     scenario = json.loads((AGENTS_DIR / name / METADATA_FILE).read_text())["env"]["scenario"]
     rows = [r for r in recorded["rows"] if r["scenario"] == scenario][:2]
     assert len(rows) == 2
-    options = EnvOptions.from_dict(recorded["env"])
+    # Rows recorded before the saturated running cost (error_scale) existed: quadratic cost.
+    options = EnvOptions.from_dict({"error_scale": None, **recorded["env"]})
     cell = run_cell(name, scenario, [r["seed"] for r in rows], options)
     for old, new in zip(rows, cell.rows):
         assert new["seed"] == old["seed"]

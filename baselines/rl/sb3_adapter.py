@@ -178,7 +178,10 @@ class _MixtureBackend:
 
 
 def _concat(dicts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
-    return {k: np.concatenate([d[k] for d in dicts]) for k in dicts[0]}
+    # The keys every part has: a part that did not reset lends its step infos to the reset
+    # infos, and a residual env's step infos have keys (base_action) its reset infos lack.
+    keys = [k for k in dicts[0] if all(k in d for d in dicts[1:])]
+    return {k: np.concatenate([d[k] for d in dicts]) for k in keys}
 
 
 def make_batched_env(
