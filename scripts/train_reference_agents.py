@@ -33,27 +33,29 @@ import cli
 ROOT = Path(__file__).resolve().parents[1]
 
 COMMON = [
-    "--suite", "PlatoonSuite-v0", "--env.action-repeat", "5", "--eval-freq", "1000000",
+    "--suite", "PlatoonSuite-v0", "--env.action-repeat", "5", "--eval-freq", "500000",
     "--checkpoint-freq", "0", "--no-progress-bar", "--torch-threads", "1",
 ]  # fmt: skip
 """Every run: the suite's training mixture, a 0.05 s decision period (5 control periods)."""
 
 ALGORITHMS: dict[str, list[str]] = {
-    "ppo": ["--algo", "ppo", "--n-platoons", "32", "--total-timesteps", "6000000"],
+    "ppo": ["--algo", "ppo", "--n-platoons", "32", "--total-timesteps", "3000000"],
     "residual-ppo": [
         "--algo", "ppo", "--residual", "--residual-base", "mrac", "--residual-u-max", "10",
-        "--n-platoons", "32", "--total-timesteps", "3000000",
+        "--n-platoons", "32", "--total-timesteps", "1500000",
     ],
     "recurrent-ppo": [
         "--algo", "recurrent-ppo", "--n-platoons", "32", "--n-epochs", "5",
-        "--total-timesteps", "2000000",
+        "--total-timesteps", "500000",
     ],
     "sac": [
         "--algo", "sac", "--n-platoons", "8", "--gradient-steps", "8",
-        "--total-timesteps", "1000000",
+        "--total-timesteps", "400000",
     ],
 }  # fmt: skip
-"""Per algorithm, the settings beyond :data:`COMMON` (budgets in agent-steps)."""
+"""Per algorithm, the settings beyond :data:`COMMON` (budgets in agent-steps, sized so that the
+20 runs train in about an hour on two CPU cores, two at a time: a small budget, said so in the
+README)."""
 
 
 @dataclass
