@@ -241,57 +241,55 @@ def _aggregate(results: Results, reps: int, seed: int) -> dict[str, Any]:
     from rliable import metrics as rlm
 
     scores = {label: results.score_matrix(label) for label in results.groups}
+    tasks = results.tasks
 
+    # One bootstrap per quantity family: every estimate of an algorithm comes from the same
+    # resamples (runs resampled within each task: a per-task column sees exactly what a
+    # bootstrap of that task alone would).
     def aggregates(x: np.ndarray) -> np.ndarray:
-        return np.array(
-            [
-                rlm.aggregate_iqm(x),
-                rlm.aggregate_mean(x),
-                rlm.aggregate_optimality_gap(x, 1.0),
-            ]
-        )
+        per_task = [rlm.aggregate_iqm(x[:, [j]]) for j in range(len(tasks))]
+        overall = [rlm.aggregate_iqm(x), rlm.aggregate_mean(x), rlm.aggregate_optimality_gap(x)]
+        return np.array(overall + per_task)
 
-    def state() -> np.random.RandomState:
-        return np.random.RandomState(seed)
+    def improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        per_task = [rlm.probability_of_improvement(x[:, [j]], y[:, [j]]) for j in range(len(tasks))]
+        return np.array([rlm.probability_of_improvement(x, y), *per_task])
 
     point, interval = rly.get_interval_estimates(
-        scores, aggregates, reps=reps, random_state=state()
+        scores, aggregates, reps=reps, random_state=np.random.RandomState(seed)
     )
-    per_task = {}
-    for j, task in enumerate(results.tasks):
-        column = {label: x[:, [j]] for label, x in scores.items()}
-        p, ci = rly.get_interval_estimates(
-            column, rlm.aggregate_iqm, reps=reps, random_state=state()
-        )
-        per_task[task] = {label: (float(p[label]), ci[label][:, 0].tolist()) for label in scores}
+
+    def estimate(label: str, k: int) -> tuple[float, list[float]]:
+        return float(point[label][k]), interval[label][:, k].tolist()
+
+    n = len(AGGREGATES)
+    per_task = {
+        task: {label: estimate(label, n + j) for label in scores} for j, task in enumerate(tasks)
+    }
     reference = scores[REFERENCE]
-    improvement: dict[str, dict[str, Any]] = {}
-    for label, x in scores.items():
-        if label == REFERENCE:
-            continue
-        pairs = {label: (x, reference)}
-        p, ci = rly.get_interval_estimates(
-            pairs, rlm.probability_of_improvement, reps=reps, random_state=state()
+    pairs = {label: (x, reference) for label, x in scores.items() if label != REFERENCE}
+    poi_point, poi_interval = (
+        rly.get_interval_estimates(
+            pairs, improvement, reps=reps, random_state=np.random.RandomState(seed)
         )
-        entry = {"all": (float(p[label]), ci[label][:, 0].tolist())}
-        for j, task in enumerate(results.tasks):
-            pairs = {label: (x[:, [j]], reference[:, [j]])}
-            p, ci = rly.get_interval_estimates(
-                pairs, rlm.probability_of_improvement, reps=reps, random_state=state()
-            )
-            entry[task] = (float(p[label]), ci[label][:, 0].tolist())
-        improvement[label] = entry
+        if pairs
+        else ({}, {})
+    )
+    probability = {
+        label: {
+            name: (float(poi_point[label][k]), poi_interval[label][:, k].tolist())
+            for k, name in enumerate(["all", *tasks])
+        }
+        for label in pairs
+    }
     return {
         "scores": scores,
         "aggregates": {
-            label: {
-                name: (float(point[label][i]), interval[label][:, i].tolist())
-                for i, name in enumerate(AGGREGATES)
-            }
+            label: {name: estimate(label, i) for i, name in enumerate(AGGREGATES)}
             for label in scores
         },
         "per_task_iqm": per_task,
-        "probability_of_improvement": improvement,
+        "probability_of_improvement": probability,
     }
 
 
