@@ -34,11 +34,13 @@ algorithm -> run -> metrics), ``aggregate.png`` and ``performance_profile.png``.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import re
 import time
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -230,10 +232,23 @@ def aggregate(results: Results, reps: int, seed: int) -> dict[str, Any]:
     """Point estimates and 95 % stratified-bootstrap intervals of IQM, mean and optimality gap
     per algorithm, per-task IQM, and the probability of improvement over the MRAC (per task
     and over all), all from ``rliable``."""
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), _global_numpy_seed(seed):
         # rliable passes arch a RandomState, which arch deprecates (results are unchanged)
         warnings.filterwarnings("ignore", category=FutureWarning, module="arch")
         return _aggregate(results, reps, seed)
+
+
+@contextlib.contextmanager
+def _global_numpy_seed(seed: int) -> Iterator[None]:
+    """Seed numpy's global generator for the block, then restore it: rliable 1.2's stratified
+    bootstrap draws its resamples from ``np.random.choice`` and ignores ``random_state``, so
+    without this the intervals would change from run to run."""
+    state = np.random.get_state()  # noqa: NPY002 (the global generator is what rliable uses)
+    np.random.seed(seed)  # noqa: NPY002
+    try:
+        yield
+    finally:
+        np.random.set_state(state)  # noqa: NPY002
 
 
 def _aggregate(results: Results, reps: int, seed: int) -> dict[str, Any]:
@@ -447,7 +462,8 @@ def plot(results: Results, agg: dict[str, Any], out: Path, reps: int, seed: int)
     scores = agg["scores"]
     top = max(2.0, float(np.nanmax([x.max() for x in scores.values()])))
     taus = np.linspace(0.0, top, 101)
-    profiles, cis = rly.create_performance_profile(scores, taus, reps=min(reps, 2000))
+    with _global_numpy_seed(seed):
+        profiles, cis = rly.create_performance_profile(scores, taus, reps=min(reps, 2000))
     fig, ax = plt.subplots(figsize=(7, 4))
     plot_utils.plot_performance_profiles(
         profiles, taus, performance_profile_cis=cis, ax=ax,

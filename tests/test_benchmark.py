@@ -1,0 +1,244 @@
+"""The benchmark protocol: the suite's definition, the normalized score, the rliable
+aggregation, the marl-eval JSON and ``scripts/benchmark.py`` end to end."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from platoon_env.recording import record_batch
+from platoon_env.scoring import normalized_score
+from platoon_env.suite import EVAL_SEED_BASE, SUITES, check_training_seed, get_suite
+from platoon_env.vector_env import PlatoonVectorEnv
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+import benchmark  # noqa: E402
+
+PINNED_HASHES = {
+    "PlatoonSuite-v0": "15da73422766f692b39ec3b991950b625050d2aae8cf2ae2e181628e1e3a39b6",
+}
+"""A suite version's definition never changes: a changed task is a new version."""
+
+
+def test_every_suite_version_is_pinned_by_its_content_hash():
+    assert set(SUITES) == set(PINNED_HASHES)
+    for name, suite in SUITES.items():
+        assert suite.content_hash() == PINNED_HASHES[name], name
+    changed = get_suite().to_dict()
+    changed["tasks"][0]["overrides"] = {"comm_loss_prob": 0.1}
+    text = json.dumps(changed, sort_keys=True, separators=(",", ":"))
+    import hashlib
+
+    assert hashlib.sha256(text.encode()).hexdigest() != PINNED_HASHES["PlatoonSuite-v0"]
+
+
+def test_evaluation_seeds_are_out_of_every_training_range():
+    suite = get_suite()
+    assert min(suite.eval_seeds) >= EVAL_SEED_BASE
+    check_training_seed(EVAL_SEED_BASE - 256, 256)  # the last training range that fits
+    for seed, platoons in ((EVAL_SEED_BASE - 255, 256), (EVAL_SEED_BASE, 1), (-1, 1)):
+        with pytest.raises(ValueError, match="training seeds must be in"):
+            check_training_seed(seed, platoons)
+
+
+def test_every_task_presents_the_same_observation_layout():
+    suite = get_suite()
+    shapes = set()
+    for task in suite.task_names:
+        env = PlatoonVectorEnv(1, **suite.env_kwargs(task))
+        shapes.add(env.single_observation_space.shape[1:])  # (followers, per-agent size)
+    assert shapes == {(9 + 5 * suite.observation_slots,)}
+
+
+def test_the_realistic_training_share_is_the_realistic_scenario_physics():
+    """The training distribution sees the effects of the ``realistic`` task (on drawn
+    platoons, other seeds): the same effect settings, so ``realistic`` is in distribution."""
+    suite = get_suite()
+    share = suite.scenario(next(t for t in suite.training if t.name == "random-realistic"))
+    task = suite.scenario("realistic")
+    for field in ("comm_loss_prob", "comm_delay", "measurement_noise", "actuator_lag"):
+        assert getattr(share, field) == getattr(task, field), field
+
+
+def test_normalized_score_rules():
+    reference = np.array([2.0, 2.0, 2.0, 2.0])
+    ours = np.array([2.0, 1.0, 4.0, 0.01])
+    diverged = np.array([False, False, False, False])
+    np.testing.assert_allclose(normalized_score(reference, ours, diverged, cap=10), [1, 2, 0.5, 10])
+    np.testing.assert_array_equal(
+        normalized_score(reference, ours, np.array([True, False, True, False]), cap=10) == 0,
+        [True, False, True, False],
+    )
+
+
+def _fake_results(tasks: list[str], matrices: dict[str, np.ndarray]) -> benchmark.Results:
+    """Results whose per-seed tracking IAEs give the score matrix ``matrices[label]`` exactly
+    (one seed: score = IAE_mrac / IAE = 1 / IAE with IAE_mrac = 1)."""
+    ones = {t: {"tracking_iae": np.ones(1), "diverged": np.zeros(1)} for t in tasks}
+    metrics = {"mrac": [ones]}
+    groups = {"mrac": ["mrac"]}
+    for label, x in matrices.items():
+        groups[label] = [f"{label}-{k}" for k in range(x.shape[0])]
+        metrics[label] = [
+            {t: {"tracking_iae": np.array([1.0 / x[k, j]]), "diverged": np.zeros(1)}
+             for j, t in enumerate(tasks)}
+            for k in range(x.shape[0])
+        ]  # fmt: skip
+    return benchmark.Results(get_suite(), [EVAL_SEED_BASE], tasks, groups, metrics)
+
+
+def test_aggregation_is_rliables_on_a_hand_made_score_matrix():
+    from rliable import library as rly
+    from rliable import metrics as rlm
+
+    rng = np.random.default_rng(0)
+    tasks = ["paper", "random", "paper-lag"]
+    x = rng.uniform(0.2, 3.0, size=(5, len(tasks)))
+    results = _fake_results(tasks, {"algo": x})
+    np.testing.assert_allclose(results.score_matrix("algo"), x, rtol=1e-12)
+    agg = benchmark.aggregate(results, reps=300, seed=3)
+
+    iqm, (lo, hi) = agg["aggregates"]["algo"]["IQM"]
+    assert iqm == pytest.approx(stats.trim_mean(x.ravel(), 0.25), rel=1e-12)
+    assert agg["aggregates"]["algo"]["Mean"][0] == pytest.approx(x.mean(), rel=1e-12)
+    gap = np.mean(np.maximum(1.0 - x, 0.0))
+    assert agg["aggregates"]["algo"]["Optimality Gap"][0] == pytest.approx(gap, rel=1e-12)
+    # rliable's own interval from the same resamples: rliable 1.2 draws them from numpy's
+    # global generator (benchmark seeds it), algorithm by algorithm in the same order
+    np.random.seed(3)  # noqa: NPY002
+    point, interval = rly.get_interval_estimates(
+        {"mrac": np.ones((1, len(tasks))), "algo": x},
+        lambda s: np.array([rlm.aggregate_iqm(s)]),
+        reps=300,
+    )
+    assert iqm == pytest.approx(point["algo"][0], rel=1e-12)
+    np.testing.assert_allclose([lo, hi], interval["algo"][:, 0], rtol=1e-12)
+    assert lo < iqm < hi
+    for j, task in enumerate(tasks):
+        p, (tlo, thi) = agg["per_task_iqm"][task]["algo"]
+        assert p == pytest.approx(stats.trim_mean(x[:, j], 0.25), rel=1e-12)
+        assert tlo <= p <= thi
+    reference = np.ones_like(x)
+    poi = agg["probability_of_improvement"]["algo"]
+    assert poi["all"][0] == pytest.approx(rlm.probability_of_improvement(x, reference))
+    for j, task in enumerate(tasks):
+        # P(X > 1) per task from the Mann-Whitney count (a tie counts one half)
+        expected = np.mean((x[:, j] > 1) + 0.5 * (x[:, j] == 1))
+        assert poi[task][0] == pytest.approx(expected)
+    assert agg["aggregates"]["mrac"]["IQM"] == (1.0, [1.0, 1.0])
+    again = benchmark.aggregate(results, reps=300, seed=3)  # reproducible intervals
+    assert again["aggregates"]["algo"] == agg["aggregates"]["algo"]
+    assert again["probability_of_improvement"] == agg["probability_of_improvement"]
+    other = benchmark.aggregate(results, reps=300, seed=4)
+    assert other["aggregates"]["algo"]["IQM"][1] != agg["aggregates"]["algo"]["IQM"][1]
+
+
+@pytest.fixture(scope="module")
+def benchmark_run(tmp_path_factory):
+    """The real script on every task, two seeds, the MRAC and the zero input."""
+    out = tmp_path_factory.mktemp("benchmark")
+    proc = subprocess.run(
+        [sys.executable, "scripts/benchmark.py", "--policies", "mrac", "zero", "--n-seeds", "2",
+         "--reps", "200", "--output-dir", str(out), "--no-progress"],
+        cwd=ROOT, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out, proc.stdout
+
+
+def test_benchmark_writes_every_output(benchmark_run):
+    out, stdout = benchmark_run
+    for name in ("table.md", "table.csv", "runs.csv", "marl_eval.json", "aggregate.png",
+                 "performance_profile.png"):  # fmt: skip
+        assert (out / name).stat().st_size > 0, name
+    assert "| mrac | 1 | 1.00 [1.00, 1.00]" in stdout
+    assert f"{len(get_suite().tasks) * 2 * 2} episodes in" in stdout
+
+
+def test_mrac_scores_one_and_zero_input_zero_on_every_task(benchmark_run):
+    out, _ = benchmark_run
+    with (out / "runs.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    suite = get_suite()
+    by = {(r["algorithm"], r["task"], int(r["seed"])): r for r in rows}
+    assert len(rows) == 2 * len(suite.tasks) * 2
+    for task in suite.task_names:
+        for seed in suite.eval_seeds[:2]:
+            mrac, zero = by["mrac", task, seed], by["zero", task, seed]
+            assert float(mrac["score"]) == 1.0
+            # the MRAC's own IAE (completed to the horizon where it diverged) is the unit
+            assert float(mrac["tracking_iae"]) > 0 and np.isfinite(float(mrac["tracking_iae"]))
+            assert float(zero["diverged"]) == 1.0 and float(zero["score"]) == 0.0
+            assert float(zero["end_time"]) < suite.horizon
+
+
+def test_marl_eval_json_has_its_keys_and_loads_back(benchmark_run):
+    out, _ = benchmark_run
+    data = json.loads((out / "marl_eval.json").read_text())
+    suite = get_suite()
+    assert list(data) == [suite.name]
+    tasks = data[suite.name]
+    assert set(tasks) == set(suite.task_names)
+    with (out / "runs.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    for task, algorithms in tasks.items():
+        assert set(algorithms) == {"mrac", "zero"}
+        for algorithm, runs in algorithms.items():
+            assert list(runs) == ["run_1"]
+            run = runs["run_1"]
+            assert set(run) == {"step_1", "absolute_metrics"}
+            assert isinstance(run["step_1"]["step_count"], int)
+            for metric in benchmark.MARL_EVAL_METRICS:
+                values = run["absolute_metrics"][metric]
+                assert values == run["step_1"][metric] and len(values) == 2
+                assert np.isfinite(values).all()
+            ours = [r for r in rows if r["algorithm"] == algorithm and r["task"] == task]
+            np.testing.assert_allclose(
+                run["absolute_metrics"]["normalized_score"], [float(r["score"]) for r in ours]
+            )
+
+
+def test_benchmark_rejects_bad_arguments():
+    for extra, message in (
+        (["--tasks", "nope"], "has no task 'nope'"),
+        (["--n-seeds", "0"], "n_seeds must be in"),
+        (["--policies", "no-such-policy", "--tasks", "paper"], "no-such-policy"),
+        (["--policies", "x="], "LABEL=SPEC"),
+        (["--policies", "x=/nonexistent/"], "no directory"),
+    ):
+        proc = subprocess.run(
+            [sys.executable, "scripts/benchmark.py", "--no-progress", "--no-plots", *extra],
+            cwd=ROOT, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert proc.returncode != 0, extra
+        assert message in proc.stderr, (extra, proc.stderr[-500:])
+
+
+def test_every_shipped_agent_runs_on_every_task():
+    """One observation layout: each shipped agent acts on every task of the suite (a short
+    episode; the full ones are the benchmark's)."""
+    from baselines import make_policy
+    from baselines.rl.cards import shipped_agents
+
+    suite = get_suite()
+    names = sorted(shipped_agents())
+    assert names
+    for name in names:
+        policy = make_policy(name)
+        for task in suite.task_names:
+            env = PlatoonVectorEnv(2, **{**suite.env_kwargs(task), "horizon": 0.3})
+            trajectory = record_batch(env, policy, list(suite.eval_seeds[:2]))
+            active = np.ones(trajectory.inputs.shape[::2], bool)
+            if trajectory.active is not None:
+                active = trajectory.active
+            for b in range(2):
+                acted = trajectory.inputs[b, : trajectory.end_step[b]][:, active[b]]
+                assert acted.size and np.isfinite(acted).all(), (name, task)
