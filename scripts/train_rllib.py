@@ -107,10 +107,20 @@ class Args:
     """write TensorBoard scalars to the run directory"""
     checkpoint_every: int = 10
     """save a checkpoint every this many iterations (0: only the final one)"""
+    eval_every: int = 0
+    """every this many iterations (and after the last) evaluate the deterministic policy on one
+    episode of --eval-horizon s at the control period (a checkpoint is saved for it):
+    ``eval_*`` in progress.jsonl, ``final_eval`` in args.json (0: never)"""
+    eval_horizon: float = 40.0
+    """length [s] of the evaluation episode"""
 
     # normalisation
     norm_obs: bool = True
     """normalise observations (RLlib's MeanStdFilter connector, per agent; saved in checkpoints)"""
+
+    reward_scale: float = 1.0
+    """learner-side: GAE, the value targets and the loss see the env's reward times this
+    (baselines.rl.rllib_learner); the env, RLlib's logged returns and evaluations are unscaled"""
 
     # PPO
     train_batch_size: int = 16_000
@@ -155,9 +165,16 @@ def ppo_config(args: Args, num_env_runners: int | None = None):
     policies, mapping = multi_agent_setup(args.env, args.policy_mode)
     runners = args.num_env_runners if num_env_runners is None else num_env_runners
     env_to_module = observation_filter_connector if args.norm_obs else None
+    config = PPOConfig()
+    if args.reward_scale != 1.0:
+        from baselines.rl.rllib_learner import REWARD_SCALE_KEY, PlatoonPPOTorchLearner
+
+        config.training(
+            learner_class=PlatoonPPOTorchLearner,
+            learner_config_dict={REWARD_SCALE_KEY: args.reward_scale},
+        )
     return (
-        PPOConfig()
-        .environment(ENV_NAME, env_config=args.env.to_dict())
+        config.environment(ENV_NAME, env_config=args.env.to_dict())
         .env_runners(
             num_env_runners=runners,
             num_envs_per_env_runner=args.num_envs_per_env_runner,
@@ -210,6 +227,10 @@ def check_args(args: Args) -> None:
         raise ValueError(f"--num-iterations must be >= 1, got {args.num_iterations}")
     if args.checkpoint_every < 0:
         raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+    if not (math.isfinite(args.reward_scale) and args.reward_scale > 0):
+        raise ValueError(f"--reward-scale must be > 0, got {args.reward_scale}")
+    if args.eval_every < 0 or args.eval_horizon <= 0:
+        raise ValueError("--eval-every must be >= 0 and --eval-horizon > 0")
     if args.address is not None and args.num_cpus is not None:
         raise ValueError("--num-cpus sizes a local Ray instance; drop it with --address")
     if not args.net_arch or min(args.net_arch) < 1:
@@ -312,6 +333,16 @@ def iteration_metrics(result: dict[str, Any]) -> dict[str, float]:
     return metrics
 
 
+def evaluate_checkpoint(path: Path, horizon: float = 40.0) -> dict[str, float]:
+    """``eval_*`` metrics of :func:`baselines.rl.curves.evaluate_episode` for a checkpoint."""
+    from baselines.rl.curves import evaluate_episode
+    from baselines.rl.rllib_policy import RLlibPolicy
+
+    policy = RLlibPolicy(path)
+    result = evaluate_episode(policy, policy.env_options, horizon=horizon)
+    return {f"eval_{key}": value for key, value in result.items()}
+
+
 def save_checkpoint(algo: Any, path: Path, record: dict[str, Any]) -> Path:
     path = path.resolve()
     path.mkdir(parents=True, exist_ok=True)
@@ -380,6 +411,10 @@ def train(args: Args) -> dict[str, Any]:
                 metrics = iteration_metrics(result)
                 steps = int(metrics["agent_steps"])  # lifetime: counts a restored run's too
                 done_iterations = int(metrics["iteration"])
+                if args.eval_every and done_iterations % args.eval_every == 0:
+                    path = run_dir / "checkpoints" / f"iter_{done_iterations:06d}"
+                    save_checkpoint(algo, path, record)
+                    metrics.update(evaluate_checkpoint(path, args.eval_horizon))
                 log.write(json.dumps(metrics) + "\n")
                 log.flush()
                 if writer is not None:
@@ -402,6 +437,8 @@ def train(args: Args) -> dict[str, Any]:
         record["iterations"] = int(metrics.get("iteration", 0))
         record["final_metrics"] = metrics
         checkpoint = save_checkpoint(algo, run_dir / "checkpoint", record)
+        if args.eval_every:
+            record["final_eval"] = evaluate_checkpoint(checkpoint, args.eval_horizon)
     finally:
         if bar is not None:
             bar.close()
@@ -417,6 +454,7 @@ def train(args: Args) -> dict[str, Any]:
         "checkpoint": str(checkpoint),
         "wall_time_s": wall,
         "metrics": metrics,
+        **({"final_eval": record["final_eval"]} if "final_eval" in record else {}),
     }
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))
