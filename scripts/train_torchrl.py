@@ -1,0 +1,398 @@
+"""IPPO on TorchRL for the platoon followers: PPO with one actor and one critic shared by all
+followers, each acting and valued on its own observation (TorchRL's multi-agent PPO tutorial,
+on the plain env through :func:`baselines.rl.torchrl_env.make_torchrl_env`).
+
+CleanRL-style: a dataclass of arguments parsed by ``tyro`` (the env flags are the shared
+:class:`baselines.rl.env_options.EnvOptions`, ``--env.action-repeat``, ... as in the other
+training scripts), a seeding block, progress lines, and a learning curve. The env's reward is
+the MDP's; TorchRL transforms on the training env only: ``VecNorm`` and ``ClipTransform``
+(running mean/std of the observations per follower, clipped to +-10, as RLlib's
+``MeanStdFilter``), ``RewardSum`` (the episode returns that are logged, of the env's reward) and
+``RewardScaling`` (``--reward-scale``: the reward the loss sees is the env's times a constant,
+which leaves the optimal policy unchanged).
+
+Every ``--eval-every`` iterations (and after the last) the deterministic policy (the mean of
+its Normal, clipped to [-1, 1] as the env clips) is evaluated on the true episode
+(:func:`baselines.rl.curves.evaluate_episode`: the full horizon at the control period, each
+decision held over the decision period), with the observation statistics frozen.
+
+Outputs under ``<output-dir>/<run-name>/``: ``curve.csv`` (one row per iteration: agent-steps,
+env steps, wall time, mean training return per follower of the episodes ended in the batch and
+their length, losses, and the evaluation columns where evaluated), ``args.json`` and
+``model.pt`` (actor, critic and observation statistics; :func:`load_policy`).
+
+Example::
+
+    python scripts/train_torchrl.py --env.action-repeat 10 --total-timesteps 3000000
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import random
+import shlex
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import tyro
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from tensordict.nn.distributions import AddStateIndependentNormalScale
+from torch import nn
+from torchrl.collectors import SyncDataCollector
+from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement
+from torchrl.envs import (
+    ClipTransform,
+    Compose,
+    ExplorationType,
+    RewardScaling,
+    RewardSum,
+    StepCounter,
+    TransformedEnv,
+    VecNorm,
+    set_exploration_type,
+)
+from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor
+from torchrl.objectives import ClipPPOLoss, ValueEstimators
+
+from baselines.policy import PlatoonPolicy
+from baselines.rl.curves import EVAL_FIELDS, evaluate_episode
+from baselines.rl.env_options import EnvOptions
+from baselines.rl.torchrl_env import GROUP, make_torchrl_env
+
+OBS = (GROUP, "observation")
+
+
+@dataclass
+class Args:
+    """IPPO on TorchRL. Budgets count agent-steps (one follower's decision)."""
+
+    env: EnvOptions = field(default_factory=lambda: EnvOptions(action_repeat=10))
+    """scenario, decision period (action_repeat control periods), reward weights"""
+    exp_name: str = "torchrl_ippo"
+    """experiment name (part of the run name)"""
+    run_name: str | None = None
+    """run name (default: scenario__torchrl-ippo__exp_name__seed__time)"""
+    output_dir: str = "runs"
+    """where runs are written"""
+    seed: int = 1
+    """seed of Python, numpy, torch and the env"""
+    torch_threads: int = 1
+    """torch.set_num_threads"""
+    total_timesteps: int = 3_000_000
+    """training budget in agent-steps"""
+    frames_per_batch: int = 2000
+    """env steps collected per iteration (times the followers: agent-steps)"""
+    minibatch_size: int = 400
+    """env steps per SGD minibatch"""
+    num_epochs: int = 10
+    """SGD passes over each batch"""
+    learning_rate: float = 3e-4
+    """Adam learning rate"""
+    anneal_lr: bool = True
+    """anneal the learning rate linearly to 0 over the budget"""
+    gamma: float = 0.99
+    """discount per decision"""
+    gae_lambda: float = 0.95
+    """GAE lambda"""
+    clip_epsilon: float = 0.2
+    """clipping of the probability ratio"""
+    ent_coef: float = 0.0
+    """entropy bonus"""
+    critic_coef: float = 1.0
+    """weight of the critic loss (smooth L1, TorchRL's default)"""
+    max_grad_norm: float = 0.5
+    """gradient clipping (global norm)"""
+    net_arch: tuple[int, ...] = (64, 64)
+    """hidden layers of the actor and of the critic (tanh)"""
+    init_std: float = 1.0
+    """initial standard deviation of the actions (in [-1, 1] units)"""
+    norm_obs: bool = True
+    """normalise observations (TorchRL VecNorm, running statistics per follower)"""
+    obs_norm_decay: float = 1.0
+    """VecNorm decay per env step (1: every step weighs the same, as RLlib's MeanStdFilter)"""
+    obs_clip: float = 10.0
+    """clip the normalised observations to [-obs_clip, obs_clip] (TorchRL ClipTransform)"""
+    reward_scale: float = 1e-5
+    """TorchRL RewardScaling of the reward the loss sees (the logged returns are the env's)"""
+    eval_every: int = 5
+    """evaluate the deterministic policy every this many iterations (0: only at the end)"""
+    eval_seed: int = 0
+    """seed of the evaluation episode"""
+    eval_horizon: float = 40.0
+    """length [s] of the evaluation episode"""
+    log_every: int = 1
+    """print a progress line every this many iterations"""
+
+
+# -- the policy ------------------------------------------------------------------------------------
+def make_actor(obs_dim: int, args: Args) -> ProbabilisticActor:
+    """Shared actor: an MLP on each follower's observation -> the mean of a Normal with a
+    state-independent scale (CleanRL's continuous PPO); the env clips actions to [-1, 1]."""
+    net = nn.Sequential(
+        MLP(
+            in_features=obs_dim,
+            out_features=1,
+            num_cells=list(args.net_arch),
+            activation_class=nn.Tanh,
+        ),
+        AddStateIndependentNormalScale(1, init_value=math.log(args.init_std)),
+    )
+    module = TensorDictModule(net, in_keys=[OBS], out_keys=[(GROUP, "loc"), (GROUP, "scale")])
+    return ProbabilisticActor(
+        module,
+        in_keys=[(GROUP, "loc"), (GROUP, "scale")],
+        out_keys=[(GROUP, "action")],
+        distribution_class=IndependentNormal,
+        return_log_prob=True,
+        log_prob_key=(GROUP, "action_log_prob"),
+    )
+
+
+def make_critic(obs_dim: int, args: Args) -> TensorDictModule:
+    """Shared critic on each follower's own observation (IPPO)."""
+    net = MLP(
+        in_features=obs_dim, out_features=1, num_cells=list(args.net_arch), activation_class=nn.Tanh
+    )
+    return TensorDictModule(net, in_keys=[OBS], out_keys=[(GROUP, "state_value")])
+
+
+class TorchRLPolicy(PlatoonPolicy):
+    """The deterministic actor as a :class:`~baselines.policy.PlatoonPolicy`: observations
+    normalized with frozen statistics, a fresh decision every ``decision_period`` control
+    periods (in an env with ``action_repeat = 1``), held in between."""
+
+    def __init__(
+        self,
+        actor: ProbabilisticActor,
+        loc: torch.Tensor | None,
+        scale: torch.Tensor | None,
+        decision_period: int,
+        clip: float = math.inf,
+    ):
+        self.actor, self.decision_period, self.clip = actor, decision_period, clip
+        self.loc = None if loc is None else loc.detach().clone()
+        self.scale = None if scale is None else scale.detach().clone()
+        self._count = 0
+        self._held: np.ndarray | None = None
+
+    def reset_platoons(self, known, plant=None, index=None, seed=None) -> None:
+        self._count, self._held = 0, None
+
+    def decide(self, obs: np.ndarray) -> np.ndarray:
+        x = torch.as_tensor(np.asarray(obs), dtype=torch.float32)
+        if self.loc is not None:
+            x = ((x - self.loc[: x.shape[1]]) / self.scale[: x.shape[1]]).clamp(
+                -self.clip, self.clip
+            )
+        td = TensorDict({OBS: x}, batch_size=x.shape[:1])
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            action = self.actor(td)[GROUP, "action"]
+        return action.clamp(-1.0, 1.0).numpy()
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        if self._count % self.decision_period == 0 or self._held is None:
+            self._held = self.decide(obs)
+        self._count += 1
+        return self._held.copy()
+
+
+def obs_stats(env: TransformedEnv, args: Args) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """The VecNorm's current (loc, scale) of the observations, or (None, None)."""
+    if not args.norm_obs:
+        return None, None
+    norm = env.transform[0].to_observation_norm()
+    return norm.loc, norm.scale
+
+
+def load_policy(run_dir: str | Path) -> TorchRLPolicy:
+    """The deterministic policy saved in ``<run_dir>/model.pt``."""
+    saved = torch.load(Path(run_dir) / "model.pt", weights_only=False)
+    fields = saved["args"]
+    args = Args(**{**fields, "env": EnvOptions(**fields["env"]), "net_arch": fields["net_arch"]})
+    actor = make_actor(saved["obs_dim"], args)
+    actor.load_state_dict(saved["actor"])
+    return TorchRLPolicy(
+        actor, saved["obs_loc"], saved["obs_scale"], args.env.action_repeat, args.obs_clip
+    )
+
+
+# -- training --------------------------------------------------------------------------------------
+def make_env(args: Args) -> TransformedEnv:
+    base = make_torchrl_env(seed=args.seed, **args.env.env_kwargs())
+    transforms = [
+        RewardSum(in_keys=[base.reward_key], out_keys=[(GROUP, "episode_reward")]),
+        RewardScaling(loc=0.0, scale=args.reward_scale, in_keys=[base.reward_key]),
+        StepCounter(),
+    ]
+    if args.norm_obs:
+        transforms[:0] = [
+            VecNorm(in_keys=[OBS], new_api=True, decay=args.obs_norm_decay),
+            ClipTransform(in_keys=[OBS], low=-args.obs_clip, high=args.obs_clip),
+        ]
+    return TransformedEnv(base, Compose(*transforms))
+
+
+def train(args: Args) -> dict[str, Any]:
+    random.seed(args.seed)
+    np.random.seed(args.seed)  # noqa: NPY002 (the global generator, CleanRL-style)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.torch_threads)
+    warnings.filterwarnings("ignore", message=".*PettingZoo in TorchRL.*")
+    warnings.filterwarnings("ignore", message=".*VecNorm.*experimental.*")
+
+    name = args.run_name or (
+        f"{args.env.scenario}__torchrl-ippo__{args.exp_name}__{args.seed}__{int(time.time())}"
+    )
+    run_dir = Path(args.output_dir) / name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    record: dict[str, Any] = {
+        "algo": "ippo",
+        "framework": "torchrl",
+        "command": shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+        "args": dataclasses.asdict(args),
+    }
+    (run_dir / "args.json").write_text(json.dumps(record, indent=2, default=str))
+
+    env = make_env(args)
+    n_agents = env.full_action_spec[GROUP, "action"].shape[0]
+    obs_dim = env.observation_spec[OBS].shape[-1]
+    actor, critic = make_actor(obs_dim, args), make_critic(obs_dim, args)
+    with torch.no_grad():  # initialise lazy shapes
+        critic(actor(env.reset()))
+    total_frames = max(args.frames_per_batch, args.total_timesteps // n_agents)
+    collector = SyncDataCollector(
+        env, actor, frames_per_batch=args.frames_per_batch, total_frames=total_frames
+    )
+    buffer = ReplayBuffer(
+        storage=LazyTensorStorage(args.frames_per_batch),
+        sampler=SamplerWithoutReplacement(),
+        batch_size=args.minibatch_size,
+    )
+    loss = ClipPPOLoss(
+        actor_network=actor,
+        critic_network=critic,
+        clip_epsilon=args.clip_epsilon,
+        entropy_coeff=args.ent_coef,
+        critic_coeff=args.critic_coef,
+        normalize_advantage=True,
+    )
+    loss.set_keys(
+        reward=env.reward_key,
+        action=(GROUP, "action"),
+        sample_log_prob=(GROUP, "action_log_prob"),
+        value=(GROUP, "state_value"),
+        done=(GROUP, "done"),
+        terminated=(GROUP, "terminated"),
+    )
+    loss.make_value_estimator(ValueEstimators.GAE, gamma=args.gamma, lmbda=args.gae_lambda)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=args.learning_rate)
+    n_iterations = math.ceil(total_frames / args.frames_per_batch)
+
+    def evaluate() -> dict[str, float]:
+        policy = TorchRLPolicy(actor, *obs_stats(env, args), args.env.action_repeat, args.obs_clip)
+        return evaluate_episode(policy, args.env, seed=args.eval_seed, horizon=args.eval_horizon)
+
+    rows: list[dict[str, Any]] = []
+    start = time.perf_counter()
+    csv_file = (run_dir / "curve.csv").open("w", newline="")
+    writer: csv.DictWriter | None = None
+    for iteration, data in enumerate(collector, start=1):
+        done = data["next", "done"].squeeze(-1)
+        returns = data["next", GROUP, "episode_reward"][done]  # (episodes, N, 1)
+        lengths = data["next", "step_count"][done]
+        with torch.no_grad():
+            loss.value_estimator(
+                data,
+                params=loss.critic_network_params,
+                target_params=loss.target_critic_network_params,
+            )
+        buffer.extend(data.reshape(-1))
+        if args.anneal_lr:
+            for group in optimizer.param_groups:
+                group["lr"] = args.learning_rate * (1.0 - (iteration - 1) / n_iterations)
+        losses: dict[str, list[float]] = {}
+        for _ in range(args.num_epochs):
+            for _ in range(args.frames_per_batch // args.minibatch_size):
+                values = loss(buffer.sample())
+                total = sum(v for k, v in values.items() if k.startswith("loss_"))
+                optimizer.zero_grad()
+                total.backward()
+                torch.nn.utils.clip_grad_norm_(loss.parameters(), args.max_grad_norm)
+                optimizer.step()
+                for key in ("loss_objective", "loss_critic", "entropy"):
+                    if key in values.keys():
+                        losses.setdefault(key, []).append(float(values[key]))
+        collector.update_policy_weights_()
+        row: dict[str, Any] = {
+            "iteration": iteration,
+            "agent_steps": iteration * args.frames_per_batch * n_agents,
+            "env_steps": iteration * args.frames_per_batch,
+            "wall_s": round(time.perf_counter() - start, 2),
+            "train_agent_return": float(returns.mean()) if len(returns) else math.nan,
+            "train_episodes": len(returns),
+            "train_episode_len": float(lengths.float().mean()) if len(lengths) else math.nan,
+            **{k: float(np.mean(v)) for k, v in losses.items()},
+            **dict.fromkeys(("eval_" + f for f in EVAL_FIELDS), ""),
+        }
+        last = iteration == n_iterations
+        if last or (args.eval_every and iteration % args.eval_every == 0):
+            row.update({f"eval_{k}": v for k, v in evaluate().items()})
+        if writer is None:
+            writer = csv.DictWriter(csv_file, fieldnames=list(row))
+            writer.writeheader()
+        writer.writerow(row)
+        csv_file.flush()
+        rows.append(row)
+        if iteration % args.log_every == 0 or last:
+            evaluated = (
+                f", eval {row['eval_agent_return']:.4g}" if row["eval_diverged"] != "" else ""
+            )
+            print(
+                f"it {iteration}/{n_iterations} agent-steps {row['agent_steps']} "
+                f"train return {row['train_agent_return']:.4g} len {row['train_episode_len']:.1f}"
+                f"{evaluated} ({row['wall_s']:.0f} s)",
+                flush=True,
+            )
+    csv_file.close()
+    collector.shutdown()
+    loc, scale = obs_stats(env, args)
+    torch.save(
+        {
+            "args": dataclasses.asdict(args),
+            "obs_dim": obs_dim,
+            "actor": actor.state_dict(),
+            "critic": critic.state_dict(),
+            "obs_loc": loc,
+            "obs_scale": scale,
+        },
+        run_dir / "model.pt",
+    )
+    final = {k: rows[-1][f"eval_{k}"] for k in EVAL_FIELDS}
+    record.update(
+        wall_time_s=time.perf_counter() - start,
+        agent_steps=rows[-1]["agent_steps"],
+        final_eval=final,
+    )
+    (run_dir / "args.json").write_text(json.dumps(record, indent=2, default=str))
+    env.close()
+    return {"run_dir": str(run_dir), **record}
+
+
+def main(args: Args) -> dict[str, Any]:
+    return train(args)
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    main(tyro.cli(Args))
