@@ -1,0 +1,121 @@
+"""Learning curves: the deterministic evaluation (``baselines.rl.curves``), a tiny-budget run of
+``scripts/train_torchrl.py`` (its ``main``, flags parsed by tyro), ``--eval-every`` and
+``--reward-scale`` of ``scripts/train_rllib.py``, and ``scripts/plot_learning_curves.py`` on
+their outputs."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from baselines import make_policy
+from baselines.rl.curves import EVAL_FIELDS, evaluate_episode
+from baselines.rl.env_options import EnvOptions
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses need it
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_evaluate_episode_of_the_baselines():
+    mrac = evaluate_episode(make_policy("mrac"), EnvOptions(scenario="paper"))
+    assert set(mrac) == set(EVAL_FIELDS)
+    assert mrac["diverged"] == 0.0 and mrac["end_time"] == pytest.approx(40.0)
+    assert -10.0 < mrac["agent_return"] < -1.0  # about -5 (README)
+    zero = evaluate_episode(make_policy("zero"), EnvOptions(scenario="paper"), horizon=10.0)
+    assert zero["diverged"] == 1.0 and zero["end_time"] < 10.0
+    assert zero["agent_return"] < -1e4  # the termination penalty
+
+
+TINY_TORCHRL = [
+    "--env.horizon", "1.0",
+    "--total-timesteps", "1200",
+    "--frames-per-batch", "100",
+    "--minibatch-size", "50",
+    "--num-epochs", "1",
+    "--eval-every", "1",
+    "--eval-horizon", "1.0",
+    "--run-name", "tiny",
+]  # fmt: skip
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning", "ignore::DeprecationWarning")
+def test_train_torchrl_tiny_run(tmp_path):
+    pytest.importorskip("torchrl", reason="torchrl is not installed (see .ci/constraints.txt)")
+    import torch
+    import tyro
+
+    script = _load("train_torchrl")
+    threads = torch.get_num_threads()
+    try:
+        result = script.main(
+            tyro.cli(script.Args, args=[*TINY_TORCHRL, "--output-dir", str(tmp_path)])
+        )
+    finally:
+        torch.set_num_threads(threads)
+    run = tmp_path / "tiny"
+    rows = list(csv.DictReader((run / "curve.csv").open()))
+    assert len(rows) == 2  # 1200 agent-steps = 200 env steps = 2 batches of 100
+    assert [int(r["agent_steps"]) for r in rows] == [600, 1200]
+    for row in rows:
+        assert math.isfinite(float(row["train_agent_return"]))  # 1 s episodes end in a batch
+        assert float(row["eval_diverged"]) in (0.0, 1.0)
+        assert float(row["eval_agent_return"]) < 0.0
+    assert result["final_eval"]["agent_return"] == float(rows[-1]["eval_agent_return"])
+    # the saved policy is the evaluated one
+    policy = script.load_policy(run)
+    again = evaluate_episode(policy, EnvOptions(scenario="paper"), horizon=1.0)
+    assert again["agent_return"] == pytest.approx(float(rows[-1]["eval_agent_return"]), rel=1e-6)
+    plot = _load("plot_learning_curves")
+    plot.main(
+        plot.Args(
+            curves=(str(run / "curve.csv"),),
+            out=str(tmp_path / "curves.png"),
+            save_csv=(str(tmp_path / "curve.csv"),),
+        )
+    )
+    assert (tmp_path / "curves.png").stat().st_size > 0
+    saved = plot.load_curve(tmp_path / "curve.csv")
+    assert np.allclose(saved["agent_steps"], [600, 1200])
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_train_rllib_eval_every(tmp_path):
+    ray = pytest.importorskip("ray", reason="the rllib extra is not installed")
+    import tyro
+
+    script = _load("train_rllib")
+    argv = [
+        "--env.horizon", "1.0", "--env.action-repeat", "5",
+        "--num-env-runners", "0", "--num-cpus", "1",
+        "--train-batch-size", "240", "--minibatch-size", "120", "--n-epochs", "1",
+        "--num-iterations", "2", "--checkpoint-every", "0",
+        "--eval-every", "2", "--eval-horizon", "1.0", "--reward-scale", "1e-4",
+        "--no-progress-bar", "--no-tensorboard",
+        "--run-name", "eval", "--output-dir", str(tmp_path),
+    ]  # fmt: skip
+    if ray.is_initialized():  # pragma: no cover - another module left one running
+        pytest.skip("a Ray instance is running")
+    script.main(tyro.cli(script.Args, args=argv))
+    lines = [json.loads(x) for x in (tmp_path / "eval" / "progress.jsonl").read_text().splitlines()]
+    assert "eval_agent_return" not in lines[0]
+    # the env's returns are logged (a 1 s episode at random costs ~1e3 per follower), the
+    # value loss is of the scaled ones (unscaled it is ~5e3)
+    assert lines[0]["agent_return_mean"] < -10.0
+    assert lines[0]["shared_follower/vf_loss"] < 1.0
+    assert {f"eval_{k}" for k in EVAL_FIELDS} <= set(lines[1])
+    record = json.loads((tmp_path / "eval" / "args.json").read_text())
+    assert record["final_eval"] == {k: lines[1][k] for k in lines[1] if k.startswith("eval_")}
