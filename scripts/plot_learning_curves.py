@@ -44,7 +44,7 @@ _RLLIB_NAMES = {"train_agent_return": "agent_return_mean"}
 
 @dataclass
 class Args:
-    curves: tuple[str, ...]
+    curves: tyro.conf.Positional[tuple[str, ...]]
     """curve files (.csv of train_torchrl.py or of --save-csv, progress.jsonl of train_rllib.py)"""
     labels: tuple[str, ...] = ()
     """one label per curve (default: the file names)"""
@@ -115,11 +115,12 @@ def plot(curves: list[dict[str, np.ndarray]], labels: list[str], reference: floa
     for ax, title in zip(axes, titles):
         ax.axhline(reference, color="k", linestyle="--", label=f"MRAC ({reference:.3g})")
         ax.set_yscale("symlog", linthresh=1.0)
+        ax.set_ylim(-2e6, -1.0)  # every return is negative: higher is better
         ax.set_xlabel("agent-steps")
         ax.set_title(title, fontsize=10)
         ax.grid(True, which="major", alpha=0.3)
     axes[0].set_ylabel("return per follower (symlog)")
-    axes[1].legend(loc="lower right", fontsize=9)
+    axes[1].legend(loc="upper left", fontsize=9)
     fig.suptitle("PPO on platoon_v0, scenario paper (the env's reward)")
     fig.tight_layout()
     Path(out).parent.mkdir(parents=True, exist_ok=True)

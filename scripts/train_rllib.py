@@ -338,7 +338,13 @@ def evaluate_checkpoint(path: Path, horizon: float = 40.0) -> dict[str, float]:
     from baselines.rl.curves import evaluate_episode
     from baselines.rl.rllib_policy import RLlibPolicy
 
-    policy = RLlibPolicy(path)
+    import warnings
+
+    from baselines.rl.cards import TrustedCheckpointWarning
+
+    with warnings.catch_warnings():  # the checkpoint this run has just written: trusted
+        warnings.simplefilter("ignore", TrustedCheckpointWarning)
+        policy = RLlibPolicy(path, trust_checkpoint=True)
     result = evaluate_episode(policy, policy.env_options, horizon=horizon)
     return {f"eval_{key}": value for key, value in result.items()}
 
