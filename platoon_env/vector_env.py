@@ -75,9 +75,9 @@ the two precisions part ways, as two float64 runs with a 1-ulp difference would.
 
 Speed
 -----
-``scripts/bench.py`` measures it; at B = 4096 one step takes about 2 ms in float64 (12 M
-agent-steps/s) while the states stay bounded, and roughly twice that under random actions, whose
-large states make float64 ``sin`` (glibc, scalar) slower and make platoons diverge and reset.
+``scripts/bench.py`` measures it (the figures are in the README). Random actions are slower per
+step than a stable closed loop: their large states make float64 ``sin`` (glibc, scalar) slower
+and make platoons diverge and reset.
 """
 
 from __future__ import annotations
