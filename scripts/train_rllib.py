@@ -335,12 +335,11 @@ def iteration_metrics(result: dict[str, Any]) -> dict[str, float]:
 
 def evaluate_checkpoint(path: Path, horizon: float = 40.0) -> dict[str, float]:
     """``eval_*`` metrics of :func:`baselines.rl.curves.evaluate_episode` for a checkpoint."""
-    from baselines.rl.curves import evaluate_episode
-    from baselines.rl.rllib_policy import RLlibPolicy
-
     import warnings
 
     from baselines.rl.cards import TrustedCheckpointWarning
+    from baselines.rl.curves import evaluate_episode
+    from baselines.rl.rllib_policy import RLlibPolicy
 
     with warnings.catch_warnings():  # the checkpoint this run has just written: trusted
         warnings.simplefilter("ignore", TrustedCheckpointWarning)

@@ -138,6 +138,8 @@ class ResidualParallelEnv(ParallelEnv):
     residual_u_max : float
         Residual authority [input units] (:class:`ResidualOptions`).
 
+    Notes
+    -----
     Spaces and agents are the env's. ``max_cycles = ceil(env.max_cycles / decision_period)``.
     Rewards are summed over the periods of a decision; ``infos`` are those of the last period,
     plus ``base_action`` (the base controller's action of that period, in [-1, 1]).
@@ -254,6 +256,8 @@ class ResidualVectorEnv:
     residual_u_max : float
         Residual authority [input units].
 
+    Notes
+    -----
     ``step(actions (B, N, 1))`` runs ``decision_period`` control periods: every period the base
     controller acts on the current observation and the held residual is added. Rewards are summed
     per platoon over the periods of the decision it was in. A platoon whose episode ends inside
