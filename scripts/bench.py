@@ -19,8 +19,16 @@ element-wise ufuncs are single-threaded anyway):
   (bounded states, no resets), only ``env.step`` timed.
 * ``mrac``: the batched closed loop with the MRAC baseline (``make_policy("mrac")``:
   ``policy.act`` + ``env.step`` + per-platoon policy resets), when ``baselines`` is importable.
-* ``mpe2``: ``simple_spread_v3`` parallel env, N = 6, continuous actions, 64 pre-drawn random
-  action dicts, reset when done (the same loop as ``parallel``).
+* ``realism``: the cost of the realism effects (SPEC section 6): the batched env
+  (``--realism-batch-sizes``) and the ParallelEnv, both on ``--realism-scenario`` under the
+  stabilizing PD (only ``env.step`` timed), without effects and with all three at the values of
+  the ``realistic`` scenario (``comm_delay`` (2, 5) periods, ``measurement_noise`` 0.02,
+  ``actuator_lag`` (0.05, 0.2) s; its 10 % losses are left out), and with each effect alone.
+  Variants are timed in turns, ``--repeats`` rounds, in the same run; printed: steps/s with
+  effects over steps/s without (targets: >= 70 % batched, >= 80 % ParallelEnv).
+* ``mpe2``: ``simple_spread_v4`` (and ``simple_spread_v3`` where the installed ``mpe2`` still
+  has it) parallel env, N = 6, continuous actions, 64 pre-drawn random action dicts, reset when
+  done (the same loop as ``parallel``).
 * ``vmas``: VMAS ``navigation``, 6 agents, device cpu, ``num_envs`` from ``--vmas-envs``,
   8 pre-drawn random action lists.
 * ``memory``: peak traced memory (``tracemalloc``: numpy buffers and Python objects) of making,
@@ -31,7 +39,8 @@ element-wise ufuncs are single-threaded anyway):
   timed over the steps before any platoon could diverge).
 
 Each rate is the median (and best) of ``--repeats`` timed runs of ``--duration`` seconds.
-Peers are optional (``pip install -e .[bench]``); a missing one is reported and skipped.
+Peers are optional (``pip install -e .[bench]``); a missing one is a row of the table that says
+"not installed" (and a line of the log).
 The numbers depend on the machine and its load: the header prints both.
 """
 
@@ -61,7 +70,11 @@ from platoon_env.scenarios import make_scenario  # noqa: E402
 from platoon_env.vector_env import PlatoonVectorEnv  # noqa: E402
 
 CLOCK = time.perf_counter  # set by Args (--clock)
-PARTS = ("parallel", "batched", "mrac", "mpe2", "vmas", "memory", "horizon", "size")
+PARTS = ("parallel", "batched", "mrac", "realism", "mpe2", "vmas", "memory", "horizon", "size")
+REALISM = ("comm_delay", "measurement_noise", "actuator_lag")
+"""The effects of SPEC section 6, timed at the values of the ``realistic`` scenario."""
+MPE2_VERSIONS = ("simple_spread_v4", "simple_spread_v3")
+"""mpe2's simple_spread, newest first (the ``x mpe2`` column: the first one measured)."""
 
 
 @dataclass
@@ -69,7 +82,8 @@ class Args:
     """Benchmark options (``--quick`` shrinks every size and duration)."""
 
     parts: tuple[str, ...] = PARTS
-    """Which measurements to run (any of: parallel batched mrac mpe2 vmas memory horizon size)."""
+    """Which measurements to run (any of: parallel batched mrac realism mpe2 vmas memory horizon
+    size)."""
     quick: bool = False
     """A few seconds in all: tiny batches and durations (for CI)."""
     duration: float = 2.0
@@ -94,6 +108,14 @@ class Args:
     scenarios: tuple[str, ...] = ("paper", "random")
     dtypes: tuple[str, ...] = ("float64", "float32")
     mrac_batch_sizes: tuple[int, ...] = (1024, 4096)
+    realism_scenario: str = "random"
+    """Base scenario of the realism comparison (the ``realistic`` scenario is ``random`` with the
+    effects)."""
+    realism_batch_sizes: tuple[int, ...] = (1024,)
+    realism_steps: int = 300
+    """Batched env steps per timed run of the realism comparison (the first 20 % not counted)."""
+    realism_parallel_steps: int = 4000
+    """ParallelEnv steps per timed run of the realism comparison."""
     vmas_envs: tuple[int, ...] = (1024, 4096)
     memory_batch_sizes: tuple[int, ...] = (1024, 4096, 16384, 65536)
     horizon_batch: int = 1024
@@ -127,6 +149,8 @@ class Args:
             self.warmup_steps = 20
             self.closed_loop_batch_sizes, self.closed_loop_steps = (64,), 30
             self.mrac_batch_sizes = (64,)
+            self.realism_batch_sizes, self.realism_steps = (64,), 30
+            self.realism_parallel_steps = 200
             self.vmas_envs = (64,)
             self.memory_batch_sizes = (64, 256)
             self.horizon_batch, self.horizon_steps = 16, 400
@@ -154,6 +178,8 @@ class Result:
 @dataclass
 class Report:
     results: list[Result] = field(default_factory=list)
+    missing: list[tuple[str, str]] = field(default_factory=list)
+    """Peers that are not installed: (name, why), printed as rows of the table."""
     notes: list[str] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -299,32 +325,126 @@ def bench_mrac(args: Args, report: Report) -> None:
             )
 
 
+def realism_variants() -> dict[str, dict[str, Any]]:
+    """Scenario overrides of the realism comparison: none, all three effects at the values of
+    the ``realistic`` scenario, and each alone."""
+    realistic = make_scenario("realistic")
+    effects = {name: getattr(realistic, name) for name in REALISM}
+    variants: dict[str, dict[str, Any]] = {"none": {}, "all three": effects}
+    variants |= {name: {name: value} for name, value in effects.items()}
+    return variants
+
+
+def _timed_parallel_loop(env: Any, steps: int) -> tuple[np.ndarray, int]:
+    """Per-step time of the ParallelEnv's ``step`` under the PD (actions made outside the
+    timer; an ended episode is reset outside it too), and how many episodes ended."""
+    obs, _ = env.reset(seed=0)
+    times = np.empty(steps)
+    ended = 0
+    clock = CLOCK
+    for t in range(steps):
+        if not env.agents:
+            ended += 1
+            obs, _ = env.reset()
+        agents = env.agents
+        actions = dict(zip(agents, pd_actions(np.stack([obs[a] for a in agents]))))
+        start = clock()
+        obs, *_ = env.step(actions)
+        times[t] = clock() - start
+    return times, ended
+
+
+def bench_realism(args: Args, report: Report) -> None:
+    scenario = args.realism_scenario
+    variants = realism_variants()
+    kinds = [("batched", b) for b in args.realism_batch_sizes] + [("parallel", 1)]
+    rates: dict[tuple[str, int, str], list[float]] = {}
+    ended: dict[tuple[str, int, str], int] = {}
+    agents: dict[tuple[str, int, str], int] = {}
+    for _ in range(args.repeats):  # rounds: every variant timed in turn, load drifts shared
+        for kind, b in kinds:
+            for label, overrides in variants.items():
+                key = (kind, b, label)
+                if kind == "batched":
+                    env = PlatoonVectorEnv(b, scenario=scenario, **overrides)
+                    steps = args.realism_steps
+                    times, n_ended = _timed_closed_loop(env, steps)
+                    agents[key] = env.n_agents
+                else:
+                    env = platoon_v0.parallel_env(scenario=scenario, **overrides)
+                    steps = args.realism_parallel_steps
+                    times, n_ended = _timed_parallel_loop(env, steps)
+                    agents[key] = len(env.possible_agents)
+                rates.setdefault(key, []).append(float(np.median(1.0 / times[steps // 5 :])))
+                ended[key] = ended.get(key, 0) + n_ended
+                del env
+    summary = []
+    for kind, b in kinds:
+        what = "batched, PD loop" if kind == "batched" else "ParallelEnv, PD loop"
+        base = float(np.median(rates[kind, b, "none"]))
+        for label in variants:
+            key = (kind, b, label)
+            med, best = float(np.median(rates[key])), float(max(rates[key]))
+            name = f"{what} ({scenario}, {'no effects' if label == 'none' else label})"
+            stop = "terminations" if kind == "batched" else "episodes ended"
+            note = f"env.step only, {ended[key]} {stop} over {len(rates[key])} runs"
+            report.results.append(Result(name, b, agents[key], "float64", med, best, note))
+            summary.append({"env": kind, "batch": b, "effects": label, "ratio": med / base})
+    report.extra["realism"] = {
+        "scenario": scenario,
+        "effects": dict(variants["all three"]),
+        "ratios": summary,
+    }
+    values = ", ".join(f"{k} {v}" for k, v in variants["all three"].items())
+    report.say(
+        f"realism: {scenario} with {values} (the realistic scenario's), steps/s with / without:"
+    )
+    for row in summary:
+        if row["effects"] == "none":
+            continue
+        target = 0.7 if row["env"] == "batched" else 0.8
+        verdict = ("meets" if row["ratio"] >= target else "BELOW") + f" the {target:.0%} target"
+        verdict = verdict if row["effects"] == "all three" else "(one effect)"
+        report.say(
+            f"  {row['env']:8s} B = {row['batch']:>5}, {row['effects']:17s}: "
+            f"{row['ratio']:6.1%} {verdict}"
+        )
+
+
 def bench_mpe2(args: Args, report: Report) -> None:
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            from mpe2 import simple_spread_v3
-    except ImportError as err:
-        report.say(f"mpe2: skipped, not installed ({err}); pip install -e .[bench]")
-        return
-    env = simple_spread_v3.parallel_env(N=6, continuous_actions=True)
-    env.reset(seed=args.seed)
-    rng = np.random.default_rng(args.seed)
-    agents = list(env.possible_agents)
-    pool = [
-        {a: rng.uniform(0, 1, size=env.action_space(a).shape).astype(np.float32) for a in agents}
-        for _ in range(64)
-    ]
+    import importlib
 
-    def loop(steps: int) -> None:
-        for i in range(steps):
-            env.step(pool[i & 63])
-            if not env.agents:
-                env.reset()
+    for version in MPE2_VERSIONS:
+        name = f"mpe2 {version}"
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                module = importlib.import_module(f"mpe2.{version}")
+        except ImportError as err:
+            report.say(f"mpe2: skipped {version}, not installed ({err}); pip install -e .[bench]")
+            report.missing.append((name, "not installed"))
+            continue
+        env = module.parallel_env(N=6, continuous_actions=True)
+        env.reset(seed=args.seed)
+        rng = np.random.default_rng(args.seed)
+        agents = list(env.possible_agents)
+        pool = [
+            {
+                a: rng.uniform(0, 1, size=env.action_space(a).shape).astype(np.float32)
+                for a in agents
+            }
+            for _ in range(64)
+        ]
 
-    steps = max(200, args.parallel_steps // 20)  # ~40x slower than ours: keep runs short
-    med, best = counted_rate(loop, steps, args.parallel_repeats)
-    report.results.append(Result("mpe2 simple_spread_v3", 1, len(agents), "float64", med, best))
+        def loop(steps: int, env: Any = env, pool: list = pool) -> None:
+            for i in range(steps):
+                env.step(pool[i & 63])
+                if not env.agents:
+                    env.reset()
+
+        steps = max(200, args.parallel_steps // 20)  # ~40x slower than ours: keep runs short
+        med, best = counted_rate(loop, steps, args.parallel_repeats)
+        report.results.append(Result(name, 1, len(agents), "float64", med, best))
 
 
 def bench_vmas(args: Args, report: Report) -> None:
@@ -333,6 +453,7 @@ def bench_vmas(args: Args, report: Report) -> None:
         import vmas
     except ImportError as err:
         report.say(f"vmas: skipped, not installed ({err}); pip install -e .[bench]")
+        report.missing.append(("VMAS navigation (cpu)", "not installed"))
         return
     torch.set_num_threads(1)
     for b in args.vmas_envs:
@@ -462,8 +583,9 @@ def bench_size(args: Args, report: Report) -> None:
 def print_table(report: Report) -> None:
     results = report.results
     vmas = {r.batch: r for r in results if r.name.startswith("VMAS")}
-    mpe = next((r for r in results if r.name.startswith("mpe2")), None)
-    header = ["what", "B", "N", "dtype", "steps/s", "best", "agent-steps/s", "x VMAS", "x mpe2"]
+    mpe = next((r for r in results if r.name.startswith("mpe2")), None)  # the newest measured
+    x_mpe_name = f"x {mpe.name.split()[-1]}" if mpe else "x mpe2"
+    header = ["what", "B", "N", "dtype", "steps/s", "best", "agent-steps/s", "x VMAS", x_mpe_name]
     rows = []
     for r in results:
         peer = vmas.get(r.batch)
@@ -486,6 +608,7 @@ def print_table(report: Report) -> None:
                 x_mpe,
             ]
         )
+    rows += [[name, "", "", "", why, "", "", "", ""] for name, why in report.missing]
     try:
         from rich.console import Console
         from rich.table import Table
@@ -539,6 +662,7 @@ def main(args: Args) -> Report:
         "parallel": bench_parallel,
         "batched": bench_batched,
         "mrac": bench_mrac,
+        "realism": bench_realism,
         "mpe2": bench_mpe2,
         "vmas": bench_vmas,
         "memory": bench_memory,
@@ -560,6 +684,7 @@ def main(args: Args) -> Report:
                 for r in report.results
             ],
             "notes": report.notes,
+            "missing": [{"name": n, "why": why} for n, why in report.missing],
             **report.extra,
         }
         path.write_text(json.dumps(data, indent=2, default=str))
