@@ -460,7 +460,7 @@ class PlatoonEngine:
         self._refresh(None if index is None else np.asarray(index))
         if self._delay_on:  # before a link carried k periods, it delivers the initial state
             entries = self._entries(None if index is None else np.asarray(index))
-            self._hist[:, :, entries] = self.signals[None, :, entries]
+            self._hist[:, :, entries] = self.signals[:, None, entries]
 
     # -- realism (SPEC section 6) ------------------------------------------------------------------
     def _setup_realism(self) -> None:
@@ -473,9 +473,10 @@ class PlatoonEngine:
         self._period = 0  # control periods since the engine was made: the delay ring's clock
         if self._delay_on:
             self._ring = sc.max_delay + 1
-            self._hist = np.zeros((self._ring, 3, self._size + 1), dtype=self.dtype)
+            # (component, ring position, entry): a slot's delayed value is one flat index per
+            # component, ring position * (size + 1) + entry
+            self._hist = np.zeros((3, self._ring, self._size + 1), dtype=self.dtype)
             self._delay = np.zeros((d + 1, b, n), dtype=np.int64)
-            self._hist_offsets = (np.arange(3) * (self._size + 1))[:, None, None, None]
         if self._noise_on:
             self._noise_std = np.array(sc.measurement_noise, dtype=np.float64)
             self._noise_keys = np.zeros((2, b), dtype=np.uint32)
@@ -569,12 +570,20 @@ class PlatoonEngine:
             _lowbias32(x)
             y = x ^ self._noise_keys[1, sel][None, :, None]
             _lowbias32(y)
-        radius = ((x >> np.uint32(8)).astype(np.float64) + 0.5) * 2.0**-24
+        # Box-Muller on 24-bit uniforms, in float32 (exact for them): numpy's float32 cos/sin
+        # are vectorized, its float64 ones scalar (about 40x slower: the noise cost the batched
+        # env two thirds of its speed).
+        radius = (x >> np.uint32(8)).astype(np.float32)
+        radius += np.float32(0.5)
+        radius *= np.float32(2.0**-24)
         np.log(radius, out=radius)
-        radius *= -2.0
+        radius *= np.float32(-2.0)
         np.sqrt(radius, out=radius)
-        angle = (y >> np.uint32(8)).astype(np.float64) * (2.0 * np.pi * 2.0**-24)
-        noise = np.stack([np.cos(angle), np.sin(angle)])  # (2, D+2, k, N)
+        angle = (y >> np.uint32(8)).astype(np.float32)
+        angle *= np.float32(2.0 * np.pi * 2.0**-24)
+        noise = np.empty((2, *angle.shape))  # (2, D+2, k, N), float64
+        noise[0] = np.cos(angle)
+        noise[1] = np.sin(angle)
         noise *= radius
         noise *= self._noise_std[:, None, None, None]
         return noise[:, 0], noise[:, 1:]
@@ -588,9 +597,11 @@ class PlatoonEngine:
         if self._lag_on:
             own[2] = self.integrator.applied[sel]
         if self._delay_on:
-            pos = (self._period - self._delay[:, sel]) % self._ring  # (D+1, k, N)
-            index = self._gather[None, :, sel] + self._hist_offsets + pos * (3 * (self._size + 1))
-            nb = np.take(self._hist.reshape(-1), index)
+            pos = self._period % self._ring - self._delay[:, sel]  # (D+1, k, N), ring position
+            pos += self._ring * (pos < 0)  # (period - delay) mod ring, without an integer modulo
+            pos *= self._size + 1
+            pos += self._gather[:, sel]
+            nb = np.take(self._hist.reshape(3, -1), pos, axis=1)
         else:
             nb = np.array(self._nb[:, :, sel])
         if not (self._delay_on or self._noise_on):
@@ -678,7 +689,7 @@ class PlatoonEngine:
             self._refresh()
             if self._delay_on:
                 self._period += 1
-                self._hist[self._period % self._ring] = self.signals
+                self._hist[:, self._period % self._ring] = self.signals
             mul(e, e, out=sq)
             if s2 is not None:
                 den = add(sq, s2, out=self._sq_den)
