@@ -480,6 +480,8 @@ class PlatoonEngine:
         if self._noise_on:
             self._noise_std = np.array(sc.measurement_noise, dtype=np.float64)
             self._noise_keys = np.zeros((2, b), dtype=np.uint32)
+            self._noise_pairs = np.uint32((d + 2) * n)  # measurements per period
+            self._noise_measurement = np.arange((d + 2) * n, dtype=np.uint32).reshape(d + 2, 1, n)
         if self._lag_on:
             h = self.config.control_period / self.config.substeps
             if h > 2.0 * sc.min_lag:  # RK4 of du_a/dt = (u - u_a) / tau is stable for h < 2.8 tau
@@ -560,16 +562,13 @@ class PlatoonEngine:
         N))``, a counter-based draw of (episode key, period, measurement): the same numbers for
         a platoon whatever the batch."""
         sel = slice(None) if rows is None else rows
-        d, n = self.layout.slots, self.n_followers
         steps = self.integrator.steps[sel].astype(np.uint32)
-        pairs = np.uint32((d + 2) * n)
-        m = np.arange((d + 2) * n, dtype=np.uint32).reshape(d + 2, 1, n)
-        with np.errstate(over="ignore"):
-            x = steps[None, :, None] * pairs + m  # (D+2, k, N), wraps mod 2**32
-            x ^= self._noise_keys[0, sel][None, :, None]
-            _lowbias32(x)
-            y = x ^ self._noise_keys[1, sel][None, :, None]
-            _lowbias32(y)
+        # (D+2, k, N) counters; uint32 array arithmetic wraps mod 2**32 (no warning for arrays)
+        x = steps[None, :, None] * self._noise_pairs + self._noise_measurement
+        x ^= self._noise_keys[0, sel][None, :, None]
+        _lowbias32(x)
+        y = x ^ self._noise_keys[1, sel][None, :, None]
+        _lowbias32(y)
         # Box-Muller on 24-bit uniforms, in float32 (exact for them): numpy's float32 cos/sin
         # are vectorized, its float64 ones scalar (about 40x slower: the noise cost the batched
         # env two thirds of its speed).
@@ -612,8 +611,8 @@ class PlatoonEngine:
             own[:2] += own_noise
             nb[:2] += nb_noise * (weight > 0)  # empty slots stay zero
         e = self._degree[sel] * own[:2]
-        for w, x in zip(weight, np.moveaxis(nb[:2], 1, 0)):
-            e -= w * x
+        for k in range(weight.shape[0]):
+            e -= weight[k] * nb[:2, k]
         return own, nb, e
 
     # -- hot path --------------------------------------------------------------------------------
