@@ -370,7 +370,7 @@ def make_run_dir(args: Args) -> Path:
     name = args.run_name or (
         f"{args.env.scenario}__rllib-ppo__{args.exp_name}__{args.seed}__{int(time.time())}"
     )
-    run_dir = Path(args.output_dir) / name
+    run_dir = Path(args.output_dir).resolve() / name  # absolute: pyarrow takes no relative URI
     run_dir.mkdir(parents=True, exist_ok=True)
     return run_dir
 

@@ -564,8 +564,12 @@ def test_bench_quick_prints_numbers(tmp_path):
     assert re.search(r"ParallelEnv \(paper\).*\d[\d,]+", text)
     assert re.search(r"batched \(random\).*float32.*\d[\d,]+", text)
     assert "B/platoon" in text and "ns/agent-step" in text and "ratio" in text
-    for peer, name in (("mpe2", "mpe2 simple_spread_v3"), ("vmas", "VMAS navigation")):
-        assert name in text or f"{peer}: skipped" in text  # a missing peer is said, not hidden
+    import importlib.util
+
+    for peer, name in (("mpe2", "mpe2 simple_spread_v4"), ("vmas", "VMAS navigation")):
+        assert name in text  # measured, or a table row that says it is missing
+        if importlib.util.find_spec(peer) is None:
+            assert re.search(rf"{re.escape(name)}.*not installed", text), name
     data = json.loads(out.read_text())
     rates = {(r["name"], r["batch"], r["dtype"]): r["steps_per_s"] for r in data["results"]}
     assert rates[("batched (paper)", 64, "float64")] > 0
