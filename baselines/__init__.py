@@ -5,7 +5,7 @@ Every policy, controller or learned agent, is made by name::
 
     from baselines import make_policy
 
-    policy = make_policy("mrac", seed=0)       # or "oracle", "ppo-paper", "sb3:runs/<run>", ...
+    policy = make_policy("mrac", seed=0)       # or "oracle", "ppo-1", "sb3:runs/<run>", ...
 
 Importing the package registers the controllers (:mod:`baselines.controllers`) and the learned
 agents (:mod:`baselines.rl.agents`, without importing any RL library).

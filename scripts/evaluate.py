@@ -1,4 +1,6 @@
-"""Benchmark: policies x scenarios x seeds -> a metrics table (Markdown and CSV) and plots.
+"""Evaluation of any policies on any scenarios: policies x scenarios x seeds -> a metrics table
+(Markdown and CSV) and plots. (The benchmark protocol, fixed tasks and normalized scores with
+confidence intervals, is ``scripts/benchmark.py``.)
 
 Every policy, learned or not, runs in the env at its control period (``action_repeat = 1``) over
 the same physical horizon (40 s by default) with the same seeds, and every metric is computed at
@@ -10,14 +12,14 @@ seeds and evaluates on 10000 +).
 
 Policies are registry names (:func:`baselines.make_policy`): the comparison
 controllers (``zero``, ``nominal``, ``mrac``, ``oracle``, ...), the shipped agents
-(``ppo-paper``, ``sac-random``, ``residual-ppo-paper``, ...) and ``sb3:<run directory>``. A
+(``ppo-1``, ``residual-ppo-2``, ``recurrent-ppo-3``, ``sac-4``, ...) and ``sb3:<run directory>``. A
 learned agent trained with more neighbour slots than a scenario has (``random``: two; the
 chain: one) sees it through empty slots, as its training graphs; one trained with fewer slots
-than a scenario's graph needs (a ``paper`` agent on ``random``) is reported as not applicable.
+than a scenario's graph needs is reported as not applicable.
 
 Examples::
 
-    python scripts/evaluate.py                                  # the README table
+    python scripts/evaluate.py              # controllers and the first run of each algorithm
     python scripts/evaluate.py --policies mrac sb3:runs/my_run --scenarios paper --n-seeds 10
 
 Output (``--output-dir``): ``table.md``, ``table.csv`` (mean and std over seeds per policy and
@@ -51,11 +53,10 @@ DEFAULT_POLICIES = (
     "nominal",
     "mrac",
     "oracle",
-    "ppo-paper",
-    "sac-paper",
-    "residual-ppo-paper",
-    "ppo-random",
-    "sac-random",
+    "ppo-1",
+    "residual-ppo-1",
+    "recurrent-ppo-1",
+    "sac-1",
 )
 DEFAULT_SCENARIOS = ("paper", "paper-estimation", "random", "paper-comm-loss")
 

@@ -102,7 +102,7 @@ class Args:
     output_dir: str = "runs"
     """where runs are written"""
     save_to: str | None = None
-    """also copy the final agent into this directory (e.g. agents/ppo-paper)"""
+    """also copy the final agent into this directory (e.g. agents/ppo-1)"""
     resume_from: str | None = None
     """continue the run of this directory (every other setting is the run's)"""
     torch_threads: int = 1

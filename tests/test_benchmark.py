@@ -234,7 +234,8 @@ def test_every_shipped_agent_runs_on_every_task():
     for name in names:
         policy = make_policy(name)
         for task in suite.task_names:
-            env = PlatoonVectorEnv(2, **{**suite.env_kwargs(task), "horizon": 0.3})
+            kwargs = {**suite.env_kwargs(task), "horizon": 0.3}
+            env = PlatoonVectorEnv(2, autoreset_mode="NextStep", **kwargs)
             trajectory = record_batch(env, policy, list(suite.eval_seeds[:2]))
             active = np.ones(trajectory.inputs.shape[::2], bool)
             if trajectory.active is not None:

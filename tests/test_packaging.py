@@ -43,7 +43,7 @@ def test_controllers_import_no_rl_framework() -> None:
         "import sys\n"
         "from baselines import available_policies, make_policy\n"
         "import baselines.rl.env_options, baselines.rl.residual\n"
-        "assert 'ppo-paper' in available_policies() and 'sb3:...' in available_policies()\n"
+        "assert 'ppo-1' in available_policies() and 'sb3:...' in available_policies()\n"
         "make_policy('mrac'); make_policy('oracle'); make_policy('nominal')\n"
         f"print(sorted(m for m in {HEAVY[:-1]!r} if m in sys.modules))\n"
     )

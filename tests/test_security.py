@@ -103,7 +103,7 @@ def test_safe_agent_never_opens_pickles_beside_it(crafted, tmp_path):
     weights only."""
     run, marker = crafted
     safe = tmp_path / "safe"
-    shutil.copytree(cards.AGENTS_DIR / "ppo-paper", safe)
+    shutil.copytree(cards.AGENTS_DIR / "ppo-1", safe)
     for name in ("model.zip", "vecnormalize.pkl"):
         shutil.copy2(run / name, safe / name)
     policy = make_policy(f"sb3:{safe}")
@@ -112,7 +112,7 @@ def test_safe_agent_never_opens_pickles_beside_it(crafted, tmp_path):
 
 def test_a_card_cannot_chain_to_another_learned_agent(tmp_path):
     safe = tmp_path / "residual"
-    shutil.copytree(cards.AGENTS_DIR / "residual-ppo-paper", safe)
+    shutil.copytree(cards.AGENTS_DIR / "residual-ppo-1", safe)
     card = json.loads((safe / "agent.json").read_text())
     card["residual"]["base"] = "sb3:/somewhere/else"
     (safe / "agent.json").write_text(json.dumps(card))
@@ -122,7 +122,7 @@ def test_a_card_cannot_chain_to_another_learned_agent(tmp_path):
 
 def test_tampered_weights_fail_their_hash(tmp_path):
     safe = tmp_path / "agent"
-    shutil.copytree(cards.AGENTS_DIR / "ppo-paper", safe)
+    shutil.copytree(cards.AGENTS_DIR / "ppo-1", safe)
     blob = bytearray((safe / "weights.safetensors").read_bytes())
     blob[-1] ^= 1
     (safe / "weights.safetensors").write_bytes(bytes(blob))
@@ -132,19 +132,19 @@ def test_tampered_weights_fail_their_hash(tmp_path):
 
 def test_shipped_agents_come_from_the_manifest_only(tmp_path, monkeypatch):
     agents = tmp_path / "agents"
-    shutil.copytree(cards.AGENTS_DIR / "ppo-paper", agents / "ppo-paper")
-    shutil.copytree(cards.AGENTS_DIR / "ppo-paper", agents / "dropped-in")  # not in the manifest
+    shutil.copytree(cards.AGENTS_DIR / "ppo-1", agents / "ppo-1")
+    shutil.copytree(cards.AGENTS_DIR / "ppo-1", agents / "dropped-in")  # not in the manifest
     monkeypatch.setattr(cards, "AGENTS_DIR", agents)
     monkeypatch.setattr(cards, "MANIFEST", agents / "manifest.json")
-    cards.write_manifest(["ppo-paper"])
-    assert cards.shipped_agents() == ["ppo-paper"]
-    assert cards.verify_shipped("ppo-paper") == agents / "ppo-paper"
+    cards.write_manifest(["ppo-1"])
+    assert cards.shipped_agents() == ["ppo-1"]
+    assert cards.verify_shipped("ppo-1") == agents / "ppo-1"
     with pytest.raises(ValueError, match="no shipped agent"):
         cards.verify_shipped("dropped-in")
-    card = agents / "ppo-paper" / "agent.json"
+    card = agents / "ppo-1" / "agent.json"
     card.write_text(card.read_text().replace('"seed": 1', '"seed": 2'))
     with pytest.raises(ValueError, match=r"does not match agents/manifest\.json"):
-        cards.verify_shipped("ppo-paper")
+        cards.verify_shipped("ppo-1")
 
 
 def test_rllib_checkpoints_need_the_opt_in(tmp_path):

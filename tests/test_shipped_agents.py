@@ -1,53 +1,69 @@
-"""The shipped agents (agents/<name>/): complete, small, loadable by name, and reproducing their
-rows of the benchmark table.
+"""The shipped reference agents (``agents/<algo>-<k>/``): five independent training runs per
+algorithm, complete, small, safe, loadable by name, and reproducing their rows of the benchmark
+table (``docs/benchmark/runs.csv``, written by ``scripts/benchmark.py``).
 
-``agents/<name>/eval.json`` holds the per-episode metrics scripts/evaluate.py measured for the
-agent (the README table). Re-running two of those episodes must give the same numbers up to
-floating-point noise: the evaluation is deterministic (fixed seeds, deterministic actions,
-policy on CPU), so the only differences come from the summation order of BLAS/torch kernels on
-another CPU or library build, relative 1e-7 per operation; the closed loop of a converged agent is
-stable, so such differences do not grow over the episode. ``rtol = 1e-3`` leaves a wide margin
-over that and is still far below the spread between seeds and between agents (tens of per cent).
+Re-running an episode must give the recorded numbers up to floating-point noise: the evaluation
+is deterministic (fixed seeds, deterministic actions, policy on CPU), so the only differences
+come from the summation order of BLAS/torch kernels on another CPU, library build or batch
+size, relative 1e-7 per operation; a converged closed loop does not amplify them. ``rtol =
+1e-3`` leaves a wide margin over that and is still far below the spread between runs.
 """
 
 from __future__ import annotations
 
+import csv
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from baselines.rl.cards import AGENTS_DIR, CARD_FILE, FORMAT, WEIGHTS_FILE, manifest, shipped_agents
+from platoon_env.suite import get_suite
 
-METADATA_FILE = CARD_FILE
-EXPECTED = ("ppo-paper", "sac-paper", "residual-ppo-paper", "ppo-random", "sac-random")
+ROOT = Path(__file__).resolve().parents[1]
+ALGORITHMS = ("ppo", "residual-ppo", "recurrent-ppo", "sac")
+RUNS = 5
+EXPECTED = tuple(f"{algo}-{k}" for algo in ALGORITHMS for k in range(1, RUNS + 1))
+BENCHMARK_RUNS = ROOT / "docs" / "benchmark" / "runs.csv"
 RTOL = 1e-3
 
 
-def test_the_expected_agents_are_shipped():
-    assert set(EXPECTED) <= set(shipped_agents())
+def test_the_reference_agents_are_shipped():
+    assert set(shipped_agents()) == set(EXPECTED)
 
 
 @pytest.mark.parametrize("name", EXPECTED)
 def test_agent_files_are_complete_small_and_safe(name):
     directory = AGENTS_DIR / name
-    for file in (WEIGHTS_FILE, METADATA_FILE, "agent.md", "eval.json"):
+    for file in (WEIGHTS_FILE, CARD_FILE, "agent.md"):
         path = directory / file
         assert path.is_file(), path
         assert path.stat().st_size < 2_000_000, f"{path} is {path.stat().st_size} bytes"
     assert not list(directory.glob("*.zip")) and not list(directory.glob("*.pkl"))  # no pickles
-    meta = json.loads((directory / METADATA_FILE).read_text())
-    assert meta["format"] == FORMAT
-    for key in ("algo", "env", "seed", "total_timesteps", "command", "wall_time_s"):
-        assert key in meta, key
-    assert meta["command"].startswith("python scripts/train.py")
-    assert f"--save-to agents/{name}" in meta["command"]
-    assert meta["env"]["action_repeat"] >= 1 and meta["decision_period_s"] > 0
-    assert meta["wall_time_s"] > 0 and meta["agent_steps"] >= meta["total_timesteps"]
-    assert (meta["residual"] is not None) == name.startswith("residual")
+    meta = json.loads((directory / CARD_FILE).read_text())
+    assert meta["format"] == FORMAT and not meta["interrupted"]
+    algo, k = name.rsplit("-", 1)
+    assert meta["seed"] == int(k)  # independent runs differ in their seed only
+    command = meta["command"]
+    assert command.startswith("python scripts/train.py")
+    assert f"--save-to agents/{name}" in command and "--suite PlatoonSuite-v0" in command
+    assert ("--residual" in command) == (algo == "residual-ppo")
+    assert meta["wall_time_s"] > 0 and meta["agent_steps"] >= meta["total_timesteps"] > 0
+    assert meta["env"]["observation_slots"] == get_suite().observation_slots
     card = (directory / "agent.md").read_text()
-    assert meta["command"] in card and "decision period" in card
-    assert set(manifest()[name]) == {METADATA_FILE, WEIGHTS_FILE}
+    assert command in card and "training throughput" in card and "wall time" in card
+    assert set(manifest()[name]) == {CARD_FILE, WEIGHTS_FILE}
+
+
+def test_runs_of_one_algorithm_share_their_command_but_the_seed():
+    for algo in ALGORITHMS:
+        commands = set()
+        for k in range(1, RUNS + 1):
+            command = json.loads((AGENTS_DIR / f"{algo}-{k}" / CARD_FILE).read_text())["command"]
+            commands.add(command.replace(f"-{k}", "-K").replace(f"--seed {k}", "--seed K"))
+        assert len(commands) == 1, algo
 
 
 @pytest.mark.parametrize("name", EXPECTED)
@@ -55,33 +71,27 @@ def test_agent_loads_by_name(name):
     from baselines import make_policy
 
     policy = make_policy(name)
-    meta = json.loads((AGENTS_DIR / name / METADATA_FILE).read_text())
+    meta = json.loads((AGENTS_DIR / name / CARD_FILE).read_text())
     assert policy.decision_period == meta["env"]["action_repeat"]
     assert type(make_policy(f"sb3:{AGENTS_DIR / name}")) is type(policy)
 
 
-@pytest.mark.parametrize("name", EXPECTED)
-def test_agent_reproduces_its_table_row(name):
-    """Two recorded episodes of the agent on its training scenario, re-run."""
-    import sys
-
-    sys.path.insert(0, str(AGENTS_DIR.parent / "scripts"))
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_first_run_reproduces_its_benchmark_rows(algo):
+    """Two recorded episodes (two tasks, the first evaluation seed) of each algorithm's first
+    run, re-run through the benchmark's own evaluation."""
+    sys.path.insert(0, str(ROOT / "scripts"))
     try:
-        from evaluate import run_cell
+        from benchmark import evaluate
     finally:
         sys.path.pop(0)
-    from baselines.rl.env_options import EnvOptions
-
-    recorded = json.loads((AGENTS_DIR / name / "eval.json").read_text())
-    scenario = json.loads((AGENTS_DIR / name / METADATA_FILE).read_text())["env"]["scenario"]
-    rows = [r for r in recorded["rows"] if r["scenario"] == scenario][:2]
-    assert len(rows) == 2
-    # Rows recorded before the saturated running cost (error_scale) existed: quadratic cost.
-    options = EnvOptions.from_dict({"error_scale": None, **recorded["env"]})
-    cell = run_cell(name, scenario, [r["seed"] for r in rows], options)
-    for old, new in zip(rows, cell.rows):
-        assert new["seed"] == old["seed"]
-        for key in ("tracking_iae", "sync_iae", "energy", "return"):
-            assert new[key] == pytest.approx(old[key], rel=RTOL), (key, old["seed"])
-        assert new["diverged"] == old["diverged"]
-    assert np.isfinite([r["tracking_iae"] for r in cell.rows]).all()
+    with BENCHMARK_RUNS.open() as f:
+        rows = [r for r in csv.DictReader(f) if r["policy"] == f"{algo}-1"]
+    suite = get_suite()
+    seed = suite.eval_seeds[0]
+    for task in ("paper", "random"):
+        (old,) = [r for r in rows if r["task"] == task and int(r["seed"]) == seed]
+        new = evaluate(f"{algo}-1", suite, task, [seed])
+        for key in ("tracking_iae", "energy", "return", "diverged"):
+            assert float(new[key][0]) == pytest.approx(float(old[key]), rel=RTOL), (task, key)
+        assert np.isfinite(new["tracking_iae"]).all()
