@@ -83,6 +83,9 @@ class Args:
     """a progress bar on stderr"""
     trust_checkpoint: bool = False
     """load SB3-native or RLlib checkpoints (their pickles run code: only files you trust)"""
+    from_runs: str | None = None
+    """aggregate and plot the episodes of an earlier run's runs.csv instead of evaluating
+    (--policies, --tasks and --n-seeds are then those of the file)"""
 
 
 # -- which policies ------------------------------------------------------------------------------
@@ -215,6 +218,32 @@ def run_benchmark(args: Args) -> Results:
     if bar is not None:
         bar.close()
     return Results(suite, seeds, tasks, groups, metrics, time.perf_counter() - start)
+
+
+def load_runs(path: str | Path, suite: Suite) -> Results:
+    """The :class:`Results` of a ``runs.csv`` written by this script (no evaluation)."""
+    with Path(path).open() as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise ValueError(f"{path}: no episodes")
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    seeds = list(dict.fromkeys(int(r["seed"]) for r in rows))
+    groups: dict[str, list[str]] = {}
+    for r in rows:
+        runs = groups.setdefault(r["algorithm"], [])
+        if int(r["run"]) > len(runs):
+            runs.append(r["policy"])
+    if REFERENCE not in groups:
+        raise ValueError(f"{path}: no {REFERENCE} episodes (the normalizer)")
+    metrics: dict[str, list[dict]] = {
+        label: [{t: {k: np.full(len(seeds), np.nan) for k in METRICS} for t in tasks} for _ in runs]
+        for label, runs in groups.items()
+    }
+    for r in rows:
+        cell = metrics[r["algorithm"]][int(r["run"]) - 1][r["task"]]
+        for key in METRICS:
+            cell[key][seeds.index(int(r["seed"]))] = float(r[key])
+    return Results(suite, seeds, tasks, groups, metrics)
 
 
 def _progress(total: int, enabled: bool) -> Any:
@@ -453,8 +482,10 @@ def plot(results: Results, agg: dict[str, Any], out: Path, reps: int, seed: int)
     labels = list(results.groups)
     point = {k: np.array([agg["aggregates"][k][m][0] for m in AGGREGATES]) for k in labels}
     interval = {k: np.array([agg["aggregates"][k][m][1] for m in AGGREGATES]).T for k in labels}
+    palette = plt.get_cmap("tab10")  # one color per algorithm, the same in both plots
+    colors = {label: palette(k % 10) for k, label in enumerate(labels)}
     fig, _ = plot_utils.plot_interval_estimates(
-        point, interval, metric_names=list(AGGREGATES), algorithms=labels,
+        point, interval, metric_names=list(AGGREGATES), algorithms=labels, colors=colors,
         xlabel="Normalized score (MRAC = 1)",
     )  # fmt: skip
     fig.savefig(out / "aggregate.png", dpi=120, bbox_inches="tight")
@@ -466,18 +497,22 @@ def plot(results: Results, agg: dict[str, Any], out: Path, reps: int, seed: int)
         profiles, cis = rly.create_performance_profile(scores, taus, reps=min(reps, 2000))
     fig, ax = plt.subplots(figsize=(7, 4))
     plot_utils.plot_performance_profiles(
-        profiles, taus, performance_profile_cis=cis, ax=ax,
+        profiles, taus, performance_profile_cis=cis, ax=ax, colors=colors,
         xlabel=r"Normalized score $\tau$ (MRAC = 1)",
         ylabel=r"Fraction of (run, task) with score $> \tau$",
     )  # fmt: skip
     ax.axvline(1.0, color="0.5", lw=0.8, ls="--")
-    ax.legend(labels, loc="upper right", fontsize=8)
+    lines = ax.get_lines()[: len(labels)]  # one per algorithm, in order (not the CI bands)
+    ax.legend(lines, labels, loc="upper right", fontsize=8)
     fig.savefig(out / "performance_profile.png", dpi=120, bbox_inches="tight")
     plt.close(fig)
 
 
 def main(args: Args) -> dict[str, Any]:
-    results = run_benchmark(args)
+    if args.from_runs is not None:
+        results = load_runs(args.from_runs, get_suite(args.suite))
+    else:
+        results = run_benchmark(args)
     agg = aggregate(results, args.reps, args.bootstrap_seed)
     agg["reps"] = args.reps
     out = Path(args.output_dir)
@@ -493,8 +528,12 @@ def main(args: Args) -> dict[str, Any]:
     episodes = (
         sum(len(r) for r in results.groups.values()) * len(results.tasks) * len(results.seeds)
     )
+    source = (
+        f"{episodes} episodes of {args.from_runs}" if args.from_runs is not None
+        else f"{episodes} episodes in {results.wall_time:.1f} s"
+    )  # fmt: skip
     print(
-        f"\n{episodes} episodes in {results.wall_time:.1f} s; wrote {out}/table.md, table.csv, "
+        f"\n{source}; wrote {out}/table.md, table.csv, "
         "runs.csv, marl_eval.json" + (", aggregate.png, performance_profile.png" if args.plots
                                        else "")
     )  # fmt: skip

@@ -180,6 +180,19 @@ def test_mrac_scores_one_and_zero_input_zero_on_every_task(benchmark_run):
             assert float(zero["end_time"]) < suite.horizon
 
 
+def test_runs_csv_reloads_to_the_same_tables(benchmark_run, tmp_path):
+    """``--from-runs``: aggregating the saved episodes again gives the same outputs."""
+    out, _ = benchmark_run
+    proc = subprocess.run(
+        [sys.executable, "scripts/benchmark.py", "--from-runs", str(out / "runs.csv"),
+         "--reps", "200", "--output-dir", str(tmp_path), "--no-plots"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for name in ("table.md", "table.csv", "runs.csv", "marl_eval.json"):
+        assert (tmp_path / name).read_text() == (out / name).read_text(), name
+
+
 def test_marl_eval_json_has_its_keys_and_loads_back(benchmark_run):
     out, _ = benchmark_run
     data = json.loads((out / "marl_eval.json").read_text())
