@@ -8,9 +8,9 @@ of the training episodes of an iteration, stochastic actions) and, where evaluat
 the full episode, :func:`baselines.rl.curves.evaluate_episode`).
 
 Two panels over agent-steps: the training return and the deterministic evaluation return (a
-cross where the evaluation episode diverged), on a symmetric-log axis (diverging returns are
-about -1e5..-1e6, synchronizing ones about -10). The MRAC's return on the same episode is
-computed here and drawn as a horizontal line.
+cross where the evaluation episode diverged), on a symmetric-log axis (a diverging episode
+returns about -2e3, the termination penalty; the MRAC about -5). The MRAC's return on the
+same episode is computed here and drawn as a horizontal line.
 
 Example::
 
@@ -115,7 +115,7 @@ def plot(curves: list[dict[str, np.ndarray]], labels: list[str], reference: floa
     for ax, title in zip(axes, titles):
         ax.axhline(reference, color="k", linestyle="--", label=f"MRAC ({reference:.3g})")
         ax.set_yscale("symlog", linthresh=1.0)
-        ax.set_ylim(-2e6, -1.0)  # every return is negative: higher is better
+        ax.set_ylim(-1e4, -1.0)  # every return is negative: higher is better
         ax.set_xlabel("agent-steps")
         ax.set_title(title, fontsize=10)
         ax.grid(True, which="major", alpha=0.3)

@@ -23,7 +23,7 @@ their length, losses, and the evaluation columns where evaluated), ``args.json``
 
 Example::
 
-    python scripts/train_torchrl.py --env.action-repeat 10 --total-timesteps 3000000
+    python scripts/train_torchrl.py --env.action-repeat 5 --total-timesteps 1500000
 """
 
 from __future__ import annotations
@@ -123,8 +123,11 @@ class Args:
     """VecNorm decay per env step (1: every step weighs the same, as RLlib's MeanStdFilter)"""
     obs_clip: float = 10.0
     """clip the normalised observations to [-obs_clip, obs_clip] (TorchRL ClipTransform)"""
-    reward_scale: float = 1e-5
-    """TorchRL RewardScaling of the reward the loss sees (the logged returns are the env's)"""
+    reward_scale: float = 1e-3
+    """TorchRL RewardScaling of the reward the loss sees (the logged returns are the env's): at
+    1e-3 the termination penalty (about -2e3) is about -2, so the critic's loss does not swamp
+    the actor's under the shared gradient clip (1.0 and 1e-2 did not learn to stay in bounds in
+    0.25M and 0.6M agent-steps on paper; 1e-3 did at 1.4M)"""
     eval_every: int = 5
     """evaluate the deterministic policy every this many iterations (0: only at the end)"""
     eval_seed: int = 0
