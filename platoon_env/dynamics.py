@@ -38,6 +38,18 @@ _INSIDE = 1e-6
 KERNELS = ("auto", "stacked", "chunked")
 
 
+def _rk4_update(x, d1, d2, d3, d4, h6, tmp, out=None, two=2.0) -> None:
+    """``out = x + h6 (d1 + 2 (d2 + d3) + d4)`` through ``tmp`` (``out`` defaults to ``x``): the
+    RK4 update of every kernel, summed in this one order (the kernels stay bitwise equal)."""
+    add = np.add
+    add(d2, d3, out=tmp)
+    np.multiply(two, tmp, out=tmp)
+    add(d1, tmp, out=tmp)
+    add(tmp, d4, out=tmp)
+    np.multiply(h6, tmp, out=tmp)
+    add(x, tmp, out=x if out is None else out)
+
+
 class RK4Integrator:
     """Fixed-step RK4 of a batch of platoons under zero-order-hold inputs.
 
@@ -349,13 +361,8 @@ class RK4Integrator:
                 if nxt is not None:
                     mul(to, deriv, out=nxt)
                     add(x, nxt, out=nxt)
-            dx1, dx2, dx3, dx4 = derivs  # x + h/6 (dx1 + 2 (dx2 + dx3) + dx4)
-            add(dx2, dx3, out=acc_sum)
-            mul(two, acc_sum, out=acc_sum)
-            add(dx1, acc_sum, out=acc_sum)
-            add(acc_sum, dx4, out=acc_sum)
-            mul(h6, acc_sum, out=acc_sum)
-            add(x, acc_sum, out=x if sub + 1 < self.substeps else self._pv)
+            out = x if sub + 1 < self.substeps else self._pv
+            _rk4_update(x, *derivs, h6, acc_sum, out=out, two=two)
 
     def _make_stack(self) -> None:
         """Buffers, their views and the row-stacked constants of the stacked kernel, made once
@@ -422,19 +429,8 @@ class RK4Integrator:
                 mul(h, k3, out=v4)
                 add(v, v4, out=v4)
                 accel(q, v4, d4, k4, *coef)
-                # p + h6 * (v + 2 * (v2 + v3) + v4), then the same for v with the k's
-                add(v2, v3, out=q)
-                mul(2.0, q, out=q)
-                add(v, q, out=q)
-                add(q, v4, out=q)
-                mul(h6, q, out=q)
-                add(p, q, out=p)
-                add(k2, k3, out=q)
-                mul(2.0, q, out=q)
-                add(k1, q, out=q)
-                add(q, k4, out=q)
-                mul(h6, q, out=q)
-                add(v, q, out=v)
+                _rk4_update(p, v, v2, v3, v4, h6, q)
+                _rk4_update(v, k1, k2, k3, k4, h6, q)
 
     def _step_lagged(self, u: np.ndarray) -> None:
         """RK4 of the plant with first-order actuators (:meth:`set_lag`): the state is
@@ -481,25 +477,9 @@ class RK4Integrator:
                     v_s = nxt_v
                     mul(step, w, out=ub)
                     u_s = add(ua, ub, out=ub)
-            # p + h6 (v + 2 (v2 + v3) + v4); v and u_a alike with their derivatives
-            add(v2, v3, out=q)
-            mul(2.0, q, out=q)
-            add(v, q, out=q)
-            add(q, v4, out=q)
-            mul(h6, q, out=q)
-            add(p, q, out=p)
-            add(k2, k3, out=q)
-            mul(2.0, q, out=q)
-            add(k1, q, out=q)
-            add(q, k4, out=q)
-            mul(h6, q, out=q)
-            add(v, q, out=v)
-            add(w2, w3, out=acc)
-            mul(2.0, acc, out=acc)
-            add(w1, acc, out=acc)
-            add(acc, w4, out=acc)
-            mul(h6, acc, out=acc)
-            add(ua, acc, out=ua)
+            _rk4_update(p, v, v2, v3, v4, h6, q)
+            _rk4_update(v, k1, k2, k3, k4, h6, q)
+            _rk4_update(ua, w1, w2, w3, w4, h6, acc)
 
     def _accel(self, p, v, d, out, a1, a2, c1, c2, sl, s) -> None:
         """``out = a1 p + a2 v + d + b1 f(p, v)`` (``s``: scratch)."""
