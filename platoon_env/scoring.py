@@ -30,7 +30,7 @@ import warnings
 
 import numpy as np
 
-from platoon_env.metrics import compute_metrics
+from platoon_env.metrics import RolloutMetrics, compute_metrics
 from platoon_env.recording import Trajectory
 
 METRICS = (
@@ -110,12 +110,26 @@ def episode_metrics(trajectory: Trajectory, index: int, bound: float) -> dict[st
         }
     m = compute_metrics(time, states, inputs, graph=graph, sync_error=sync)
     end_time = float(time[-1])
+    summary = follower_summary(m)
+    return {
+        **summary,
+        "tracking_iae": float(
+            completed_tracking_iae(summary["tracking_iae"], end_time, horizon, bound)
+        ),
+        "return": float(trajectory.rewards[index, :end, :n].sum()),
+        "diverged": float(end < trajectory.horizon_steps),
+        "end_time": end_time,
+    }
+
+
+def follower_summary(m: RolloutMetrics) -> dict[str, float]:
+    """One number per metric of a platoon's per-follower metrics: IAE, ISE, energy and peak
+    input averaged over the followers; settling time, overshoot and the string-stability ratio
+    the worst follower's (a platoon has settled when its last follower has)."""
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN string ratios (one follower)
         return {
-            "tracking_iae": float(
-                completed_tracking_iae(np.mean(m.tracking_iae), end_time, horizon, bound)
-            ),
+            "tracking_iae": float(np.mean(m.tracking_iae)),
             "tracking_ise": float(np.mean(m.tracking_ise)),
             "sync_iae": float(np.mean(m.sync_iae)),
             "energy": float(np.mean(m.control_energy)),
@@ -123,7 +137,4 @@ def episode_metrics(trajectory: Trajectory, index: int, bound: float) -> dict[st
             "settling_time": float(np.max(m.settling_time)),
             "overshoot": float(np.max(m.overshoot)),
             "string_ratio": float(np.nanmax(m.string_ratio)),
-            "return": float(trajectory.rewards[index, :end, :n].sum()),
-            "diverged": float(end < trajectory.horizon_steps),
-            "end_time": end_time,
         }

@@ -35,7 +35,6 @@ import math
 import shlex
 import sys
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -112,13 +111,15 @@ class Cell:
 def episode_metrics(trajectory: Trajectory) -> dict[str, float]:
     """The table's metrics of one recorded episode (``B = 1``), one number each.
 
-    From :func:`platoon_env.metrics.compute_metrics` (per follower): IAE, ISE and energy are
-    averaged over the followers; settling time, overshoot and the string-stability ratio are the
-    worst follower's (the platoon has settled when its last follower has). ``return`` is the sum
+    From :func:`platoon_env.metrics.compute_metrics` per follower, summarized as the benchmark
+    does (:func:`platoon_env.scoring.follower_summary`: IAE, ISE and energy averaged over the
+    followers; settling time, overshoot and the string-stability ratio the worst follower's),
+    but the tracking IAE not completed past a divergence. ``return`` is the sum
     over followers and periods of the env rewards. A diverged episode ends at its divergence
     (its integrals cover the time until then).
     """
     from platoon_env.metrics import compute_metrics
+    from platoon_env.scoring import follower_summary
 
     m = compute_metrics(
         trajectory.time,
@@ -127,17 +128,10 @@ def episode_metrics(trajectory: Trajectory) -> dict[str, float]:
         graph=trajectory.graphs[0],
         sync_error=trajectory.sync_error[0],
     )
-    with np.errstate(all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN string ratios (one follower)
-        out = {
-            "tracking_iae": float(np.mean(m.tracking_iae)),
-            "tracking_ise": float(np.mean(m.tracking_ise)),
-            "sync_iae": float(np.mean(m.sync_iae)),
-            "energy": float(np.mean(m.control_energy)),
-            "settling_time": float(np.max(m.settling_time)),
-            "overshoot": float(np.max(m.overshoot)),
-            "string_stability": float(np.nanmax(m.string_ratio)),
-        }
+    summary = follower_summary(m)
+    keys = ("tracking_iae", "tracking_ise", "sync_iae", "energy", "settling_time", "overshoot")
+    out = {key: summary[key] for key in keys}
+    out["string_stability"] = summary["string_ratio"]
     out["return"] = float(trajectory.rewards[0].sum())
     out["diverged"] = float(trajectory.diverged[0])
     out["end_time"] = float(trajectory.end_time[0])
