@@ -39,7 +39,6 @@ import csv
 import json
 import re
 import time
-import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -228,6 +227,7 @@ def load_runs(path: str | Path, suite: Suite) -> Results:
         raise ValueError(f"{path}: no episodes")
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     seeds = list(dict.fromkeys(int(r["seed"]) for r in rows))
+    column = {seed: k for k, seed in enumerate(seeds)}
     groups: dict[str, list[str]] = {}
     for r in rows:
         runs = groups.setdefault(r["algorithm"], [])
@@ -242,7 +242,7 @@ def load_runs(path: str | Path, suite: Suite) -> Results:
     for r in rows:
         cell = metrics[r["algorithm"]][int(r["run"]) - 1][r["task"]]
         for key in METRICS:
-            cell[key][seeds.index(int(r["seed"]))] = float(r[key])
+            cell[key][column[int(r["seed"])]] = float(r[key])
     return Results(suite, seeds, tasks, groups, metrics)
 
 
@@ -261,10 +261,8 @@ def aggregate(results: Results, reps: int, seed: int) -> dict[str, Any]:
     """Point estimates and 95 % stratified-bootstrap intervals of IQM, mean and optimality gap
     per algorithm, per-task IQM, and the probability of improvement over the MRAC (per task
     and over all), all from ``rliable``."""
-    with warnings.catch_warnings(), _global_numpy_seed(seed):
-        # rliable passes arch a RandomState, which arch deprecates (results are unchanged)
-        warnings.filterwarnings("ignore", category=FutureWarning, module="arch")
-        return _aggregate(results, reps, seed)
+    with _global_numpy_seed(seed):
+        return _aggregate(results, reps)
 
 
 @contextlib.contextmanager
@@ -280,7 +278,7 @@ def _global_numpy_seed(seed: int) -> Iterator[None]:
         np.random.set_state(state)  # noqa: NPY002
 
 
-def _aggregate(results: Results, reps: int, seed: int) -> dict[str, Any]:
+def _aggregate(results: Results, reps: int) -> dict[str, Any]:
     from rliable import library as rly
     from rliable import metrics as rlm
 
@@ -288,8 +286,8 @@ def _aggregate(results: Results, reps: int, seed: int) -> dict[str, Any]:
     tasks = results.tasks
 
     # One bootstrap per quantity family: every estimate of an algorithm comes from the same
-    # resamples (runs resampled within each task: a per-task column sees exactly what a
-    # bootstrap of that task alone would).
+    # resamples (runs resampled within each task: a per-task column's resamples are distributed
+    # as those of a bootstrap of that task alone).
     def aggregates(x: np.ndarray) -> np.ndarray:
         per_task = [rlm.aggregate_iqm(x[:, [j]]) for j in range(len(tasks))]
         overall = [rlm.aggregate_iqm(x), rlm.aggregate_mean(x), rlm.aggregate_optimality_gap(x)]
@@ -299,9 +297,7 @@ def _aggregate(results: Results, reps: int, seed: int) -> dict[str, Any]:
         per_task = [rlm.probability_of_improvement(x[:, [j]], y[:, [j]]) for j in range(len(tasks))]
         return np.array([rlm.probability_of_improvement(x, y), *per_task])
 
-    point, interval = rly.get_interval_estimates(
-        scores, aggregates, reps=reps, random_state=np.random.RandomState(seed)
-    )
+    point, interval = rly.get_interval_estimates(scores, aggregates, reps=reps)
 
     def estimate(label: str, k: int) -> tuple[float, list[float]]:
         return float(point[label][k]), interval[label][:, k].tolist()
@@ -313,11 +309,7 @@ def _aggregate(results: Results, reps: int, seed: int) -> dict[str, Any]:
     reference = scores[REFERENCE]
     pairs = {label: (x, reference) for label, x in scores.items() if label != REFERENCE}
     poi_point, poi_interval = (
-        rly.get_interval_estimates(
-            pairs, improvement, reps=reps, random_state=np.random.RandomState(seed)
-        )
-        if pairs
-        else ({}, {})
+        rly.get_interval_estimates(pairs, improvement, reps=reps) if pairs else ({}, {})
     )
     probability = {
         label: {
