@@ -8,7 +8,8 @@ order, and by the per-step sum of the rewards (to see where two runs part ways).
 Regenerate ``tests/data/reference_rollouts.npz`` only on purpose, when the trajectories are meant
 to change (and say why in the commit)::
 
-    python tests/reference_rollouts.py
+    python tests/reference_rollouts.py             # every case
+    python tests/reference_rollouts.py --only-new  # keep the recorded cases, add new ones
 
 :data:`LEGACY` holds the env settings under which the fixtures were recorded wherever a later
 default differs, so that the same physics is replayed.
@@ -57,11 +58,14 @@ class _Digest:
         return self._hash.hexdigest()
 
 
-def _parallel_case(scenario: str, policy_name: str | None) -> _Digest:
+def _parallel_case(
+    scenario: str, policy_name: str | None, extra: dict[str, Any] | None = None
+) -> _Digest:
     from baselines import make_policy
     from platoon_env import platoon_v0
 
-    kwargs = dict(LEGACY)
+    kwargs = dict(LEGACY) if extra is None else {}
+    kwargs.update(extra or {})
     if policy_name is not None:
         kwargs["horizon"] = MRAC_HORIZON
     env = platoon_v0.parallel_env(scenario=scenario, **kwargs)
@@ -100,17 +104,20 @@ def _vector_case(
     policy_name: str | None,
     dtype: Any = np.float64,
     autoreset_mode: str = "SameStep",
+    extra: dict[str, Any] | None = None,
+    batch: int = 3,
 ) -> _Digest:
     from baselines import make_policy
     from platoon_env.vector_env import PlatoonVectorEnv
 
-    kwargs = dict(LEGACY)
-    if scenario == "random-size":
+    kwargs = dict(LEGACY) if extra is None else {}
+    if scenario == "random-size" and extra is None:
         kwargs["n_followers"] = 5
+    kwargs.update(extra or {})
     if policy_name is not None:
         kwargs["horizon"] = MRAC_HORIZON
     env = PlatoonVectorEnv(
-        3, scenario=scenario, dtype=dtype, autoreset_mode=autoreset_mode, **kwargs
+        batch, scenario=scenario, dtype=dtype, autoreset_mode=autoreset_mode, **kwargs
     )
     rng = np.random.default_rng(321)
     digest = _Digest()
@@ -119,10 +126,10 @@ def _vector_case(
     policy = None
     if policy_name is not None:
         policy = make_policy(policy_name)
-        env.reset_policy(policy, seed=[0, 1, 2])
+        env.reset_policy(policy, seed=list(range(batch)))
     for _ in range(STEPS):
         if policy is None:
-            actions = rng.uniform(-1.0, 1.0, size=(3, env.n_agents, 1)).astype(np.float32)
+            actions = rng.uniform(-1.0, 1.0, size=(batch, env.n_agents, 1)).astype(np.float32)
         else:
             actions = policy.act(obs)
         obs, rewards, terms, truncs, infos = env.step(actions)
@@ -153,11 +160,100 @@ def cases() -> Iterator[tuple[str, Callable[[], _Digest]]]:
     )
     yield "parallel/oracle", lambda: _parallel_case("random", "oracle")
     yield "parallel/nominal", lambda: _parallel_case("paper-dag", "nominal")
+    yield from _later_cases()
 
 
-def record() -> dict[str, np.ndarray]:
+#: Scenarios with the realism effects (recorded with the current defaults, not :data:`LEGACY`).
+REALISM_SCENARIOS = ("paper-delay", "random-delay", "paper-noise", "paper-lag", "realistic")
+#: Uncertainty families other than the default, and time-varying references, on ``paper``.
+FAMILIES = ("none", "saturation", "gaussian", "friction")
+REFERENCES = (
+    {"kind": "step", "time": 0.5},
+    {"kind": "square", "period": 1.0},
+    {"kind": "sine", "amplitude": 2.0, "frequency": 0.5},
+    {"kind": "multisine"},
+    {"kind": "piecewise_linear", "times": (0.0, 0.5, 1.0), "values": (0.0, 1.0, -0.5)},
+)
+#: A batch large enough for the chunked kernel and the shared leader trajectory.
+LARGE_BATCH = 64
+
+
+def _later_cases() -> Iterator[tuple[str, Callable[[], _Digest]]]:
+    """Cases added before the engine was split into plant, channel and observer: the realism
+    scenarios, every suite task (with the suite's env settings), the uncertainty families, the
+    time-varying references and the large-batch kernels, all with the current defaults."""
+    from platoon_env.suite import SUITE_V0
+
+    for scenario in REALISM_SCENARIOS:
+        for policy in (None, "mrac"):
+            label = policy or "random"
+            yield (
+                f"parallel/{scenario}/{label}",
+                lambda s=scenario, p=policy: _parallel_case(s, p, {}),
+            )
+            yield (
+                f"vector/{scenario}/{label}",
+                lambda s=scenario, p=policy: _vector_case(s, p, extra={}),
+            )
+    tasks = [("", t) for t in SUITE_V0.tasks] + [("training/", t) for t in SUITE_V0.training]
+    for part, task in tasks:
+        kwargs = SUITE_V0.env_kwargs(task)
+        scenario = kwargs.pop("scenario")
+        for policy in (None, "mrac"):
+            label = policy or "random"
+            yield (
+                f"suite/{SUITE_V0.name}/{part}{task.name}/{label}",
+                lambda s=scenario, k=kwargs, p=policy: _vector_case(s, p, extra=dict(k)),
+            )
+    for family in FAMILIES:
+        yield (
+            f"parallel/paper/{family}/random",
+            lambda f=family: _parallel_case("paper", None, {"uncertainty": f}),
+        )
+        yield (
+            f"vector/paper/{family}/mrac",
+            lambda f=family: _vector_case("paper", "mrac", extra={"uncertainty": f}),
+        )
+    for reference in REFERENCES:
+        kind = reference["kind"]
+        yield (
+            f"parallel/paper/{kind}/mrac",
+            lambda r=reference: _parallel_case("paper", "mrac", {"reference": r}),
+        )
+        yield (
+            f"vector/random/{kind}/random",
+            lambda r=reference: _vector_case("random", None, extra={"reference": r}),
+        )
+    for scenario, extra in (
+        ("paper", {}),
+        ("random", {}),
+        ("paper", {"reference": {"kind": "sine", "amplitude": 2.0, "frequency": 0.5}}),
+        ("random", {"uncertainty": "friction"}),
+        ("realistic", {}),
+    ):
+        tag = "-".join(
+            str(v.get("kind", v)) if isinstance(v, dict) else str(v) for v in extra.values()
+        )
+        name = f"vector-{LARGE_BATCH}/{scenario}" + (f"/{tag}" if tag else "")
+        for policy in (None, "mrac"):
+            yield (
+                f"{name}/{policy or 'random'}",
+                lambda s=scenario, e=extra, p=policy: _vector_case(
+                    s, p, extra=dict(e), batch=LARGE_BATCH
+                ),
+            )
+
+
+def record(only_new: bool = False) -> dict[str, np.ndarray]:
+    """Every case's digest; ``only_new``: keep the recorded fixture's cases as they are and
+    record the cases it lacks."""
     out: dict[str, np.ndarray] = {}
+    old = dict(np.load(FIXTURE)) if only_new and FIXTURE.exists() else {}
     for name, run in cases():
+        if f"{name}:sha256" in old:
+            out[f"{name}:sha256"] = old[f"{name}:sha256"]
+            out[f"{name}:reward_sums"] = old[f"{name}:reward_sums"]
+            continue
         digest = run()
         out[f"{name}:sha256"] = np.array(digest.hexdigest())
         out[f"{name}:reward_sums"] = np.array(digest.reward_sums)
@@ -168,5 +264,5 @@ def record() -> dict[str, np.ndarray]:
 if __name__ == "__main__":
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
     FIXTURE.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(FIXTURE, **record())
+    np.savez_compressed(FIXTURE, **record(only_new="--only-new" in sys.argv))
     print(f"wrote {FIXTURE}")
