@@ -55,7 +55,13 @@ from platoon_env.observations import (
     slot_entry,
 )
 from platoon_env.parameters import KnownParameters, PlantParameters
-from platoon_env.scenarios import DrawnGraph, PlatoonDraws, ScenarioConfig, platoon_draws
+from platoon_env.scenarios import (
+    MAX_PARAMETER,
+    DrawnGraph,
+    PlatoonDraws,
+    ScenarioConfig,
+    platoon_draws,
+)
 
 _max, _min = np.maximum.reduce, np.minimum.reduce  # without the wrappers of ndarray.max/min
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -846,6 +852,105 @@ class PlatoonEngine:
             sel = slice(None) if rows is None else rows
             np.copyto(out, 0.0, where=~self.active[sel, :, None])
         return out
+
+    # -- episode state -------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Every platoon's mid-episode state as numeric arrays (a copy): plants, graphs, the
+        plant state, the step counters, the loss keys and flags of the period, and the state
+        of the realism effects. :meth:`load_state_dict` continues the episodes bitwise."""
+        plant = self.integrator.plant
+        b, n = self.batch_size, self.n_followers
+        adjacency = np.zeros((b, n + 1, n + 1))
+        communicated = np.zeros((b, n + 1, n + 1), dtype=bool)
+        for k, graph in enumerate(self.graphs):
+            size = graph.n_followers + 1
+            adjacency[k, :size, :size] = graph.adjacency
+            communicated[k, :size, :size] = graph.communicated
+        state = {
+            "a1": plant.a1,
+            "a2": plant.a2,
+            "b1": plant.b1,
+            "x0": plant.x0,
+            "coefficients": plant.coefficients,
+            "adjacency": adjacency,
+            "communicated": communicated,
+            "sizes": self.n_active,
+            "loss_keys": self.loss_keys,
+            "received": self.received,
+            "signals": self.signals,
+            "steps": self.integrator.steps,
+        }
+        if self._lag_on:
+            state["applied"] = self.integrator.applied
+            state["inverse_lag"] = self.integrator._lag
+        if self._delay_on:
+            state["history"] = self._hist
+            state["period"] = np.array(self._period, dtype=np.int64)
+            state["delay"] = self._delay
+        if self._noise_on:
+            state["noise_keys"] = self._noise_keys
+        return {k: np.array(v) for k, v in state.items()}
+
+    def load_state_dict(self, state: dict[str, np.ndarray], graph_names: list[str]) -> None:
+        """Put every platoon in a state of :meth:`state_dict` (checked: keys, shapes, dtypes).
+
+        ``graph_names`` label the rebuilt graphs (one per platoon); the graphs themselves are
+        rebuilt from the matrices and validated."""
+        expected = self.state_dict()
+        if set(state) != set(expected):
+            raise ValueError(
+                f"engine state has keys {sorted(state)}, this env needs {sorted(expected)}"
+            )
+        for key, mine in expected.items():
+            value = state[key]
+            if not isinstance(value, np.ndarray) or (value.shape, value.dtype) != (
+                mine.shape,
+                mine.dtype,
+            ):
+                got = (
+                    (value.shape, str(value.dtype))
+                    if isinstance(value, np.ndarray)
+                    else type(value).__name__
+                )
+                raise ValueError(
+                    f"engine state {key!r} must be an array of shape {mine.shape} and dtype "
+                    f"{mine.dtype}, got {got}"
+                )
+        if len(graph_names) != self.batch_size:
+            raise ValueError(f"got {len(graph_names)} graph names for {self.batch_size} platoons")
+        sizes = state["sizes"]
+        if not ((sizes >= 1) & (sizes <= self.n_followers)).all():
+            raise ValueError(f"engine state 'sizes' must be in [1, {self.n_followers}]")
+        graphs = [
+            CommunicationGraph(
+                state["adjacency"][k, : m + 1, : m + 1],
+                state["communicated"][k, : m + 1, : m + 1],
+                name=str(name),
+            )
+            for k, (m, name) in enumerate(zip(sizes.tolist(), graph_names))
+        ]
+        for k in ("a1", "a2", "b1", "x0", "coefficients"):
+            if not (np.abs(state[k]) <= MAX_PARAMETER).all():
+                raise ValueError(f"engine state {k!r} must be finite, within +-{MAX_PARAMETER:g}")
+        if not (state["b1"] > 0).all():
+            raise ValueError("engine state 'b1' must be > 0")
+        arrays = tuple(state[k] for k in ("a1", "a2", "b1", "x0", "coefficients"))
+        index = np.arange(self.batch_size)
+        self.load(index, arrays, graphs, sizes.tolist(), state["loss_keys"])
+        self.signals[...] = state["signals"]
+        self.integrator.steps[...] = state["steps"]
+        self.received[...] = state["received"]
+        self._received_f[...] = self.received
+        if self._lag_on:
+            self.integrator._lag[...] = state["inverse_lag"]
+            self.integrator.applied[...] = state["applied"]
+        if self._delay_on:
+            self._hist[...] = state["history"]
+            self._period = int(state["period"])
+            self._delay[...] = state["delay"]
+        if self._noise_on:
+            self._noise_keys[...] = state["noise_keys"]
+        self._refresh()
 
     def __getstate__(self) -> dict:
         skip = (

@@ -394,6 +394,79 @@ class PlatoonVectorEnv:
             rng.bit_generator.state = state
             self._rngs[k] = rng
 
+    def state_dict(self) -> dict[str, Any]:
+        """The state of every episode, to continue it later (a copy).
+
+        Returns ``{"arrays": {name: ndarray}, "meta": {...}}``: numeric numpy arrays (the
+        platoons' plants, graphs, plant states, step counters, loss keys, realism states; all
+        storable with safetensors) and JSON-able metadata (the env's identity, the generators'
+        states, the graph names). :meth:`load_state_dict` on an env made with the same
+        arguments continues every episode bitwise, auto-resets included (tested). Nothing in it
+        is code: a stored state can be loaded from an untrusted file (it is validated).
+        """
+        engine = self._engine
+        arrays = engine.state_dict()
+        arrays["cycles"] = self._cycles.copy()
+        arrays["ended"] = self._ended.copy()
+        meta = {
+            "identity": self._identity(),
+            "needs_reset": self._needs_reset,
+            "max_cycles": self._max_cycles,
+            "rng_states": self.rng_states(),
+            "seeds": list(self.np_random_seeds),
+            "graph_names": [g.name for g in engine.graphs],
+        }
+        return {"arrays": arrays, "meta": meta}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Continue the episodes of a :meth:`state_dict` (of an env made with the same
+        arguments: a ``ValueError`` names what differs)."""
+        if not isinstance(state, dict) or set(state) != {"arrays", "meta"}:
+            raise ValueError("state must be a dict {'arrays': ..., 'meta': ...} of state_dict()")
+        arrays, meta = dict(state["arrays"]), state["meta"]
+        keys = {"identity", "needs_reset", "max_cycles", "rng_states", "seeds", "graph_names"}
+        if not isinstance(meta, dict) or set(meta) != keys:
+            raise ValueError(f"state['meta'] must have the keys {sorted(keys)}")
+        if meta["identity"] != self._identity():
+            raise ValueError(
+                f"the state is of another env: {meta['identity']} (this env: {self._identity()})"
+            )
+        b = self.num_envs
+        for key, dtype in (("cycles", np.int64), ("ended", np.bool_)):
+            value = arrays.pop(key, None)
+            if not isinstance(value, np.ndarray) or value.shape != (b,) or value.dtype != dtype:
+                raise ValueError(f"state array {key!r} must have shape ({b},) and dtype {dtype}")
+            arrays[f"_{key}"] = value
+        check_max_cycles(meta["max_cycles"])
+        if not isinstance(meta["needs_reset"], bool):
+            raise ValueError("state['meta']['needs_reset'] must be a bool")
+        seeds = meta["seeds"]
+        if not isinstance(seeds, list) or len(seeds) != b:
+            raise ValueError(f"state['meta']['seeds'] must be a list of {b} entries")
+        cycles, ended = arrays.pop("_cycles"), arrays.pop("_ended")
+        self._engine.load_state_dict(arrays, list(meta["graph_names"]))
+        try:
+            self.set_rng_states(meta["rng_states"])
+        except (TypeError, ValueError, KeyError) as err:
+            raise ValueError(
+                f"state['meta']['rng_states'] are not generator states: {err}"
+            ) from None
+        self.np_random_seeds = [None if s is None else int(s) for s in seeds]
+        self.max_cycles = meta["max_cycles"]
+        self._cycles[...] = cycles
+        self._ended[...] = ended
+        self._needs_reset = meta["needs_reset"]
+
+    def _identity(self) -> dict[str, Any]:
+        """What an env must share with the one a state came from (JSON-able)."""
+        return {
+            "num_envs": self.num_envs,
+            "scenario": repr(self.scenario),
+            "config": repr(self.config),
+            "dtype": self.dtype.name,
+            "autoreset_mode": self.autoreset_mode.value,
+        }
+
     def _reset_platoons(self, index: np.ndarray) -> None:
         """New episodes for platoons ``index``, drawn from their own generators: the loss key,
         then (randomized scenarios) the platoon."""
