@@ -30,20 +30,7 @@ import numpy as np
 from baselines.mrac import PAPER_GAINS, MRACConfig, MRACPolicy
 from baselines.policy import PlatoonPolicy, ZeroPolicy
 from baselines.registry import register_policy
-from platoon_env.observations import (
-    LEADER_P,
-    LEADER_V,
-    LEADER_WEIGHT,
-    OWN,
-    OWN_P,
-    OWN_V,
-    REFERENCE,
-    SLOT,
-    SLOT_V,
-    SLOT_WEIGHT,
-    SYNC_P,
-    SYNC_V,
-)
+from platoon_env.observations import ObservationLayout
 from platoon_env.parameters import KnownParameters, PlantParameters, stack_plants
 from platoon_env.scenarios import RandomizationConfig
 from platoon_env.uncertainty import make_forcing
@@ -178,14 +165,14 @@ class OraclePolicy(PlatoonPolicy):
         obs = np.asarray(obs, dtype=np.float64)
         if obs.shape[:2] != (b, n):
             raise ValueError(f"observations of shape {obs.shape}; the oracle was reset for {b, n}")
-        p, v = obs[..., OWN_P], obs[..., OWN_V]
-        e = obs[..., SYNC_P : SYNC_V + 1]
-        w0 = obs[..., LEADER_WEIGHT]
-        x0 = obs[..., LEADER_P : LEADER_V + 1]
-        r = obs[..., REFERENCE]
-        slots = obs[..., OWN:].reshape(b, n, d, SLOT)
-        w = slots[..., SLOT_WEIGHT]
-        vj = slots[..., SLOT_V]
+        parts = ObservationLayout(d).split(obs)
+        p, v = parts["own_state"][..., 0], parts["own_state"][..., 1]
+        e = parts["sync_error"]
+        w0 = parts["leader_weight"]
+        x0 = parts["leader_state"]
+        r = parts["reference"]
+        w = parts["neighbor_weight"]
+        vj = parts["neighbor_state"][..., 1]
         acc_j = np.where(self._have_prev[:, None, None], (vj - self._prev_v) / self._dt, 0.0)
         self._prev_v[...] = vj
         self._have_prev[:] = True

@@ -90,27 +90,61 @@ from scipy.linalg import solve_continuous_lyapunov
 from baselines.policy import PlatoonPolicy
 from platoon_env.config import from_dict
 from platoon_env.graph import CommunicationGraph
-from platoon_env.observations import (
-    LEADER_P,
-    LEADER_V,
-    LEADER_WEIGHT,
-    OWN,
-    OWN_P,
-    OWN_V,
-    REFERENCE,
-    SLOT,
-    SLOT_INPUT,
-    SLOT_P,
-    SLOT_RECEIVED,
-    SLOT_WEIGHT,
-    SYNC_P,
-    SYNC_V,
-)
+from platoon_env.observations import ObservationLayout
 from platoon_env.parameters import KnownParameters, PlantParameters
 
-# The views of MRACPolicy._make_views read these runs of the observation as blocks.
-assert (OWN_P, OWN_V) == (0, 1) and (SYNC_P, SYNC_V, LEADER_WEIGHT) == (3, 4, 5)
-assert (LEADER_P, LEADER_V, REFERENCE) == (6, 7, 8) and (SLOT_P, SLOT_INPUT) == (1, 4)
+#: The observation fields the regressor reads per agent, as one run of the observation (from
+#: `sync_error` to `reference`) and per neighbour slot (from `neighbor_state` to
+#: `neighbor_input`), and the multiplier of each field's rows in the regressor: `e` for the
+#: error term (0 for a Proposition-1 agent), `w` for the link weight, `-w` for the estimator's
+#: `a_ij (1 - rho_ij) = -a_ij rho_ij + a_ij`, 0 for a row that is no regressor.
+LEADER_RUN = {"sync_error": "e", "leader_weight": "0", "leader_state": "w", "reference": "w"}
+SLOT_RUN = {"neighbor_state": "w", "input_received": "-w", "neighbor_input": "w"}
+
+
+def regressor_layout(layout: ObservationLayout) -> dict[str, Any]:
+    """Where the MRAC's regressor rows come from in `layout` (checked: the runs it reads as
+    blocks must be contiguous and in this order; a layout that breaks that is an error here,
+    not a silent misread)."""
+    names = list(LEADER_RUN)
+    first, last = names[0], names[-1]
+    lead = slice(layout.index(first).start, layout.index(last).stop)
+    if [f.name for s, f in layout.placements() if lead.start <= s.start < lead.stop] != list(
+        LEADER_RUN
+    ):
+        raise ValueError(f"the MRAC needs the fields {list(LEADER_RUN)} in one run")
+    fields = list(SLOT_RUN)
+    slot_lo = layout.slot_offset(fields[0])
+    slot_hi = layout.slot_offset(fields[-1]) + layout.field(fields[-1]).size
+    covered = sum(layout.field(f).size for f in fields)
+    if covered != slot_hi - slot_lo or sorted(fields, key=layout.slot_offset) != fields:
+        raise ValueError(f"the MRAC needs the slot fields {fields} in one run")
+    if layout.index("own_state") != slice(0, 2):
+        raise ValueError("the MRAC's NN input [1, p_i, v_i] reads own_state as entries 0, 1")
+
+    def rel(name: str, run_start: int, slot: bool) -> int:
+        at = layout.slot_offset(name) if slot else layout.index(name).start
+        return at - run_start
+
+    def multipliers(run: dict[str, str]) -> list[str]:
+        return [kind for name, kind in run.items() for _ in range(layout.field(name).size)]
+
+    return {
+        "lead": lead,
+        "slot": slice(slot_lo, slot_hi),
+        "lead_len": lead.stop - lead.start,
+        "slot_len": slot_hi - slot_lo,
+        "lead_mul": multipliers(LEADER_RUN),
+        "slot_mul": multipliers(SLOT_RUN),
+        # rows within the runs
+        "e": rel("sync_error", lead.start, False),
+        "leader_state": rel("leader_state", lead.start, False),
+        "reference": rel("reference", lead.start, False),
+        "leader_weight": rel("leader_weight", lead.start, False),
+        "state": rel("neighbor_state", slot_lo, True),
+        "received": rel("input_received", slot_lo, True),
+        "input": rel("neighbor_input", slot_lo, True),
+    }
 
 
 @dataclass(frozen=True)
@@ -395,20 +429,27 @@ class MRACPolicy(PlatoonPolicy):
         self._agents = a
         self._blocks = (nb, w)
         self.control_period = float(known.control_period)
-        # Omega rows, in the order of the observation entries they are read from:
-        # [e_i (2), 0, x_0 (2), r | per follower slot: x_j (2), a_ij (1 - rho_ij), u_j]
-        # (regressors, weights included; a Proposition-1 agent has x_i in place of x_0 and no
-        # e_i), then [-sigma(s_i), -1] (the NN rows, -phi_i with its constant last).
-        o_nn = 6 + 4 * d
+        # Omega rows, in the order of the observation entries they are read from
+        # (regressor_layout): [e_i (2), 0, x_0 (2), r | per follower slot: x_j (2),
+        # a_ij (1 - rho_ij), u_j] (regressors, weights included; a Proposition-1 agent has x_i
+        # in place of x_0 and no e_i), then [-sigma(s_i), -1] (the NN rows, -phi_i with its
+        # constant last).
+        rl = self._rl = regressor_layout(known.layout)
+        lead_len, slot_len = rl["lead_len"], rl["slot_len"]
+        o_nn = lead_len + slot_len * d
         n_omega = o_nn + m + 1
-        slots = np.arange(d)
+        slot_rows = lead_len + slot_len * np.arange(d)
         self._gain_rows = {
             "k_m": np.stack(
-                [np.append(6 + 4 * slots, 3), np.append(7 + 4 * slots, 4)], axis=-1
+                [
+                    np.append(slot_rows + rl["state"], rl["leader_state"]),
+                    np.append(slot_rows + rl["state"] + 1, rl["leader_state"] + 1),
+                ],
+                axis=-1,
             ),  # (S, 2)
-            "k_r": np.append(9 + 4 * slots, 5),
-            "uhat": np.append(8 + 4 * slots, 2),
-            "k_e": np.array([0, 1]),
+            "k_r": np.append(slot_rows + rl["input"], rl["reference"]),
+            "uhat": np.append(slot_rows + rl["received"], rl["leader_weight"]),
+            "k_e": np.array([rl["e"], rl["e"] + 1]),
             "theta": np.append(n_omega - 1, np.arange(o_nn, n_omega - 1)),
         }
         self._n_omega = n_omega
@@ -432,8 +473,8 @@ class MRACPolicy(PlatoonPolicy):
         # n_i = 1 + |omega_i|^2 + |phi_i|^2 = n0 + (sum of squares of the rows that vary)
         self._n0 = 2.0 if self.config.neural_network else 1.0
         self._neg_slope = -float(self.config.slope)
-        self._mul_lead = buf(6)  # [1, 1, 0, a_i0, a_i0, a_i0] (e_i: 0 for Proposition 1)
-        self._mul_slot = buf(d, 4)  # a_ij [1, 1, -1, 1]
+        self._mul_lead = buf(lead_len)  # [1, 1, 0, a_i0, a_i0, a_i0] (e_i: 0 for Proposition 1)
+        self._mul_slot = buf(d, slot_len)  # a_ij [1, 1, -1, 1]
         self._add = buf(d)  # a_ij on the estimator rows
         self._p1 = buf(2, dtype=bool)  # Proposition-1 agents (two rows: no broadcasting)
         self._inv_d = buf()  # 1 / d_i
@@ -492,35 +533,43 @@ class MRACPolicy(PlatoonPolicy):
         b, n, d = self._shape
         nb, w = self._blocks
         o_nn, o_one = self._o_nn, self._n_omega - 1  # o_one: the constant -1 of -phi_i
-        o_lin = 1 + OWN + SLOT * d  # end of the observation rows in _ob
+        rl = self._rl
+        layout = ObservationLayout(d)
+        lead, slot = rl["lead"], rl["slot"]
+        lead_len, slot_len = rl["lead_len"], rl["slot_len"]
+        own = layout.index("own_state")
+        x0 = layout.index("leader_state")
+        err = layout.index("sync_error")
+        slots_start = layout.slot_index(0, "neighbor_weight").start if d else layout.size
+        received, u_in = rl["received"], rl["input"]
         blocks = []
         for k in range(nb):
             lo, hi = k * w, min((k + 1) * w, self._agents)
             z, th, ob, tmp, q = self._z, self._theta[k], self._ob, self._tmp, self._q
-            slot_rows = ob[1 + OWN : o_lin].reshape(d, SLOT, w)
+            slot_rows = ob[1 + slots_start : 1 + layout.size].reshape(d, -1, w)
             blocks.append(
                 _BlockViews(
                     agents=slice(lo, hi),
                     ob_in=ob[1:, : hi - lo].T if nb > 1 else ob[1:, :hi].T.reshape(b, n, -1),
-                    lead_state=ob[1 + LEADER_P : 1 + LEADER_V + 1],
-                    own_state=ob[1 + OWN_P : 1 + OWN_V + 1],
+                    lead_state=ob[1 + x0.start : 1 + x0.stop],
+                    own_state=ob[1 + own.start : 1 + own.stop],
                     p1=self._p1[k],
-                    ob_lead=ob[1 + SYNC_P : 1 + REFERENCE + 1],  # e, a_i0, x_0, r
+                    ob_lead=ob[1 + lead.start : 1 + lead.stop],  # e, a_i0, x_0, r
                     mul_lead=self._mul_lead[k],
-                    z_lead=z[0:6],
-                    ob_slot=slot_rows[:, SLOT_P : SLOT_INPUT + 1],  # x_j, flag, u_j
+                    z_lead=z[0:lead_len],
+                    ob_slot=slot_rows[:, slot],  # x_j, flag, u_j
                     mul_slot=self._mul_slot[k],
-                    z_slot=z[6:o_nn].reshape(d, 4, w),
-                    z_est=z[8:o_nn:4],
+                    z_slot=z[lead_len:o_nn].reshape(d, slot_len, w),
+                    z_est=z[lead_len + received : o_nn : slot_len],
                     add=self._add[k],
                     w0=self._w[k, 0],
                     w1=self._w[k, 1],
                     w2=self._w[k, 2],
-                    p=ob[1 + OWN_P],
-                    v=ob[1 + OWN_V],
+                    p=ob[1 + own.start],
+                    v=ob[1 + own.start + 1],
                     t=self._tmp_m,
                     sig=z[o_nn:o_one],  # -sigma(s_i)
-                    err=ob[1 + SYNC_P : 1 + SYNC_V + 1],
+                    err=ob[1 + err.start : 1 + err.stop],
                     pb=self._pb[k],
                     tmp2=self._tmp2,
                     tmp2_0=self._tmp2[0],
@@ -537,17 +586,17 @@ class MRACPolicy(PlatoonPolicy):
                     b1_ratio=self._b1_ratio[k],
                     q=q,
                     theta_v=th[o_nn:o_one],  # v_i = theta_i[1:]
-                    xbar=ob[0:3][:, None, :],  # [1, p_i, v_i] (OWN_P, OWN_V = 0, 1)
+                    xbar=ob[0:3][:, None, :],  # [1, p_i, v_i] (own_state at 0, 1: checked)
                     q3=q[None],
                     dw=self._dw,
                     w=self._w[k],
                     z_nn=z[o_nn:],
                     th_nn=th[o_nn:],
                     tmp_nn=tmp[o_nn:],
-                    theta_u=th[9:o_nn:4],
-                    theta_est=th[8:o_nn:4],
-                    uraw=slot_rows[:, SLOT_INPUT],
-                    recv=slot_rows[:, SLOT_RECEIVED],
+                    theta_u=th[lead_len + u_in : o_nn : slot_len],
+                    theta_est=th[lead_len + received : o_nn : slot_len],
+                    uraw=slot_rows[:, slot.start + u_in],
+                    recv=slot_rows[:, slot.start + received],
                     thr=self._thr[k],
                     ts=self._tmp_s,
                     mask=self._recv_mask,
@@ -637,9 +686,9 @@ class MRACPolicy(PlatoonPolicy):
         rows = np.flatnonzero(self._fresh)
         d = self._shape[2]
         o = obs[rows]
+        parts = ObservationLayout(d).split(o)
         weight = np.concatenate(
-            [o[..., OWN + SLOT_WEIGHT :: SLOT][..., :d], o[..., LEADER_WEIGHT : LEADER_WEIGHT + 1]],
-            axis=-1,
+            [parts["neighbor_weight"], parts["leader_weight"][..., None]], axis=-1
         )
         if not (np.isfinite(weight).all() and (weight >= 0).all()):
             raise ValueError("observation weights must be finite and >= 0")
@@ -656,10 +705,13 @@ class MRACPolicy(PlatoonPolicy):
         self._put(self._p1, rows, prop1[..., None])
         lead = weight[..., d, None]
         e = (~prop1)[..., None].astype(float)
-        self._put(self._mul_lead, rows, np.concatenate([e, e, 0 * lead, lead, lead, lead], -1))
+        kinds = {"e": e, "0": 0 * lead, "w": lead}
+        mul_lead = np.concatenate([kinds[kind] for kind in self._rl["lead_mul"]], -1)
+        self._put(self._mul_lead, rows, mul_lead)
         follower_w = weight[..., :d]  # the leader's r is always known: no estimator
         # a_ij [x_j, 1 - rho_ij, u_j], with a_ij (1 - rho_ij) = -a_ij rho_ij + a_ij
-        self._put(self._mul_slot, rows, follower_w[..., None] * np.array([1.0, 1.0, -1.0, 1.0]))
+        signs = np.array([{"w": 1.0, "-w": -1.0}[kind] for kind in self._rl["slot_mul"]])
+        self._put(self._mul_slot, rows, follower_w[..., None] * signs)
         self._put(self._add, rows, follower_w)
         self._put(self._thr, rows, np.where(follower_w > 0, 0.5, np.inf))
         inv_d = np.divide(1.0, degree, out=np.zeros_like(degree), where=active)
@@ -667,7 +719,7 @@ class MRACPolicy(PlatoonPolicy):
         self._put(self._fresh_agents, rows, True)
         # Estimators track communicated terms only where some input arrives (first observation:
         # the links that carry inputs).
-        self._carries[rows] = (o[..., OWN + SLOT_RECEIVED :: SLOT][..., :d] > 0.5).any(axis=(1, 2))
+        self._carries[rows] = (parts["input_received"] > 0.5).any(axis=(1, 2))
         self._track = bool(self._carries.any())
 
     # -- acting ----------------------------------------------------------------------------------

@@ -93,6 +93,11 @@ class RK4Integrator:
         substeps: int = 1,
         dtype: np.dtype = np.float64,
         kernel: str = "auto",
+        *,
+        lag: float | None = None,
+        state: np.ndarray | None = None,
+        integrate_leaders: bool = True,
+        zero_forcing_terms: bool = False,
     ):
         if kernel not in KERNELS:
             raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
@@ -102,13 +107,29 @@ class RK4Integrator:
         self.reference = reference
         self.batch_size, self.n_vehicles = np.shape(plant.a1)
         self.kernel = kernel
-        self._inplace_stop: int | None = None
         size = self.batch_size * self.n_vehicles
-        self._pv = np.zeros((2, size), dtype=self.dtype)
-        self._lag: np.ndarray | None = None  # 1 / tau of every follower when lagged
+        if state is None:
+            state = np.zeros((2, size), dtype=self.dtype)
+        elif state.shape != (2, size) or state.dtype != self.dtype:
+            raise ValueError(
+                f"state must have shape {(2, size)} and dtype {self.dtype}, "
+                f"got {state.shape} {state.dtype}"
+            )
+        self._pv = state
+        # Integrate only the followers when a caller knows the leaders' trajectory otherwise
+        # (Plant's shared leader); the chunked kernel only.
+        self._inplace_stop = None if integrate_leaders else self.batch_size * (self.n_vehicles - 1)
+        # The zero uncertainty terms of a leader entry in a batch that has a forcing, kept so
+        # that a lone leader goes through its arithmetic bitwise (LeaderTrajectory).
+        self._zero_forcing_terms = bool(zero_forcing_terms)
         self.steps = np.zeros(self.batch_size, dtype=np.int64)  # control periods since reset
         self._one_step = np.ones(self.batch_size, dtype=np.int64)
+        self._lag: np.ndarray | None = None  # 1 / tau of every follower when lagged
+        if lag is not None:
+            self._set_lag(lag)
         self.set_plant(plant)
+        if not integrate_leaders and self._stacked:
+            raise ValueError("integrate_leaders=False needs the chunked kernel")
 
     # -- plant -----------------------------------------------------------------------------------
     def set_plant(self, plant: PlantParameters) -> None:
@@ -132,11 +153,11 @@ class RK4Integrator:
 
     def _make_forcing(self) -> None:
         plant = self.plant
-        self._forcing: Forcing | None = make_forcing(
-            plant.family,
-            self._flat(plant.b1),
-            np.stack([self._flat(plant.coefficients[..., k]) for k in (0, 1)], axis=-1),
-        )
+        gain = self._flat(plant.b1)
+        coefficients = np.stack([self._flat(plant.coefficients[..., k]) for k in (0, 1)], axis=-1)
+        self._forcing: Forcing | None = make_forcing(plant.family, gain, coefficients)
+        if self._forcing is None and self._zero_forcing_terms and plant.family.basis is not None:
+            self._forcing = Forcing(plant.family, gain, coefficients)
         self._stacked = self.kernel == "stacked" or (
             self.kernel == "auto" and self._pv.shape[1] <= self.STACKED_MAX
         )
@@ -213,27 +234,6 @@ class RK4Integrator:
         self._chunks = None  # chunked kernel views, made on first use
         self._stack = None  # stacked kernel buffers, made on first use
 
-    def bind_state(self, pv: np.ndarray) -> None:
-        """Keep the state in a caller-owned array ``pv`` of shape (2, B (N+1)) (it receives the
-        current state; every step updates it in place, so views of it stay valid)."""
-        if pv.shape != self._pv.shape or pv.dtype != self.dtype:
-            raise ValueError(
-                f"pv must have shape {self._pv.shape} and dtype {self.dtype}, "
-                f"got {pv.shape} {pv.dtype}"
-            )
-        pv[...] = self._pv
-        self._pv = pv
-        self._views()
-
-    def set_inplace_range(self, stop: int | None) -> None:
-        """Integrate only the flat entries ``[0, stop)`` (all: None); ``stop = B N`` leaves the
-        leaders out, for a caller that knows their trajectory otherwise (the entries left out are
-        not touched). The chunked kernel only."""
-        if stop is not None and self._stacked:
-            raise ValueError("set_inplace_range needs the chunked kernel")
-        self._inplace_stop = None if stop is None else int(stop)
-        self._chunks = None
-
     def reset(self, index: np.ndarray | None = None) -> None:
         """Put platoons (all, or those in ``index``) at their initial states and time 0."""
         sel = slice(None) if index is None else index
@@ -274,29 +274,31 @@ class RK4Integrator:
         return drive
 
     # -- actuator lag ------------------------------------------------------------------------------
-    def set_lag(self, tau: np.ndarray | None) -> None:
-        """First-order actuators between command and plant (SPEC section 6):
-        ``tau_i du_a/dt = u_i - u_a``, the plant driven by ``u_a``; ``tau`` (B, N) [s] per
-        follower (> 0), or ``None``: none (the plant sees ``u`` at once). The applied inputs
-        ``u_a`` (:attr:`applied`) are a third state component, integrated in the same RK4 step;
-        they start at 0 at every reset."""
-        if tau is None:
-            self._lag = None
-            return
-        tau = np.asarray(tau, dtype=np.float64)
-        if tau.shape != (self.batch_size, self.n_vehicles - 1) or not (tau > 0).all():
-            raise ValueError(f"tau must be > 0 with shape {(self.batch_size, self.n_vehicles - 1)}")
-        if self._lag is None:
-            size = self._pv.shape[1]
-            b, n = self.batch_size, self.n_vehicles - 1
-            self._ua = np.zeros((b, n), dtype=self.dtype)
-            self._lag_buffers = [np.zeros(size, dtype=self.dtype) for _ in range(9)]
-            self._ua_buffers = [np.zeros((b, n), dtype=self.dtype) for _ in range(6)]
-        self._lag = (1.0 / tau).astype(self.dtype)
+    def _set_lag(self, tau: float) -> None:
+        """First-order actuators between command and plant: `tau_i du_a/dt = u_i - u_a`, the
+        plant driven by `u_a`, every follower's `tau` [s] starting at `tau` (> 0; per-episode
+        values: [`set_time_constants`][platoon_env.dynamics.RK4Integrator.set_time_constants]).
+        The applied inputs `u_a` ([`applied`][platoon_env.dynamics.RK4Integrator.applied]) are a
+        third state component, integrated in the same RK4 step; they start at 0 at every reset."""
+        if not tau > 0:
+            raise ValueError(f"actuator time constants must be > 0, got {tau}")
+        size = self.batch_size * self.n_vehicles
+        b, n = self.batch_size, self.n_vehicles - 1
+        self._ua = np.zeros((b, n), dtype=self.dtype)
+        self._lag_buffers = [np.zeros(size, dtype=self.dtype) for _ in range(9)]
+        self._ua_buffers = [np.zeros((b, n), dtype=self.dtype) for _ in range(6)]
+        self._lag = np.full((b, n), 1.0 / float(tau)).astype(self.dtype)
 
-    def set_lag_rows(self, index: np.ndarray, tau: np.ndarray) -> None:
-        """:meth:`set_lag` for platoons ``index`` only (the lag must be on)."""
+    def set_time_constants(self, index: np.ndarray, tau: np.ndarray) -> None:
+        """The actuators' time constants `tau` (k, N) [s] of platoons `index` (lagged plants)."""
+        if self._lag is None:
+            raise ValueError("this integrator has no actuator lag")
         self._lag[index] = (1.0 / np.asarray(tau, dtype=np.float64)).astype(self.dtype)
+
+    @property
+    def inverse_lag(self) -> np.ndarray:
+        """`1 / tau` of every follower, (B, N) (a view; lagged plants only)."""
+        return self._lag
 
     @property
     def applied(self) -> np.ndarray:
@@ -567,13 +569,17 @@ class LeaderTrajectory:
             np.zeros((1, 1, 2)),
         )
         self.key = self.leader_of(plant, 0)
-        self._integ = RK4Integrator(
-            leader, reference, control_period, substeps, dtype=dtype, kernel="chunked"
-        )
         self.with_forcing = with_forcing
-        if with_forcing:  # the zero terms a leader entry gets when its batch has a forcing
-            integ = self._integ
-            integ._forcing = Forcing(plant.family, integ._flat(integ.plant.b1), np.zeros((1, 2)))
+        # with_forcing: the zero terms a leader entry gets when its batch has a forcing
+        self._integ = RK4Integrator(
+            leader,
+            reference,
+            control_period,
+            substeps,
+            dtype=dtype,
+            kernel="chunked",
+            zero_forcing_terms=with_forcing,
+        )
         self._integ.reset()
         self._u = np.zeros((1, 0), dtype=dtype)
         self.p = np.empty(1, dtype=dtype)
@@ -600,3 +606,155 @@ class LeaderTrajectory:
             integ.step(self._u)
             self.p[j], self.v[j] = integ._p[0], integ._v[0]
         self.size = target
+
+
+class Plant:
+    """The vehicles of `B` platoons: the RK4 integrator, and the leaders' part of the signals.
+
+    Built once from its configuration: the kernel, the actuator lag, and whether the leaders
+    are integrated with their platoons or read from one [`LeaderTrajectory`][
+    platoon_env.dynamics.LeaderTrajectory] computed once (`share_leader`: large batches whose
+    platoons all have the same leader and reference, which a scenario guarantees).
+
+    Parameters
+    ----------
+    plant : PlantParameters
+        Initial parameters, arrays of shape (B, N+1).
+    reference : Reference
+        `r(t)` of every leader.
+    control_period : float
+    substeps : int
+    dtype : numpy dtype
+    kernel : {"stacked", "chunked"}
+    signals : ndarray, shape (3, B (N+1) + 1)
+        The caller's `(p, v, u)` of every vehicle (followers platoon by platoon, then the `B`
+        leaders, then one trailing zero): the plant keeps `p, v` in its first two rows (every
+        step updates them in place) and writes the leaders' `r` into the third.
+    lag : float or None
+        The actuators' initial time constant [s] (`None`: no actuator lag).
+    share_leader : bool
+        Read the leaders from one trajectory instead of integrating them (chunked kernel).
+    """
+
+    def __init__(
+        self,
+        plant: PlantParameters,
+        reference: Reference,
+        control_period: float,
+        substeps: int,
+        dtype: np.dtype,
+        kernel: str,
+        signals: np.ndarray,
+        lag: float | None,
+        share_leader: bool,
+    ):
+        b, nv = np.shape(plant.a1)
+        size = b * nv
+        self.batch_size, self.n_followers = b, nv - 1
+        self.reference = reference
+        self.integrator = RK4Integrator(
+            plant,
+            reference,
+            control_period,
+            substeps,
+            dtype,
+            kernel,
+            lag=lag,
+            state=signals[:2, :size],
+            integrate_leaders=not share_leader,
+        )
+        self._lead = signals[:, b * (nv - 1) : size]  # p, v, r of the leaders
+        self.leader: LeaderTrajectory | None = None
+        if share_leader:
+            self._new_trajectory()
+        if reference.is_constant:
+            self._lead[2] = reference.value
+
+    def _new_trajectory(self) -> None:
+        integ = self.integrator
+        self.leader = LeaderTrajectory(
+            integ.plant,
+            integ.reference,
+            integ.control_period,
+            integ.substeps,
+            integ.dtype,
+            with_forcing=integ._forcing is not None,
+        )
+
+    # -- episodes --------------------------------------------------------------------------------
+    def set_rows(self, index: np.ndarray, arrays: tuple[np.ndarray, ...]) -> None:
+        """New parameters `(a1, a2, b1, x0, coefficients)` for platoons `index` (checked
+        against the shared leader: a platoon with another leader is a `ValueError`)."""
+        integ = self.integrator
+        leader = self.leader
+        if leader is not None:
+            a1, a2, b1, x0, _ = arrays
+            given = (a1[:, 0], a2[:, 0], b1[:, 0], x0[:, 0, 0], x0[:, 0, 1])
+            if not all(
+                (np.asarray(x, dtype=integ.dtype) == k).all() for x, k in zip(given, leader.key)
+            ):
+                raise ValueError(
+                    "every platoon of this batch shares one leader trajectory (the scenario's "
+                    "leader); for platoons with other leaders make the engine with "
+                    "share_leader=False"
+                )
+        integ.set_rows(index, *arrays)
+        if leader is not None and leader.with_forcing != (integ._forcing is not None):
+            self._new_trajectory()  # the table of the other arithmetic (a cache)
+
+    def reset(self, index: np.ndarray | None = None) -> None:
+        """Platoons (all, or `index`) at their initial states and time 0."""
+        self.integrator.reset(index)
+        if not self.reference.is_constant:
+            self._lead[2] = self.reference(self.integrator.t)
+
+    # -- hot path --------------------------------------------------------------------------------
+    def step(self, u: np.ndarray) -> None:
+        """One control period with the followers' inputs `u` (B, N) held."""
+        integ = self.integrator
+        integ.step(u)
+        leader, lead = self.leader, self._lead
+        if leader is not None:  # leaders from their shared trajectory, by time since reset
+            steps = integ.steps
+            leader.ensure(int(steps.max()))
+            np.take(leader.p, steps, out=lead[0])
+            np.take(leader.v, steps, out=lead[1])
+        if not self.reference.is_constant:
+            lead[2] = self.reference(integ.t)
+
+    # -- read-outs -------------------------------------------------------------------------------
+    @property
+    def parameters(self) -> PlantParameters:
+        """The parameters of every platoon (the integrator's arrays, leader at index 0)."""
+        return self.integrator.plant
+
+    @property
+    def steps(self) -> np.ndarray:
+        """Control periods since each platoon's reset, (B,) (a view)."""
+        return self.integrator.steps
+
+    @property
+    def time(self) -> np.ndarray:
+        """Time since reset [s], (B,)."""
+        return self.integrator.t
+
+    @property
+    def lagged(self) -> bool:
+        return self.integrator._lag is not None
+
+    @property
+    def applied(self) -> np.ndarray:
+        """The inputs the actuators apply, `u_a` (B, N) (a view; lagged plants only)."""
+        return self.integrator.applied
+
+    @property
+    def inverse_lag(self) -> np.ndarray:
+        return self.integrator.inverse_lag
+
+    def set_time_constants(self, index: np.ndarray, tau: np.ndarray) -> None:
+        self.integrator.set_time_constants(index, tau)
+
+    @property
+    def state(self) -> np.ndarray:
+        """`[p, v]` of every vehicle, leader at index 0, (B, N+1, 2) (a copy)."""
+        return self.integrator.state

@@ -188,6 +188,17 @@ class PlatoonParallelEnv(ParallelEnv):
         self._renderer = None
 
     @property
+    def batched(self) -> PlatoonVectorEnv:
+        """The batched env of one platoon this env is a dict face of (`autoreset_mode`
+        `DISABLED`): a face that steps it (the residual env) owns this env's episodes."""
+        return self._core
+
+    def record_frame(self) -> None:
+        """Record the current state for rendering (for faces that step `batched`)."""
+        if self._renderer is not None:
+            self._renderer.record(self)
+
+    @property
     def max_cycles(self) -> int:
         """Steps per episode (truncation after this many)."""
         return self._core.max_cycles

@@ -21,6 +21,8 @@ Named scenarios (:func:`make_scenario`):
 ``random-delay``     ``random`` with each link's delay drawn per episode in 0..10 periods.
 ``paper-noise``      ``paper`` with measurement noise of std 0.05 m and 0.05 m/s.
 ``paper-lag``        ``paper`` with a first-order actuator lag of 0.1 s (Ploeg et al. 2011).
+``paper-quantized``  ``paper`` with received states rounded to 0.1 m and 0.05 m/s (a coarse
+                     link encoding).
 ``realistic``        ``random`` with 10 % losses, delays of 2..5 periods, noise of std 0.02,
                      and actuator lags drawn in [0.05, 0.2] s.
 ==================== ==========================================================================
@@ -35,26 +37,32 @@ from __future__ import annotations
 import dataclasses
 import functools
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
 from platoon_env.config import boolean, from_dict, integer, real
+from platoon_env.effects import (
+    EFFECTS,
+    ActuatorLag,
+    CommDelay,
+    CommLoss,
+    EffectSpec,
+    MeasurementNoise,
+    Quantization,
+    effect_specs,
+)
 from platoon_env.graph import TOPOLOGIES, CommunicationGraph, random_adjacency
 from platoon_env.parameters import PlantParameters
 from platoon_env.reference import Constant, Reference, make_reference
 from platoon_env.uncertainty import get_uncertainty_family
 
+E = TypeVar("E", bound=EffectSpec)
+
 MAX_FOLLOWERS = 512
 """Largest platoon a scenario may describe."""
 MAX_PARAMETER = 1e6
 """Largest magnitude of a plant parameter, initial state or uncertainty coefficient."""
-MAX_DELAY = 100
-"""Longest communication delay [control periods]."""
-MAX_NOISE = 10.0
-"""Largest measurement-noise standard deviation [m, m/s]."""
-MAX_LAG = 10.0
-"""Longest actuator time constant [s]."""
 
 
 @dataclass(frozen=True)
@@ -272,8 +280,6 @@ class ScenarioConfig:
         For named or drawn graphs: whether every follower-to-follower link carries ``u_j``
         (default True). Must stay ``None`` for a :class:`CommunicationGraph`, which carries its
         own per-link flags.
-    comm_loss_prob : float
-        Probability that a communicated input is lost, per link and control period.
     uncertainty : str
         Uncertainty family (:mod:`platoon_env.uncertainty`).
     coefficients : tuple of (c1, c2) or None
@@ -284,24 +290,12 @@ class ScenarioConfig:
     observation_slots : int or None
         Observation slots for follower neighbours; default: the graph's largest follower
         in-degree (or ``randomization.max_in_degree``).
-    comm_delay : int, (int, int) or matrix
-        Communication delay (SPEC section 6) in control periods: what a follower receives from
-        a neighbour (state, and input where communicated) is that many periods old. An int: every
-        link; ``(low, high)``: drawn per link and episode, uniformly in ``[low, high]``; an
-        ``(N+1, N+1)`` integer matrix (fixed vehicles only): ``[i, j]`` for the link ``j -> i``.
-        At most :data:`MAX_DELAY`; 0 (default): none. Before a link has carried ``k`` periods
-        of an episode, it delivers the initial state.
-    measurement_noise : float or (float, float)
-        Standard deviation ``(s_p [m], s_v [m/s])`` of additive Gaussian noise on the follower's
-        own measured state and, independently, on every state it receives, drawn per control
-        period; the true state drives the plant, the reward and the metrics. One number: both.
-        0 (default): none.
-    actuator_lag : float or (float, float)
-        First-order engine lag ``tau_i du_a/dt = u_i - u_a`` [s] between the command ``u_i``
-        and the input the plant sees, per follower: a number, or ``(low, high)`` drawn per
-        follower and episode. The observation's own input is then ``u_a``; communicated inputs
-        are the commands. 0 (default): none. The plant is then third order, outside the paper's
-        matching conditions.
+    effects : tuple of EffectSpec
+        Imperfections of the links and vehicles ([`platoon_env.effects`][platoon_env.effects]:
+        losses, delay, actuator lag, measurement noise, quantization), at most one of each
+        kind, kept in their fixed order of application; dicts `{"kind": keyword, ...}` are
+        accepted. Empty (default): the paper's idealized platoon. `make_scenario` and the envs
+        take each by its keyword (`comm_loss_prob=0.3`, `comm_delay=5`, ...).
     """
 
     name: str = "custom"
@@ -309,14 +303,11 @@ class ScenarioConfig:
     randomization: RandomizationConfig | None = None
     graph: str | CommunicationGraph = "chain"
     inputs_communicated: bool | None = None
-    comm_loss_prob: float = 0.0
     uncertainty: str = "sin_tanh"
     coefficients: tuple[tuple[float, float], ...] | None = None
     reference: Reference = field(default_factory=lambda: Constant(1.0))
     observation_slots: int | None = None
-    comm_delay: Any = 0
-    measurement_noise: Any = 0.0
-    actuator_lag: Any = 0.0
+    effects: tuple[EffectSpec, ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str):
@@ -342,8 +333,6 @@ class ScenarioConfig:
             )
         object.__setattr__(self, "reference", make_reference(self.reference))
         get_uncertainty_family(self.uncertainty)
-        loss = real("comm_loss_prob", self.comm_loss_prob, 0.0, 1.0)
-        object.__setattr__(self, "comm_loss_prob", loss)
         if self.inputs_communicated is not None:
             flag = boolean("inputs_communicated", self.inputs_communicated)
             object.__setattr__(self, "inputs_communicated", flag)
@@ -393,7 +382,7 @@ class ScenarioConfig:
             raise ValueError(
                 "coefficients are drawn in a randomized scenario; set randomization.coefficient"
             )
-        self._check_realism()
+        self._check_effects()
         slots = self.observation_slots
         if slots is not None:
             slots = integer("observation_slots", slots, 0, MAX_FOLLOWERS)
@@ -404,86 +393,37 @@ class ScenarioConfig:
                     f"follower in-degree {self._graph_in_degree()}"
                 )
 
-    def _check_realism(self) -> None:
-        delay = self.comm_delay
-        if (
-            isinstance(delay, (tuple, list))
-            and len(delay) == 2
-            and not hasattr(delay[0], "__len__")
-        ):
-            delay = _check_range("comm_delay", delay, whole=True)
-            if delay[1] > MAX_DELAY:
-                raise ValueError(
-                    f"comm_delay range must be in [0, {MAX_DELAY}] periods, got {delay}"
-                )
-        elif isinstance(delay, (list, tuple, np.ndarray)):
-            if self.vehicles is None:
-                raise ValueError(
-                    "a comm_delay matrix needs fixed vehicles (a (low, high) range "
-                    "draws delays in a randomized scenario)"
-                )
-            matrix = np.asarray(delay)
-            n = self.vehicles.n_followers + 1
-            if matrix.shape != (n, n) or matrix.dtype.kind not in "iu":
-                raise ValueError(
-                    f"a comm_delay matrix must be ({n}, {n}) integers, got {matrix.dtype} of "
-                    f"shape {matrix.shape}"
-                )
-            if matrix.min() < 0 or matrix.max() > MAX_DELAY:
-                raise ValueError(f"comm_delay entries must be in [0, {MAX_DELAY}] periods")
-            delay = tuple(tuple(int(k) for k in row) for row in matrix)
-        else:
-            delay = integer("comm_delay", delay, 0, MAX_DELAY)
-        object.__setattr__(self, "comm_delay", delay)
-        noise = self.measurement_noise
-        if isinstance(noise, (tuple, list)):
-            if len(noise) != 2:
-                raise ValueError(f"measurement_noise must be a number or (s_p, s_v), got {noise}")
-            noise = tuple(
-                real(f"measurement_noise[{k}]", s, 0.0, MAX_NOISE) for k, s in enumerate(noise)
-            )
-        else:
-            noise = real("measurement_noise", noise, 0.0, MAX_NOISE)
-            noise = (noise, noise)
-        object.__setattr__(self, "measurement_noise", noise)
-        lag = self.actuator_lag
-        if isinstance(lag, (tuple, list)):
-            lag = _check_range("actuator_lag", lag)
-            if not (0.0 < lag[0] and lag[1] <= MAX_LAG):
-                raise ValueError(f"actuator_lag range must be in (0, {MAX_LAG:g}] s, got {lag}")
-        else:
-            lag = real("actuator_lag", lag, 0.0, MAX_LAG)
-        object.__setattr__(self, "actuator_lag", lag)
+    def _check_effects(self) -> None:
+        effects = effect_specs(self.effects)
+        n = self.vehicles.n_followers if self.vehicles is not None else None
+        for spec in effects:
+            spec.check_scenario(n)
+        object.__setattr__(self, "effects", effects)
 
     # -- derived ---------------------------------------------------------------------------------
-    @property
-    def max_delay(self) -> int:
-        """The longest communication delay [control periods] the scenario can have."""
-        delay = self.comm_delay
-        if isinstance(delay, int):
-            return delay
-        if len(delay) == 2 and isinstance(delay[0], int):
-            return delay[1]
-        return max(max(row) for row in delay)
+    def effect(self, kind: type[E]) -> E | None:
+        """The scenario's effect of a kind (e.g. `scenario.effect(CommDelay)`), or `None`."""
+        for spec in self.effects:
+            if type(spec) is kind:
+                return spec
+        return None
+
+    def effect_keywords(self) -> dict[str, Any]:
+        """The effects as `{keyword: value}`, the keywords `make_scenario` takes (e.g.
+        `{"comm_delay": (2, 5), "actuator_lag": 0.1}`); effects that are off are absent."""
+        return {type(spec).keyword: spec.keyword_value() for spec in self.effects}
 
     @property
-    def has_noise(self) -> bool:
-        return self.measurement_noise != (0.0, 0.0)
-
-    @property
-    def has_lag(self) -> bool:
-        return self.actuator_lag != 0.0
-
-    @property
-    def min_lag(self) -> float:
-        """The shortest actuator time constant [s] the scenario can draw (0: no lag)."""
-        lag = self.actuator_lag
-        return lag[0] if isinstance(lag, tuple) else lag
+    def comm_loss_prob(self) -> float:
+        """The probability that a communicated input is lost (0 without a `CommLoss`)."""
+        loss = self.effect(CommLoss)
+        return 0.0 if loss is None else loss.probability
 
     @property
     def realistic(self) -> bool:
-        """Whether any effect of SPEC section 6 (delay, noise, lag) is on."""
-        return self.max_delay > 0 or self.has_noise or self.has_lag
+        """Whether an effect beyond the paper's communication losses is on (delay, lag, noise,
+        quantization)."""
+        return any(type(spec) is not CommLoss for spec in self.effects)
 
     @property
     def randomized(self) -> bool:
@@ -659,7 +599,7 @@ def _cached_draws(scenario: ScenarioConfig) -> PlatoonDraws:
 SCENARIOS: dict[str, ScenarioConfig] = {
     "paper": ScenarioConfig(name="paper"),
     "paper-estimation": ScenarioConfig(name="paper-estimation", inputs_communicated=False),
-    "paper-comm-loss": ScenarioConfig(name="paper-comm-loss", comm_loss_prob=0.3),
+    "paper-comm-loss": ScenarioConfig(name="paper-comm-loss", effects=(CommLoss(0.3),)),
     "paper-dag": ScenarioConfig(name="paper-dag", graph="dag"),
     "random": ScenarioConfig(
         name="random", vehicles=None, randomization=RandomizationConfig(), graph="random"
@@ -672,25 +612,28 @@ SCENARIOS: dict[str, ScenarioConfig] = {
     ),
     # Beyond the paper's idealizations (SPEC section 6): values from the CACC literature, set
     # before the baseline was measured on them.
-    "paper-delay": ScenarioConfig(name="paper-delay", comm_delay=5),
+    "paper-delay": ScenarioConfig(name="paper-delay", effects=(CommDelay(5),)),
     "random-delay": ScenarioConfig(
         name="random-delay",
         vehicles=None,
         randomization=RandomizationConfig(),
         graph="random",
-        comm_delay=(0, 10),
+        effects=(CommDelay((0, 10)),),
     ),
-    "paper-noise": ScenarioConfig(name="paper-noise", measurement_noise=(0.05, 0.05)),
-    "paper-lag": ScenarioConfig(name="paper-lag", actuator_lag=0.1),
+    "paper-noise": ScenarioConfig(name="paper-noise", effects=(MeasurementNoise(0.05, 0.05),)),
+    "paper-lag": ScenarioConfig(name="paper-lag", effects=(ActuatorLag(0.1),)),
+    "paper-quantized": ScenarioConfig(name="paper-quantized", effects=(Quantization(0.1, 0.05),)),
     "realistic": ScenarioConfig(
         name="realistic",
         vehicles=None,
         randomization=RandomizationConfig(),
         graph="random",
-        comm_loss_prob=0.1,
-        comm_delay=(2, 5),
-        measurement_noise=(0.02, 0.02),
-        actuator_lag=(0.05, 0.2),
+        effects=(
+            CommLoss(0.1),
+            CommDelay((2, 5)),
+            ActuatorLag((0.05, 0.2)),
+            MeasurementNoise(0.02, 0.02),
+        ),
     ),
 }
 
@@ -704,6 +647,7 @@ def make_scenario(
     ``topologies=("chain",)``) are applied to ``randomization``. Unknown names or keys are a
     ``ValueError`` that lists the valid ones.
     """
+    effect_changes = {k: overrides.pop(k) for k in list(overrides) if k in EFFECTS}
     if isinstance(spec, ScenarioConfig):
         base = spec
     elif isinstance(spec, str):
@@ -714,10 +658,20 @@ def make_scenario(
         # {"scenario": "paper", **overrides}, or the fields of a ScenarioConfig.
         fields_ = dict(spec)
         if "scenario" in fields_:
-            return make_scenario(fields_.pop("scenario"), **fields_, **overrides)
-        return make_scenario(from_dict(ScenarioConfig, fields_), **overrides)
+            return make_scenario(fields_.pop("scenario"), **fields_, **overrides, **effect_changes)
+        effect_changes.update({k: fields_.pop(k) for k in list(fields_) if k in EFFECTS})
+        return make_scenario(from_dict(ScenarioConfig, fields_), **overrides, **effect_changes)
     else:
         raise ValueError(f"cannot make a scenario from {spec!r}")
+    if effect_changes:
+        effects = {type(e).keyword: e for e in effect_specs(overrides.pop("effects", base.effects))}
+        for keyword, value in effect_changes.items():
+            made = EFFECTS[keyword].from_keyword(value)
+            if made is None:
+                effects.pop(keyword, None)
+            else:
+                effects[keyword] = made
+        overrides["effects"] = tuple(effects.values())
     if not overrides:
         return base
     own = {f.name for f in dataclasses.fields(ScenarioConfig)}
@@ -727,8 +681,8 @@ def make_scenario(
     unknown = sorted(set(overrides) - own - rand_keys)
     if unknown:
         raise ValueError(
-            f"unknown scenario key(s) {unknown}; valid keys: {sorted(own)} and, for randomized "
-            f"scenarios, {sorted(rand_keys)}"
+            f"unknown scenario key(s) {unknown}; valid keys: {sorted(own)}, the effects "
+            f"{list(EFFECTS)} and, for randomized scenarios, {sorted(rand_keys)}"
         )
     if rand_changes:
         if base.randomization is None:

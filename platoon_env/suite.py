@@ -27,7 +27,8 @@ import sys
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from platoon_env.scenarios import ScenarioConfig
+from platoon_env.observations import ObservationLayout
+from platoon_env.scenarios import SCENARIOS, ScenarioConfig
 from platoon_env.vector_env import split_env_kwargs
 
 EVAL_SEED_BASE = 2**31
@@ -154,7 +155,8 @@ class Suite:
             f"{self.name}: {len(self.tasks)} tasks x {len(self.eval_seeds)} evaluation seeds "
             f"({self.eval_seeds[0]}..{self.eval_seeds[-1]}), {self.horizon:g} s episodes, "
             f"{self.observation_slots} neighbour slots (observation size "
-            f"{9 + 5 * self.observation_slots}), divergence bound {self.divergence_bound:g}, "
+            f"{ObservationLayout(self.observation_slots).size}), divergence bound "
+            f"{self.divergence_bound:g}, "
             f"scores capped at {self.score_cap:g}, sha256 {self.content_hash()[:16]}",
             "",
             f"{'task':22s} {'kind':16s} description",
@@ -167,13 +169,8 @@ class Suite:
         return "\n".join(lines)
 
 
-REALISTIC_EFFECTS: dict[str, Any] = {
-    "comm_loss_prob": 0.1,
-    "comm_delay": (2, 5),
-    "measurement_noise": (0.02, 0.02),
-    "actuator_lag": (0.05, 0.2),
-}
-"""The effects of the ``realistic`` scenario, as overrides of ``random`` (a training share)."""
+REALISTIC_EFFECTS: dict[str, Any] = SCENARIOS["realistic"].effect_keywords()
+"""The effects of the `realistic` scenario, as overrides of `random` (a training share)."""
 
 
 def _random_training() -> tuple[Task, ...]:

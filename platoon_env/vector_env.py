@@ -475,29 +475,25 @@ class PlatoonVectorEnv:
         engine = self._engine
         keys = np.empty(index.size, dtype=np.uint64)
         key = _loss_key_raw if _raw_keys_match() else _loss_key
-        realism = engine.realism_arrays(index.size) if self.scenario.realistic else None
+        draws = engine.effect_buffers(index.size)
+        platoons = None
         if self.scenario.randomized:
-            draws = engine.draws
-            arrays = draws.arrays(index.size)
+            arrays = engine.draws.arrays(index.size)
             graphs, sizes = [], []
             for j, k in enumerate(index.tolist()):
                 rng = self._rngs[k]
                 keys[j] = key(rng)
-                n, graph = draws.draw(rng, j, arrays)
+                n, graph = engine.draws.draw(rng, j, arrays)
                 sizes.append(n)
                 graphs.append(graph)
-                if realism is not None:
-                    engine.draw_realism(rng, j, realism, n)
-            engine.load(index, arrays, graphs, sizes, keys)
+                engine.draw_effects(rng, j, draws, n)
+            platoons = (arrays, graphs, sizes)
         else:
             n = self.n_agents
             for j, k in enumerate(index.tolist()):
                 keys[j] = key(self._rngs[k])
-                if realism is not None:
-                    engine.draw_realism(self._rngs[k], j, realism, n)
-            engine.reset(index, keys)
-        if realism is not None:
-            engine.load_realism(index, realism)
+                engine.draw_effects(self._rngs[k], j, draws, n)
+        engine.start(index, keys, draws, platoons)
         self._cycles[index] = 0
         self._ended[index] = False
 
@@ -540,21 +536,26 @@ class PlatoonVectorEnv:
         return self._checked_inputs(a.reshape(b, n))
 
     def _transition(
-        self, u: np.ndarray, pending: np.ndarray | None = None
+        self, u: np.ndarray, pending: np.ndarray | None = None, held: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """One decision period of every platoon with inputs ``u`` (B, N): the MDP's transition.
 
-        ``pending`` (NEXT_STEP): platoons that ended at the previous step, reset here. Returns
-        ``obs`` (B, N, obs_dim), ``reward`` (B, N), ``terminated`` and ``truncated`` (B,): a
-        terminal step's reward is finite (floored) and its observation within bounds.
+        ``pending`` (NEXT_STEP): platoons that ended at the previous step, reset here; ``held``
+        (DISABLED): ended platoons that wait (their outputs are zero). Returns ``obs`` (B, N,
+        obs_dim), ``reward`` (B, N), ``terminated`` and ``truncated`` (B,): a terminal step's
+        reward is finite (floored) and its observation within bounds.
         """
         engine = self._engine
-        if pending is None:
+        if pending is None and held is None:
             reward, terminated = engine.advance(u)
         else:
             with np.errstate(all="ignore"):  # ended platoons may hold inf/NaN: stepped, dropped
                 reward, terminated = engine.advance(u)
         cycles = self._cycles
+        if held is not None:
+            cycles[held] -= 1  # a held platoon's episode does not go on
+            terminated &= ~held
+            reward[held] = 0.0
         np.add(cycles, self._ones, out=cycles)
         truncated = np.greater_equal(cycles, self._horizon)
         any_terminated = engine.any_diverged
@@ -573,6 +574,9 @@ class PlatoonVectorEnv:
             rows = np.flatnonzero(terminated)
             reward[rows] = self._terminal_reward(rows, reward[rows])
             obs[rows] = engine.clip_observation(obs[rows])
+        if held is not None:
+            obs[held] = 0.0
+            truncated &= ~held
         if self.variable_size:  # the padding of smaller platoons: zero, not -0.0
             np.copyto(reward, 0.0, where=~engine.active)
         return obs, reward, terminated, truncated
@@ -593,9 +597,18 @@ class PlatoonVectorEnv:
         return floored
 
     def step(
-        self, actions: np.ndarray
+        self, actions: np.ndarray, *, hold: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """Apply actions (B, N, 1) in [-1, 1] for one decision period.
+
+        Parameters
+        ----------
+        actions : array, shape (B, N, 1) or (B, N)
+        hold : bool array (B,) or None
+            With `autoreset_mode` `DISABLED`: ended platoons that wait for their reset while
+            the others step (a `ValueError` for a platoon that has not ended). Their entries
+            of the returned arrays are zero (no termination or truncation) and
+            `infos["held"]` marks them; their episode is over, so nothing of it changes.
 
         Returns
         -------
@@ -614,13 +627,19 @@ class PlatoonVectorEnv:
         u = self._inputs(actions)
         mode = self.autoreset_mode
         pending = self._ended if mode is AutoresetMode.NEXT_STEP and self._ended.any() else None
+        held = None
+        if hold is not None:
+            held = self._held_platoons(hold)
         if mode is AutoresetMode.DISABLED and self._ended.any():
-            raise ResetNeeded(
-                f"platoon(s) {np.flatnonzero(self._ended).tolist()} ended; with autoreset_mode "
-                "DISABLED reset them first: env.reset(options={'reset_mask': mask})"
-            )
+            waiting = self._ended if held is None else self._ended & ~held
+            if waiting.any():
+                raise ResetNeeded(
+                    f"platoon(s) {np.flatnonzero(waiting).tolist()} ended; with autoreset_mode "
+                    "DISABLED reset them first (env.reset(options={'reset_mask': mask})) or "
+                    "hold them (env.step(actions, hold=mask))"
+                )
         reset_mask = None if pending is None else pending.copy()
-        obs, reward, terminated, truncated = self._transition(u, pending)
+        obs, reward, terminated, truncated = self._transition(u, pending, held)
         engine = self._engine
         ended = (terminated | truncated) if (terminated.any() or truncated.any()) else None
         infos: dict[str, Any] = {"applied_input": u}
@@ -643,12 +662,33 @@ class PlatoonVectorEnv:
         elif ended is not None:
             self._ended |= ended
         infos["tracking_error"] = engine.tracking_error()
+        if held is not None:
+            infos["tracking_error"][held] = 0.0
+            infos["held"] = held
         infos["reset_mask"] = (
             np.zeros(self.num_envs, dtype=bool) if reset_mask is None else reset_mask
         )
         if self.variable_size:
             infos["active"] = engine.active.copy()
         return obs, reward, terminated, truncated, infos
+
+    def _held_platoons(self, hold: Any) -> np.ndarray | None:
+        """The checked `hold` mask of `step` (None when it holds nothing)."""
+        hold = np.asarray(hold)
+        if hold.shape != (self.num_envs,) or hold.dtype != np.bool_:
+            raise ValueError(
+                f"hold must be a bool array of shape ({self.num_envs},), got {hold.dtype} "
+                f"{hold.shape}"
+            )
+        if not hold.any():
+            return None
+        if self.autoreset_mode is not AutoresetMode.DISABLED or (hold & ~self._ended).any():
+            raise ValueError(
+                "hold is for ended platoons that wait for their reset (autoreset_mode "
+                f"DISABLED); platoon(s) {np.flatnonzero(hold & ~self._ended).tolist()} have "
+                "not ended"
+            )
+        return hold.copy()
 
     def _final_buffer(self, name: str, shape: tuple, dtype: Any, index: np.ndarray) -> np.ndarray:
         """A zero array for ``infos["final_obs"]`` / ``final_info``, rows ``index`` to be filled.
@@ -736,7 +776,7 @@ class PlatoonVectorEnv:
     def plant(self) -> PlantParameters:
         """True plants of the current episodes (leader at index 0), shapes (B, N+1) (a copy;
         the padding of smaller platoons included)."""
-        plant = self._engine.integrator.plant
+        plant = self._engine.plant.parameters
         return PlantParameters(
             *(np.array(getattr(plant, k), dtype=np.float64) for k in ("a1", "a2", "b1", "x0")),
             family=plant.family,

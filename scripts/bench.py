@@ -329,7 +329,7 @@ def realism_variants() -> dict[str, dict[str, Any]]:
     """Scenario overrides of the realism comparison: none, all three effects at the values of
     the ``realistic`` scenario, and each alone."""
     realistic = make_scenario("realistic")
-    effects = {name: getattr(realistic, name) for name in REALISM}
+    effects = {name: realistic.effect_keywords()[name] for name in REALISM}
     variants: dict[str, dict[str, Any]] = {"none": {}, "all three": effects}
     variants |= {name: {name: value} for name, value in effects.items()}
     return variants

@@ -44,7 +44,7 @@ import numpy as np
 
 from baselines.rl.env_options import EnvOptions, env_kwargs
 from platoon_env.env import PlatoonParallelEnv
-from platoon_env.observations import OWN, SLOT
+from platoon_env.observations import ObservationLayout
 from platoon_env.recording import Trajectory, record_episode
 
 DEFAULT_POLICIES = (
@@ -160,8 +160,11 @@ def run_cell(
         # An agent trained with more neighbour slots (e.g. on `random`, two) sees a scenario
         # with fewer through empty slots (weight 0), exactly as in its training graphs; the
         # physics and seeds are the same. Fewer slots than the graph needs: not applicable.
-        slots = (wanted - OWN) // SLOT
-        if slots < env.scenario.neighbor_slots or OWN + SLOT * slots != wanted:
+        try:
+            slots = ObservationLayout.for_size(wanted).slots
+        except ValueError:
+            slots = -1
+        if slots < env.scenario.neighbor_slots:
             cell.skipped = "n/a (observation layout)"
             return cell
         env = PlatoonParallelEnv(**env_kwargs(env_options, observation_slots=slots))

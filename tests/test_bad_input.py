@@ -18,6 +18,7 @@ from gymnasium.error import ResetNeeded
 
 from platoon_env import EnvConfig, platoon_v0
 from platoon_env.config import from_dict
+from platoon_env.effects import CommDelay, CommLoss
 from platoon_env.graph import CommunicationGraph
 from platoon_env.parameters import PlantParameters
 from platoon_env.reference import (
@@ -344,11 +345,15 @@ def test_env_config_horizon_shorter_than_a_decision():
     [
         ({"vehicles": None}, r"exactly one of vehicles \(fixed\) or randomization"),
         ({"randomization": RandomizationConfig()}, r"exactly one of vehicles"),
-        ({"comm_loss_prob": -0.1}, r"comm_loss_prob must be in \[0, 1\]"),
-        ({"comm_loss_prob": 1.5}, r"comm_loss_prob must be in \[0, 1\]"),
-        ({"comm_loss_prob": math.nan}, r"comm_loss_prob must be finite"),
-        ({"comm_loss_prob": "0.3"}, r"comm_loss_prob must be a real number, got '0.3'"),
-        ({"comm_loss_prob": True}, r"comm_loss_prob must be a real number, got True"),
+        ({"effects": "comm_loss"}, r"effects must be a sequence of effect specs"),
+        ({"effects": ({"kind": "jitter"},)}, r"unknown effect kind 'jitter'; choose one of"),
+        ({"effects": ({"kind": "comm_delay", "steps": 2},)}, r"bad fields for effect"),
+        ({"effects": (0.3,)}, r"an effect must be an effect spec or a dict"),
+        (
+            {"effects": (CommLoss(0.1), CommLoss(0.2))},
+            r"effects repeat a kind: \['comm_loss_prob'\]",
+        ),
+        ({"effects": (CommDelay(np.zeros((3, 3), int)),)}, r"comm_delay matrix must be \(7, 7\)"),
         ({"inputs_communicated": "false"}, r"inputs_communicated must be True or False"),
         ({"inputs_communicated": "no"}, r"inputs_communicated must be True or False"),
         ({"inputs_communicated": 0}, r"inputs_communicated must be True or False"),
@@ -378,6 +383,23 @@ def test_env_config_horizon_shorter_than_a_decision():
 def test_scenario_config_invalid(kwargs, message):
     with pytest.raises((ValueError, TypeError), match=message):
         ScenarioConfig(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"comm_loss_prob": -0.1}, r"comm_loss_prob must be in \[0, 1\]"),
+        ({"comm_loss_prob": 1.5}, r"comm_loss_prob must be in \[0, 1\]"),
+        ({"comm_loss_prob": math.nan}, r"comm_loss_prob must be finite"),
+        ({"comm_loss_prob": "0.3"}, r"comm_loss_prob must be a real number, got '0.3'"),
+        ({"comm_loss_prob": True}, r"comm_loss_prob must be a real number, got True"),
+        ({"quantization": -0.1}, r"quantization must be in \[0, 1000\]"),
+        ({"quantization": (0.1, 0.2, 0.3)}, r"quantization must be a number or \(q_p, q_v\)"),
+    ],
+)
+def test_effect_keywords_invalid(kwargs, message):
+    with pytest.raises((ValueError, TypeError), match=message):
+        make_scenario("paper", **kwargs)
 
 
 def test_scenario_overrides_invalid():

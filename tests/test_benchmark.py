@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from platoon_env.observations import ObservationLayout
 from platoon_env.recording import record_batch
 from platoon_env.scoring import normalized_score
 from platoon_env.suite import EVAL_SEED_BASE, SUITES, check_training_seed, get_suite
@@ -55,7 +56,7 @@ def test_every_task_presents_the_same_observation_layout():
     for task in suite.task_names:
         env = PlatoonVectorEnv(1, **suite.env_kwargs(task))
         shapes.add(env.single_observation_space.shape[1:])  # (followers, per-agent size)
-    assert shapes == {(9 + 5 * suite.observation_slots,)}
+    assert shapes == {(ObservationLayout(suite.observation_slots).size,)}
 
 
 def test_the_realistic_training_share_is_the_realistic_scenario_physics():
@@ -64,8 +65,7 @@ def test_the_realistic_training_share_is_the_realistic_scenario_physics():
     suite = get_suite()
     share = suite.scenario(next(t for t in suite.training if t.name == "random-realistic"))
     task = suite.scenario("realistic")
-    for field in ("comm_loss_prob", "comm_delay", "measurement_noise", "actuator_lag"):
-        assert getattr(share, field) == getattr(task, field), field
+    assert share.effects == task.effects and len(share.effects) == 4
 
 
 def test_normalized_score_rules():

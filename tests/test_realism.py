@@ -21,7 +21,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from platoon_env import platoon_v0
-from platoon_env.observations import OWN, SLOT_INPUT, SLOT_P, SLOT_V
+from platoon_env.observations import ObservationLayout
 from platoon_env.vector_env import PlatoonVectorEnv
 
 with warnings.catch_warnings():
@@ -29,6 +29,9 @@ with warnings.catch_warnings():
     import pettingzoo.test as pzt
 
 REALISM = ["paper-delay", "random-delay", "paper-noise", "paper-lag", "realistic"]
+
+
+_LAYOUT1 = ObservationLayout(1)  # the chain's observation: one neighbour slot
 
 
 def _actions(rng, agents, scale=0.3):
@@ -57,7 +60,7 @@ def test_effects_at_zero_are_the_env_as_it_was(scenario, same):
     zero = {"comm_delay": 0, "measurement_noise": 0.0, "actuator_lag": 0.0}
     plain = platoon_v0.parallel_env(scenario=scenario)
     zeroed = platoon_v0.parallel_env(scenario=scenario, **zero)
-    assert not zeroed.scenario.realistic and not zeroed._engine._effects
+    assert not zeroed.scenario.realistic and zeroed.scenario.effects == plain.scenario.effects
     same(_run(plain, 4, 150), _run(zeroed, 4, 150))
     venv, vzero = (PlatoonVectorEnv(3, scenario=scenario, **kw) for kw in ({}, zero))
     same(venv.reset(seed=1), vzero.reset(seed=1))
@@ -98,10 +101,10 @@ def test_delayed_link_delivers_the_senders_value_k_periods_earlier(k):
         states.append(env.vehicle_states().copy())
         inputs.append(np.array([infos[a]["applied_input"] for a in env.agents]))
         for i in range(2, 7):  # follower i hears i - 1 (the chain), in slot 0
-            seen = obs[f"follower_{i}"][OWN + SLOT_P : OWN + SLOT_V + 1]
+            seen = obs[f"follower_{i}"][_LAYOUT1.slot_index(0, "neighbor_state")]
             sent = states[max(0, t + 1 - k)][i - 1]
             assert np.array_equal(seen, sent.astype(np.float32)), (t, i)
-            u = obs[f"follower_{i}"][OWN + SLOT_INPUT]
+            u = obs[f"follower_{i}"][_LAYOUT1.slot_index(0, "neighbor_input")][0]
             assert u == np.float32(inputs[max(0, t + 1 - k)][i - 2]), (t, i)
         leader = obs["follower_1"][6:9]  # the leader's state and r over the leader link
         assert np.array_equal(leader[:2], states[max(0, t + 1 - k)][0].astype(np.float32))
@@ -110,14 +113,15 @@ def test_delayed_link_delivers_the_senders_value_k_periods_earlier(k):
 def test_per_link_delays_are_drawn_per_link_and_episode():
     env = PlatoonVectorEnv(4, scenario="random-delay")
     env.reset(seed=0)
-    engine = env._engine
-    used = engine._weight > 0
-    delays = engine._delay[used]
+    channel = env._engine.channel
+    (delay,) = channel.effects  # the DelayRuntime of the scenario's CommDelay
+    used = channel.weight > 0
+    delays = delay.delay[used]
     assert delays.min() >= 0 and delays.max() <= 10 and len(np.unique(delays)) > 3
-    assert (engine._delay[~used] == 0).all()
-    first = engine._delay.copy()
+    assert (delay.delay[~used] == 0).all()
+    first = delay.delay.copy()
     env.reset()
-    assert not np.array_equal(first, engine._delay)  # drawn again for the next episode
+    assert not np.array_equal(first, delay.delay)  # drawn again for the next episode
 
 
 def test_a_delay_matrix_sets_each_link():
@@ -131,7 +135,7 @@ def test_a_delay_matrix_sets_each_link():
         obs, *_ = env.step(_actions(rng, env.agents))
         states.append(env.vehicle_states().copy())
         for i, lag in ((3, 4), (4, 0), (2, 0)):
-            seen = obs[f"follower_{i}"][OWN + SLOT_P : OWN + SLOT_V + 1]
+            seen = obs[f"follower_{i}"][_LAYOUT1.slot_index(0, "neighbor_state")]
             assert np.array_equal(seen, states[max(0, t + 1 - lag)][i - 1].astype(np.float32))
 
 
@@ -148,7 +152,9 @@ def test_noise_is_gaussian_with_the_given_deviations_and_reproducible():
             for i in range(1, 7):
                 errors_own.append(obs[f"follower_{i}"][0:2] - x[i])
                 if i > 1:
-                    errors_nb.append(obs[f"follower_{i}"][OWN + 1 : OWN + 3] - x[i - 1])
+                    errors_nb.append(
+                        obs[f"follower_{i}"][_LAYOUT1.slot_index(0, "neighbor_state")] - x[i - 1]
+                    )
             obs, *_ = env.step(_actions(rng, env.agents, 0.05))
     for errors in (np.array(errors_own), np.array(errors_nb)):
         n = len(errors)
@@ -196,18 +202,18 @@ def test_actuator_lag_matches_solve_ivp_of_the_augmented_plant():
     rng = np.random.default_rng(0)
     worst = 0.0
     for k in range(100):
-        y0 = np.concatenate([env.vehicle_states().ravel(), env._engine.integrator.applied[0]])
+        y0 = np.concatenate([env.vehicle_states().ravel(), env._engine.plant.applied[0]])
         actions = _actions(rng, env.agents, 0.2)
         _, _, _, _, infos = env.step(actions)
         u = np.array([infos[a]["applied_input"] for a in env.agents])
         sol = solve_ivp(
             rhs, (k * dt, (k + 1) * dt), y0, method="DOP853", rtol=1e-11, atol=1e-12, args=(u,)
         )
-        mine = np.concatenate([env.vehicle_states().ravel(), env._engine.integrator.applied[0]])
+        mine = np.concatenate([env.vehicle_states().ravel(), env._engine.plant.applied[0]])
         worst = max(worst, float(np.abs(mine - sol.y[:, -1]).max()))
     assert worst < 1e-6, worst
     obs, *_ = env.step(dict.fromkeys(env.agents, np.ones(1, np.float32)))
-    assert obs["follower_1"][2] == np.float32(env._engine.integrator.applied[0, 0])  # u_a seen
+    assert obs["follower_1"][2] == np.float32(env._engine.plant.applied[0, 0])  # u_a seen
 
 
 def test_short_lags_approach_the_lag_free_plant():

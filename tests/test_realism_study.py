@@ -4,7 +4,6 @@ against a direct run of the env, and the effect options it passes being the env'
 from __future__ import annotations
 
 import csv
-import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -14,9 +13,9 @@ import pytest
 
 from baselines import make_policy
 from platoon_env import platoon_v0
+from platoon_env.effects import EFFECTS
 from platoon_env.metrics import final_error
 from platoon_env.recording import record_batch
-from platoon_env.scenarios import ScenarioConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 SEEDS, HORIZON = 2, 6.0
@@ -66,7 +65,7 @@ def test_writes_every_output_with_one_row_per_cell(study):
 
 def test_effect_options_are_the_envs_and_take_effect(study):
     _, table, _, _ = study
-    fields = {f.name for f in dataclasses.fields(ScenarioConfig)}
+    fields = set(EFFECTS)
     for effect, level in LEVELS.items():
         row = _row(table, effect, "mrac", "paper")
         option = row["option"]
@@ -74,7 +73,7 @@ def test_effect_options_are_the_envs_and_take_effect(study):
         value = int(level) if effect == "delay" else level  # comm_delay takes whole periods
         env = platoon_v0.parallel_env(scenario="paper", **{option: value})
         expected = (level, level) if effect == "noise" else value  # one std sets both
-        assert getattr(env.scenario, option) == expected and env.scenario.realistic
+        assert env.scenario.effect_keywords()[option] == expected and env.scenario.realistic
         assert float(row["final_error_median"]) != float(
             _row(table, "none", "mrac", "paper")["final_error_median"]
         ), effect  # the effect changed the run

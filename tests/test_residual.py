@@ -104,15 +104,18 @@ def test_residual_vec_env_runs_mrac_inside():
         np.testing.assert_allclose(total[6 * b : 6 * b + 6], mrac.rewards[0].sum(axis=0), rtol=1e-5)
 
 
-def test_batched_residual_matches_parallel_residual_across_resets():
-    """Both front ends agree episode by episode (base reseeded per episode, see base_seed)."""
+@pytest.mark.parametrize("horizon", [0.12, 0.13])
+def test_batched_residual_matches_parallel_residual_across_resets(horizon):
+    """Platoon b of the batched env is, bitwise, the single-platoon env seeded with 9 + b,
+    episode by episode (base reseeded per episode, see base_seed), also when an episode ends
+    inside a decision (horizon 0.13 s: 13 periods, decisions of 3): that platoon waits for the
+    decision boundary, as alone."""
     from baselines.rl.residual import ResidualVectorEnv
     from platoon_env.vector_env import PlatoonVectorEnv
 
-    k, horizon = 3, 0.12  # 4 decisions per episode
-    batched = ResidualVectorEnv(
-        PlatoonVectorEnv(2, scenario="random", horizon=horizon), MRACPolicy(), k, 8.0
-    )
+    k = 3
+    inner = PlatoonVectorEnv(2, scenario="random", horizon=horizon, autoreset_mode="Disabled")
+    batched = ResidualVectorEnv(inner, MRACPolicy(), k, 8.0)
     singles = [
         ResidualParallelEnv(
             PlatoonParallelEnv(scenario="random", horizon=horizon), MRACPolicy(), k, 8.0
@@ -130,7 +133,7 @@ def test_batched_residual_matches_parallel_residual_across_resets():
         for b, env in enumerate(singles):
             agents = env.agents
             ref[b], r, te, tr, _ = env.step({a: actions[b, i] for i, a in enumerate(agents)})
-            np.testing.assert_allclose(rewards[b], list(r.values()), rtol=1e-12)
+            np.testing.assert_array_equal(rewards[b], list(r.values()))
             assert trunc[b] == tr[agents[0]] and term[b] == te[agents[0]]
             if not env.agents:
                 np.testing.assert_array_equal(

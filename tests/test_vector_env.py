@@ -181,10 +181,12 @@ def test_divergence_to_overflow_keeps_rewards_finite_and_obs_in_space():
 
 
 # -- the engine ------------------------------------------------------------------------------
-def _engines(sc, cfg, instances, keys, dtype):
+def _engines(sc, cfg, instances, keys, dtype, share_leader=None):
     """One engine of every platoon in the large-batch forms, and one small engine per
     platoon (the ParallelEnv's forms)."""
-    wide = PlatoonEngine(sc, cfg, len(instances), dtype, kernel="chunked")
+    wide = PlatoonEngine(
+        sc, cfg, len(instances), dtype, kernel="chunked", share_leader=share_leader
+    )
     wide.load_instances(
         np.arange(len(instances)), [i.plant for i in instances], [i.graph for i in instances], keys
     )
@@ -231,7 +233,7 @@ def test_large_batch_forms_equal_small_batch_forms(scenario, changes, config, dt
     instances = [sc.sample(rng) for _ in range(5)]
     keys = rng.integers(0, 2**63, dtype=np.uint64, size=5)
     wide, singles = _engines(sc, cfg, instances, keys, dtype)
-    assert wide.integrator.kernel == "chunked" and not wide.small_batch
+    assert wide.plant.integrator.kernel == "chunked" and not wide.small_batch
     for t in range(60):
         u = (rng.uniform(-1, 1, size=(5, wide.n_followers)) * 10).astype(dtype)
         u *= wide.active  # the padding of a smaller platoon stays at rest
@@ -263,29 +265,36 @@ def _with(instance, leader_x0=None, graph=None):
 
 def test_large_batch_forms_mixed_leaders_and_weighted_graphs():
     """Platoons with different leaders (no shared leader trajectory), a weighted graph (no
-    unit-weight shortcut), and a load that brings a different leader into a batch that had a
-    shared one: still bitwise equal to the small-batch forms."""
+    unit-weight shortcut), and a load that brings a different leader into the batch: still
+    bitwise equal to the small-batch forms. An engine that shares one leader trajectory
+    refuses a platoon of another leader."""
     sc = make_scenario("paper-dag")
     cfg = EnvConfig()
     base = sc.sample(np.random.default_rng(0))
     a = np.array(base.graph.adjacency)
     a[a > 0] = np.linspace(0.5, 2.0, np.count_nonzero(a))
     weighted = CommunicationGraph(a, base.graph.communicated)
-    for first in (
-        [base, _with(base, leader_x0=(0.5, 0.0)), _with(base, graph=weighted)],
-        [base, base, base],
+    fresh = _with(base, leader_x0=(-1.0, 2.0), graph=weighted)
+    keys = np.arange(3, dtype=np.uint64)
+    for first, share in (
+        ([base, _with(base, leader_x0=(0.5, 0.0)), _with(base, graph=weighted)], False),
+        ([base, base, base], None),
     ):
-        keys = np.arange(3, dtype=np.uint64)
-        wide, singles = _engines(sc, cfg, list(first), keys, np.float64)
-        shared = first[1] is base
-        assert (wide._leader is not None) == shared and wide._all_unit == shared  # the paths
+        wide, singles = _engines(sc, cfg, list(first), keys, np.float64, share_leader=share)
+        assert wide.share_leader == (share is None)
+        assert wide.channel.all_unit == (share is None)  # the paths
         rng = np.random.default_rng(1)
         for t in range(40):
-            if t == 20:
-                fresh = _with(base, leader_x0=(-1.0, 2.0), graph=weighted)
+            if t == 20 and wide.share_leader:
+                with pytest.raises(ValueError, match="share_leader=False"):
+                    wide.load_instances(np.array([0]), [fresh.plant], [fresh.graph], keys[[0]])
+                wide.load_instances(np.array([0]), [base.plant], [weighted], keys[[0]])
+                assert not wide.channel.all_unit
+                one = _with(base, graph=weighted)
+                singles[0] = _engines(sc, cfg, [one], keys[[0]], np.float64)[1][0]
+            elif t == 20:
                 wide.load_instances(np.array([0]), [fresh.plant], [fresh.graph], keys[[0]])
-                assert wide._leader is None and not wide._all_unit
-                singles[0] = _engines(sc, cfg, [fresh], keys[[0]], np.float64)[1][0]
+                singles[0] = _engines(sc, cfg, [fresh], keys[[0]], np.float64, False)[1][0]
             reward, diverged = wide.advance(rng.uniform(-5, 5, size=(3, 6)))
             _same_platoons(wide, singles, reward, diverged, t)
 

@@ -1,24 +1,21 @@
 """Residual RL: a learned correction on top of a model-based controller (the MRAC baseline).
 
-The learning agent's action ``a`` in [-1, 1] is added to the base controller's input,
+The learning agent's action `a` in [-1, 1] is added to the base controller's input,
+`u_i = clip(u_base_i + u_res_max a_i, -u_max, u_max)`, the usual way RL is put on a
+model-based controller (Johannink et al. 2019, Silver et al. 2018). The base controller acts
+every control period, as it was designed to (its adaptive laws are discretised at the control
+period), so the environment underneath runs with `action_repeat = 1`; the wrapper holds the
+agent's action over its own decision period of `decision_period` control periods
+([`DecisionLoop`][platoon_env.decision.DecisionLoop]) and steps the environment period by
+period, summing the rewards. A decision ends early for a platoon whose episode ends inside it
+(divergence, or the horizon when it is not a multiple of the decision period): that platoon
+waits, held, until the decision boundary, where it is reset.
 
-.. math::
-
-    u_i = \\operatorname{clip}\\big(u^{\\text{base}}_i + u^{\\text{res}}_{\\max}\\, a_i,
-    \\; -u_{\\max}, u_{\\max}\\big),
-
-the usual way RL is put on a model-based controller (Johannink et al. 2019, Silver et al. 2018).
-The base controller acts every control period, as it was designed to (its adaptive laws are
-discretised at the control period, SPEC section 4), so the environment underneath must run with
-``action_repeat = 1``; the wrapper holds the agent's action over its own decision period of
-``decision_period`` control periods and steps the environment period by period, summing the
-rewards. A decision ends early when the episode does (divergence or the horizon).
-
-Two front ends share :class:`ResidualController` (the arithmetic):
-
-* :class:`ResidualParallelEnv`: a PettingZoo ``ParallelEnv`` around one platoon.
-* :class:`ResidualVectorEnv`: a batched env of ``B`` platoons (the fast path of the SB3 adapter),
-  around :class:`platoon_env.vector_env.PlatoonVectorEnv`.
+One implementation, [`ResidualVectorEnv`][baselines.rl.residual.ResidualVectorEnv] (`B`
+platoons, the fast path of the SB3 adapter), and [`ResidualParallelEnv`][
+baselines.rl.residual.ResidualParallelEnv], a PettingZoo dict face over it with `B = 1`:
+platoon `b` of a batch is, decision by decision, the single-platoon env seeded with `seed + b`
+(tested), across early ends and resets.
 """
 
 from __future__ import annotations
@@ -28,10 +25,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from gymnasium.error import ResetNeeded
+from gymnasium.vector import AutoresetMode
 from pettingzoo import ParallelEnv
 
 from baselines.policy import PlatoonPolicy
 from baselines.registry import resolve_policy
+from platoon_env.decision import DecisionLoop
 
 
 @dataclass(frozen=True)
@@ -55,36 +55,6 @@ class ResidualOptions:
             raise ValueError(f"residual u_max must be a finite number, got {self.u_max!r}")
         if self.u_max <= 0:
             raise ValueError(f"residual u_max must be > 0, got {self.u_max!r}")
-
-
-class ResidualController:
-    """``clip(a_base + scale * a_rl, -1, 1)`` in the env's action units (``u / u_max``).
-
-    Parameters
-    ----------
-    base : PlatoonPolicy
-        The model-based controller (acts every control period).
-    residual_u_max : float
-        Residual authority [input units].
-    env_u_max : float
-        The env's input bound; ``scale = residual_u_max / env_u_max``.
-    """
-
-    def __init__(self, base: PlatoonPolicy, residual_u_max: float, env_u_max: float):
-        if residual_u_max <= 0 or env_u_max <= 0:
-            raise ValueError("residual_u_max and env_u_max must be > 0")
-        self.base = base
-        self.scale = float(residual_u_max) / float(env_u_max)
-        #: The base controller's last actions (B, N, 1), for infos and diagnostics.
-        self.last_base: np.ndarray | None = None
-
-    def combine(self, obs: np.ndarray, residual: np.ndarray) -> np.ndarray:
-        """Env actions (B, N, 1) for observations (B, N, D) and residual actions (B, N, 1)."""
-        base = np.asarray(self.base.act(obs), dtype=np.float64)
-        self.last_base = base
-        a = base + self.scale * residual
-        np.clip(a, -1.0, 1.0, out=a)
-        return a
 
 
 def base_seed(seed: int | None, episode: int) -> int | None:
@@ -124,151 +94,32 @@ def _residual_actions(actions: np.ndarray) -> np.ndarray:
     return np.clip(actions, -1.0, 1.0)
 
 
-class ResidualParallelEnv(ParallelEnv):
-    """A PettingZoo ``ParallelEnv`` whose actions are residuals on a base controller.
-
-    Parameters
-    ----------
-    env : PlatoonParallelEnv
-        The platoon, with ``action_repeat = 1``.
-    base : str or PlatoonPolicy
-        Base controller (default the MRAC baseline).
-    decision_period : int
-        Control periods per decision of the learning agent.
-    residual_u_max : float
-        Residual authority [input units] (:class:`ResidualOptions`).
-
-    Notes
-    -----
-    Spaces and agents are the env's. ``max_cycles = ceil(env.max_cycles / decision_period)``.
-    Rewards are summed over the periods of a decision; ``infos`` are those of the last period,
-    plus ``base_action`` (the base controller's action of that period, in [-1, 1]).
-    """
-
-    metadata = {  # noqa: RUF012 (PettingZoo reads it from the class)
-        "name": "platoon_residual_v0",
-        "render_modes": ["human", "rgb_array"],
-        "is_parallelizable": True,
-    }
-
-    def __init__(
-        self,
-        env: Any,
-        base: str | PlatoonPolicy = "mrac",
-        decision_period: int = 10,
-        residual_u_max: float = 10.0,
-    ):
-        _check_inner(env.config, decision_period)
-        self.env = env
-        self.base = resolve_policy(base)
-        self.decision_period = decision_period
-        self.controller = ResidualController(self.base, residual_u_max, env.config.u_max)
-        self.possible_agents = list(env.possible_agents)
-        self.observation_spaces = {a: env.observation_space(a) for a in self.possible_agents}
-        self.action_spaces = {a: env.action_space(a) for a in self.possible_agents}
-        self.render_mode = env.render_mode
-        self.max_cycles = math.ceil(env.max_cycles / decision_period)
-        self._obs: np.ndarray | None = None
-        self._seed: int | None = None
-        self._episode = 0
-
-    def observation_space(self, agent: str):
-        return self.observation_spaces[agent]
-
-    def action_space(self, agent: str):
-        return self.action_spaces[agent]
-
-    @property
-    def agents(self) -> list[str]:
-        return self.env.agents
-
-    @property
-    def unwrapped(self) -> Any:
-        return self.env
-
-    def __getattr__(self, name: str) -> Any:
-        # Read-outs of the platoon (plant, known_parameters, config, state, ...).
-        if name.startswith("_") or name == "env":
-            raise AttributeError(name)
-        return getattr(self.env, name)
-
-    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
-        observations, infos = self.env.reset(seed=seed, options=options)
-        if seed is not None:
-            self._seed, self._episode = seed, 0
-        else:
-            self._episode += 1
-        self.base.reset(self.env, seed=base_seed(self._seed, self._episode))
-        self._obs = np.stack(list(observations.values()))[None]
-        return observations, infos
-
-    def step(self, actions: dict[str, Any]):
-        env = self.env
-        agents = list(env.agents)
-        if self._obs is None or not agents:
-            return env.step(actions)  # the env raises ResetNeeded
-        try:
-            residual = np.array([actions[a] for a in agents], dtype=np.float64)
-        except (KeyError, TypeError, ValueError):
-            return env.step(actions)  # the env's validation names the problem
-        if len(actions) != len(agents) or residual.size != len(agents):
-            return env.step(actions)
-        residual = _residual_actions(residual.reshape(1, len(agents), 1))
-        rewards = np.zeros(len(agents))
-        for _ in range(self.decision_period):
-            a = self.controller.combine(self._obs, residual)
-            observations, reward, terminations, truncations, infos = env.step(
-                dict(zip(agents, a[0]))
-            )
-            rewards += np.fromiter(reward.values(), float, len(agents))
-            self._obs = np.stack(list(observations.values()))[None]
-            if not env.agents:
-                break
-        rewards_dict = dict(zip(agents, rewards.tolist()))
-        base = self.controller.last_base[0, :, 0].tolist()
-        for agent, value in zip(agents, base):
-            infos[agent]["base_action"] = value
-        if not env.agents:
-            self._obs = None
-        return observations, rewards_dict, terminations, truncations, infos
-
-    def render(self):
-        return self.env.render()
-
-    def close(self) -> None:
-        self.env.close()
-
-    def state(self) -> np.ndarray:
-        return self.env.state()
-
-
 class ResidualVectorEnv:
-    """The residual formulation around a batched env of ``B`` platoons (same API as the env).
+    """The residual formulation around a batched env of `B` platoons (same API as the env).
 
     Parameters
     ----------
     env : PlatoonVectorEnv
-        ``B`` platoons with ``action_repeat = 1`` and ``autoreset_mode = SAME_STEP``.
+        `B` platoons with `action_repeat = 1` and `autoreset_mode = DISABLED` (this wrapper
+        resets platoons at decision boundaries itself).
     base : str or PlatoonPolicy
-        Base controller, run on all ``B`` platoons at once (one batched instance).
+        Base controller, run on all `B` platoons at once (one batched instance).
     decision_period : int
         Control periods per decision of the learning agent.
     residual_u_max : float
         Residual authority [input units].
+    autoreset_mode : AutoresetMode or str
+        At the boundary of a decision in which platoons ended: `SAME_STEP` (default) resets
+        them there (their final observation in `infos["final_obs"]`), `DISABLED` leaves them
+        ended until `reset(options={"reset_mask": mask})` (the single-platoon face).
 
     Notes
     -----
-    ``step(actions (B, N, 1))`` runs ``decision_period`` control periods: every period the base
-    controller acts on the current observation and the held residual is added. Rewards are summed
-    per platoon over the periods of the decision it was in. A platoon whose episode ends inside
-    a decision (divergence, or the horizon when it is not a multiple of the decision period)
-    ends its decision there, as in :class:`ResidualParallelEnv`: its final observation is
-    returned in ``infos["final_obs"]``; the batched env resets it at once and, for the rest of
-    the decision, its new episode runs under the base controller alone (residual 0), so that its
-    first observation comes with the other platoons' at the decision boundary. That is the only
-    difference from ``B`` :class:`ResidualParallelEnv` (whose next episode starts exactly at the
-    next decision): it happens only after such an early end, and then shifts that platoon's
-    later decisions by less than one decision period.
+    `step(actions (B, N, 1))` runs `decision_period` control periods: every period the base
+    controller acts on the current observation and the held residual is added. Rewards are
+    summed per platoon over the periods of the decision it was in; a platoon whose episode
+    ends inside the decision is held for the rest of it (`PlatoonVectorEnv.step(..., hold=)`)
+    and reset at its boundary, so its next episode starts at the next decision, as alone.
     """
 
     def __init__(
@@ -277,16 +128,21 @@ class ResidualVectorEnv:
         base: str | PlatoonPolicy = "mrac",
         decision_period: int = 10,
         residual_u_max: float = 10.0,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
     ):
-        from gymnasium.vector import AutoresetMode
-
         _check_inner(env.config, decision_period)
-        if env.metadata.get("autoreset_mode") is not AutoresetMode.SAME_STEP:
-            raise ValueError("ResidualVectorEnv needs a batched env with autoreset_mode=SAME_STEP")
+        if env.autoreset_mode is not AutoresetMode.DISABLED:
+            raise ValueError(
+                "ResidualVectorEnv needs a batched env with autoreset_mode=DISABLED (it resets "
+                "platoons at decision boundaries itself)"
+            )
+        self.autoreset_mode = AutoresetMode(autoreset_mode)
+        if self.autoreset_mode is AutoresetMode.NEXT_STEP:
+            raise ValueError("ResidualVectorEnv's autoreset_mode is SAME_STEP or DISABLED")
         self.env = env
         self.base = resolve_policy(base)
         self.decision_period = decision_period
-        self.controller = ResidualController(self.base, residual_u_max, env.config.u_max)
+        self.loop = DecisionLoop(decision_period, self.base, residual_u_max / env.config.u_max)
         self.num_envs = env.num_envs
         self.n_agents = env.n_agents
         self.possible_agents = list(env.possible_agents)
@@ -296,10 +152,11 @@ class ResidualVectorEnv:
         self.single_action_space = env.single_action_space
         self.observation_space = env.observation_space
         self.action_space = env.action_space
-        self.metadata = dict(env.metadata)
+        self.metadata = {**env.metadata, "autoreset_mode": self.autoreset_mode}
         self.render_mode = None
         self.max_cycles = math.ceil(env.max_cycles / decision_period)
         self._obs: np.ndarray | None = None
+        self._ended = np.zeros(self.num_envs, dtype=bool)
         self._seeds: list[int | None] = [None] * self.num_envs
         self._episodes = np.zeros(self.num_envs, dtype=np.int64)
 
@@ -316,13 +173,12 @@ class ResidualVectorEnv:
     def _reset_base(self, mask: np.ndarray) -> None:
         index = np.flatnonzero(mask)
         seeds = [base_seed(self._seeds[k], int(self._episodes[k])) for k in index.tolist()]
+        every = bool(mask.all())
         if all(s is None for s in seeds):
-            self.env.reset_policy(self.base, None if mask.all() else mask)
+            self.env.reset_policy(self.base, None if every else mask)
         else:
-            if mask.all():
-                self.env.reset_policy(self.base, None, seed=seeds)
-            else:
-                self.env.reset_policy(self.base, mask, seed=seeds)
+            self.env.reset_policy(self.base, None if every else mask, seed=seeds)
+        self.loop.reset((self.num_envs, self.n_agents), None if every else index)
 
     def reset(self, *, seed: Any = None, options: dict[str, Any] | None = None):
         obs, infos = self.env.reset(seed=seed, options=options)
@@ -334,64 +190,89 @@ class ResidualVectorEnv:
                     self._seeds[k] = seeds[k]
                     self._episodes[k] = -1
         self._episodes[mask] += 1
+        self._ended[mask] = False
         self._reset_base(mask)
-        self._obs = obs
+        if self._obs is None:
+            self._obs = obs
+        else:
+            self._obs[mask] = obs[mask]
         return obs, infos
+
+    def adopt_reset(self, obs: np.ndarray, seed: int | None) -> None:
+        """Start every platoon's decisions after the inner env was reset outside the wrapper
+        (by a face that owns it): `obs` its observations, `seed` the seed of that reset."""
+        every = np.ones(self.num_envs, dtype=bool)
+        if seed is not None:
+            self._seeds = [seed + k for k in range(self.num_envs)]
+            self._episodes[:] = 0
+        elif self._obs is not None:
+            self._episodes += 1
+        self._ended[:] = False
+        self._reset_base(every)
+        self._obs = np.array(obs)
 
     def step(self, actions: np.ndarray):
         if self._obs is None:
             return self.env.step(actions)  # the env raises ResetNeeded
+        if self._ended.any():
+            raise ResetNeeded(
+                f"platoon(s) {np.flatnonzero(self._ended).tolist()} ended; reset them first: "
+                "env.reset(options={'reset_mask': mask})"
+            )
         b, n = self.num_envs, self.n_agents
         residual = np.asarray(actions, dtype=np.float64)
         if residual.shape not in ((b, n, 1), (b, n)):
             raise ValueError(
                 f"actions must have shape ({b}, {n}, 1) (or ({b}, {n})), got {residual.shape}"
             )
-        residual = _residual_actions(residual.reshape(b, n, 1)).copy()
+        residual = _residual_actions(residual.reshape(b, n, 1))
         total = np.zeros((b, n))
-        active = np.ones(b, dtype=bool)
+        ended = np.zeros(b, dtype=bool)
         terminated = np.zeros(b, dtype=bool)
         truncated = np.zeros(b, dtype=bool)
-        final_obs = None
-        final_tracking = None
+        final_obs = final_tracking = None
         last_applied = np.zeros((b, n))
         last_base = np.zeros((b, n))
         obs = self._obs
         for _ in range(self.decision_period):
-            a = self.controller.combine(obs, residual)
-            obs, reward, term, trunc, infos = self.env.step(a)
-            total[active] += reward[active]
-            last_applied[active] = infos["applied_input"][active]
-            last_base[active] = self.controller.last_base[active, :, 0]
-            ended = (term | trunc) & active
-            if ended.any():
-                terminated |= term & active
-                truncated |= trunc & active
+            a = self.loop.combine(obs, residual)
+            obs, reward, term, trunc, infos = self.env.step(a, hold=ended if ended.any() else None)
+            live = ~ended
+            total[live] += reward[live]
+            last_applied[live] = infos["applied_input"][live]
+            last_base[live] = self.loop.last_base[live, :, 0]
+            now = term | trunc
+            if now.any():
+                terminated |= term
+                truncated |= trunc
                 if final_obs is None:
                     final_obs = np.zeros_like(obs)
                     final_tracking = np.zeros((b, n, 2))
-                final_obs[ended] = infos["final_obs"][ended]
-                final_tracking[ended] = infos["final_info"]["tracking_error"][ended]
-                active &= ~ended
-                residual[ended] = 0.0
-            reset = infos["reset_mask"]
-            if reset.any():
-                self._episodes[reset] += 1
-                self._reset_base(reset)
-            if not active.any():
-                break
-        self._obs = obs
-        out_infos: dict[str, Any] = {
-            "applied_input": last_applied,
-            "base_action": last_base,
-            "tracking_error": infos["tracking_error"],
-            "reset_mask": terminated | truncated,
-        }
+                final_obs[now] = obs[now]
+                final_tracking[now] = infos["tracking_error"][now]
+                ended |= now
+                if ended.all():
+                    break
+        tracking = infos["tracking_error"]
+        out_infos: dict[str, Any] = {"applied_input": last_applied, "base_action": last_base}
         if final_obs is not None:
-            ended = terminated | truncated
             out_infos["final_obs"] = final_obs
             out_infos["_final_obs"] = ended
             out_infos["final_info"] = {"tracking_error": final_tracking, "_tracking_error": ended}
+            if self.autoreset_mode is AutoresetMode.SAME_STEP:
+                fresh, reset_infos = self.env.reset(options={"reset_mask": ended})
+                obs = fresh
+                tracking = reset_infos["tracking_error"]
+                self._episodes[ended] += 1
+                self._reset_base(ended)
+            else:
+                self._ended |= ended
+                obs = np.where(ended[:, None, None], final_obs, obs)
+        out_infos["tracking_error"] = tracking
+        out_infos["reset_mask"] = (
+            ended if self.autoreset_mode is AutoresetMode.SAME_STEP else np.zeros(b, dtype=bool)
+        )
+        self._obs = obs
         return obs, total, terminated, truncated, out_infos
 
     def reset_policy(self, policy: Any, mask: Any = None, seed: Any = None) -> None:
@@ -399,3 +280,126 @@ class ResidualVectorEnv:
 
     def close(self, **kwargs: Any) -> None:
         self.env.close(**kwargs)
+
+
+class ResidualParallelEnv(ParallelEnv):
+    """A PettingZoo `ParallelEnv` whose actions are residuals on a base controller: the dict
+    face of a [`ResidualVectorEnv`][baselines.rl.residual.ResidualVectorEnv] of one platoon.
+
+    Parameters
+    ----------
+    env : PlatoonParallelEnv
+        The platoon, with `action_repeat = 1` (the wrapper steps its batched core, so step
+        the platoon through the wrapper only).
+    base : str or PlatoonPolicy
+        Base controller (default the MRAC baseline).
+    decision_period : int
+        Control periods per decision of the learning agent.
+    residual_u_max : float
+        Residual authority [input units] ([`ResidualOptions`][
+        baselines.rl.residual.ResidualOptions]).
+
+    Notes
+    -----
+    Spaces and agents are the env's. `max_cycles = ceil(env.max_cycles / decision_period)`.
+    Rewards are summed over the periods of a decision; `infos` are those of the last period,
+    plus `base_action` (the base controller's action of that period, in [-1, 1]).
+    """
+
+    metadata = {  # noqa: RUF012 (PettingZoo reads it from the class)
+        "name": "platoon_residual_v0",
+        "render_modes": ["human", "rgb_array"],
+        "is_parallelizable": True,
+    }
+
+    def __init__(
+        self,
+        env: Any,
+        base: str | PlatoonPolicy = "mrac",
+        decision_period: int = 10,
+        residual_u_max: float = 10.0,
+    ):
+        self.env = env
+        self.batched = ResidualVectorEnv(
+            env.batched, base, decision_period, residual_u_max, AutoresetMode.DISABLED
+        )
+        self.base = self.batched.base
+        self.decision_period = decision_period
+        self.possible_agents = list(env.possible_agents)
+        self.observation_spaces = {a: env.observation_space(a) for a in self.possible_agents}
+        self.action_spaces = {a: env.action_space(a) for a in self.possible_agents}
+        self.render_mode = env.render_mode
+        self.max_cycles = self.batched.max_cycles
+        self.agents: list[str] = []
+
+    def observation_space(self, agent: str):
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str):
+        return self.action_spaces[agent]
+
+    @property
+    def unwrapped(self) -> Any:
+        return self.env
+
+    def __getattr__(self, name: str) -> Any:
+        # Read-outs of the platoon (plant, known_parameters, config, state, ...).
+        if name.startswith("_") or name in ("env", "batched"):
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
+        observations, infos = self.env.reset(seed=seed, options=options)
+        obs = np.zeros((1, self.batched.n_agents, self.env.layout.size), dtype=np.float32)
+        obs[0, : len(observations)] = np.stack(list(observations.values()))
+        self.batched.adopt_reset(obs, seed)
+        self.agents = list(self.env.agents)
+        return observations, infos
+
+    def step(self, actions: dict[str, Any]):
+        agents = self.agents
+        if not agents:
+            raise ResetNeeded("step() called before reset() or after the episode ended")
+        missing = [a for a in agents if a not in actions]
+        if not isinstance(actions, dict) or missing or len(actions) != len(agents):
+            return self.env.step(actions)  # the env's validation names the problem
+        residual = np.zeros((1, self.batched.n_agents, 1))
+        try:
+            residual[0, : len(agents)] = np.array([actions[a] for a in agents], np.float64).reshape(
+                -1, 1
+            )
+        except (TypeError, ValueError):
+            return self.env.step(actions)
+        obs, reward, terminated, truncated, infos = self.batched.step(residual)
+        end = bool(terminated[0]) or bool(truncated[0])
+        observations = dict(zip(agents, obs[0]))
+        rewards = dict(zip(agents, reward[0].tolist()))
+        info = {
+            agent: {
+                "tracking_error": err,
+                "applied_input": u,
+                "base_action": base,
+            }
+            for agent, err, u, base in zip(
+                agents,
+                infos["final_info"]["tracking_error"][0] if end else infos["tracking_error"][0],
+                infos["applied_input"][0].tolist(),
+                infos["base_action"][0].tolist(),
+            )
+        }
+        terminations = dict.fromkeys(agents, bool(terminated[0]))
+        truncations = dict.fromkeys(agents, bool(truncated[0]))
+        if end:
+            self.agents = []
+        if self.render_mode is not None:
+            self.env.record_frame()
+        return observations, rewards, terminations, truncations, info
+
+    def render(self):
+        return self.env.render()
+
+    def close(self) -> None:
+        self.env.close()
+
+    def state(self) -> np.ndarray:
+        return self.env.state()

@@ -38,6 +38,7 @@ from baselines.policy import PlatoonPolicy
 from baselines.rl.cards import require_trust
 from baselines.rl.env_options import EnvOptions
 from baselines.rl.rllib_env import SHARED_POLICY
+from platoon_env.decision import DecisionLoop
 from platoon_env.parameters import KnownParameters, PlantParameters
 
 METADATA_FILE = "platoon_rllib.json"
@@ -190,9 +191,8 @@ class RLlibPolicy(PlatoonPolicy):
                 f"{str(self.checkpoint)!r}"
             )
         self.decision_period = int(self.record.get("decision_period", 1))
-        self._hold = self.decision_period
-        self._counter: np.ndarray | None = None
-        self._held: np.ndarray | None = None
+        #: Holds the decisions over the training decision period (in env steps: reset sets it).
+        self.loop = DecisionLoop(self.decision_period)
 
     # -- what the policy was trained on ---------------------------------------------------------
     @property
@@ -224,7 +224,7 @@ class RLlibPolicy(PlatoonPolicy):
                 f"this agent decides every {self.decision_period} control period(s); an env with "
                 f"action_repeat={repeat} cannot hold that (use action_repeat=1 or a divisor)"
             )
-        self._hold = self.decision_period // repeat
+        self.loop = DecisionLoop(self.decision_period // repeat)
         super().reset(env, seed=seed)
 
     def reset_platoons(
@@ -248,12 +248,7 @@ class RLlibPolicy(PlatoonPolicy):
                 f"the env has {n} followers; the policy knows {len(self.possible_agents)} "
                 f"({self.possible_agents})"
             )
-        if index is None or self._held is None or self._held.shape[:2] != (b, n):
-            self._counter = np.zeros(b, dtype=np.int64)
-            self._held = np.zeros((b, n, 1), dtype=np.float32)
-        else:
-            self._counter[index] = 0
-            self._held[index] = 0.0
+        self.loop.reset((b, n), index)
 
     @property
     def obs_dim(self) -> int:
@@ -300,23 +295,18 @@ class RLlibPolicy(PlatoonPolicy):
         return np.clip(actions, -1.0, 1.0).astype(np.float32)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        """Actions (B, N, 1): a fresh greedy decision every ``hold`` calls, held in between."""
-        if self._held is None or self._counter is None:
+        """Actions (B, N, 1): a fresh greedy decision every `decision_period / action_repeat`
+        calls, held in between ([`DecisionLoop`][platoon_env.decision.DecisionLoop])."""
+        held = self.loop.held
+        if held is None:
             raise ValueError("call reset(env) (or reset_platoons) before act()")
         obs = np.asarray(obs)
-        if obs.shape[:2] != self._held.shape[:2]:
+        if obs.shape[:2] != held.shape[:2]:
             raise ValueError(
-                f"observations must have shape {(*self._held.shape[:2], self.obs_shape[0])} "
+                f"observations must have shape {(*held.shape[:2], self.obs_shape[0])} "
                 f"(the platoons of the last reset), got {obs.shape}"
             )
-        due = self._counter == 0
-        if due.all():
-            self._held[:] = self.decide(obs)
-        elif due.any():
-            self._held[due] = self.decide(obs[due])
-        self._counter += 1
-        self._counter %= self._hold
-        return self._held.copy()
+        return self.loop.act(obs, lambda x, rows: self.decide(x))
 
     def __repr__(self) -> str:
         return f"RLlibPolicy({str(self.checkpoint)!r}, modules={self.module_ids})"

@@ -198,7 +198,10 @@ def make_batched_env(
     period = kwargs.get("action_repeat", 1) if decision_period is None else decision_period
     kwargs["action_repeat"] = 1
     return ResidualVectorEnv(
-        PlatoonVectorEnv(n_platoons, **kwargs), residual.base, period, residual.u_max
+        PlatoonVectorEnv(n_platoons, autoreset_mode="Disabled", **kwargs),
+        residual.base,
+        period,
+        residual.u_max,
     )
 
 

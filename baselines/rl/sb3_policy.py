@@ -39,8 +39,8 @@ from baselines.rl.cards import (
     verify_shipped,
 )
 from baselines.rl.checkpoint import algorithm_class, load_agent_policy, policy_kwargs_to_json
-from baselines.rl.residual import ResidualController
-from platoon_env.observations import OWN, SLOT
+from platoon_env.decision import DecisionLoop
+from platoon_env.observations import ObservationLayout
 from platoon_env.parameters import KnownParameters, PlantParameters
 
 MODEL_FILE = "model.zip"
@@ -86,13 +86,13 @@ class SB3Policy(PlatoonPolicy):
         residual = card.residual_options
         options = card.env_options
         self._train_options = options
-        self.controller: ResidualController | None = None
+        base, scale = None, 1.0
         if residual is not None:
             base = resolve_policy(residual.base)
             self.privileged = base.privileged
-            self.controller = ResidualController(base, residual.u_max, options.u_max)
-        self._counter: np.ndarray | None = None
-        self._held: np.ndarray | None = None
+            scale = residual.u_max / options.u_max
+        #: Holds the decisions over the training decision period (and the residual's base).
+        self.loop = DecisionLoop(card.decision_period, base, scale)
         self._lstm: tuple | None = None
         self._starts: np.ndarray | None = None
 
@@ -132,23 +132,22 @@ class SB3Policy(PlatoonPolicy):
                 f"{opts.scenario!r}); the env's observation has {known.layout.size} "
                 f"({known.layout.slots} neighbour slots): the observation layouts differ"
                 + (
-                    f"; give the env observation_slots={(self.obs_dim - OWN) // SLOT}"
+                    "; give the env observation_slots="
+                    f"{ObservationLayout.for_size(self.obs_dim).slots}"
                     if self.obs_dim > known.layout.size
                     else ""
                 )
             )
         b, n = np.shape(known.b1)
-        if index is None or self._held is None or self._held.shape[:2] != (b, n):
-            self._counter = np.zeros(b, dtype=np.int64)
-            self._held = np.zeros((b, n, 1), dtype=np.float64)
+        held = self.loop.held
+        if index is None or held is None or held.shape[:2] != (b, n):
             self._starts = np.ones(b * n, dtype=bool)
             self._lstm = None
         else:
-            self._counter[index] = 0
-            self._held[index] = 0.0
             self._starts.reshape(b, n)[index] = True
-        if self.controller is not None:
-            self.controller.base.reset_platoons(known, plant=plant, index=index, seed=seed)
+        self.loop.reset((b, n), index)
+        if self.loop.base is not None:
+            self.loop.base.reset_platoons(known, plant=plant, index=index, seed=seed)
 
     def normalize(self, obs: np.ndarray) -> np.ndarray:
         """The observation normalization of training."""
@@ -179,26 +178,23 @@ class SB3Policy(PlatoonPolicy):
         return np.asarray(actions, dtype=np.float64).reshape(-1, 1)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        if self._held is None or self._counter is None:
+        held = self.loop.held
+        if held is None:
             raise ValueError("call reset(env) (or reset_platoons) before act()")
         obs = np.asarray(obs)
-        b, n = self._held.shape[:2]
+        b, n = held.shape[:2]
         if obs.shape != (b, n, self.obs_dim):
             raise ValueError(
                 f"observations must have shape {(b, n, self.obs_dim)}, got {obs.shape}"
             )
-        due = self._counter == 0
-        if due.all():
-            self._held[:] = self.decide(obs.reshape(-1, self.obs_dim)).reshape(self._held.shape)
-        elif due.any():
-            rows = np.flatnonzero(np.repeat(due, n))
-            fresh = self.decide(obs[due].reshape(-1, self.obs_dim), rows)
-            self._held[due] = fresh.reshape(-1, n, 1)
-        self._counter += 1
-        self._counter %= self.decision_period
-        if self.controller is not None:
-            return self.controller.combine(obs, self._held)
-        return self._held.astype(np.float32)
+        return self.loop.act(obs, self._decide_platoons)
+
+    def _decide_platoons(self, obs: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
+        """Fresh decisions (k, N, 1) of the platoons `rows` (their followers' recurrent
+        states are rows `rows * N + j` of the policy's)."""
+        k, n = obs.shape[:2]
+        agents = None if rows is None else (rows[:, None] * n + np.arange(n)).ravel()
+        return self.decide(obs.reshape(-1, self.obs_dim), agents).reshape(k, n, 1)
 
 
 def load_native(
