@@ -158,10 +158,13 @@ class PlatoonEngine:
         tau = config.control_period
         self._w_pv = np.array([-tau * config.position_weight, -tau * config.velocity_weight], dt)
         self._w_pv = self._w_pv[:, None, None]
-        self._w_u = -tau * config.effort_weight
-        self._error_scale2 = None if config.error_scale is None else config.error_scale**2
-        if self._error_scale2 is not None:  # rho(e) = e^2 s^2 / (s^2 + e^2): weights carry s^2
-            self._w_pv = self._w_pv * self._error_scale2
+        # Constants as arrays of the operands' shapes: numpy combines two small arrays faster
+        # than an array and a Python number (the same arithmetic).
+        self._w_u = np.full((b, n), -tau * config.effort_weight, dtype=dt)
+        s2 = None if config.error_scale is None else config.error_scale**2
+        self._error_scale2 = None if s2 is None else np.full((2, b, n), s2, dtype=dt)
+        if s2 is not None:  # rho(e) = e^2 s^2 / (s^2 + e^2): weights carry s^2
+            self._w_pv = self._w_pv * s2
         self._sq = np.zeros((2, b, n), dtype=dt)
         self._sq_den = np.zeros((2, b, n), dtype=dt)
         self._sq_p, self._sq_v = self._sq

@@ -165,7 +165,6 @@ class PlatoonParallelEnv(ParallelEnv):
             **kwargs,
         )
         core = self._core
-        self._engine = core._engine
         self.scenario, self.config = core.scenario, core.config
         self.render_mode = render_mode
         self.layout = core.layout
@@ -222,9 +221,7 @@ class PlatoonParallelEnv(ParallelEnv):
 
     @np_random.setter
     def np_random(self, value: np.random.Generator) -> None:
-        if not isinstance(value, np.random.Generator):
-            raise TypeError(f"np_random must be a numpy Generator, got {type(value).__name__}")
-        self._core._rngs[0] = value
+        self._core.set_platoon_rng(0, value)
 
     @property
     def np_random_seed(self) -> int | None:
@@ -240,33 +237,40 @@ class PlatoonParallelEnv(ParallelEnv):
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
         if options:
-            raise ValueError(f"unknown reset option(s) {sorted(options)}; the env takes none")
+            # The ecosystem's contract (PettingZoo's checkers pass {"options": 1}): an option
+            # the env does not know is named in a warning, never an error.
+            warnings.warn(
+                f"unknown reset option(s) {sorted(options)} ignored; this env takes none",
+                UserWarning,
+                stacklevel=2,
+            )
         if seed is not None and (
             isinstance(seed, (bool, np.bool_))
             or not isinstance(seed, (int, np.integer))
             or seed < 0
         ):
             raise ValueError(f"seed must be an integer >= 0 or None, got {seed!r}")
-        obs, _ = self._core.reset(seed=seed)
-        self._n = n = int(self._engine.n_active[0])
+        obs, core_infos = self._core.reset(seed=seed)
+        self._n = n = int(self._core.platoon_sizes[0])
         self.agents = self.possible_agents[:n]
         self._needs_reset = False
-        infos = self._infos(np.zeros(n))
+        infos = self._infos(core_infos["tracking_error"][0], np.zeros(n))
         if self.render_mode is not None:
             self._ensure_renderer().reset(self)
         if self.render_mode == "human":
             self.render()
         return dict(zip(self.agents, obs[0])), infos
 
-    def _infos(self, applied: np.ndarray) -> dict[str, dict[str, Any]]:
-        errors = self._engine.tracking_error()[0]
+    def _infos(self, errors: np.ndarray, applied: np.ndarray) -> dict[str, dict[str, Any]]:
         return {
             agent: {"tracking_error": err, "applied_input": u}
             for agent, err, u in zip(self.agents, errors, applied.tolist())
         }
 
-    def _inputs(self, actions: dict[str, Any]) -> np.ndarray:
-        """Validate the action dict; return the clipped, scaled inputs, shape (1, N_max)."""
+    def _actions(self, actions: dict[str, Any]) -> np.ndarray:
+        """Validate the action dict's keys, types and shapes; return the actions as an array
+        (1, N_max) for the batched env (which checks their values; the padding of a smaller
+        platoon at 0)."""
         agents = self.agents
         try:
             values = [actions[agent] for agent in agents]
@@ -282,12 +286,11 @@ class PlatoonParallelEnv(ParallelEnv):
             or (len(actions) != n and self._action_error(actions))
         ):
             raise self._action_error(actions) or ValueError(f"invalid actions {actions!r}")
-        a = a.astype(np.float64, copy=False)
         if n == self._n_max:
-            return self._core._checked_inputs(a.reshape(1, n), agent_names=True)
+            return a.reshape(1, n)
         padded = np.zeros((1, self._n_max))  # the padding of a smaller platoon stays at rest
         padded[0, :n] = a.reshape(n)
-        return self._core._checked_inputs(padded, agent_names=True)
+        return padded
 
     def _checked_actions(self, actions: Any) -> np.ndarray:
         """Slow path of :meth:`_inputs` when numpy cannot stack the actions: raise the reason,
@@ -339,15 +342,14 @@ class PlatoonParallelEnv(ParallelEnv):
             raise ResetNeeded(
                 "step() called before reset() or after the episode ended; call reset() first"
             )
-        u = self._inputs(actions)
-        obs, reward, terminated, truncated = self._core._transition(u)
+        obs, reward, terminated, truncated, core_infos = self._core.step(self._actions(actions))
         term, trunc = bool(terminated[0]), bool(truncated[0])
         agents = self.agents
         observations = dict(zip(agents, obs[0]))  # zip stops at the episode's agents
         rewards = dict(zip(agents, reward[0].tolist()))
         terminations = dict.fromkeys(agents, term)
         truncations = dict.fromkeys(agents, trunc)
-        infos = self._infos(u[0])
+        infos = self._infos(core_infos["tracking_error"][0], core_infos["applied_input"][0])
         if term or trunc:
             self.agents = []
             self._needs_reset = True
@@ -360,7 +362,7 @@ class PlatoonParallelEnv(ParallelEnv):
     # -- read-outs -------------------------------------------------------------------------------
     def state(self) -> np.ndarray:
         """Global state: ``[p_0, v_0, p_1, v_1, ...]`` of all vehicles (zero-padded), float32."""
-        x = self._engine.state[0].ravel()
+        x = self._core.vehicle_states()[0].ravel()
         # Clipped in float64, before the cast: a diverged state may not fit in float32.
         return np.clip(np.nan_to_num(x), -self._bound, self._bound).astype(np.float32)
 
@@ -372,21 +374,21 @@ class PlatoonParallelEnv(ParallelEnv):
     @property
     def graph(self) -> CommunicationGraph:
         """The communication graph of the current episode."""
-        return self._engine.graphs[0]
+        return self._core.graphs[0]
 
     @property
     def known_parameters(self) -> KnownParameters:
         """What the paper lets a controller know: ``b_i``, the reference model, the period."""
-        return self._engine.known_parameters()[0].followers(self._n)
+        return self._core.known_parameters[0].followers(self._n)
 
     @property
     def time(self) -> float:
         """Time since reset [s]."""
-        return float(self._engine.time[0])
+        return float(self._core.time[0])
 
     def vehicle_states(self) -> np.ndarray:
         """True states of every vehicle, leader at index 0, shape (N+1, 2), float64."""
-        return self._engine.state[0, : self._n + 1]
+        return self._core.vehicle_states()[0, : self._n + 1]
 
     def split_observation(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         """Named parts of one or more observations (see :mod:`platoon_env.observations`)."""

@@ -81,6 +81,15 @@ def iae(time: np.ndarray, error: np.ndarray) -> np.ndarray:
     return integrate(time, error_norm(error), axis=-2)
 
 
+def tracking_iae(time: np.ndarray, states: np.ndarray) -> float:
+    """The platoon's tracking IAE, the benchmark's raw tracking metric: the mean over its
+    followers of `int |x_i(t) - x_0(t)| dt` over `time`, from `states` (T, N+1, 2) (leader
+    first; the followers of the platoon only). The one definition: the scores, the tables and
+    the learning curves all use it."""
+    x = np.asarray(states, dtype=float)
+    return float(np.mean(iae(time, x[..., 1:, :] - x[..., :1, :])))
+
+
 def ise(time: np.ndarray, error: np.ndarray) -> np.ndarray:
     """Integrated squared error ``int_0^T |e(t)|^2 dt`` per vehicle, (..., T, N, 2) -> (..., N)."""
     error = np.asarray(error, dtype=float)

@@ -12,7 +12,10 @@ Two recorders:
   platoons at once (for many seeds); a platoon that diverges is marked and its samples after
   that are NaN, the others go on.
 
-Both give a :class:`Trajectory` with a leading batch axis (``B = 1`` for an episode). Time
+Both give a :class:`Trajectory` with a leading batch axis (``B = 1`` for an episode), sampled
+once per env step: at the control period ``dt`` for an env with ``action_repeat = 1`` (how the
+benchmark records every policy: a learned agent then holds its own decisions, see
+:mod:`platoon_env.decision`), at the decision period ``action_repeat dt`` otherwise. Time
 alignment: ``states`` and ``sync_error`` are sampled at ``time[k] = k dt``, ``k = 0..T``;
 ``inputs[k]`` is the input held over ``[time[k], time[k+1])`` (zero-order hold).
 """
@@ -55,7 +58,8 @@ class Trajectory:
     graphs : list of CommunicationGraph
         The graph of each platoon.
     control_period : float
-        ``dt`` [s].
+        ``dt`` [s], the sample period (the env's decision period: its control period when
+        ``action_repeat = 1``).
     active : ndarray of bool, shape (B, N), or None
         Which followers exist in each platoon (platoons of drawn size are padded to the
         largest, ``random-size``); None: all of them.
@@ -109,12 +113,13 @@ def record_batch(
     steps: int | None = None,
     policy_seed: int | list[int] | None = 0,
 ) -> Trajectory:
-    """Run ``policy`` on a batch of platoons for ``steps`` control periods.
+    """Run ``policy`` on a batch of platoons for ``steps`` env steps.
 
     Parameters
     ----------
     env : PlatoonVectorEnv
-        ``len(seeds)`` platoons with ``action_repeat = 1`` (one action per period) and
+        ``len(seeds)`` platoons (one sample per env step: per control period with
+        ``action_repeat = 1``) and
         ``autoreset_mode = NEXT_STEP`` (a platoon's episode ends where it diverges; what the env
         does with it afterwards is not recorded).
     policy : PlatoonPolicy-like
@@ -128,8 +133,6 @@ def record_batch(
         Passed to the policy's reset; a list gives each platoon its own seed (platoon ``k`` then
         starts as it would in a single-platoon run with ``policy_seed[k]``).
     """
-    if env.config.action_repeat != 1:
-        raise ValueError("record_batch records one action per control period: use action_repeat=1")
     if env.autoreset_mode.name != "NEXT_STEP":
         raise ValueError("record_batch needs an env with autoreset_mode='NextStep'")
     seeds = [int(s) for s in seeds]
@@ -172,7 +175,7 @@ def record_batch(
         m = graph.adjacency.shape[0]
         adjacency[k, :m, :m] = graph.adjacency
     return Trajectory(
-        time=np.arange(steps + 1) * env.config.control_period,
+        time=np.arange(steps + 1) * env.config.decision_period,
         states=states,
         sync_error=sync_errors(states, adjacency[:, None]),
         inputs=inputs,
@@ -181,7 +184,7 @@ def record_batch(
         end_step=end,
         horizon_steps=steps,
         graphs=list(graphs),
-        control_period=env.config.control_period,
+        control_period=env.config.decision_period,
         active=None if active.all() else active,
         labels={"scenario": env.scenario.name, "seeds": seeds},
     )
@@ -210,10 +213,6 @@ def record_episode(
     trajectory has ``B = 1`` and ends where the env ended the episode.
     """
     config = env.config
-    if config.action_repeat != 1:
-        raise ValueError(
-            "record_episode records one sample per control period: use action_repeat=1"
-        )
     observations, _ = env.reset(seed=seed)
     policy.reset(env, seed if policy_seed is None else policy_seed)
     report = callable(getattr(policy, "input", None))
@@ -234,7 +233,7 @@ def record_episode(
     steps = len(inputs)
     states_arr = np.array(states)[None]
     return Trajectory(
-        time=np.arange(steps + 1) * config.control_period,
+        time=np.arange(steps + 1) * config.decision_period,
         states=states_arr,
         sync_error=sync_errors(states_arr, env.graph.adjacency),
         inputs=np.array(inputs, dtype=float)[None],
@@ -243,6 +242,6 @@ def record_episode(
         end_step=np.array([steps]),
         horizon_steps=env.max_cycles,
         graphs=[env.graph],
-        control_period=config.control_period,
+        control_period=config.decision_period,
         labels={"scenario": env.scenario.name, "seed": seed, "terminated": terminated},
     )

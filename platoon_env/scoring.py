@@ -30,7 +30,7 @@ import warnings
 
 import numpy as np
 
-from platoon_env.metrics import RolloutMetrics, compute_metrics
+from platoon_env.metrics import RolloutMetrics, compute_metrics, tracking_iae
 from platoon_env.recording import Trajectory
 
 METRICS = (
@@ -111,11 +111,10 @@ def episode_metrics(trajectory: Trajectory, index: int, bound: float) -> dict[st
     m = compute_metrics(time, states, inputs, graph=graph, sync_error=sync)
     end_time = float(time[-1])
     summary = follower_summary(m)
+    iae = tracking_iae(time, states)
     return {
         **summary,
-        "tracking_iae": float(
-            completed_tracking_iae(summary["tracking_iae"], end_time, horizon, bound)
-        ),
+        "tracking_iae": float(completed_tracking_iae(iae, end_time, horizon, bound)),
         "return": float(trajectory.rewards[index, :end, :n].sum()),
         "diverged": float(end < trajectory.horizon_steps),
         "end_time": end_time,
@@ -129,7 +128,7 @@ def follower_summary(m: RolloutMetrics) -> dict[str, float]:
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN string ratios (one follower)
         return {
-            "tracking_iae": float(np.mean(m.tracking_iae)),
+            "tracking_iae": float(np.mean(m.tracking_iae)),  # = metrics.tracking_iae
             "tracking_ise": float(np.mean(m.tracking_ise)),
             "sync_iae": float(np.mean(m.sync_iae)),
             "energy": float(np.mean(m.control_energy)),

@@ -85,6 +85,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import sys
+import warnings
 from collections.abc import Sequence
 from functools import cached_property
 from typing import Any
@@ -105,7 +106,8 @@ from platoon_env.scenarios import LEADER, ScenarioConfig, make_scenario
 REWARD_FLOOR = float(-np.finfo(np.float32).max)
 
 _ENV_KEYS = {f.name for f in dataclasses.fields(EnvConfig)}
-_max, _min = np.maximum.reduce, np.minimum.reduce  # without the wrappers of ndarray.max/min
+# without the Python wrappers of ndarray.max/min/any
+_max, _min, _any = np.maximum.reduce, np.minimum.reduce, np.logical_or.reduce
 
 
 def split_env_kwargs(
@@ -262,6 +264,7 @@ class PlatoonVectorEnv:
         self._cycles = np.zeros(b, dtype=np.int64)
         self._ones = np.ones(b, dtype=np.int64)
         self._ended = np.zeros(b, dtype=bool)  # ended, not reset yet (NEXT_STEP, DISABLED)
+        self._any_ended = False  # _ended.any(), kept up to date (a Python bool is cheaper)
         self._needs_reset = True
         self._finals: dict[str, list] = {}  # reusable final_obs / final_info buffers
         self._u_max = float(self.config.u_max)
@@ -323,8 +326,12 @@ class PlatoonVectorEnv:
         b = self.num_envs
         options = dict(options or {})
         mask = options.pop("reset_mask", None)
-        if options:
-            raise ValueError(f"unknown reset option(s) {sorted(options)}; valid: ['reset_mask']")
+        if options:  # the ecosystem's contract: an unknown option is named, never an error
+            warnings.warn(
+                f"unknown reset option(s) {sorted(options)} ignored; valid: ['reset_mask']",
+                UserWarning,
+                stacklevel=2,
+            )
         if mask is None:
             mask = np.ones(b, dtype=bool)
         else:
@@ -377,6 +384,12 @@ class PlatoonVectorEnv:
         if self._rngs[b] is None:
             self._rngs[b], self.np_random_seeds[b] = seeding.np_random()
         return self._rngs[b]  # type: ignore[return-value]
+
+    def set_platoon_rng(self, b: int, rng: np.random.Generator) -> None:
+        """Give platoon `b` the generator `rng` (its next episodes draw from it)."""
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError(f"np_random must be a numpy Generator, got {type(rng).__name__}")
+        self._rngs[b] = rng
 
     def rng_states(self) -> list[dict | None]:
         """The state of every platoon's generator (JSON-able; ``None`` if never made): with
@@ -455,6 +468,7 @@ class PlatoonVectorEnv:
         self.max_cycles = meta["max_cycles"]
         self._cycles[...] = cycles
         self._ended[...] = ended
+        self._any_ended = bool(ended.any())
         self._needs_reset = meta["needs_reset"]
 
     def _identity(self) -> dict[str, Any]:
@@ -496,8 +510,9 @@ class PlatoonVectorEnv:
         engine.start(index, keys, draws, platoons)
         self._cycles[index] = 0
         self._ended[index] = False
+        self._any_ended = bool(self._ended.any())
 
-    def _checked_inputs(self, a: np.ndarray, agent_names: bool = False) -> np.ndarray:
+    def _checked_inputs(self, a: np.ndarray) -> np.ndarray:
         """Inputs (B, N) [physical units] from actions ``a`` (B, N) in [-1, 1]: the one place
         actions are checked. Finite values out of range are clipped; NaN or inf is a
         ``ValueError`` naming the platoon and agent; actions of the padding of a smaller
@@ -508,7 +523,7 @@ class PlatoonVectorEnv:
         if not (_max(a, axis=None) <= 1.0 and _min(a, axis=None) >= -1.0):  # rare: out of range
             bad = ~np.isfinite(a)
             if bad.any():
-                if agent_names:  # one platoon: the ParallelEnv's message
+                if self.num_envs == 1:  # one platoon (the ParallelEnv): the agents by name
                     names = [self.possible_agents[j] for j in np.flatnonzero(bad[0])]
                     raise ValueError(
                         f"actions of {names} are not finite ({a[bad].tolist()}); actions must "
@@ -521,7 +536,7 @@ class PlatoonVectorEnv:
                     "finite numbers in [-1, 1]"
                 )
             a = np.clip(a, -1.0, 1.0)
-        return a.astype(self._input_dtype, copy=False) * self._u_max
+        return np.multiply(a, self._u_max, dtype=self._input_dtype)  # = a.astype(dtype) * u_max
 
     def _inputs(self, actions: Any) -> np.ndarray:
         """Validate actions (B, N, 1) or (B, N) and return the clipped inputs (B, N)."""
@@ -626,11 +641,12 @@ class PlatoonVectorEnv:
             raise ResetNeeded("step() called before reset(); call reset() first")
         u = self._inputs(actions)
         mode = self.autoreset_mode
-        pending = self._ended if mode is AutoresetMode.NEXT_STEP and self._ended.any() else None
+        ended_before = self._any_ended
+        pending = self._ended if ended_before and mode is AutoresetMode.NEXT_STEP else None
         held = None
         if hold is not None:
             held = self._held_platoons(hold)
-        if mode is AutoresetMode.DISABLED and self._ended.any():
+        if ended_before and mode is AutoresetMode.DISABLED:
             waiting = self._ended if held is None else self._ended & ~held
             if waiting.any():
                 raise ResetNeeded(
@@ -641,7 +657,7 @@ class PlatoonVectorEnv:
         reset_mask = None if pending is None else pending.copy()
         obs, reward, terminated, truncated = self._transition(u, pending, held)
         engine = self._engine
-        ended = (terminated | truncated) if (terminated.any() or truncated.any()) else None
+        ended = (terminated | truncated) if (_any(terminated) or _any(truncated)) else None
         infos: dict[str, Any] = {"applied_input": u}
         if ended is not None and mode is AutoresetMode.SAME_STEP:
             index = np.flatnonzero(ended)
@@ -661,6 +677,7 @@ class PlatoonVectorEnv:
             reset_mask = ended
         elif ended is not None:
             self._ended |= ended
+            self._any_ended = True
         infos["tracking_error"] = engine.tracking_error()
         if held is not None:
             infos["tracking_error"][held] = 0.0
@@ -787,6 +804,11 @@ class PlatoonVectorEnv:
     def graphs(self) -> list:
         """Communication graph of every platoon's current episode."""
         return list(self._engine.graphs)
+
+    @property
+    def platoon_sizes(self) -> np.ndarray:
+        """Followers of each platoon's episode, shape (B,) (a copy)."""
+        return self._engine.n_active.copy()
 
     @property
     def active_agents(self) -> np.ndarray:

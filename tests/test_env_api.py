@@ -1,7 +1,9 @@
 """The env against PettingZoo's own checkers, plus the API facts those checkers miss.
 
 * PettingZoo's ``parallel_api_test``, ``api_test`` (AEC version), ``parallel_seed_test``,
-  ``seed_test``, ``max_cycles_test`` and ``render_test`` pass with every warning an error.
+  ``seed_test``, ``max_cycles_test`` and ``render_test`` pass, run as users run them, on every
+  scenario family, with every warning an error but the one the env owes PettingZoo's probe of
+  ``reset(options=...)`` (an unknown option is named in a warning, never an error).
 * Our seed test compares every step of whole episodes (PettingZoo's parallel seed test stops after
   its first step: it calls ``any()`` on a dict whose keys are non-empty strings).
 * Observations of long random rollouts are float32, finite and in their space, the terminal ones
@@ -49,7 +51,15 @@ class SeedShiftedEnv(PlatoonParallelEnv):
 
 
 # (scenario, seed shift or None, scenario overrides)
-CASES = [(name, None, {}) for name in FIXED] + [
+REALISM = [
+    "paper-delay",
+    "random-delay",
+    "paper-noise",
+    "paper-lag",
+    "paper-quantized",
+    "realistic",
+]
+CASES = [(name, None, {}) for name in (*FIXED, *REALISM)] + [
     ("random", None, {}),
     ("random", 1, {}),
     ("random", 2, {"uncertainty": "gaussian"}),
@@ -80,52 +90,54 @@ def aec_factory(case):
 
 
 @contextlib.contextmanager
-def strict_warnings(allow: str | None = None):
-    """Every warning is an error, except (recorded, not raised) those containing ``allow``."""
+def strict_warnings(*allow: str):
+    """Every warning is an error, except (recorded, not raised) those containing one of
+    ``allow``."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("error")
-        if allow is not None:
-            warnings.filterwarnings("always", message=re.escape(allow))
+        for message in allow:
+            warnings.filterwarnings("always", message=re.escape(message))
         yield caught
-    assert all(allow in str(w.message) for w in caught), [str(w.message) for w in caught]
+    assert all(any(a in str(w.message) for a in allow) for w in caught), [
+        str(w.message) for w in caught
+    ]
 
 
 PROBE = {"options": 1}
 """What PettingZoo's ``api_test`` and ``parallel_api_test`` pass to ``reset`` to check that it
-takes ``options``. The env rejects unknown reset options (a typo must not be ignored), so these
-two checkers run with exactly this probe dropped (:func:`pettingzoo_probe_dropped`); every other
-check is theirs, unchanged."""
+takes ``options``."""
+PROBE_WARNING = "unknown reset option(s) ['options'] ignored"
 
 
-@pytest.fixture
-def pettingzoo_probe_dropped(monkeypatch):
-    reset = PlatoonParallelEnv.reset
-
-    def tolerant(self, seed=None, options=None):
-        return reset(self, seed=seed, options=None if options == PROBE else options)
-
-    monkeypatch.setattr(PlatoonParallelEnv, "reset", tolerant)
-
-
-def test_unknown_reset_options_are_errors_the_probe_too():
+def test_unknown_reset_options_are_named_in_a_warning_never_an_error():
     env = platoon_v0.parallel_env()
+    reference, _ = env.reset(seed=0)
     for options in ({"bogus": 1}, PROBE, {"reset_mask": np.ones(1, bool)}):
-        with pytest.raises(ValueError, match="unknown reset option"):
-            env.reset(seed=0, options=options)
-    env.reset(seed=0, options={})  # empty: nothing to reject
+        key = next(iter(options))
+        with pytest.warns(UserWarning, match=re.escape(f"unknown reset option(s) ['{key}']")):
+            obs, _ = env.reset(seed=0, options=options)
+        assert all(np.array_equal(obs[a], reference[a]) for a in obs)  # nothing else changed
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env.reset(seed=0, options={})  # empty: nothing to name
+    venv = platoon_v0.vector_env(2)
+    with pytest.warns(UserWarning, match=re.escape("unknown reset option(s) ['mask']")):
+        venv.reset(seed=0, options={"mask": 1})
 
 
 # -- PettingZoo's checkers ------------------------------------------------------------------------
 @pytest.mark.parametrize("case", CASES, ids=IDS)
-def test_pettingzoo_parallel_api(case, pettingzoo_probe_dropped):
-    with strict_warnings():
+def test_pettingzoo_parallel_api(case):
+    with strict_warnings(PROBE_WARNING) as caught:
         pzt.parallel_api_test(parallel_factory(case)(), num_cycles=1000)
+    assert any(PROBE_WARNING in str(w.message) for w in caught)  # the probe reached the env
 
 
 @pytest.mark.parametrize("case", CASES, ids=IDS)
-def test_pettingzoo_aec_api(case, pettingzoo_probe_dropped):
-    with strict_warnings():
+def test_pettingzoo_aec_api(case):
+    with strict_warnings(PROBE_WARNING) as caught:
         pzt.api_test(aec_factory(case)(), num_cycles=1000)
+    assert any(PROBE_WARNING in str(w.message) for w in caught)
 
 
 @pytest.mark.parametrize("case", CASES, ids=IDS)
@@ -154,11 +166,12 @@ def test_pettingzoo_render(case):
 
 
 @pytest.mark.parametrize("shift", [None, 5])
-def test_pettingzoo_checkers_variable_size(shift, pettingzoo_probe_dropped):
+def test_pettingzoo_checkers_variable_size(shift):
     """``random-size`` draws N in [4, 8] out of 8 possible agents, so an episode ends with some
-    possible agents never present: PettingZoo warns about exactly that, and only that."""
+    possible agents never present: PettingZoo warns about exactly that (and its probe of the
+    reset options), and only that."""
     case = ("random-size", shift, {})
-    with strict_warnings(allow=VARIABLE_N_WARNING):
+    with strict_warnings(VARIABLE_N_WARNING, PROBE_WARNING):
         pzt.parallel_api_test(parallel_factory(case)(), num_cycles=1000)
         pzt.api_test(aec_factory(case)(), num_cycles=1000)
         pzt.parallel_seed_test(parallel_factory(case))

@@ -26,7 +26,6 @@ from platoon_env.vector_env import PlatoonVectorEnv
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
-    import pettingzoo.test as pzt
 
 REALISM = ["paper-delay", "random-delay", "paper-noise", "paper-lag", "realistic"]
 
@@ -202,18 +201,18 @@ def test_actuator_lag_matches_solve_ivp_of_the_augmented_plant():
     rng = np.random.default_rng(0)
     worst = 0.0
     for k in range(100):
-        y0 = np.concatenate([env.vehicle_states().ravel(), env._engine.plant.applied[0]])
+        y0 = np.concatenate([env.vehicle_states().ravel(), env.batched._engine.plant.applied[0]])
         actions = _actions(rng, env.agents, 0.2)
         _, _, _, _, infos = env.step(actions)
         u = np.array([infos[a]["applied_input"] for a in env.agents])
         sol = solve_ivp(
             rhs, (k * dt, (k + 1) * dt), y0, method="DOP853", rtol=1e-11, atol=1e-12, args=(u,)
         )
-        mine = np.concatenate([env.vehicle_states().ravel(), env._engine.plant.applied[0]])
+        mine = np.concatenate([env.vehicle_states().ravel(), env.batched._engine.plant.applied[0]])
         worst = max(worst, float(np.abs(mine - sol.y[:, -1]).max()))
     assert worst < 1e-6, worst
     obs, *_ = env.step(dict.fromkeys(env.agents, np.ones(1, np.float32)))
-    assert obs["follower_1"][2] == np.float32(env._engine.plant.applied[0, 0])  # u_a seen
+    assert obs["follower_1"][2] == np.float32(env.batched._engine.plant.applied[0, 0])  # u_a seen
 
 
 def test_short_lags_approach_the_lag_free_plant():
@@ -261,20 +260,3 @@ def test_bad_realism_values_are_errors(kwargs, message):
 def test_a_delay_matrix_needs_fixed_vehicles():
     with pytest.raises(ValueError, match="needs fixed vehicles"):
         platoon_v0.parallel_env(scenario="random", comm_delay=np.zeros((7, 7), int))
-
-
-@pytest.mark.parametrize("scenario", REALISM)
-def test_pettingzoo_checkers_pass_on_the_new_scenarios(scenario, monkeypatch):
-    from platoon_env import PlatoonParallelEnv
-
-    reset = PlatoonParallelEnv.reset  # PettingZoo's probe {"options": 1}: see test_env_api
-
-    def tolerant(self, seed=None, options=None):
-        return reset(self, seed=seed, options=None if options == {"options": 1} else options)
-
-    monkeypatch.setattr(PlatoonParallelEnv, "reset", tolerant)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        pzt.parallel_api_test(platoon_v0.parallel_env(scenario=scenario), num_cycles=200)
-        pzt.parallel_seed_test(lambda: platoon_v0.parallel_env(scenario=scenario))
-        pzt.api_test(platoon_v0.env(scenario=scenario), num_cycles=100)

@@ -460,8 +460,8 @@ def test_bad_input_is_a_clear_value_error():
         env.step(nan)
     with pytest.raises(ValueError, match="seed list"):
         env.reset(seed=[1, 2, 3])
-    with pytest.raises(ValueError, match="unknown reset option"):
-        env.reset(options={"bogus": 1})
+    with pytest.warns(UserWarning, match=r"unknown reset option\(s\) \['bogus'\] ignored"):
+        env.reset(options={"bogus": 1})  # the ecosystem's contract: named, not an error
     # out-of-range actions are clipped, as in the ParallelEnv
     _, _, _, _, info = env.step(np.full((2, 6, 1), 3.0, dtype=np.float32))
     assert (info["applied_input"] == env.config.u_max).all()

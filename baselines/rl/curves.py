@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from baselines.rl.env_options import EnvOptions
-from platoon_env.metrics import iae
+from platoon_env.metrics import tracking_iae
 from platoon_env.recording import record_episode
 
 EVAL_FIELDS = ("agent_return", "tracking_iae", "diverged", "end_time")
@@ -40,10 +40,9 @@ def evaluate_episode(
     finally:
         env.close()
     returns = trajectory.rewards[0].sum(axis=0)  # (N,)
-    tracking = iae(trajectory.time, trajectory.tracking_error[0])  # (N,)
     return {
         "agent_return": float(np.mean(returns)),
-        "tracking_iae": float(np.mean(tracking)),
+        "tracking_iae": tracking_iae(trajectory.time, trajectory.states[0]),
         "diverged": float(trajectory.diverged[0]),
         "end_time": float(trajectory.end_time[0]),
     }

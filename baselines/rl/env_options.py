@@ -1,9 +1,11 @@
-"""Environment options shared by every training script (SB3, RLlib) and by evaluation.
+"""Environment options shared by every training script (SB3, RLlib, TorchRL) and by evaluation.
 
-A flat dataclass of plain types so that ``tyro`` turns it into command-line flags and RLlib can
-pass it through ``env_config`` as a dict; :meth:`EnvOptions.env_kwargs` maps it onto the typed
-configs of the env (:class:`platoon_env.config.EnvConfig` and scenario overrides), which do the
-validation.
+[`EnvOptions`][baselines.rl.env_options.EnvOptions] is the env's own
+[`EnvConfig`][platoon_env.config.EnvConfig] (inherited: one set of fields, defaults and checks)
+with the scenario's name and its size and layout overrides: a flat dataclass of plain types,
+so that `tyro` turns it into command-line flags and RLlib can pass it through `env_config` as
+a dict. [`env_kwargs`][baselines.rl.env_options.EnvOptions.env_kwargs] gives the env's keyword
+arguments.
 """
 
 from __future__ import annotations
@@ -14,40 +16,24 @@ from typing import Any
 
 import numpy as np
 
-from platoon_env.config import from_dict
+from platoon_env.config import EnvConfig, from_dict
 from platoon_env.env import PlatoonParallelEnv
 from platoon_env.vector_env import PlatoonVectorEnv
 
 
 @dataclass(frozen=True)
-class EnvOptions:
-    """Scenario, decision period and reward of the environment a policy is trained/evaluated in.
+class EnvOptions(EnvConfig):
+    """The environment a policy is trained or evaluated in: a scenario by name and the env's
+    configuration.
+
+    Every field of [`EnvConfig`][platoon_env.config.EnvConfig] (the decision period
+    `action_repeat * control_period`, horizon, `u_max`, reward, bounds), inherited with its
+    default and its checks, plus:
 
     Attributes
     ----------
     scenario : str
-        A name of :data:`platoon_env.scenarios.SCENARIOS`.
-    action_repeat : int
-        Control periods per decision: a learning agent's decision period is
-        ``action_repeat * control_period`` (SPEC section 5: a 0.01 s decision with discount
-        0.99 looks only ~1 s ahead).
-    control_period : float
-        The plant's control period [s] (the baseline acts every period).
-    horizon : float
-        Episode length [s].
-    u_max : float
-        Input bound (actions in [-1, 1] are scaled by it).
-    position_weight, velocity_weight, effort_weight : float
-        Reward weights (see :class:`platoon_env.config.EnvConfig`).
-    error_scale : float or None
-        Where the running cost of an error saturates (``EnvConfig.error_scale``; None: the
-        plain quadratic).
-    divergence_bound : float
-        Episodes terminate when a state leaves it.
-    termination_penalty : "horizon" or float
-        Reward of a terminal step (:class:`~platoon_env.config.EnvConfig`).
-    reward_scale : float
-        Multiplies every reward.
+        A name of `platoon_env.scenarios.SCENARIOS`.
     n_followers : int or None
         Platoon size of randomized scenarios (None: the scenario's default).
     observation_slots : int or None
@@ -55,19 +41,18 @@ class EnvOptions:
     """
 
     scenario: str = "paper"
-    action_repeat: int = 1
-    control_period: float = 0.01
-    horizon: float = 40.0
-    u_max: float = 50.0
-    position_weight: float = 1.0
-    velocity_weight: float = 1.0
-    effort_weight: float = 1e-3
-    error_scale: float | None = 5.0
-    divergence_bound: float = 50.0
-    termination_penalty: float | str = "horizon"
-    reward_scale: float = 1.0
     n_followers: int | None = None
     observation_slots: int | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not isinstance(self.scenario, str):
+            raise TypeError(f"scenario must be a scenario name, got {self.scenario!r}")
+
+    @property
+    def config(self) -> EnvConfig:
+        """The env's configuration part of these options."""
+        return EnvConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(EnvConfig)})
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> EnvOptions:
