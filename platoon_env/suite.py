@@ -27,7 +27,7 @@ import sys
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from platoon_env.scenarios import ScenarioConfig
+from platoon_env.scenarios import SCENARIOS, ScenarioConfig
 from platoon_env.vector_env import split_env_kwargs
 
 EVAL_SEED_BASE = 2**31
@@ -274,6 +274,38 @@ def get_suite(name: str = DEFAULT_SUITE) -> Suite:
     if name not in SUITES:
         raise ValueError(f"unknown suite {name!r}; choose one of {sorted(SUITES)}")
     return SUITES[name]
+
+
+def env_kwargs_for(name: str) -> dict[str, Any]:
+    """The env keywords of a scenario or suite task name, for CLIs that take either.
+
+    Parameters
+    ----------
+    name : str
+        A named scenario (`paper`: `{"scenario": "paper"}`, the plain env), `SUITE/TASK` (a
+        task of that suite, e.g. `PlatoonSuite-v0/paper`), or a task of the default suite that
+        is not also a scenario name (e.g. `random-24`). A task brings its scenario, its
+        overrides and the suite's horizon, divergence bound and observation layout
+        ([`Suite.env_kwargs`][platoon_env.suite.Suite.env_kwargs]).
+
+    Raises
+    ------
+    ValueError
+        For any other name, listing the scenarios and the default suite's tasks.
+    """
+    suite_name, slash, task = name.partition("/")
+    if slash:
+        return get_suite(suite_name).env_kwargs(task)
+    if name in SCENARIOS:
+        return {"scenario": name}
+    suite = get_suite()
+    if name in suite.task_names:
+        return suite.env_kwargs(name)
+    raise ValueError(
+        f"unknown scenario {name!r} (nor a suite task); scenarios: {sorted(SCENARIOS)}; tasks of "
+        f"{suite.name}: {suite.task_names} (as {suite.name}/<task> where a scenario has the "
+        "same name)"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
