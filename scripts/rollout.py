@@ -1,32 +1,36 @@
-"""Run one episode of a scenario with a named policy: metrics table, plot and JSON.
+"""Run one episode of a scenario (or a benchmark task) with a named policy: metrics, plot, JSON.
 
-With no arguments: the ``paper`` scenario with the MRAC baseline (``make_policy("mrac")``)::
+With no arguments: the `paper` scenario with the MRAC baseline (`make_policy("mrac")`):
 
     python scripts/rollout.py
     python scripts/rollout.py --scenario paper-estimation --policy oracle
+    python scripts/rollout.py --scenario random-24            # a PlatoonSuite-v0 task
     python scripts/rollout.py --scenario random --seed 3 --env control_period=0.005 u_max=100
     python scripts/rollout.py --policy mrac --policy-kwargs gamma=0.3 normalized=true
+    python scripts/rollout.py --horizon 10 --video .gif       # an animation beside the plot
 
-Policies are looked up in the registry (:func:`baselines.make_policy`): ``zero``, ``nominal``,
-``oracle``, ``mrac``, ``mrac-paper``, ``mrac-no-nn``, and whatever else is registered, e.g.
-learned agents. ``--env`` takes ``key=value`` overrides of the scenario or of
-:class:`~platoon_env.config.EnvConfig` (values are parsed as JSON when they can be: numbers,
-``true``, lists, objects; otherwise kept as strings). Outputs go to ``--output-dir``:
-``rollout_<scenario>_<policy>_seed<seed>.png`` and ``.json``.
+`--scenario` takes a named scenario or a task of the benchmark suite (`random-24`, or
+`PlatoonSuite-v0/<task>` for a task named like a scenario), which brings the suite's settings
+and its observation layout (`platoon_env.suite.env_kwargs_for`); the first line printed says
+which observation size the run uses. `--policy` takes any registered name
+(`baselines.available_policies()`): the controllers and the shipped agents. `--env` takes
+`key=value` overrides of the scenario or of `EnvConfig` (values parsed as JSON when they can
+be: numbers, `true`, lists, objects; otherwise kept as strings).
 
-``--video PATH`` also writes an animation of the rollout from the env's ``rgb_array`` frames
-(640x480): an MP4 when ``PATH`` ends in ``.mp4`` (needs the ``video`` extra, ``pip install -e
-".[video]"``: imageio and imageio-ffmpeg), a GIF when it ends in ``.gif`` (Pillow only).
-``--video .mp4`` or ``--video .gif`` names it as the plot, in ``--output-dir``::
+Outputs go to `--output-dir`, named by everything that changes them
+(`platoon_env.outputs.output_stem`): `rollout_<scenario>_<policy>_seed<seed>` and every setting
+not at its default, e.g. `rollout_paper_mrac_seed0_horizon=10.0.json` and `.png`. A file that
+exists already is refused, before the rollout, unless `--overwrite`.
 
-    python scripts/rollout.py --video .mp4                    # outputs/rollout_paper_mrac_seed0.mp4
-    python scripts/rollout.py --video paper.gif --video-fps 10
-
-A frame is drawn every ``--video-stride`` control periods (default: real time at
-``--video-fps``, 25: every 4th period of 0.01 s, 1001 frames for the 40 s episode), the last
-period always. Drawing does not change the rollout: the metrics are those without ``--video``
-(the JSON's ``wall_seconds`` leaves the drawing out; its ``video`` entry has the frame count
-and the seconds spent on frames). A progress bar goes to stderr.
+`--video PATH` also writes an animation of the rollout from the env's `rgb_array` frames
+(640x480): a GIF when `PATH` ends in `.gif` (Pillow only), an MP4 when it ends in `.mp4`
+(the `video` extra, `pip install -e ".[video]"`: imageio and imageio-ffmpeg). `--video .gif`
+or `--video .mp4` names it as the plot (with `--video-fps` and `--video-stride` when set).
+A frame is drawn every `--video-stride` control periods (default: real time at `--video-fps`,
+25: every 4th period of 0.01 s), the last period always. Drawing does not change the rollout:
+the metrics are those without `--video` (the JSON's `wall_seconds` leaves the drawing out; its
+`video` entry has the frame count, the clip length and the seconds spent on frames). A
+progress bar goes to stderr. `scripts/bench_video.py` times the writing.
 """
 
 from __future__ import annotations
@@ -34,38 +38,57 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import matplotlib
 
 matplotlib.use("Agg")
 import cli
-import matplotlib.pyplot as plt
 import numpy as np
+import tyro
 
-from baselines import make_policy
-from platoon_env import platoon_v0
-from platoon_env.metrics import compute_metrics, error_norm, format_table
+from baselines import available_policies, make_policy
+from platoon_env import SCENARIOS, platoon_v0
+from platoon_env.metrics import compute_metrics, format_table
+from platoon_env.outputs import check_new, output_stem
+from platoon_env.plotting import plot_rollout
 from platoon_env.recording import Trajectory, record_episode
+from platoon_env.suite import DEFAULT_SUITE, env_kwargs_for, get_suite
+from platoon_env.video import VIDEO_SUFFIXES, FrameRecorder, open_video
+
+_SUITE = get_suite(DEFAULT_SUITE)
+_OWN_TASKS = [name for name in _SUITE.task_names if name not in SCENARIOS]
+SCENARIO_HELP = (
+    f"A named scenario: {', '.join(sorted(SCENARIOS))}. Or a task of {DEFAULT_SUITE}, with its "
+    f"settings and observation layout ({_SUITE.observation_slots} neighbour slots): "
+    f"{', '.join(_OWN_TASKS)}, or {DEFAULT_SUITE}/TASK for any of its tasks "
+    f"({', '.join(_SUITE.task_names)})."
+)
+_POLICIES = [name for name in available_policies() if not name.endswith("...")]
+_PREFIXES = [name.removesuffix("...") for name in available_policies() if name.endswith("...")]
+POLICY_HELP = (
+    f"A registered policy: {', '.join(_POLICIES)}; or a saved run: "
+    f"{', '.join(f'{prefix}PATH' for prefix in _PREFIXES)}."
+)
+DEFAULT_FPS = 25.0
 
 
 @dataclass
 class Args:
-    """Options of a rollout."""
+    """Run one episode with a named policy: metrics table, plot and JSON in --output-dir."""
 
-    scenario: str = "paper"
-    """A named scenario (platoon_env.scenarios.SCENARIOS)."""
-    policy: str = "mrac"
-    """A registered policy name (baselines.make_policy)."""
+    scenario: Annotated[str, tyro.conf.arg(help=SCENARIO_HELP)] = "paper"
+    policy: Annotated[str, tyro.conf.arg(help=POLICY_HELP)] = "mrac"
     seed: int = 0
-    """Seed of the env reset and of the policy."""
+    """Seed of the env reset and of the policy (>= 0)."""
     horizon: float | None = None
-    """Episode length [s] (default: the env's, 40 s)."""
+    """Episode length [s] (default: the scenario's or task's, 40 s)."""
     output_dir: Path = Path("outputs")
-    """Directory for the plot and the metrics JSON."""
+    """Directory for the plot and the metrics JSON (and the video, by default)."""
+    overwrite: bool = False
+    """Replace outputs that exist (otherwise the run is refused before it starts)."""
     env: tuple[str, ...] = ()
     """Env/scenario overrides as key=value (JSON values), e.g. control_period=0.005."""
     policy_kwargs: tuple[str, ...] = ()
@@ -73,9 +96,9 @@ class Args:
     plot: bool = True
     """Write the PNG."""
     video: Path | None = None
-    """Write an animation of the rollout: PATH.mp4 (the `video` extra) or PATH.gif; `.mp4` or
-    `.gif` alone: rollout_<scenario>_<policy>_seed<seed> in --output-dir."""
-    video_fps: float = 25.0
+    """Write an animation: PATH.gif (Pillow only) or PATH.mp4 (the `video` extra); `.gif` or
+    `.mp4` alone: named as the plot, in --output-dir."""
+    video_fps: float = DEFAULT_FPS
     """Frames per second of the animation (at most 50 for a GIF)."""
     video_stride: int | None = None
     """Draw a frame every this many control periods (default: real time at --video-fps)."""
@@ -83,11 +106,8 @@ class Args:
     """Load an SB3-native or RLlib checkpoint (their pickles run code: only files you trust)."""
 
 
-VIDEO_SUFFIXES = (".mp4", ".gif")
-
-
 def parse_overrides(items: tuple[str, ...] | list[str]) -> dict[str, Any]:
-    """``["a=1", "b=none"]`` -> ``{"a": 1, "b": "none"}`` (JSON where it parses)."""
+    """`["a=1", "b=none"]` -> `{"a": 1, "b": "none"}` (JSON where it parses)."""
     out: dict[str, Any] = {}
     for item in items:
         key, sep, value = item.partition("=")
@@ -102,48 +122,16 @@ def parse_overrides(items: tuple[str, ...] | list[str]) -> dict[str, Any]:
     return out
 
 
-def plot_trajectory(trajectory: Trajectory, title: str, path: Path) -> None:
-    """Positions and velocities against the leader, tracking errors, applied inputs."""
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
-    t = trajectory.time
-    x = trajectory.states[0]
-    n = x.shape[1] - 1
-    colors = plt.cm.viridis(np.linspace(0, 0.9, n))
-    for k, (ax, name) in enumerate(zip(axes[0], ("position p [m]", "velocity v [m/s]"))):
-        for i in range(n):
-            ax.plot(t, x[:, i + 1, k], color=colors[i], lw=1.0, label=f"follower {i + 1}")
-        ax.plot(t, x[:, 0, k], "k--", lw=1.5, label="leader")
-        ax.set_ylabel(name)
-        ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=7, ncol=2)
-    err = error_norm(trajectory.tracking_error[0])
-    for i in range(n):
-        axes[1, 0].semilogy(t, np.maximum(err[:, i], 1e-12), color=colors[i], lw=1.0)
-        axes[1, 1].step(t[:-1], trajectory.inputs[0, :, i], where="post", color=colors[i], lw=0.8)
-    axes[1, 0].set_ylabel("|x_i - x_0|")
-    axes[1, 1].set_ylabel("applied input u_i")
-    for ax in axes[1]:
-        ax.set_xlabel("time [s]")
-        ax.grid(alpha=0.3)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
-def video_settings(args: Args, stem: str, control_period: float) -> tuple[Path, int]:
-    """The video's path and frame stride, checked before the rollout.
+def check_video_options(args: Args) -> None:
+    """One-line errors for the video options, before anything runs.
 
     Raises
     ------
     SystemExit
-        With a one-line message: a suffix other than ``.mp4``/``.gif``, a bad frame rate or
-        stride, or an MP4 without imageio-ffmpeg installed.
+        A suffix other than `.mp4`/`.gif`, a bad frame rate or stride, or an MP4 without
+        imageio-ffmpeg installed.
     """
-    path = args.video
-    if str(path).lower() in VIDEO_SUFFIXES:
-        path = args.output_dir / f"{stem}{str(path).lower()}"
-    suffix = path.suffix.lower()
+    suffix = Path(str(args.video).lower()).suffix or str(args.video).lower()
     if suffix not in VIDEO_SUFFIXES:
         raise SystemExit(f"error: --video {args.video} must end in .mp4 or .gif")
     if not (math.isfinite(args.video_fps) and args.video_fps > 0):
@@ -163,120 +151,35 @@ def video_settings(args: Args, stem: str, control_period: float) -> tuple[Path, 
             imageio_ffmpeg.get_ffmpeg_exe()
         except (ImportError, RuntimeError):
             raise SystemExit(
-                f"error: --video {path} needs imageio and imageio-ffmpeg: "
+                f"error: --video {args.video} needs imageio and imageio-ffmpeg: "
                 'pip install -e ".[video]" (or write a .gif, which needs neither)'
             ) from None
-    stride = args.video_stride or max(1, round(1.0 / (args.video_fps * control_period)))
-    return path, stride
 
 
-class GifWriter:
-    """A GIF written frame by frame with Pillow (no frame is kept in memory), looping forever.
-
-    Each frame has its own 256-color palette (median cut: the plot's colors come out almost
-    exactly); frame delays are whole 1/100 s, rounded so that the total time stays right.
-    """
-
-    def __init__(self, path: Path, fps: float):
-        self._file = open(path, "wb")
-        self._fps = fps
-        self._count = 0
-
-    def append_data(self, frame: np.ndarray) -> None:
-        from PIL import GifImagePlugin, Image
-
-        image = Image.fromarray(frame).quantize(256)
-        k = self._count
-        centiseconds = round(100 * (k + 1) / self._fps) - round(100 * k / self._fps)
-        params = {"duration": 10 * centiseconds}  # ms, a whole number of 1/100 s
-        if k == 0:
-            header, _ = GifImagePlugin.getheader(image, info={"loop": 0})
-            self._file.write(b"".join(header))
-        else:
-            params["include_color_table"] = True
-        self._file.write(b"".join(GifImagePlugin.getdata(image, **params)))
-        self._count += 1
-
-    def close(self) -> None:
-        if not self._file.closed:
-            self._file.write(b";")  # GIF trailer
-            self._file.close()
+def video_path(args: Args, parts: list[str], settings: dict[str, Any]) -> Path:
+    """The video's path: as given, or (`--video .gif`) named as the plot plus the video
+    options that differ from their defaults."""
+    given = str(args.video)
+    if given.lower() not in VIDEO_SUFFIXES:
+        return Path(given)
+    options = dict(settings)
+    if args.video_fps != DEFAULT_FPS:
+        options["video_fps"] = args.video_fps
+    if args.video_stride is not None:
+        options["video_stride"] = args.video_stride
+    return args.output_dir / f"{output_stem(parts, options)}{given.lower()}"
 
 
-def open_video(path: Path, fps: float):
-    """A writer with ``append_data(frame)`` and ``close()``: imageio's FFMPEG for ``.mp4``
-    (H.264, yuv420p), :class:`GifWriter` for ``.gif``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix.lower() == ".gif":
-        return GifWriter(path, fps)
-    import imageio.v2 as imageio
-
-    return imageio.get_writer(
-        path,
-        format="FFMPEG",
-        mode="I",
-        fps=fps,
-        codec="libx264",
-        pixelformat="yuv420p",
-        quality=6,
-        macro_block_size=16,
-        ffmpeg_log_level="error",
-    )
-
-
-class FrameRecorder:
-    """The env, drawing a frame after reset and every ``stride``-th step (and the last).
-
-    Everything but ``reset`` and ``step`` goes to the env unchanged; frames are drawn after
-    the env has stepped, so the episode is the one without recording.
-
-    Parameters
-    ----------
-    env : PlatoonParallelEnv
-        Made with ``render_mode="rgb_array"``.
-    stride : int
-        Control periods between frames.
-    on_frame : callable
-        Called with each frame, an RGB uint8 array (H, W, 3).
-    """
-
-    def __init__(self, env: Any, stride: int, on_frame: Callable[[np.ndarray], None]):
-        self.env, self.stride, self.on_frame = env, stride, on_frame
-        self.steps = 0
-        self.frames = 0
-        self.seconds = 0.0  # drawing and writing frames
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.env, name)
-
-    def _frame(self) -> None:
-        t0 = time.perf_counter()
-        self.on_frame(self.env.render())
-        self.frames += 1
-        self.seconds += time.perf_counter() - t0
-
-    def reset(self, *args: Any, **kwargs: Any):
-        out = self.env.reset(*args, **kwargs)
-        self.steps = 0
-        self._frame()
-        return out
-
-    def step(self, actions: dict[str, Any]):
-        out = self.env.step(actions)
-        self.steps += 1
-        if self.steps % self.stride == 0 or not self.env.agents:
-            self._frame()
-        return out
-
-
-def record_with_video(env: Any, policy: Any, args: Args, path: Path, stride: int):
-    """:func:`record_episode` with the frames written to ``path``; returns the trajectory and
-    the :class:`FrameRecorder` (frame count, seconds spent on frames)."""
+def record_with_video(
+    env: Any, policy: Any, seed: int, path: Path, fps: float, stride: int
+) -> tuple[Trajectory, FrameRecorder]:
+    """[`record_episode`][platoon_env.recording.record_episode] with the frames written to
+    `path` as they are drawn; returns the trajectory and the recorder (frames, seconds)."""
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
     t0 = time.perf_counter()
-    writer = open_video(path, args.video_fps)
+    writer = open_video(path, fps)
     opening = time.perf_counter() - t0
     columns = (f"writing {path.name}", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     try:
@@ -288,7 +191,7 @@ def record_with_video(env: Any, policy: Any, args: Args, path: Path, stride: int
                 progress.update(task, completed=recorder.steps)
 
             recorder = FrameRecorder(env, stride, write)
-            trajectory = record_episode(recorder, policy, seed=args.seed)
+            trajectory = record_episode(recorder, policy, seed=seed)
     finally:
         t0 = time.perf_counter()
         writer.close()
@@ -297,29 +200,46 @@ def record_with_video(env: Any, policy: Any, args: Args, path: Path, stride: int
 
 
 def run(args: Args) -> dict[str, Any]:
+    if args.seed < 0:
+        raise ValueError(f"--seed must be a non-negative integer, got {args.seed}")
+    env_kwargs = env_kwargs_for(args.scenario)
     overrides = parse_overrides(args.env)
     if args.horizon is not None:
         overrides["horizon"] = args.horizon
-    render_mode = "rgb_array" if args.video is not None else None
-    env = platoon_v0.parallel_env(scenario=args.scenario, render_mode=render_mode, **overrides)
-    stem = f"rollout_{args.scenario}_{args.policy}_seed{args.seed}".replace("/", "_")
+    policy_kwargs = parse_overrides(args.policy_kwargs)
+    parts = ["rollout", args.scenario, args.policy, f"seed{args.seed}"]
+    settings = {**overrides, **{f"policy.{k}": v for k, v in policy_kwargs.items()}}
+    stem = output_stem(parts, settings)
+    outputs = [args.output_dir / f"{stem}.json"]
+    if args.plot:
+        outputs.append(args.output_dir / f"{stem}.png")
     if args.video is not None:  # checked before the rollout
-        video_path, stride = video_settings(args, stem, env.config.control_period)
-    policy_kwargs = {**parse_overrides(args.policy_kwargs), **cli.trust(args.policy, args)}
-    policy = make_policy(args.policy, seed=args.seed, **policy_kwargs)
+        check_video_options(args)
+        outputs.append(video_path(args, parts, settings))
+    check_new(outputs, args.overwrite)
+
+    render_mode = "rgb_array" if args.video is not None else None
+    env = platoon_v0.parallel_env(render_mode=render_mode, **{**env_kwargs, **overrides})
+    dt = env.config.control_period
+    policy = make_policy(
+        args.policy, seed=args.seed, **policy_kwargs, **cli.trust(args.policy, args)
+    )
     t0 = time.perf_counter()
     video = None
     if args.video is None:
         trajectory = record_episode(env, policy, seed=args.seed)
     else:
-        trajectory, recorder = record_with_video(env, policy, args, video_path, stride)
-        fps = args.video_fps
+        stride = args.video_stride or max(1, round(1.0 / (args.video_fps * dt)))
+        trajectory, recorder = record_with_video(
+            env, policy, args.seed, outputs[-1], args.video_fps, stride
+        )
         video = {
-            "path": str(video_path),
+            "path": str(outputs[-1]),
             "frames": recorder.frames,
-            "fps": fps,
+            "fps": args.video_fps,
             "stride": stride,
-            "speed": stride * env.config.control_period * fps,  # x real time
+            "clip_seconds": recorder.frames / args.video_fps,
+            "speed": stride * dt * args.video_fps,  # x real time
             "seconds": recorder.seconds,
         }
     # The rollout's wall time, without the time spent drawing and writing frames.
@@ -333,9 +253,13 @@ def run(args: Args) -> dict[str, Any]:
     )
     diverged = bool(trajectory.diverged[0])
     end = float(trajectory.end_time[0])
+    task = "" if env_kwargs == {"scenario": args.scenario} else f", a {_SUITE.name} task"
+    obs_size = env.observation_space(env.possible_agents[0]).shape[0]
+    slots = env.scenario.neighbor_slots
     print(
-        f"scenario {args.scenario}, policy {args.policy}, seed {args.seed}: "
-        f"{trajectory.inputs.shape[1]} control periods of {env.config.control_period} s "
+        f"scenario {args.scenario} ({env.scenario.name}{task}; observation size {obs_size}, "
+        f"{slots} neighbour slot{'s' if slots != 1 else ''}), policy {args.policy}, seed "
+        f"{args.seed}: {trajectory.inputs.shape[1]} control periods of {dt} s "
         f"({seconds:.2f} s wall)" + (f"; DIVERGED at t = {end:.2f} s" if diverged else "")
     )
     columns = [
@@ -357,16 +281,21 @@ def run(args: Args) -> dict[str, Any]:
         )
     if video is not None:
         print(
-            f"wrote {video['path']}: {video['frames']} frames at {video['fps']:g} fps, every "
-            f"{stride} periods ({video['speed']:.3g}x real time; {video['seconds']:.1f} s)"
+            f"wrote {video['path']}: {video['frames']} frames at {video['fps']:g} fps, a "
+            f"{video['clip_seconds']:.1f} s clip of {end:.1f} s of rollout "
+            f"({video['speed']:.3g}x real time, a frame every {video['stride']} periods); "
+            f"drawing and writing the frames took {video['seconds']:.1f} s"
         )
     args.output_dir.mkdir(parents=True, exist_ok=True)
     result = {
         "scenario": args.scenario,
+        "env_kwargs": {k: str(v) for k, v in env_kwargs.items()},
         "policy": args.policy,
         "seed": args.seed,
         "env_overrides": {k: str(v) for k, v in overrides.items()},
-        "control_period": env.config.control_period,
+        "policy_kwargs": {k: str(v) for k, v in policy_kwargs.items()},
+        "control_period": dt,
+        "observation_size": obs_size,
         "diverged": diverged,
         "end_time": end,
         "wall_seconds": seconds,
@@ -374,16 +303,12 @@ def run(args: Args) -> dict[str, Any]:
     }
     if video is not None:
         result["video"] = video
-    with open(args.output_dir / f"{stem}.json", "w") as f:
+    with open(outputs[0], "w") as f:
         json.dump(result, f, indent=2)
     if args.plot:
-        plot_trajectory(
-            trajectory,
-            f"{args.scenario}, policy {args.policy}, seed {args.seed}"
-            + (f" (diverged at {end:.2f} s)" if diverged else ""),
-            args.output_dir / f"{stem}.png",
-        )
-    print(f"wrote {args.output_dir / stem}.json" + (" and .png" if args.plot else ""))
+        title = f"{args.scenario}, policy {args.policy}, seed {args.seed}"
+        plot_rollout(trajectory, m, title, outputs[1])
+    print(f"wrote {outputs[0]}" + (f" and {outputs[1].name}" if args.plot else ""))
     return result
 
 

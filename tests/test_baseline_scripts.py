@@ -57,10 +57,10 @@ def test_reproduce_paper(tmp_path, horizon):
 def test_rollout_defaults(tmp_path):
     out = run_script("rollout.py", "--output-dir", str(tmp_path), "--horizon", "3")
     assert "follower 6" in out and "tracking_iae" in out
-    res = json.loads((tmp_path / "rollout_paper_mrac_seed0.json").read_text())
+    res = json.loads((tmp_path / "rollout_paper_mrac_seed0_horizon=3.0.json").read_text())
     assert res["policy"] == "mrac" and res["scenario"] == "paper" and not res["diverged"]
     assert len(res["metrics"]["tracking_iae"]) == 6 and _finite(res["metrics"]["tracking_iae"])
-    assert (tmp_path / "rollout_paper_mrac_seed0.png").stat().st_size > 10_000
+    assert (tmp_path / "rollout_paper_mrac_seed0_horizon=3.0.png").stat().st_size > 10_000
 
 
 def test_rollout_with_overrides(tmp_path):
@@ -81,7 +81,8 @@ def test_rollout_with_overrides(tmp_path):
         "uncertainty=none",
         "--no-plot",
     )
-    res = json.loads((tmp_path / "rollout_random_oracle_seed2.json").read_text())
+    stem = "rollout_random_oracle_seed2_control_period=0.005_horizon=2.0_uncertainty=none"
+    res = json.loads((tmp_path / f"{stem}.json").read_text())
     assert res["control_period"] == 0.005
     assert _finite(res["metrics"]["control_energy"])
 
