@@ -31,6 +31,7 @@ theme:
 nav:
   - Home: index.md
   - User guide:
+      - The model: model.md
       - The environment: environment.md
       - Scenarios: scenarios.md
       - The MRAC baseline: mrac.md

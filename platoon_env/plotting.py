@@ -185,6 +185,9 @@ def plot_rollout(
             ax.grid(alpha=0.3)
             if halves:
                 ax.set_xlim(*halves[col])
+                if col == 1:  # no tick at the break: the left half's last one is there
+                    lo, hi = halves[1]
+                    ax.set_xticks([x for x in ax.get_xticks() if lo < x <= hi])
             else:
                 ax.set_xlim(0.0, float(t[-1]))
             if col == 0:
