@@ -12,7 +12,7 @@ name           policy
 ``mrac``       the paper's distributed MRAC with the documented in-env default gains
                (:class:`~baselines.mrac.MRACConfig`)
 ``mrac-paper`` the same with the paper's literal gains (gamma = 10, Q = diag(100, 1),
-               unnormalised laws): unstable at the env's control period (SPEC section 4)
+               unnormalised laws): unstable at the env's control period (docs/model.md)
 ``mrac-no-nn`` the default MRAC without the neural network
 ============== ================================================================================
 

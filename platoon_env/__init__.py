@@ -1,7 +1,8 @@
 """platoon-env: a PettingZoo environment of a heterogeneous vehicle platoon (CACC).
 
-The model, controller and assumptions follow ``SPEC.md`` and the paper by Arevalo-Castiblanco
-et al. The environment package needs only numpy, scipy, gymnasium, pettingzoo and matplotlib.
+The model, the controller, the paper's errata and the assumptions are stated in
+``docs/model.md`` (the paper by Arevalo-Castiblanco et al., corrected). The environment package
+needs only numpy, scipy, gymnasium, pettingzoo and matplotlib.
 """
 
 from platoon_env import platoon_v0

@@ -113,13 +113,13 @@ class EnvConfig:
     Attributes
     ----------
     control_period : float
-        Sampling period [s] of the controllers; inputs are held over it (default 0.01, SPEC
-        section 3).
+        Sampling period [s] of the controllers; inputs are held over it (default 0.01, an
+        assumption: [the model](../model.md#assumptions-where-the-paper-is-silent)).
     substeps : int
         RK4 steps per control period.
     action_repeat : int
         Control periods per env step: a learning agent's decision period is
-        ``action_repeat * control_period`` (SPEC section 5). The baseline uses 1.
+        ``action_repeat * control_period``. The baseline uses 1.
     horizon : float
         Episode length [s]; ``max_cycles = round(horizon / (action_repeat * control_period))``
         unless ``max_cycles`` is given to the env.

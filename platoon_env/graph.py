@@ -14,8 +14,8 @@ which the leader-connected agent always knows (Proposition 1 of the paper).
 Named topologies (``N`` followers):
 
 ===================== ==============================================================
-``chain``             predecessor following: ``i-1 -> i`` (the default, SPEC section 3)
-``dag``               SPEC section 3: ``0->1, 1->2, 1->3, {2,3}->4``, then ``i-1 -> i``
+``chain``             predecessor following: ``i-1 -> i`` (the default; docs/model.md)
+``dag``               ``0->1, 1->2, 1->3, {2,3}->4``, then ``i-1 -> i`` (docs/model.md)
 ``two_predecessor``   ``{i-2, i-1} -> i`` (vehicle 2 hears the leader and vehicle 1)
 ``star``              ``0 -> 1`` and ``1 -> i`` for every other follower
 ``tree``              binary tree: ``0 -> 1`` and ``i // 2 -> i``

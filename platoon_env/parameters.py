@@ -1,8 +1,9 @@
 """The two contracts between the environment and its controllers: the true plant and what a
 controller may know of it.
 
-:class:`PlantParameters` is the true platoon (SPEC section 1), unknown to the controller; the
-engine integrates it and only the privileged ``oracle`` comparison controller reads it.
+:class:`PlantParameters` is the true platoon ([the plant](../model.md#the-plant)), unknown to
+the controller; the engine integrates it and only the privileged ``oracle`` comparison
+controller reads it.
 :class:`KnownParameters` is what the paper lets a controller know: its input gain ``b_i``
 (hence ``sgn k*_ri = +1``), the reference model and the sampling period. Both are plain data:
 the engine (:mod:`platoon_env.engine`) writes them, the baselines read them, and neither side

@@ -1,4 +1,5 @@
-"""The benchmark score (SPEC section 7) and the per-episode metrics it is computed from.
+"""The benchmark score and the per-episode metrics it is computed from
+([the model](../model.md#the-benchmark-score-platoonsuite-v0)).
 
 Per task and evaluation seed, a policy's **normalized score** is
 

@@ -1,6 +1,6 @@
 """Matched input uncertainties f_i(x_i) of the followers.
 
-Each vehicle's uncertainty enters through its input channel (SPEC section 1):
+Each vehicle's uncertainty enters through its input channel ([the plant](../model.md#the-plant)):
 
 .. math::
 
@@ -21,8 +21,8 @@ name           :math:`f(p, v)`                                    bound         
 ``friction``   :math:`c_1 \\tanh(5 v) + c_2 \\sin(p) \\cos(v)`        |c1|+|c2|     5|c1|+|c2|
 ============== ================================================== ============= ===============
 
-``sat`` clips to ``[-1, 1]``. The default family and its use with per-vehicle coefficients is the
-assumption of SPEC section 3 (the paper gives no f_i).
+``sat`` clips to ``[-1, 1]``. The default family and its use with per-vehicle coefficients is an
+assumption ([the model](../model.md#assumptions-where-the-paper-is-silent): the paper gives no f_i).
 """
 
 from __future__ import annotations

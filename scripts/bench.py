@@ -19,7 +19,7 @@ element-wise ufuncs are single-threaded anyway):
   (bounded states, no resets), only ``env.step`` timed.
 * ``mrac``: the batched closed loop with the MRAC baseline (``make_policy("mrac")``:
   ``policy.act`` + ``env.step`` + per-platoon policy resets), when ``baselines`` is importable.
-* ``realism``: the cost of the realism effects (SPEC section 6): the batched env
+* ``realism``: the cost of the realism effects (docs/model.md, realism models): the batched env
   (``--realism-batch-sizes``) and the ParallelEnv, both on ``--realism-scenario`` under the
   stabilizing PD (only ``env.step`` timed), without effects and with all three at the values of
   the ``realistic`` scenario (``comm_delay`` (2, 5) periods, ``measurement_noise`` 0.02,
@@ -72,7 +72,7 @@ from platoon_env.vector_env import PlatoonVectorEnv  # noqa: E402
 CLOCK = time.perf_counter  # set by Args (--clock)
 PARTS = ("parallel", "batched", "mrac", "realism", "mpe2", "vmas", "memory", "horizon", "size")
 REALISM = ("comm_delay", "measurement_noise", "actuator_lag")
-"""The effects of SPEC section 6, timed at the values of the ``realistic`` scenario."""
+"""The realism effects (docs/model.md), timed at the values of the ``realistic`` scenario."""
 MPE2_VERSIONS = ("simple_spread_v4", "simple_spread_v3")
 """mpe2's simple_spread, newest first (the ``x mpe2`` column: the first one measured)."""
 

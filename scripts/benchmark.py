@@ -1,5 +1,6 @@
 """The benchmark protocol: policies x suite tasks x evaluation seeds -> normalized scores with
-stratified-bootstrap confidence intervals (SPEC section 7).
+stratified-bootstrap confidence intervals (the score: docs/model.md; the protocol:
+docs/benchmark.md).
 
 Every policy runs every task of a suite (:mod:`platoon_env.suite`, ``PlatoonSuite-v0`` by
 default) on the task's fixed evaluation seeds, all seeds of a task at once in the batched env, at

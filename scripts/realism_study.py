@@ -1,4 +1,4 @@
-"""How the controllers degrade under the realism effects (SPEC section 6), one effect at a time.
+"""How the controllers degrade under the realism effects (docs/model.md), one effect at a time.
 
 For each effect and level, and level 0 (no effect, the env as in the paper), every controller
 (``--controllers``, registry names of :func:`baselines.make_policy`) runs the full horizon on

@@ -27,7 +27,7 @@ from platoon_env.scenarios import SCENARIOS, RandomizationConfig
 from platoon_env.uncertainty import UNCERTAINTY_FAMILIES, get_uncertainty_family, make_forcing
 from platoon_env.vector_env import split_env_kwargs
 
-# Table I of the paper (SPEC section 1): (a1, a2, b1, p0, v0), row 0 the leader.
+# Table I of the paper (docs/model.md, the plant): (a1, a2, b1, p0, v0), row 0 the leader.
 TABLE_I = np.array(
     [
         [-0.25, -0.5, 1.0, 1.0, -1.0],

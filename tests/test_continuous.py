@@ -129,8 +129,9 @@ def test_sampled_policy_converges_to_the_continuous_reference():
 
 
 def test_literal_theorem_1_inputs_explode_within_milliseconds():
-    """SPEC section 4: with the paper's laws and communicated inputs on the chain the inputs
-    multiply down the chain (u_j is the regressor of k_rij) while states and gains stay bounded."""
+    """docs/model.md, measured facts: with the paper's laws and communicated inputs on the chain
+    the inputs multiply down the chain (u_j is the regressor of k_rij) while states and gains
+    stay bounded."""
     cl = ContinuousMRAC.from_scenario("paper", PAPER_GAINS, seed=0)
     sol = cl.solve(0.01, t_eval=np.linspace(0, 0.01, 2001), method="DOP853", input_bound=1e6)
     assert not sol.success and sol.t_final < 2e-3

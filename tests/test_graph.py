@@ -59,8 +59,9 @@ def test_named_topologies(name, n):
     assert graph.communicated.tolist() == (graph.adjacency > 0).tolist()
 
 
-def test_spec_dag_and_in_degrees():
-    """SPEC section 3: 0->1, 1->2, 1->3, {2,3}->4, 4->5, 5->6 (vehicle 4 has two neighbours)."""
+def test_two_in_neighbour_dag_and_in_degrees():
+    """The assumed DAG (docs/model.md, assumptions): 0->1, 1->2, 1->3, {2,3}->4, 4->5, 5->6
+    (vehicle 4 has two neighbours)."""
     graph = CommunicationGraph.named("dag", 6)
     assert sorted((j, i) for j, i, _ in graph.edges()) == sorted(
         [(0, 1), (1, 2), (1, 3), (2, 4), (3, 4), (4, 5), (5, 6)]

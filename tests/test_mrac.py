@@ -244,8 +244,8 @@ def test_ideal_gains_follow_the_reference_model():
 
 
 def test_paper_gains_fail_at_the_env_period():
-    """SPEC section 4: the literal gains as a sampled-data controller at dt = 0.01 s diverge with
-    communicated inputs and do not synchronize with estimated ones."""
+    """docs/model.md, measured facts: the literal gains as a sampled-data controller at
+    dt = 0.01 s diverge with communicated inputs and do not synchronize with estimated ones."""
     tr, _ = run_batch("paper", [0], config=PAPER_GAINS, horizon=20.0)
     assert tr.diverged[0]
     tr, _ = run_batch("paper-estimation", [0], config=PAPER_GAINS, horizon=40.0)

@@ -1,5 +1,5 @@
-"""Beyond the paper's idealizations (SPEC section 6): communication delay, measurement noise and
-actuator lag.
+"""Beyond the paper's idealizations (docs/model.md, realism models): communication delay,
+measurement noise and actuator lag.
 
 * Off (zero) is the env as it was, bitwise; on, the ParallelEnv and the batched env agree
   bitwise (platoon ``b`` is the ParallelEnv seeded ``seed + b``).

@@ -29,8 +29,8 @@ class EnvOptions:
         A name of :data:`platoon_env.scenarios.SCENARIOS`.
     action_repeat : int
         Control periods per decision: a learning agent's decision period is
-        ``action_repeat * control_period`` (SPEC section 5: a 0.01 s decision with discount
-        0.99 looks only ~1 s ahead).
+        ``action_repeat * control_period`` (a 0.01 s decision with discount 0.99 looks only ~1 s
+        ahead; [the environment](../environment.md#options)).
     control_period : float
         The plant's control period [s] (the baseline acts every period).
     horizon : float

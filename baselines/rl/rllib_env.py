@@ -25,7 +25,8 @@ parsed by :meth:`baselines.rl.env_options.EnvOptions.from_dict`, so an unknown k
     )
 
 Policies: ``"shared"`` maps every follower to one RLModule (:data:`SHARED_POLICY`, parameter
-sharing: every agent has the same observation and action spaces by design, SPEC section 5);
+sharing: every agent has the same observation and action spaces by design, see the env's
+observations in docs/environment.md);
 ``"per-vehicle"`` gives each possible follower its own RLModule, named after the agent.
 """
 
