@@ -151,7 +151,7 @@ def run(args: Args) -> list[dict[str, Any]]:
     clip = rows[0]["frames"] / args.fps
     print(
         f"{args.scenario}, MRAC, {args.horizon:g} s at {args.fps:g} fps ({rows[0]['frames']} "
-        f"frames, a {clip:.1f} s clip): recording, drawing and writing every frame"
+        f"frames, {clip:.1f} s of video): recording, drawing and writing every frame"
     )
     print(f"{'format':7s} {'way':18s} {'frames':>6s} {'seconds':>8s} {'ms/frame':>9s} "
           f"{'size':>9s} {'speed-up':>8s}")  # fmt: skip

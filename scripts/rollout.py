@@ -281,8 +281,8 @@ def run(args: Args) -> dict[str, Any]:
         )
     if video is not None:
         print(
-            f"wrote {video['path']}: {video['frames']} frames at {video['fps']:g} fps, a "
-            f"{video['clip_seconds']:.1f} s clip of {end:.1f} s of rollout "
+            f"wrote {video['path']}: {video['frames']} frames at {video['fps']:g} fps, "
+            f"{video['clip_seconds']:.1f} s of video for {end:.1f} s of rollout "
             f"({video['speed']:.3g}x real time, a frame every {video['stride']} periods); "
             f"drawing and writing the frames took {video['seconds']:.1f} s"
         )

@@ -99,7 +99,7 @@ def test_gif_frames_and_unchanged_rollout(tmp_path):
             blocked=("imageio", "imageio_ffmpeg"),  # a GIF needs neither
         )
     )  # fmt: skip
-    assert f"wrote {video}: 9 frames at 10 fps, a 0.9 s clip of 0.6 s of rollout (0.8x" in out
+    assert f"wrote {video}: 9 frames at 10 fps, 0.9 s of video for 0.6 s of rollout (0.8x" in out
     assert "drawing and writing the frames took" in out
     ok(rollout(*common, "--output-dir", str(tmp_path / "without"), "--no-plot"))
     with_video = json.loads((tmp_path / "with" / f"{stem}.json").read_text())
@@ -134,7 +134,7 @@ def test_mp4_frames(tmp_path):
     video = tmp_path / "paper.mp4"
     args = ("--horizon", "1", "--output-dir", str(tmp_path), "--no-plot")
     out = ok(rollout(*args, "--video", str(video), "--video-stride", "10"))
-    assert "11 frames at 25 fps, a 0.4 s clip of 1.0 s of rollout (2.5x real time" in out
+    assert "11 frames at 25 fps, 0.4 s of video for 1.0 s of rollout (2.5x real time" in out
     with imageio.get_reader(video, format="FFMPEG") as reader:
         assert reader.get_meta_data()["fps"] == 25
         frames = list(reader.iter_data())  # (list(reader) asks len(): inf)
