@@ -242,7 +242,7 @@ def test_legend_names_every_vehicle_in_its_line_style():
     legend = renderer.traces.get_legend()
     names = [text.get_text() for text in legend.get_texts()]
     assert names == ["leader", *(f"follower {i}" for i in range(1, 7))]
-    lines = renderer._scene.lines  # the traces, leader first
+    lines = renderer.traces.get_lines()  # the traces, leader first
     for handle, line in zip(legend.legend_handles, lines):
         assert handle.get_color() == line.get_color()
         assert handle.get_linestyle() == line.get_linestyle()
@@ -275,8 +275,8 @@ def test_copied_text_is_what_matplotlib_draws():
     matplotlib, but for the connector lines that the labels now cover."""
     renderer, frames, _ = paper_episode_frames(horizon=1.23, every=1000)
     blitted = frames[-1].astype(int)
-    for artist in renderer._scene.moving:
-        artist.set_animated(False)
+    for artist in renderer.figure.findobj(lambda a: a.get_animated()):
+        artist.set_animated(False)  # everything drawn by matplotlib this time
     renderer.figure.canvas.draw()
     drawn = np.asarray(renderer.figure.canvas.buffer_rgba())[..., :3].astype(int)
     assert np.count_nonzero(np.abs(blitted - drawn).max(axis=-1) > 40) < 150
