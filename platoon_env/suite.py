@@ -273,6 +273,38 @@ def get_suite(name: str = DEFAULT_SUITE) -> Suite:
     return SUITES[name]
 
 
+def env_kwargs_for(name: str) -> dict[str, Any]:
+    """The env keywords of a scenario or suite task name, for CLIs that take either.
+
+    Parameters
+    ----------
+    name : str
+        A named scenario (`paper`: `{"scenario": "paper"}`, the plain env), `SUITE/TASK` (a
+        task of that suite, e.g. `PlatoonSuite-v0/paper`), or a task of the default suite that
+        is not also a scenario name (e.g. `random-24`). A task brings its scenario, its
+        overrides and the suite's horizon, divergence bound and observation layout
+        ([`Suite.env_kwargs`][platoon_env.suite.Suite.env_kwargs]).
+
+    Raises
+    ------
+    ValueError
+        For any other name, listing the scenarios and the default suite's tasks.
+    """
+    suite_name, slash, task = name.partition("/")
+    if slash:
+        return get_suite(suite_name).env_kwargs(task)
+    if name in SCENARIOS:
+        return {"scenario": name}
+    suite = get_suite()
+    if name in suite.task_names:
+        return suite.env_kwargs(name)
+    raise ValueError(
+        f"unknown scenario {name!r} (nor a suite task); scenarios: {sorted(SCENARIOS)}; tasks of "
+        f"{suite.name}: {suite.task_names} (as {suite.name}/<task> where a scenario has the "
+        "same name)"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="List and describe the benchmark suites.")
     parser.add_argument("suite", nargs="?", help="a suite name (default: every suite)")
