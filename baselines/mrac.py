@@ -1,4 +1,5 @@
-"""The paper's distributed MRAC with NN uncertainty cancellation and input estimation (SPEC 2).
+"""The paper's distributed MRAC with NN uncertainty cancellation and input estimation
+([the model](../model.md#the-controller)).
 
 One controller per follower ``i``, computed from that follower's observation and its own adaptive
 state only. What it knows (:class:`platoon_env.parameters.KnownParameters`): its ``b_i`` (hence
@@ -28,7 +29,9 @@ is its own ``x_i``, no ``k_mi^T e_i`` term). Collect the regressors of agent ``i
 (Proposition 1: ``a_i0 x_i`` in the leader slot, no ``e_i``) with parameters
 ``K_i = [k_mij, k_rij, uhat_ji, k_mi]``, and let ``beta_i = b_0^T P e_i`` with ``P`` from
 ``P A_0 + A_0^T P = -Q``, ``n_i = 1 + |omega_i|^2 + |phi_i|^2`` (normalised laws) or
-``n_i = 1`` (the paper's laws). The adaptive laws (SPEC section 2 with the errata fixed) are
+``n_i = 1`` (the paper's laws). The adaptive laws ([the model](../model.md#the-controller),
+with [the paper's errata](../model.md#errata-of-the-paper-and-how-they-are-corrected)
+corrected) are
 
 .. math::
 
@@ -48,7 +51,8 @@ explicit Euler step of length ``dt`` with the regressors and error sampled at ``
 ("update, then act"), then ``u_i(t_k)`` is computed with the updated gains and held by the env.
 The first call after a reset only acts (gains at their initial values at ``t = 0``). With the
 normalised laws this is the discrete-time normalised gradient algorithm; its per-step gain
-``gamma dt |b_0^T P|`` is what has to stay small (SPEC section 4; measurements in the README).
+``gamma dt |b_0^T P|`` is what has to stay small
+([measured](../model.md#measured-facts-that-shaped-the-baseline)).
 While a communicated input arrives, the link's estimator is kept equal to the term it replaces
 (``uhat_ji = k_rij u_j``), so that a lost packet switches to the estimator without a jump.
 
@@ -165,9 +169,9 @@ class MRACConfig:
     normalized : bool
         Divide every law by ``n_i = 1 + |omega_i|^2 + |phi_i|^2`` (the paper: no).
     hidden : int
-        Hidden units ``m`` of the NN (SPEC: 5).
+        Hidden units ``m`` of the NN (an assumption: 5).
     slope : float
-        Sigmoid slope ``a`` (SPEC: 1).
+        Sigmoid slope ``a`` (an assumption: 1).
     init_scale : float
         NN weights ``theta_i`` and ``W_i`` start uniform in ``[-init_scale, init_scale]``.
     neural_network : bool
@@ -224,7 +228,8 @@ class MRACConfig:
 
 
 #: The paper's literal gains: gamma = 10, Q = diag(100, 1), unnormalised laws. Unstable as a
-#: sampled-data controller at the env's control period (SPEC section 4; README).
+#: sampled-data controller at the env's control period
+#: ([measured](../model.md#measured-facts-that-shaped-the-baseline)).
 PAPER_GAINS = MRACConfig(gamma=10.0, max_gamma_dt=None, q=(100.0, 1.0), normalized=False)
 
 
@@ -281,7 +286,8 @@ def slot_table(graph: CommunicationGraph, slots: int) -> dict[str, np.ndarray]:
 
 
 def ideal_gains(plant: PlantParameters, graph: CommunicationGraph, slots: int) -> dict:
-    """Matching gains of one platoon in this controller's slot layout (SPEC section 2).
+    """Matching gains of one platoon in this controller's slot layout
+    ([the model](../model.md#the-controller)).
 
     ``k_m`` (N, S, 2): ``k*_mij = (A_j - A_i)[1, :] / b1_i`` in follower slots,
     ``k*_mi0 = (A_0 - A_i)[1, :] / b1_i`` in the leader slot (also Proposition 1's ``k*_m1``);
@@ -812,7 +818,7 @@ class MRACPolicy(PlatoonPolicy):
         return self._v_u.reshape(self._shape[:2]).copy()
 
     def gains(self) -> dict[str, np.ndarray]:
-        """Copies of the adaptive state, named as in SPEC section 2.
+        """Copies of the adaptive state, named as in [the model](../model.md#the-controller).
 
         ``k_m`` (B, N, S, 2), ``k_r`` (B, N, S), ``uhat`` (B, N, S) per slot (the ``D``
         follower slots, then the leader slot: Proposition 1's ``k_m1, k_r1`` sit there),

@@ -1,4 +1,5 @@
-"""Fixed-step RK4 of the platoon plant (SPEC section 1) under zero-order-hold inputs.
+"""Fixed-step RK4 of the platoon plant ([the plant](../model.md#the-plant)) under zero-order-hold
+inputs.
 
 The plant and its right-hand side are :class:`platoon_env.parameters.PlantParameters` (its
 ``derivative`` is the form ``scipy.integrate.solve_ivp`` can use, so anyone can integrate the

@@ -131,8 +131,8 @@ class PlatoonParallelEnv(ParallelEnv):
       cost (``error_scale`` 5) and ``divergence_bound`` 50 by default
       (``termination_penalty=0, error_scale=None, divergence_bound=1e3`` give the first
       release's MDP, bitwise); one engine for the ParallelEnv and the batched env; the
-      realism models of SPEC section 6 (``comm_delay``, ``measurement_noise``,
-      ``actuator_lag``, off by default).
+      realism models ([the model](../model.md#realism-models)): ``comm_delay``,
+      ``measurement_noise``, ``actuator_lag``, off by default.
     """
 
     metadata = {  # noqa: RUF012 (PettingZoo reads it from the class)

@@ -12,12 +12,12 @@ Named scenarios (:func:`make_scenario`):
 ``paper-estimation`` The same with no inputs communicated (Theorem 2: input estimation).
 ``paper-comm-loss``  ``paper`` where each communicated input is lost with probability 0.3 per
                      link and control period (the baseline falls back to its estimator).
-``paper-dag``        Table I on the DAG of SPEC section 3 (vehicle 4 has two in-neighbours).
+``paper-dag``        Table I on the DAG of the assumptions (vehicle 4 has two in-neighbours).
 ``random``           Domain randomization (:class:`RandomizationConfig`): a1, a2, b1, initial
                      states, uncertainty coefficients and topology drawn per episode, N = 6.
 ``random-size``      ``random`` with the platoon size drawn too, N in [4, 8]
                      (``possible_agents`` has 8; an episode has N of them).
-``paper-delay``      ``paper`` with every link 5 control periods (50 ms) late (SPEC section 6).
+``paper-delay``      ``paper`` with every link 5 control periods (50 ms) late.
 ``random-delay``     ``random`` with each link's delay drawn per episode in 0..10 periods.
 ``paper-noise``      ``paper`` with measurement noise of std 0.05 m and 0.05 m/s.
 ``paper-lag``        ``paper`` with a first-order actuator lag of 0.1 s (Ploeg et al. 2011).
@@ -27,7 +27,8 @@ Named scenarios (:func:`make_scenario`):
                      and actuator lags drawn in [0.05, 0.2] s.
 ==================== ==========================================================================
 
-Assumptions where the paper is silent (SPEC section 3): the uncertainty is
+Assumptions where the paper is silent
+([the model](../model.md#assumptions-where-the-paper-is-silent)): the uncertainty is
 ``f_i = c1_i sin(p_i) + c2_i tanh(v_i)`` with the coefficients :data:`PAPER_COEFFICIENTS`, the
 graph is the predecessor chain, and ``r = 1``.
 """
@@ -141,7 +142,8 @@ PAPER_COEFFICIENTS: tuple[tuple[float, float], ...] = (
     (0.4, -0.3),
     (-0.3, 0.4),
 )
-"""Assumed ``(c1, c2)`` of the followers' uncertainty for the paper scenarios (SPEC section 3)."""
+"""Assumed ``(c1, c2)`` of the followers' uncertainty for the paper scenarios
+([an assumption](../model.md#assumptions-where-the-paper-is-silent))."""
 
 LEADER = (PAPER_TABLE.a1[0], PAPER_TABLE.a2[0], PAPER_TABLE.b1[0], PAPER_TABLE.x0[0])
 
@@ -610,7 +612,8 @@ SCENARIOS: dict[str, ScenarioConfig] = {
         randomization=RandomizationConfig(n_followers=(4, 8)),
         graph="random",
     ),
-    # Beyond the paper's idealizations (SPEC section 6): values from the CACC literature, set
+    # Beyond the paper's idealizations (docs/model.md, realism models): values from the CACC
+    # literature, set
     # before the baseline was measured on them.
     "paper-delay": ScenarioConfig(name="paper-delay", effects=(CommDelay(5),)),
     "random-delay": ScenarioConfig(

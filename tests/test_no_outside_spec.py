@@ -4,10 +4,6 @@ The model's specification is `docs/model.md`; an earlier draft of it lived outsi
 and was cited by file name and section number. This test fails on any such citation in a tracked
 file (the file name with its `.md`, or the word followed by `section`, a section number or a
 colon), so that every reference goes to the docs page instead.
-
-`ALLOWED` lists the files that still have such references because another piece of work owns
-them; each entry must still hold one (a fixed file has to leave the list), and the list is meant
-to end empty.
 """
 
 from __future__ import annotations
@@ -20,17 +16,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 OUTSIDE_SPEC = re.compile(rb"\bSPEC(\.md\b|\s+section\b|\s+\d|:)")
-
-ALLOWED: dict[str, str] = {
-    # The engine refactoring (lead): replace with links to docs/model.md, then drop the entry.
-    "baselines/mrac.py": "module docstring, MRACConfig, PAPER_GAINS, ideal_gains, gains()",
-    "baselines/rl/residual.py": "module docstring",
-    "platoon_env/dynamics.py": "module docstring, set_lag",
-    "platoon_env/engine.py": "the realism comments",
-    "platoon_env/env.py": "PlatoonParallelEnv docstring",
-    "platoon_env/observations.py": "module docstring",
-    "platoon_env/scenarios.py": "module docstring, PAPER_COEFFICIENTS, comm_delay, effects",
-}
 
 
 def tracked_files() -> list[str]:
@@ -47,21 +32,13 @@ def test_no_tracked_file_cites_an_outside_specification():
     offenders = {}
     for name in tracked_files():
         path = ROOT / name
-        if name in ALLOWED or not path.is_file():
+        if not path.is_file():
             continue
         text = path.read_bytes()
         lines = [text.count(b"\n", 0, m.start()) + 1 for m in OUTSIDE_SPEC.finditer(text)]
         if lines:
             offenders[name] = lines  # line numbers
     assert not offenders, f"link docs/model.md instead: {offenders}"
-
-
-@pytest.mark.parametrize("name", sorted(ALLOWED))
-def test_each_allowed_file_still_needs_its_entry(name):
-    path = ROOT / name
-    assert path.is_file() and OUTSIDE_SPEC.search(path.read_bytes()), (
-        f"{name} has no reference left: remove it from ALLOWED"
-    )
 
 
 def test_the_pattern_catches_the_forms_it_names():
