@@ -152,6 +152,63 @@ def regressor_layout(layout: ObservationLayout) -> dict[str, Any]:
 
 
 @dataclass(frozen=True)
+class GainBounds:
+    """The box the projection keeps every adaptive gain in: `|g| <= bound`, entry by entry.
+
+    A box is convex, so clipping each entry after the Euler step of the laws is the Euclidean
+    projection of that step onto it (Ioannou and Sun, *Robust Adaptive Control*, the projection
+    of discrete-time laws). The defaults are the smallest box that holds the ideal matching gains
+    of every plant the default randomization ranges can draw (`k_m`, `k_r`, `k_e`, and `uhat`
+    as `k_r u_max` with `u_max = 50`; the projection's theory needs the ideal gains inside
+    it), and for the NN, which has no ideal values, the largest weights the unmodified `mrac`
+    reaches without effects on the training platoons, rounded up (measured:
+    [The MRAC baseline](../mrac.md#projection)).
+
+    Attributes
+    ----------
+    k_m : (float, float)
+        Position and velocity entries of every state gain of a link, `k_mij` (and of
+        Proposition 1's `k_mi0`, which multiplies `x_i`).
+    k_r : float
+        Every input gain `k_rij` (and `k_ri0` of `r`).
+    uhat : float
+        Every input estimator `uhat_ji` (an estimate of `k*_rij u_j`, so at most about
+        `k_r u_max`).
+    k_e : (float, float)
+        Position and velocity entries of `k_mi`, the gain of the local error `e_i`.
+    theta : float
+        Every output weight of the NN, `theta_i` (bias included).
+    w : float
+        Every input weight of the NN, `W_i`.
+    """
+
+    k_m: tuple[float, float] = (2.5, 6.0)
+    k_r: float = 3.0
+    uhat: float = 150.0
+    k_e: tuple[float, float] = (2.5, 6.0)
+    theta: float = 5.3
+    w: float = 3.2
+
+    def __post_init__(self) -> None:
+        for name in ("k_m", "k_e"):
+            value = getattr(self, name)
+            try:
+                pair = tuple(float(v) for v in value)
+            except (TypeError, ValueError):
+                raise ValueError(f"GainBounds.{name} must be two numbers, got {value!r}") from None
+            if len(pair) != 2 or not all(np.isfinite(v) and v > 0 for v in pair):
+                raise ValueError(f"GainBounds.{name} must be two finite numbers > 0, got {value!r}")
+            object.__setattr__(self, name, pair)
+        for name in ("k_r", "uhat", "theta", "w"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)):
+                raise ValueError(f"GainBounds.{name} must be a number > 0, got {value!r}")
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"GainBounds.{name} must be a finite number > 0, got {value!r}")
+            object.__setattr__(self, name, float(value))
+
+
+@dataclass(frozen=True)
 class MRACConfig:
     """Gains and options of the distributed MRAC.
 
@@ -179,6 +236,23 @@ class MRACConfig:
     adapt : bool
         Run the adaptive laws (off: gains stay at their initial or :meth:`~MRACPolicy.set_gains`
         values).
+    sigma_mod : float
+        sigma-modification, the leakage rate `sigma` [1/s] (0: off): every adaptive gain `g`
+        (matching gains, estimators, both NN layers) obeys `dg/dt = (its law) - sigma g`, so
+        with no error the gains decay as `exp(-sigma t)`. Needs `sigma dt < 1`.
+    e_mod : float
+        e-modification, `mu >= 0` (0: off): every gain obeys `dg/dt = (its law) -
+        gamma mu |beta_i| g / n_i` (Narendra and Annaswamy's leakage, scaled by the error that
+        drives the laws: none once the error is zero).
+    dead_zone : float
+        Width `delta >= 0` of a continuous dead zone on the adaptation error `beta_i =
+        b_0^T P e_i` (0: off): every law (and the e-modification) is driven by
+        `beta_i - clip(beta_i, -delta, delta)` instead of `beta_i`, so nothing but the
+        sigma-modification moves a gain while `|beta_i| <= delta`.
+    gain_bounds : GainBounds, dict or None
+        Projection of every gain onto the box [`GainBounds`][baselines.mrac.GainBounds] after
+        each step (`None`: off). Its `theta` and `w` bounds must hold the initial NN weights
+        (`>= init_scale`).
     """
 
     gamma: float = 0.5
@@ -190,6 +264,10 @@ class MRACConfig:
     init_scale: float = 0.3
     neural_network: bool = True
     adapt: bool = True
+    sigma_mod: float = 0.0
+    e_mod: float = 0.0
+    dead_zone: float = 0.0
+    gain_bounds: GainBounds | None = None
 
     def __post_init__(self) -> None:
         for name in ("gamma", "slope"):
@@ -215,6 +293,39 @@ class MRACConfig:
             )
         if not np.isfinite(self.init_scale) or self.init_scale < 0:
             raise ValueError(f"MRACConfig.init_scale must be >= 0, got {self.init_scale!r}")
+        for name in ("sigma_mod", "e_mod", "dead_zone"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)):
+                raise ValueError(f"MRACConfig.{name} must be a number >= 0, got {value!r}")
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"MRACConfig.{name} must be a finite number >= 0, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        bounds = self.gain_bounds
+        if isinstance(bounds, dict):
+            bounds = from_dict(GainBounds, bounds)
+            object.__setattr__(self, "gain_bounds", bounds)
+        elif bounds is not None and not isinstance(bounds, GainBounds):
+            raise ValueError(
+                f"MRACConfig.gain_bounds must be a GainBounds, a dict or None, got {bounds!r}"
+            )
+        if bounds is not None and min(bounds.theta, bounds.w) < self.init_scale:
+            raise ValueError(
+                f"MRACConfig.gain_bounds.theta and .w ({bounds.theta}, {bounds.w}) must hold the "
+                f"initial NN weights: at least init_scale = {self.init_scale}"
+            )
+
+    def sigma_factor(self, dt: float) -> float:
+        """`1 - sigma dt`, one period's sigma-modification at control period `dt`.
+
+        Raises `ValueError` unless `sigma dt < 1` (an explicit Euler step would flip signs).
+        """
+        factor = 1.0 - self.sigma_mod * dt
+        if not factor > 0:
+            raise ValueError(
+                f"MRACConfig.sigma_mod = {self.sigma_mod} 1/s is too large for the control "
+                f"period {dt} s: sigma_mod * control_period must be < 1"
+            )
+        return factor
 
     def effective_gamma(self, dt: float) -> float:
         """The gain used at control period ``dt``: ``min(gamma, max_gamma_dt / dt)``."""
@@ -324,10 +435,12 @@ class _BlockViews:
         "c",
         "cn",
         "dw",
+        "dz",
         "err",
         "fresh",
         "inv_d",
         "lead_state",
+        "lf",
         "mask",
         "mul_lead",
         "mul_slot",
@@ -344,6 +457,7 @@ class _BlockViews:
         "recv",
         "sig",
         "t",
+        "th_all",
         "th_lin",
         "th_nn",
         "th_u",
@@ -421,7 +535,8 @@ class MRACPolicy(PlatoonPolicy):
     def _allocate(self, known: KnownParameters) -> None:
         b, n = np.shape(known.b1)
         d = known.layout.slots
-        m = self.config.hidden
+        cfg = self.config
+        m = cfg.hidden
         a = b * n
         # nb blocks of w >= 2 columns (a sum over rows then runs row by row, in the same order
         # for every B); agent k (platoon-major) sits in column k % w of block k // w.
@@ -497,6 +612,8 @@ class MRACPolicy(PlatoonPolicy):
         self._carries = np.zeros(b, dtype=bool)
         # Per-step buffers (views of them: _make_views).
         self._c = scratch()
+        self._dz = scratch()
+        self._lf = scratch()
         self._cn = scratch()
         self._nrm = scratch()
         self._tmp = scratch(n_omega)
@@ -513,6 +630,23 @@ class MRACPolicy(PlatoonPolicy):
         self._lo = np.full(a, -1.0)
         self._hi = np.full(a, 1.0)
         self._track = True
+        # The robust modifications (all off: these values skip them, so that the plain laws run
+        # the same operations as without them, bitwise).
+        gdt = cfg.effective_gamma(self.control_period) * self.control_period
+        self._dead_zone = gdt * cfg.dead_zone  # delta in the units of c = gamma dt beta_i
+        self._sigma = cfg.sigma_factor(self.control_period) if cfg.sigma_mod else 1.0
+        self._e_mod = cfg.e_mod
+        self._bounds = None
+        if cfg.gain_bounds is not None:
+            gb = cfg.gain_bounds
+            bound = np.empty((n_omega, 1))
+            rows = self._gain_rows
+            bound[rows["k_m"][:, 0]], bound[rows["k_m"][:, 1]] = gb.k_m
+            bound[rows["k_e"]] = np.array(gb.k_e)[:, None]
+            bound[rows["k_r"]], bound[rows["uhat"]], bound[rows["theta"]] = (
+                gb.k_r, gb.uhat, gb.theta
+            )  # fmt: skip
+            self._bounds, self._lower, self._w_bound = bound, -bound, gb.w
         self._make_views()
 
     def _columns(self, platoons: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -587,6 +721,9 @@ class MRACPolicy(PlatoonPolicy):
                     fresh=self._fresh_agents[k],
                     z_lin=z[:o_nn],
                     th_lin=th[:o_nn],
+                    th_all=th,
+                    dz=self._dz,
+                    lf=self._lf,
                     tmp_lin=tmp[:o_nn],
                     cn=self._cn,
                     b1_ratio=self._b1_ratio[k],
@@ -782,13 +919,15 @@ class MRACPolicy(PlatoonPolicy):
             c = v.c
             np.multiply(v.err, v.pb, out=v.tmp2)
             np.add(v.tmp2_0, v.tmp2_1, out=c)  # gamma dt beta_i = gamma dt b_0^T P e_i
+            if self._dead_zone:  # gamma dt (beta_i - clip(beta_i, -delta, delta))
+                np.clip(c, -self._dead_zone, self._dead_zone, out=v.dz)
+                c -= v.dz
             if cfg.normalized:
                 np.multiply(v.z_var, v.z_var, out=v.tmp_var)
                 c /= np.add.reduce(v.tmp_var, axis=0, out=v.nrm, initial=self._n0)
             if first:
                 c[v.fresh] = 0.0  # t = 0: act with the initial gains
             np.multiply(v.z_lin, c, out=v.tmp_lin)
-            v.th_lin -= v.tmp_lin  # K_i -= gamma dt beta_i omega_i / n_i
             if nn:  # W law, with v_i = theta_i[1:] before this step's update
                 cn = v.cn
                 np.multiply(c, v.b1_ratio, out=cn)  # gamma dt (b1_i / b1_0) beta_i / n_i
@@ -800,6 +939,20 @@ class MRACPolicy(PlatoonPolicy):
                 if cfg.slope != 1.0:
                     q *= cfg.slope
                 np.multiply(v.xbar, v.q3, out=v.dw)
+            if self._sigma != 1.0 or self._e_mod:  # explicit Euler of the leakage: g_k f, then
+                f = self._sigma  # the law, with f = 1 - sigma dt - gamma dt mu |beta_i| / n_i
+                if self._e_mod:
+                    f = v.lf
+                    np.abs(c, out=f)
+                    np.multiply(f, -self._e_mod, out=f)
+                    f += self._sigma
+                    np.maximum(f, 0.0, out=f)  # a step never flips a gain's sign
+                if first:  # t = 0: the fresh agents keep their initial gains
+                    f = np.where(v.fresh, 1.0, f)
+                v.th_all *= f
+                v.w *= f
+            v.th_lin -= v.tmp_lin  # K_i -= gamma dt beta_i omega_i / n_i
+            if nn:
                 v.w += v.dw
                 np.multiply(v.z_nn, cn, out=v.tmp_nn)
                 v.th_nn -= v.tmp_nn  # theta_i += gamma dt (b1_i / b1_0) beta_i phi_i / n_i
@@ -807,6 +960,9 @@ class MRACPolicy(PlatoonPolicy):
                 np.multiply(v.theta_u, v.uraw, out=v.ts)
                 np.greater(v.recv, v.thr, out=v.mask)
                 np.copyto(v.theta_est, v.ts, where=v.mask)
+            if self._bounds is not None:  # projection onto the box of GainBounds
+                np.clip(v.th_all, self._lower, self._bounds, out=v.th_all)
+                np.clip(v.w, -self._w_bound, self._w_bound, out=v.w)
         # u_i = (1 / d_i) Theta_lin . omega_i - theta_i^T phi_i
         np.multiply(v.th_u, v.z_u, out=v.tmp_u)
         v.tmp_lin *= v.inv_d

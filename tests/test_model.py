@@ -17,79 +17,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mrac_laws import expected_step, stacked
 
-from baselines.mrac import PAPER_GAINS, MRACConfig, MRACPolicy, lyapunov_matrix
+from baselines.mrac import PAPER_GAINS, MRACConfig, MRACPolicy
 from platoon_env import EnvConfig, platoon_v0
 from platoon_env.scenarios import PAPER_COEFFICIENTS
 from platoon_env.scoring import completed_tracking_iae, normalized_score
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL_PAGE = ROOT / "docs" / "model.md"
-
-
-def stacked(env, obs: dict) -> np.ndarray:
-    return np.stack([obs[a] for a in env.agents])
-
-
-def expected_step(env, parts: dict, gains: dict, config: MRACConfig) -> tuple[dict, np.ndarray]:
-    """The gains after one Euler step of the documented laws, and the input they give."""
-    dt = env.config.control_period
-    gamma = config.effective_gamma(dt)
-    known = env.known_parameters
-    b1_ratio = known.b1 / known.leader_b1
-    p = lyapunov_matrix(config.q, known.leader_a1, known.leader_a2)
-    b0 = np.array([0.0, known.leader_b1])
-    e = parts["sync_error"]  # e_i = sum_j a_ij (x_i - x_j), leader included
-    beta = e @ (p @ b0)  # b_0^T P e_i
-    x_i = parts["own_state"]
-    a_ij = parts["neighbor_weight"]  # (N, D): follower slots
-    rho = parts["input_received"]  # u_j known over the link this period
-    a_i0 = parts["leader_weight"]
-    prop1 = (a_i0 > 0) & ~(a_ij > 0).any(axis=1)  # only the leader: Proposition 1
-    # Regressors, slot by slot: D follower slots, then the leader slot.
-    x_j = np.concatenate([parts["neighbor_state"], parts["leader_state"][:, None]], axis=1)
-    x_j[prop1, -1] = x_i[prop1]  # Proposition 1: k_m1 multiplies x_1
-    weight = np.concatenate([a_ij, a_i0[:, None]], axis=1)
-    u_j = np.concatenate([parts["neighbor_input"] * rho, parts["reference"][:, None]], axis=1)
-    known_input = np.concatenate([rho, np.ones_like(a_i0)[:, None]], axis=1)
-    est = np.concatenate([a_ij * (1 - rho), np.zeros_like(a_i0)[:, None]], axis=1)
-    omega = {
-        "k_m": weight[..., None] * x_j,  # erratum 2: x_j, not x_i
-        "k_r": weight * u_j,  # erratum 2: u_j, not u_i
-        "uhat": est,  # erratum 6: one estimator per link, of k*_rij u_j
-        "k_e": np.where(prop1[:, None], 0.0, e),  # erratum 5: the aggregated e_i
-    }
-    # The NN, with the weights before the step.
-    theta, w = gains["theta"], gains["W"]
-    xbar = np.concatenate([np.ones((len(x_i), 1)), x_i], axis=1)
-    s = np.einsum("nkm,nk->nm", w, xbar)  # s_i = W_i^T xbar_i
-    sigma = 1.0 / (1.0 + np.exp(-config.slope * s))
-    phi = np.concatenate([np.ones((len(s), 1)), sigma], axis=1)
-    norm = np.ones(len(x_i))
-    if config.normalized:
-        norm += sum((r.reshape(len(x_i), -1) ** 2).sum(axis=1) for r in omega.values())
-        norm += (phi**2).sum(axis=1)
-    rate = gamma * dt * beta / norm
-    after = {name: gains[name] - rate.reshape(-1, *[1] * (omega[name].ndim - 1)) * omega[name]
-             for name in omega}  # fmt: skip
-    nn_rate = rate * b1_ratio  # e_i^T P b_i = (b1_i / b1_0) b_0^T P e_i
-    v = theta[:, 1:]  # erratum 4: the output weights, not a bias vector
-    sigma_prime = config.slope * sigma * (1 - sigma)  # erratum 4: sigma', not sigma
-    after["theta"] = theta + nn_rate[:, None] * phi  # erratum 3: +, not Nguyen's -
-    after["W"] = w + nn_rate[:, None, None] * xbar[:, :, None] * (v * sigma_prime)[:, None, :]
-    # A received input: its estimator holds the term it replaces, k_rij u_j.
-    after["uhat"] = np.where(known_input > 0.5, after["k_r"] * u_j, after["uhat"])
-    after["uhat"][:, -1] = gains["uhat"][:, -1]  # the leader's r is always known
-    # The control law, with the updated gains and this period's phi_i (from W_i at its start;
-    # erratum 7: no 1/d_i on theta^T phi).
-    linear = (
-        (after["k_m"] * weight[..., None] * x_j).sum(axis=(1, 2))
-        + (after["k_r"] * weight * u_j).sum(axis=1)
-        + (after["uhat"] * est).sum(axis=1)
-        + (after["k_e"] * omega["k_e"]).sum(axis=1)
-    )
-    u = linear / weight.sum(axis=1) - (after["theta"] * phi).sum(axis=1)
-    return after, u
 
 
 @pytest.mark.parametrize("scenario", ["paper", "paper-estimation", "paper-dag", "paper-comm-loss"])
