@@ -16,6 +16,11 @@ name           policy
 ``mrac-no-nn`` the default MRAC without the neural network
 ============== ================================================================================
 
+The robust variants (``mrac-sigma``, ``mrac-emod``, ``mrac-projection``, ``mrac-deadzone``,
+``mrac-robust``: :mod:`baselines.robust`) and the lag-aware MRAC (``mrac-lag``, and
+``mrac-lag-robust`` on ``mrac-robust``'s laws: :mod:`baselines.lag_aware`) are registered here
+too.
+
 Each registers into :mod:`baselines.registry` on import; learned agents (the shipped ones,
 ``sb3:<path>``, ``rllib:<checkpoint>``) are registered by :mod:`baselines.rl.agents`. Scripts
 look policies up with ``baselines.make_policy`` only.
@@ -27,9 +32,11 @@ from typing import Any
 
 import numpy as np
 
+from baselines.lag_aware import LagAwareMRACPolicy
 from baselines.mrac import PAPER_GAINS, MRACConfig, MRACPolicy
 from baselines.policy import PlatoonPolicy, ZeroPolicy
 from baselines.registry import register_policy
+from baselines.robust import ROBUST_CONFIGS
 from platoon_env.observations import ObservationLayout
 from platoon_env.parameters import KnownParameters, PlantParameters, stack_plants
 from platoon_env.scenarios import RandomizationConfig
@@ -216,4 +223,11 @@ register_policy("mrac-paper", lambda seed=0, **kw: MRACPolicy(PAPER_GAINS, seed=
 register_policy(
     "mrac-no-nn",
     lambda seed=0, **kw: MRACPolicy(MRACConfig(neural_network=False), seed=seed, **kw),
+)
+for _name, _config in ROBUST_CONFIGS.items():
+    register_policy(_name, lambda seed=0, _c=_config, **kw: MRACPolicy(_c, seed=seed, **kw))
+register_policy("mrac-lag", lambda seed=0, **kw: LagAwareMRACPolicy(MRACConfig(), seed=seed, **kw))
+register_policy(
+    "mrac-lag-robust",
+    lambda seed=0, **kw: LagAwareMRACPolicy(ROBUST_CONFIGS["mrac-robust"], seed=seed, **kw),
 )
