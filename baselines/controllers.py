@@ -16,10 +16,10 @@ name           policy
 ``mrac-no-nn`` the default MRAC without the neural network
 ============== ================================================================================
 
-The robust variants (``mrac-sigma``, ``mrac-emod``, ``mrac-projection``, ``mrac-deadzone``,
-``mrac-robust``: :mod:`baselines.robust`) and the lag-aware MRAC (``mrac-lag``, and
-``mrac-lag-robust`` on ``mrac-robust``'s laws: :mod:`baselines.lag_aware`) are registered here
-too.
+The robust variants (`mrac-sigma`, `mrac-emod`, `mrac-projection`, `mrac-deadzone`,
+`mrac-robust`: [`baselines.robust`][baselines.robust]) and the lag-aware MRAC (`mrac-lag`, and
+`mrac-lag-robust` on `mrac-robust`'s laws: [`baselines.lag_aware`][baselines.lag_aware]) are
+registered here too.
 
 Each registers into :mod:`baselines.registry` on import; learned agents (the shipped ones,
 ``sb3:<path>``, ``rllib:<checkpoint>``) are registered by :mod:`baselines.rl.agents`. Scripts

@@ -43,6 +43,11 @@ corrected) are
 (``e_i^T P b_i = (b1_i / b1_0) beta_i``), with the NN ``s_i = W_i^T [1, x_i]``,
 ``phi_i = [1, sigma(s_i)]``, ``sigma(s) = 1 / (1 + exp(-a s))``, ``v_i = theta_i[1:]``.
 
+Robust modifications (`MRACConfig`'s `sigma_mod`, `e_mod`, `dead_zone` and `gain_bounds`, all
+off by default, when every law above runs as written): a leakage of every gain, a dead zone on
+`beta_i`, and a projection of every gain onto a box after each step
+([their laws](../mrac.md#robust-modifications)).
+
 Sampled data and discretization
 -------------------------------
 The controller acts once per control period ``dt`` on the sampled observation: states at

@@ -18,7 +18,9 @@ element-wise ufuncs are single-threaded anyway):
   that steady state. Also ``batched, PD loop``: the same env under a stabilizing local PD
   (bounded states, no resets), only ``env.step`` timed.
 * ``mrac``: the batched closed loop with the MRAC baseline (``make_policy("mrac")``:
-  ``policy.act`` + ``env.step`` + per-platoon policy resets), when ``baselines`` is importable.
+  ``policy.act`` + ``env.step`` + per-platoon policy resets), when ``baselines`` is importable;
+  then the same loop with each robust and lag-aware variant (``MRAC_FAMILY``), and its rate
+  as a share of the MRAC's (target: >= 50 %).
 * ``realism``: the cost of the realism effects (docs/model.md, realism models): the batched env
   (``--realism-batch-sizes``) and the ParallelEnv, both on ``--realism-scenario`` under the
   stabilizing PD (only ``env.step`` timed), without effects and with all three at the values of
@@ -300,6 +302,11 @@ def bench_batched(args: Args, report: Report) -> None:
                 del env
 
 
+MRAC_FAMILY = ("mrac", "mrac-sigma", "mrac-emod", "mrac-projection", "mrac-deadzone",
+               "mrac-robust", "mrac-lag", "mrac-lag-robust")  # fmt: skip
+"""The MRAC and its robust and lag-aware variants (docs/mrac.md), timed in the same run."""
+
+
 def bench_mrac(args: Args, report: Report) -> None:
     try:
         from baselines import make_policy
@@ -308,21 +315,27 @@ def bench_mrac(args: Args, report: Report) -> None:
         return
     for scenario in args.scenarios:
         for b in args.mrac_batch_sizes:
-            env = PlatoonVectorEnv(b, scenario=scenario)
-            policy = make_policy("mrac")
-            state = {"obs": env.reset(seed=args.seed)[0]}
-            env.reset_policy(policy)
+            plain = None
+            for name in MRAC_FAMILY:
+                env = PlatoonVectorEnv(b, scenario=scenario)
+                policy = make_policy(name)
+                state = {"obs": env.reset(seed=args.seed)[0]}
+                env.reset_policy(policy)
 
-            def step(env=env, policy=policy, state=state) -> None:
-                obs, _, _, _, info = env.step(policy.act(state["obs"]))
-                state["obs"] = obs
-                if info["reset_mask"].any():
-                    env.reset_policy(policy, info["reset_mask"])
+                def step(env=env, policy=policy, state=state) -> None:
+                    obs, _, _, _, info = env.step(policy.act(state["obs"]))
+                    state["obs"] = obs
+                    if info["reset_mask"].any():
+                        env.reset_policy(policy, info["reset_mask"])
 
-            med, best = timed_rate(step, args.duration, args.repeats)
-            report.results.append(
-                Result(f"MRAC closed loop ({scenario})", b, env.n_agents, "float64", med, best)
-            )
+                med, best = timed_rate(step, args.duration, args.repeats)
+                label = "MRAC" if name == "mrac" else name
+                result = Result(f"{label} closed loop ({scenario})", b, env.n_agents, "float64",
+                                med, best)  # fmt: skip
+                plain = plain or result
+                if result is not plain:
+                    result.note = f"{med / plain.steps_per_s:.0%} of the MRAC's rate"
+                report.results.append(result)
 
 
 def realism_variants() -> dict[str, dict[str, Any]]:

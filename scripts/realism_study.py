@@ -36,7 +36,8 @@ Per episode (the true states; metrics of :mod:`platoon_env.metrics` and
 * ``peak_input``: ``max |u|`` of the controller's command, unclipped, over followers and time
   (what it asks for; the plant gets it clipped to ``u_max = 50``); ``saturated``: share of
   (period, follower) with ``|u| > u_max``;
-* ``gain_drift`` (MRAC-family only): ``|K - K_0| / |K_0|`` of the final adaptive state (every
+* ``gain_drift`` (MRAC-family only, the robust and lag-aware variants included):
+  ``|K - K_0| / |K_0|`` of the final adaptive state (every
   gain of :meth:`baselines.mrac.MRACPolicy.gains`) against the same episode at level 0 (same
   platoon, same NN initialisation); NaN where either diverged.
 
@@ -82,8 +83,12 @@ class Args:
 
     n_seeds: int = 100
     """episodes of ``random`` (seeds 0..n-1), and of ``paper`` with noise"""
-    controllers: tuple[str, ...] = ("mrac", "oracle", "nominal")
-    """controllers (registry names)"""
+    controllers: tuple[str, ...] = (
+        "mrac", "oracle", "nominal", "mrac-sigma", "mrac-emod", "mrac-projection",
+        "mrac-deadzone", "mrac-robust", "mrac-lag", "mrac-lag-robust",
+    )  # fmt: skip
+    """controllers (registry names): the MRAC, the comparators, the robust and lag-aware
+    variants (docs/mrac.md)"""
     delays: tuple[int, ...] = (1, 2, 5, 10)
     """communication delays [control periods]"""
     noises: tuple[float, ...] = (0.01, 0.05, 0.1)
@@ -233,7 +238,7 @@ def run_study(args: Args) -> tuple[list[dict[str, Any]], float]:
                     head |= {"seed": seeds[k], "policy_seed": policy_seeds[k]}
                     rows.append(head | row | {"gain_drift": float(drift[k])})
                 print(
-                    f"{controller:8s} {scenario:6s} {effect:5s} {level:<5g} "
+                    f"{controller:15s} {scenario:6s} {effect:5s} {level:<5g} "
                     f"{len(seeds):4d} episodes: synchronized "
                     f"{np.mean([r['synchronized'] for r in batch]):.2f}, diverged "
                     f"{np.mean([r['diverged'] for r in batch]):.2f} "
@@ -349,7 +354,7 @@ def plot(table: list[dict[str, Any]], args: Args, bound: float, path: Path) -> N
     import matplotlib.pyplot as plt
 
     effects = [e for e in EFFECTS if any(r["effect"] == e for r in table)]
-    fig, axes = plt.subplots(3, len(effects), figsize=(4.2 * len(effects), 8.4), squeeze=False)
+    fig, axes = plt.subplots(3, len(effects), figsize=(4.9 * len(effects), 8.4), squeeze=False)
     colors = {c: f"C{k}" for k, c in enumerate(args.controllers)}
     styles = {"paper": ("-", "o"), "random": ("--", "s")}
     for j, effect in enumerate(effects):
@@ -379,13 +384,16 @@ def plot(table: list[dict[str, Any]], args: Args, bound: float, path: Path) -> N
     axes[0, 0].set_ylabel(f"median final error\n(diverged = bound {bound:g})")
     axes[1, 0].set_ylabel(f"synchronized fraction\n(final error < {args.sync_tol:g})")
     axes[2, 0].set_ylabel("diverged fraction")
-    axes[0, 0].legend(fontsize=7, loc="best")
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=colors[c], marker="o", ms=4) for c in args.controllers]
+    fig.legend(handles, args.controllers, loc="center right", fontsize=8, frameon=False)
     fig.suptitle(
         f"paper: solid (1 episode; noise: {args.n_seeds}), random: dashed ({args.n_seeds} "
         f"seeds); {args.horizon:g} s; dash-dot: sync tolerance {args.sync_tol:g}",
         fontsize=9,
     )
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, 0.0, 0.86, 1.0))  # room for the legend on the right
     fig.savefig(path, dpi=120)
     plt.close(fig)
 

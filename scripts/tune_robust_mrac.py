@@ -69,7 +69,7 @@ class Args:
     """sigma-modification rates [1/s]"""
     e_mods: tuple[float, ...] = (0.005, 0.01, 0.02, 0.03, 0.05)
     """e-modification gains"""
-    dead_zones: tuple[float, ...] = (1.0, 2.0, 5.0, 20.0, 100.0)
+    dead_zones: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0, 5.0, 20.0, 100.0)
     """dead-zone widths (units of beta = b_0^T P e)"""
     margins: tuple[float, ...] = (1.0, 1.25, 1.5, 2.0, 3.0)
     """projection: the box is margin x (ideal-gain envelope, NN envelope)"""
