@@ -332,8 +332,9 @@ def bench_mrac(args: Args, report: Report) -> None:
                 label = "MRAC" if name == "mrac" else name
                 result = Result(f"{label} closed loop ({scenario})", b, env.n_agents, "float64",
                                 med, best)  # fmt: skip
-                plain = plain or result
-                if result is not plain:
+                if plain is None:
+                    plain = result
+                else:
                     result.note = f"{med / plain.steps_per_s:.0%} of the MRAC's rate"
                 report.results.append(result)
 

@@ -352,6 +352,7 @@ def plot(table: list[dict[str, Any]], args: Args, bound: float, path: Path) -> N
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     effects = [e for e in EFFECTS if any(r["effect"] == e for r in table)]
     fig, axes = plt.subplots(3, len(effects), figsize=(4.9 * len(effects), 8.4), squeeze=False)
@@ -370,7 +371,7 @@ def plot(table: list[dict[str, Any]], args: Args, bound: float, path: Path) -> N
                 err = [min(r["final_error_median"], bound) for r in rows]
                 ls, marker = styles[scenario]
                 kw = {"color": colors[controller], "ls": ls, "marker": marker, "ms": 4}
-                axes[0, j].plot(x, err, label=f"{controller}, {scenario}", **kw)
+                axes[0, j].plot(x, err, **kw)
                 axes[1, j].plot(x, [r["synchronized"] for r in rows], **kw)
                 axes[2, j].plot(x, [r["diverged"] for r in rows], **kw)
         top, bottom = axes[0, j], axes[2, j]
@@ -384,8 +385,6 @@ def plot(table: list[dict[str, Any]], args: Args, bound: float, path: Path) -> N
     axes[0, 0].set_ylabel(f"median final error\n(diverged = bound {bound:g})")
     axes[1, 0].set_ylabel(f"synchronized fraction\n(final error < {args.sync_tol:g})")
     axes[2, 0].set_ylabel("diverged fraction")
-    from matplotlib.lines import Line2D
-
     handles = [Line2D([], [], color=colors[c], marker="o", ms=4) for c in args.controllers]
     fig.legend(handles, args.controllers, loc="center right", fontsize=8, frameon=False)
     fig.suptitle(

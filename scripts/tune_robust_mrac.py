@@ -23,7 +23,7 @@ The selection rule of every parameter (docs/mrac.md): the strongest setting of t
 keeps the noise-free synchronization (final error below 2e-2) on ``paper`` and on every
 training platoon. Output: ``<output-dir>/tuning.md`` and ``tuning.json``.
 
-    python scripts/tune_robust_mrac.py                          # every part (about 15 min)
+    python scripts/tune_robust_mrac.py                          # every part (about 6 min)
     python scripts/tune_robust_mrac.py --parts lag --n-seeds 20
 """
 

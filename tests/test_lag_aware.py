@@ -4,6 +4,8 @@ where the MRAC breaks."""
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -226,3 +228,19 @@ def test_a_known_time_constant_replaces_the_estimate():
     trajectory = record_batch(env, policy, [0])
     assert (policy.lag_estimate() == TAU).all()
     assert not trajectory.diverged[0]
+
+
+def test_a_pickled_policy_continues_the_same():
+    """Its stage state (estimate sums, neighbour models, previous inputs) travels with it."""
+    env = platoon_v0.vector_env(2, scenario="random", actuator_lag=TAU)
+    policy = make_policy("mrac-lag-robust")
+    obs, _ = env.reset(seed=[1000, 1001])
+    env.reset_policy(policy)
+    for _ in range(20):
+        obs, *_ = env.step(policy.act(obs))
+    clone = pickle.loads(pickle.dumps(policy))
+    for _ in range(5):
+        action = policy.act(obs)
+        np.testing.assert_array_equal(clone.act(obs), action)
+        obs, *_ = env.step(action)
+    np.testing.assert_array_equal(clone.lag_estimate(), policy.lag_estimate())
