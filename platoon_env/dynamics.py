@@ -146,8 +146,11 @@ class RK4Integrator:
         self._b1_leader = plant.b1[:, 0].copy()
         self._b1_followers = plant.b1[:, 1:].copy()
         self._make_forcing()
-        # b1 * input, held over a period; the leader's entries are b1_0 r for a constant r.
-        self._drive_held = np.zeros(plant.a1.size, dtype=self.dtype)
+        # The stacked kernel's coefficient rows [a1, a2, drive, b1 c1, b1 c2] (filled when that
+        # kernel is made); its drive row is b1 * input, held over a period (the leader's
+        # entries b1_0 r for a constant r), which every kernel reads.
+        self._coef = np.zeros((5, plant.a1.size), dtype=self.dtype)
+        self._drive_held = self._coef[2]
         if self.reference.is_constant:
             self._leaders(self._drive_held)[...] = self._b1_leader * self.reference.value
         self._views()
@@ -210,8 +213,8 @@ class RK4Integrator:
                 self._followers(flat)[index] = b1[:, 1:] * coefficients[:, 1:, k]
                 self._leaders(flat)[index] = b1[:, 0] * coefficients[:, 0, k]
             if self._stack is not None:  # its coefficient rows are copies
-                coef = self._stack[4]
-                coef[0], coef[1], coef[2], coef[3] = self._a1, self._a2, forcing.k1, forcing.k2
+                coef = self._coef
+                coef[0], coef[1], coef[3], coef[4] = self._a1, self._a2, forcing.k1, forcing.k2
         if self.reference.is_constant:
             self._leaders(self._drive_held)[index] = self._b1_leader[index] * self.reference.value
 
@@ -231,6 +234,7 @@ class RK4Integrator:
 
     def _views(self) -> None:
         self._p, self._v = self._pv[0], self._pv[1]
+        self._drive_held = self._coef[2]
         self._drive_followers = self._followers(self._drive_held)
         self._chunks = None  # chunked kernel views, made on first use
         self._stack = None  # stacked kernel buffers, made on first use
@@ -319,9 +323,10 @@ class RK4Integrator:
         # t = steps * period exactly: no drift from adding h again and again
         np.add(self.steps, self._one_step, out=self.steps)
 
-    def _stage_drives(self, t: np.ndarray, h: float) -> tuple:
-        """The drive at the first, middle and last stage times of a substep starting at ``t``."""
-        b1u = self._drive_held
+    def _stage_drives(self, t: np.ndarray, h: float, b1u: np.ndarray | None = None) -> tuple:
+        """The drive at the first, middle and last stage times of a substep starting at ``t``
+        (followers' entries from ``b1u``, default the held drive)."""
+        b1u = self._drive_held if b1u is None else b1u
         return (
             self._drive(b1u, t + _INSIDE * h),
             self._drive(b1u, t + 0.5 * h),
@@ -329,43 +334,46 @@ class RK4Integrator:
         )
 
     def _step_stacked(self) -> None:
-        """The stacked kernel (default family ``c1 sin p + c2 tanh v``).
+        """The stacked kernel (default family `c1 sin p + c2 tanh v`).
 
-        Stage ``s`` lives in the rows ``[p_s, v_s, sin p_s, tanh v_s, k_s]`` of one buffer, so
-        that one multiply by the rows ``[a1, a2, c1, c2]`` forms every product of the
-        acceleration and the rows ``[v_s, k_s]`` (a strided view) are the stage's derivative.
-        Every element goes through the operations of the chunked kernel in the same order:
-        ``(((a1 p + a2 v) + d) + c1 sin p) + c2 tanh v``. (Summing the five terms with one
-        ``np.add.reduce`` takes fewer calls but more instructions: measured with callgrind.)
+        Stage `s` lives in the rows `[p_s, v_s, 1, sin p_s, tanh v_s, k_s]` of one buffer, so
+        that one multiply by the rows `[a1, a2, d, b1 c1, b1 c2]` (the drive `d` multiplied by
+        the constant row, exactly) forms every term of the acceleration, one `np.add.reduce`
+        over the rows sums them in the chunked kernel's order, `(((a1 p + a2 v) + d) + c1 sin
+        p) + c2 tanh v` (a reduction over the leading axis adds row after row: bitwise that
+        order, tested), and the rows `[v_s, k_s]` (a strided view) are the stage's
+        derivative: four numpy calls per stage, where numpy's per-call cost is the step's.
         """
         if self._stack is None:
             self._make_stack()
-        x, stages, derivs, (a1p, a2v, c1s, c2t), coef, prod, acc_sum, h6, two = self._stack
-        mul, add, sin, tanh = np.multiply, np.add, np.sin, np.tanh
-        b1u = self._drive_held
+        x, stages, derivs, coef, prod, acc_sum, h6, two = self._stack
+        mul, add, sin, tanh, reduce = np.multiply, np.add, np.sin, np.tanh, np.add.reduce
         np.copyto(x, self._pv)
         constant_r = self.reference.is_constant
-        drives = (b1u, b1u, b1u, b1u)
         h = self.control_period / self.substeps
         t = None if constant_r else self.t
+        drive = self._drive_held
+        held = None if constant_r else drive.copy()
         for sub in range(self.substeps):
+            drives = (None, None, None, None)
             if not constant_r:
-                d1, d2, d4 = self._stage_drives(t, h)
+                d1, d2, d4 = self._stage_drives(t, h, held)
                 drives = (d1, d2, d2, d4)
                 t = t + h
             for (p, v, sin_p, tanh_v, y, k, deriv, to, nxt), d in zip(stages, drives):
                 sin(p, out=sin_p)
                 tanh(v, out=tanh_v)
+                if d is not None:
+                    drive[...] = d
                 mul(coef, y, out=prod)
-                add(a1p, a2v, out=k)
-                add(k, d, out=k)
-                add(k, c1s, out=k)
-                add(k, c2t, out=k)
+                reduce(prod, axis=0, out=k)
                 if nxt is not None:
                     mul(to, deriv, out=nxt)
                     add(x, nxt, out=nxt)
             out = x if sub + 1 < self.substeps else self._pv
             _rk4_update(x, *derivs, h6, acc_sum, out=out, two=two)
+        if held is not None:
+            drive[...] = held  # the held drive of the period, for the next
 
     def _make_stack(self) -> None:
         """Buffers, their views and the row-stacked constants of the stacked kernel, made once
@@ -374,25 +382,30 @@ class RK4Integrator:
         size, dt = self._pv.shape[1], self.dtype
         h = self.control_period / self.substeps
         forcing = self._forcing
-        z = np.zeros((4, 5, size), dtype=dt)
+        z = np.zeros((4, 6, size), dtype=dt)
+        z[:, 2] = 1.0  # the constant row that carries the drive through the multiply
         hh_, h_, h6, two = (np.full((2, size), c, dtype=dt) for c in (0.5 * h, h, h / 6.0, 2.0))
         steps_to = (hh_, hh_, h_, None)  # stage s + 1 starts at x + steps_to[s] * deriv_s
-        deriv = [z[s, 1::3] for s in range(4)]  # rows v_s and k_s: the derivative of stage s
+        deriv = [z[s, 1::4] for s in range(4)]  # rows v_s and k_s: the derivative of stage s
         stages = tuple(
             (
-                *(z[s, r] for r in range(4)),  # p_s, v_s, sin p_s, tanh v_s
-                z[s, :4],
-                z[s, 4],  # k_s
+                z[s, 0],  # p_s
+                z[s, 1],  # v_s
+                z[s, 3],  # sin p_s
+                z[s, 4],  # tanh v_s
+                z[s, :5],
+                z[s, 5],  # k_s
                 deriv[s],
                 steps_to[s],
                 z[s + 1, :2] if s < 3 else None,
             )
             for s in range(4)
         )
-        prod = np.zeros((4, size), dtype=dt)
-        coef = np.stack([self._a1, self._a2, forcing.k1, forcing.k2]).astype(dt)
+        prod = np.zeros((5, size), dtype=dt)
+        coef = self._coef
+        coef[0], coef[1], coef[3], coef[4] = self._a1, self._a2, forcing.k1, forcing.k2
         acc_sum = np.zeros((2, size), dtype=dt)
-        self._stack = (z[0, :2], stages, tuple(deriv), tuple(prod), coef, prod, acc_sum, h6, two)
+        self._stack = (z[0, :2], stages, tuple(deriv), coef, prod, acc_sum, h6, two)
 
     def _step_chunked(self) -> None:
         """The chunked kernel: in place, into preallocated buffers, chunk by chunk."""
@@ -534,7 +547,7 @@ class RK4Integrator:
 
     def __getstate__(self) -> dict:
         # views would unpickle as copies, detached from their base: rebuild them instead
-        skip = ("_chunks", "_stack", "_p", "_v", "_drive_followers")
+        skip = ("_chunks", "_stack", "_p", "_v", "_drive_held", "_drive_followers")
         return {k: v for k, v in self.__dict__.items() if k not in skip}
 
     def __setstate__(self, state: dict) -> None:

@@ -293,7 +293,7 @@ class PlatoonParallelEnv(ParallelEnv):
         return padded
 
     def _checked_actions(self, actions: Any) -> np.ndarray:
-        """Slow path of :meth:`_inputs` when numpy cannot stack the actions: raise the reason,
+        """Slow path of :meth:`_actions` when numpy cannot stack the actions: raise the reason,
         or (valid actions of mixed shapes, scalars and (1,)) convert them one by one."""
         error = self._action_error(actions)
         if error is not None:
@@ -342,14 +342,16 @@ class PlatoonParallelEnv(ParallelEnv):
             raise ResetNeeded(
                 "step() called before reset() or after the episode ended; call reset() first"
             )
-        obs, reward, terminated, truncated, core_infos = self._core.step(self._actions(actions))
+        core = self._core
+        u = core.inputs(self._actions(actions))
+        obs, reward, terminated, truncated = core.transition(u)
         term, trunc = bool(terminated[0]), bool(truncated[0])
         agents = self.agents
         observations = dict(zip(agents, obs[0]))  # zip stops at the episode's agents
         rewards = dict(zip(agents, reward[0].tolist()))
         terminations = dict.fromkeys(agents, term)
         truncations = dict.fromkeys(agents, trunc)
-        infos = self._infos(core_infos["tracking_error"][0], core_infos["applied_input"][0])
+        infos = self._infos(core.tracking_error()[0], u[0])
         if term or trunc:
             self.agents = []
             self._needs_reset = True

@@ -538,8 +538,10 @@ class PlatoonVectorEnv:
             a = np.clip(a, -1.0, 1.0)
         return np.multiply(a, self._u_max, dtype=self._input_dtype)  # = a.astype(dtype) * u_max
 
-    def _inputs(self, actions: Any) -> np.ndarray:
-        """Validate actions (B, N, 1) or (B, N) and return the clipped inputs (B, N)."""
+    def inputs(self, actions: Any) -> np.ndarray:
+        """The inputs (B, N) [physical units] of actions (B, N, 1) or (B, N) in [-1, 1]: checked
+        (shape, real type, finite: a `ValueError` names the platoon and agent), clipped to
+        [-1, 1], scaled by `u_max`; the padding of a smaller platoon at 0. `step` uses it."""
         b, n = self.num_envs, self.n_agents
         a = actions if isinstance(actions, np.ndarray) else np.asarray(actions)
         if a.shape != (b, n, 1) and a.shape != (b, n):
@@ -550,10 +552,13 @@ class PlatoonVectorEnv:
             raise ValueError(f"actions must be real numbers, got dtype {a.dtype}")
         return self._checked_inputs(a.reshape(b, n))
 
-    def _transition(
+    def transition(
         self, u: np.ndarray, pending: np.ndarray | None = None, held: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """One decision period of every platoon with inputs ``u`` (B, N): the MDP's transition.
+        """One decision period of every platoon with inputs ``u`` (B, N) (of
+        [`inputs`][platoon_env.vector_env.PlatoonVectorEnv.inputs]): the MDP's transition, the
+        primitive [`step`][platoon_env.vector_env.PlatoonVectorEnv.step] and the dict faces
+        build on (no auto-reset, no infos: a face that calls it owns the episodes' ends).
 
         ``pending`` (NEXT_STEP): platoons that ended at the previous step, reset here; ``held``
         (DISABLED): ended platoons that wait (their outputs are zero). Returns ``obs`` (B, N,
@@ -639,7 +644,7 @@ class PlatoonVectorEnv:
         """
         if self._needs_reset:
             raise ResetNeeded("step() called before reset(); call reset() first")
-        u = self._inputs(actions)
+        u = self.inputs(actions)
         mode = self.autoreset_mode
         ended_before = self._any_ended
         pending = self._ended if ended_before and mode is AutoresetMode.NEXT_STEP else None
@@ -655,7 +660,7 @@ class PlatoonVectorEnv:
                     "hold them (env.step(actions, hold=mask))"
                 )
         reset_mask = None if pending is None else pending.copy()
-        obs, reward, terminated, truncated = self._transition(u, pending, held)
+        obs, reward, terminated, truncated = self.transition(u, pending, held)
         engine = self._engine
         ended = (terminated | truncated) if (_any(terminated) or _any(truncated)) else None
         infos: dict[str, Any] = {"applied_input": u}
@@ -804,6 +809,11 @@ class PlatoonVectorEnv:
     def graphs(self) -> list:
         """Communication graph of every platoon's current episode."""
         return list(self._engine.graphs)
+
+    def tracking_error(self) -> np.ndarray:
+        """``x_i - x_0`` of every follower now, shape (B, N, 2), ``dtype`` (new; zero for the
+        padding of smaller platoons)."""
+        return self._engine.tracking_error()
 
     @property
     def platoon_sizes(self) -> np.ndarray:
