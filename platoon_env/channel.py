@@ -84,14 +84,17 @@ def slot_table(
 
 
 class Measurement:
-    """What the followers of platoons `sel` sense this period, while the effects act on it:
-    `own` (3, k, N) and `neighbor` (3, D+1, k, N) `(p, v, u)`, `used` (D+1, k, N) the slots
-    with a link."""
+    """What the followers of platoons `sel` sense this period, while the effects act on it in
+    place: `own` (3, k, N) and `neighbor` (3, D+1, k, N) `(p, v, u)`, `used` (D+1, k, N) the
+    slots with a link; `rows` the platoons (`None`: every platoon, in the measured buffers)."""
 
-    __slots__ = ("neighbor", "own", "sel", "used")
+    __slots__ = ("neighbor", "own", "rows", "sel", "used")
 
-    def __init__(self, sel: Any, own: np.ndarray, neighbor: np.ndarray | None, used: np.ndarray):
+    def __init__(
+        self, sel: Any, rows: Any, own: np.ndarray, neighbor: np.ndarray, used: np.ndarray
+    ):
         self.sel = sel
+        self.rows = rows
         self.own = own
         self.neighbor = neighbor
         self.used = used
@@ -114,8 +117,10 @@ class Channel:
         counter-based draws; read, never written).
     effects : tuple of EffectSpec
         The scenario's effects, in their fixed order.
-    plant : RK4Integrator
+    plant : Plant
         For the effects that act on the vehicles (actuator lag).
+    action_repeat : int
+        Control periods per env step (the followers observe once per step).
     """
 
     def __init__(
@@ -126,8 +131,10 @@ class Channel:
         steps: np.ndarray,
         effects: tuple[EffectSpec, ...],
         plant: Any,
+        action_repeat: int = 1,
     ):
         d = self.slots = int(slots)
+        self.action_repeat = int(action_repeat)  # control periods between observations
         b, n = own.shape[1:]
         self.batch_size, self.n_followers = b, n
         self.signals, self.own, self.steps = signals, own, steps
@@ -144,6 +151,7 @@ class Channel:
         self.n_active = np.full(b, n, dtype=np.int64)
         self.active = np.ones((b, n), dtype=bool)
         self.graphs: list = [None] * b
+        self.graph_version = 0  # counts set_graphs calls (caches keyed on the slot tables)
         # Gathered neighbours (p, v, u) per slot, and the true synchronization error (e_p, e_v).
         self.nb = np.zeros((3, d + 1, b, n), dtype=dt)
         self.e = np.zeros((2, b, n), dtype=dt)
@@ -157,12 +165,23 @@ class Channel:
         self._step_hooks = [e.end_step for e in self.effects if e.end_step is not None]
         self._measuring = [e for e in self.effects if e.measure is not None]
         self._delayed = any(isinstance(e, DelayRuntime) for e in self._measuring)
-        if self._measuring:  # the measured signals live in buffers of their own
-            self.measured_own = np.zeros((3, b, n), dtype=dt)
-            self.measured_nb = np.zeros((3, d + 1, b, n), dtype=dt)
-            self.measured_e = np.zeros((2, b, n), dtype=dt)
-        else:  # the measurement is the truth: the observer reads the true signals
-            self.measured_own, self.measured_nb, self.measured_e = own, self.nb, self.e
+        touched = frozenset().union(*(e.touches for e in self._measuring))
+        self._own_touched = "own" in touched
+        self._neighbors_touched = "neighbors" in touched
+        # The measured signals: buffers of their own where an effect changes them, the true
+        # signals (no copy) where none does.
+        self.measured_own = np.zeros((3, b, n), dtype=dt) if self._own_touched else own
+        self.measured_nb = (
+            np.zeros((3, d + 1, b, n), dtype=dt) if self._neighbors_touched else self.nb
+        )
+        self.measured_e = np.zeros((2, b, n), dtype=dt) if touched else self.e
+        self.used = np.zeros((d + 1, b, n), dtype=bool)  # slots with a link
+        self._everyone = Measurement(
+            slice(None), None, self.measured_own, self.measured_nb, self.used
+        )
+        self._observed: dict[str, np.ndarray] = {}
+        for effect in self.effects:
+            self._observed.update(effect.observed())
 
     # -- graphs ----------------------------------------------------------------------------------
     def set_graphs(self, tables: list[SlotTable], graphs: list, index: np.ndarray) -> None:
@@ -176,6 +195,8 @@ class Channel:
             local > 0, rows * n + local - 1, np.where(local == 0, b * n + rows, self.size)
         )
         self.weight[:, index] = np.stack([t.weight for t in tables], axis=1)
+        self.used[:, index] = self.weight[:, index] > 0
+        self.graph_version += 1
         self.degree[index] = np.stack([t.degree for t in tables])
         self.comm[:, index] = np.stack([t.communicated for t in tables], axis=1)
         for j, graph in zip(index.tolist(), graphs):
@@ -260,28 +281,57 @@ class Channel:
             hook()
 
     def measure(self, rows: np.ndarray | None = None) -> None:
-        """What the followers (of `rows`) sense now, into the measured signals: the effects in
-        their order on a copy of the truth, then the synchronization error they make. Nothing
-        to do without effects (the measured signals are the true ones)."""
+        """What the followers (of `rows`) sense now, into the measured signals: the truth
+        where no effect changes it, then the effects in their order, then the synchronization
+        error of what is sensed. Nothing to do without effects (the measured signals are the
+        true ones)."""
         if not self._measuring:
             return
-        sel = slice(None) if rows is None else rows
-        weight = self.weight[:, sel]
-        m = Measurement(
-            sel,
-            np.array(self.own[:, sel]),
-            None if self._delayed else np.array(self.nb[:, :, sel]),
-            weight > 0,
-        )
+        if rows is None:
+            m = self._everyone
+            if self._own_touched:
+                np.copyto(m.own, self.own)
+            if self._neighbors_touched and not self._delayed:
+                np.copyto(m.neighbor, self.nb)
+        else:  # a few platoons after their reset: on copies, written back below
+            m = Measurement(
+                rows,
+                rows,
+                np.array(self.own[:, rows]),
+                np.array(self.nb[:, :, rows]),
+                self.used[:, rows],
+            )
         for effect in self._measuring:
             effect.measure(m)
-        own, nb = m.own, m.neighbor
-        e = self.degree[sel] * own[:2]
+        self._measured_error(m)
+
+    def _measured_error(self, m: Measurement) -> None:
+        """`e_i` of the measured states, in the order of the true one's arithmetic."""
+        mul, sub = np.multiply, np.subtract
+        sel = m.sel
+        weight = self.weight[:, sel]
+        if m.rows is None:
+            e, tmp = self.measured_e, self._tmp
+            mul(self.degree, m.own[:2], out=e)
+            for k in range(weight.shape[0]):
+                if self.all_unit:  # w x == x exactly for w = 1, and x = +0 where w = 0
+                    sub(e, m.neighbor[:2, k], out=e)
+                else:
+                    mul(weight[k], m.neighbor[:2, k], out=tmp)
+                    sub(e, tmp, out=e)
+            return
+        e = self.degree[sel] * m.own[:2]
         for k in range(weight.shape[0]):
-            e -= weight[k] * nb[:2, k]
-        self.measured_own[:, sel] = own
-        self.measured_nb[:, :, sel] = nb
+            e -= weight[k] * m.neighbor[:2, k]
+        if self._own_touched:
+            self.measured_own[:, sel] = m.own
+        if self._neighbors_touched:
+            self.measured_nb[:, :, sel] = m.neighbor
         self.measured_e[:, sel] = e
+
+    def observed(self) -> dict[str, np.ndarray]:
+        """Observation fields that the effects read from another signal (field -> source)."""
+        return dict(self._observed)
 
     def sources(self) -> dict[str, np.ndarray]:
         """The observer's sources (see [`Observer`][platoon_env.observations.Observer])."""

@@ -207,6 +207,7 @@ class RK4Integrator:
             # rare (zero forcing so far, or a generic family): rebuild it whole
             self._make_forcing()
             self._stack = None
+            self._lag_stack = None
             self._chunks = None
         else:  # gain * coefficient, as Forcing computes it
             for flat, k in ((forcing.k1, 0), (forcing.k2, 1)):
@@ -215,6 +216,8 @@ class RK4Integrator:
             if self._stack is not None:  # its coefficient rows are copies
                 coef = self._coef
                 coef[0], coef[1], coef[3], coef[4] = self._a1, self._a2, forcing.k1, forcing.k2
+            if self._lag_stack is not None:
+                self._lag_coef()
         if self.reference.is_constant:
             self._leaders(self._drive_held)[index] = self._b1_leader[index] * self.reference.value
 
@@ -238,6 +241,7 @@ class RK4Integrator:
         self._drive_followers = self._followers(self._drive_held)
         self._chunks = None  # chunked kernel views, made on first use
         self._stack = None  # stacked kernel buffers, made on first use
+        self._lag_stack = None  # the lagged stacked kernel's, made on first use
 
     def reset(self, index: np.ndarray | None = None) -> None:
         """Put platoons (all, or those in ``index``) at their initial states and time 0."""
@@ -313,7 +317,10 @@ class RK4Integrator:
     def step(self, u: np.ndarray) -> None:
         """Advance every platoon by one control period with followers' inputs ``u`` (B, N) held."""
         if self._lag is not None:
-            self._step_lagged(u)
+            if self._stacked:
+                self._step_stacked_lagged(u)
+            else:
+                self._step_lagged(u)
         else:
             np.multiply(self._b1_followers, u, out=self._drive_followers)
             if self._stacked:
@@ -406,6 +413,97 @@ class RK4Integrator:
         coef[0], coef[1], coef[3], coef[4] = self._a1, self._a2, forcing.k1, forcing.k2
         acc_sum = np.zeros((2, size), dtype=dt)
         self._stack = (z[0, :2], stages, tuple(deriv), coef, prod, acc_sum, h6, two)
+
+    def _step_stacked_lagged(self, u: np.ndarray) -> None:
+        """The stacked kernel with first-order actuators ([`set_time_constants`][
+        platoon_env.dynamics.RK4Integrator.set_time_constants]; the default family).
+
+        The state has a third row, `u_a` (the followers' applied inputs; the leaders' entries
+        hold `r`), and stage `s` lives in the rows `[p, v, u_a, sin p, tanh v, k, ., ., ., w]`
+        of one buffer: one multiply by `[a1, a2, b1, b1 c1, b1 c2]` forms every term of the
+        acceleration (the drive `b1 u_a`, the leaders' `b1_0 r`), `np.add.reduce` sums them in
+        the other kernels' order, `w = (u - u_a) / tau` is the followers' `du_a/dt` (the
+        leaders' stays 0), and the rows `[v, k, w]` (a strided view) are the derivative of
+        `[p, v, u_a]`: each element goes through the operations of the unstacked lagged kernel
+        in its order (bitwise, tested)."""
+        if self._lag_stack is None:
+            self._make_lag_stack()
+        x, stages, derivs, prod, acc_sum, h6, two, bn = self._lag_stack
+        coef = self._lag_coef_rows
+        mul, add, sub, sin, tanh = np.multiply, np.add, np.subtract, np.sin, np.tanh
+        reduce = np.add.reduce
+        np.copyto(x[:2], self._pv)
+        x[2, :bn] = self._ua.reshape(-1)
+        u_flat, inv_tau = u.reshape(-1), self._lag.reshape(-1)
+        constant_r = self.reference.is_constant
+        h = self.control_period / self.substeps
+        t = None if constant_r else self.t
+        for _ in range(self.substeps):
+            refs = (None, None, None, None)
+            if not constant_r:
+                r1, r2, r4 = (self.reference(t + f * h) for f in (_INSIDE, 0.5, 1.0 - _INSIDE))
+                refs = (r1, r2, r2, r4)
+                t = t + h
+            for (p, v, sin_p, tanh_v, y, k, w, ua, lead_r, deriv, to, nxt), r in zip(stages, refs):
+                sin(p, out=sin_p)
+                tanh(v, out=tanh_v)
+                if r is not None:
+                    lead_r[...] = r
+                mul(coef, y, out=prod)
+                reduce(prod, axis=0, out=k)
+                sub(u_flat, ua, out=w)
+                mul(w, inv_tau, out=w)
+                if nxt is not None:
+                    mul(to, deriv, out=nxt)
+                    add(x, nxt, out=nxt)
+            _rk4_update(x, *derivs, h6, acc_sum, two=two)
+        np.copyto(self._pv, x[:2])
+        self._ua.reshape(-1)[...] = x[2, :bn]
+
+    def _lag_coef(self) -> None:
+        forcing = self._forcing
+        coef = self._lag_coef_rows
+        coef[0], coef[1], coef[2], coef[3], coef[4] = (
+            self._a1,
+            self._a2,
+            self._flat(self.plant.b1),
+            forcing.k1,
+            forcing.k2,
+        )
+
+    def _make_lag_stack(self) -> None:
+        """Buffers and views of the lagged stacked kernel, made once per plant."""
+        size, dt = self._pv.shape[1], self.dtype
+        bn = self.batch_size * (self.n_vehicles - 1)
+        h = self.control_period / self.substeps
+        z = np.zeros((4, 10, size), dtype=dt)
+        if self.reference.is_constant:
+            z[0, 2, bn:] = self.reference.value  # the leaders' r, carried through every stage
+        hh_, h_, h6, two = (np.full((3, size), c, dtype=dt) for c in (0.5 * h, h, h / 6.0, 2.0))
+        steps_to = (hh_, hh_, h_, None)
+        deriv = [z[s, 1::4] for s in range(4)]  # rows v, k, w: the derivative of p, v, u_a
+        stages = tuple(
+            (
+                z[s, 0],  # p
+                z[s, 1],  # v
+                z[s, 3],  # sin p
+                z[s, 4],  # tanh v
+                z[s, :5],  # [p, v, u_a, sin p, tanh v]
+                z[s, 5],  # k
+                z[s, 9, :bn],  # w of the followers
+                z[s, 2, :bn],  # u_a of the followers
+                z[s, 2, bn:],  # the leaders' r
+                deriv[s],
+                steps_to[s],
+                z[s + 1, :3] if s < 3 else None,
+            )
+            for s in range(4)
+        )
+        self._lag_coef_rows = np.zeros((5, size), dtype=dt)
+        self._lag_coef()
+        prod = np.zeros((5, size), dtype=dt)
+        acc_sum = np.zeros((3, size), dtype=dt)
+        self._lag_stack = (z[0, :3], stages, tuple(deriv), prod, acc_sum, h6, two, bn)
 
     def _step_chunked(self) -> None:
         """The chunked kernel: in place, into preallocated buffers, chunk by chunk."""
@@ -547,7 +645,7 @@ class RK4Integrator:
 
     def __getstate__(self) -> dict:
         # views would unpickle as copies, detached from their base: rebuild them instead
-        skip = ("_chunks", "_stack", "_p", "_v", "_drive_held", "_drive_followers")
+        skip = ("_chunks", "_stack", "_lag_stack", "_p", "_v", "_drive_held", "_drive_followers")
         return {k: v for k, v in self.__dict__.items() if k not in skip}
 
     def __setstate__(self, state: dict) -> None:

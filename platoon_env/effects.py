@@ -108,6 +108,9 @@ _SP_SV = "(s_p, s_v)"
 _QP_QV = "(q_p, q_v)"
 
 
+_STALE = 2**62  # a block start no period counter meets: the block is drawn again
+
+
 # -- specs -----------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class EffectSpec:
@@ -439,6 +442,14 @@ class Effect:
     end_period: Any = None
     end_step: Any = None
     measure: Any = None
+    #: What `measure` changes of the measurement: "own" (the follower's measured state) and
+    #: "neighbors" (what it receives); the channel copies only those from the truth.
+    touches: frozenset[str] = frozenset()
+
+    def observed(self) -> dict[str, np.ndarray]:
+        """Observation fields read from another signal than the measurement (field name ->
+        its source, `(components, B, N)`), e.g. the own input under actuator lag."""
+        return {}
 
 
 class LossRuntime(Effect):
@@ -494,6 +505,12 @@ class DelayRuntime(Effect):
         # component, ring position * (size + 1) + entry
         self.history = np.zeros((3, self.ring, channel.signals.shape[1]), dtype=channel.dtype)
         self.delay = np.zeros((d1, b, n), dtype=np.int64)
+        # The gather positions of every ring phase, when they fit in 16 MB: one take a period.
+        self._positions = None
+        if self.ring * d1 * b * n <= 2**21:
+            self._positions = np.zeros((self.ring, d1, b, n), dtype=np.intp)
+
+    touches = frozenset({"neighbors"})
 
     def buffers(self, k: int) -> dict[str, np.ndarray]:
         if not self.spec.draws_per_episode:
@@ -520,6 +537,23 @@ class DelayRuntime(Effect):
             local = ch.local[:, index]  # node per slot, -1 empty
             receiver = np.arange(1, ch.n_followers + 1)[None, None, :]
             self.delay[:, index] = np.where(local >= 0, matrix[receiver, np.maximum(local, 0)], 0)
+        self._place(index)
+
+    def _positions_at(self, phase: int, sel: Any) -> np.ndarray:
+        """Flat history positions of what the slots of platoons `sel` receive at a ring phase:
+        `((phase - delay) mod ring) * (size + 1) + gather`, (D+1, k, N)."""
+        pos = phase - self.delay[:, sel]  # ring position of each slot's delayed value
+        pos += self.ring * (pos < 0)  # (phase - delay) mod ring, without an integer modulo
+        pos *= self.channel.signals.shape[1]
+        pos += self.channel.gather[:, sel]
+        return pos
+
+    def _place(self, index: np.ndarray | None) -> None:
+        if self._positions is None:
+            return
+        sel = slice(None) if index is None else index
+        for phase in range(self.ring):
+            self._positions[phase][:, sel] = self._positions_at(phase, sel)
 
     def reset(self, index: np.ndarray | None) -> None:
         # before a link carried k periods, it delivers the initial state
@@ -531,13 +565,12 @@ class DelayRuntime(Effect):
         self.history[:, self.period % self.ring] = self.channel.signals
 
     def measure(self, m: Any) -> None:
-        ch = self.channel
-        sel = m.sel
-        pos = self.period % self.ring - self.delay[:, sel]  # (D+1, k, N), ring position
-        pos += self.ring * (pos < 0)  # (period - delay) mod ring, without an integer modulo
-        pos *= ch.signals.shape[1]
-        pos += ch.gather[:, sel]
-        m.neighbor = np.take(self.history.reshape(3, -1), pos, axis=1)
+        phase = self.period % self.ring
+        if m.rows is None and self._positions is not None:
+            pos = self._positions[phase]
+        else:
+            pos = self._positions_at(phase, m.sel)
+        np.take(self.history.reshape(3, -1), pos, axis=1, out=m.neighbor)
 
     def state(self) -> dict[str, np.ndarray]:
         return {"history": self.history, "delay": self.delay, "period": self._period_array}
@@ -550,6 +583,7 @@ class DelayRuntime(Effect):
         self.history[...] = state["history"]
         self.delay[...] = state["delay"]
         self.period = int(state["period"])
+        self._place(None)
 
 
 class LagRuntime(Effect):
@@ -574,8 +608,8 @@ class LagRuntime(Effect):
     def load(self, index: np.ndarray, draws: dict[str, np.ndarray]) -> None:
         self.plant.set_time_constants(index, draws["tau"])
 
-    def measure(self, m: Any) -> None:
-        m.own[2] = self.plant.applied[m.sel]
+    def observed(self) -> dict[str, np.ndarray]:
+        return {"own_input": self.plant.applied[None]}
 
     def state(self) -> dict[str, np.ndarray]:
         return {"applied": self.plant.applied, "inverse_lag": self.plant.inverse_lag}
@@ -595,6 +629,26 @@ class NoiseRuntime(Effect):
         self.keys = np.zeros((2, b), dtype=np.uint32)
         self._pairs = np.uint32((d + 2) * n)  # measurements per period
         self._measurement = np.arange((d + 2) * n, dtype=np.uint32).reshape(d + 2, 1, n)
+        grid = (d + 2) * b * n
+        # Few platoons (the cost is numpy's per call): the noise of the next `blocks`
+        # observations of every platoon is drawn at once (the numbers of (key, period,
+        # measurement) do not depend on when they are drawn). Observations are every `stride`
+        # control periods (the env's action repeat). Many platoons (the cost is arithmetic):
+        # only the measurements that are taken are drawn (the own state, and the slots with a
+        # link), each observation.
+        self.stride = channel.action_repeat
+        self.compact = grid > 4096
+        self.blocks = 1 if self.compact else max(1, min(64, 2**16 // grid))
+        self._block = np.zeros((2, d + 2, self.blocks, b, n))
+        self._first = np.zeros(b, dtype=np.int64)  # period of each platoon's block entry 0
+        # the period each platoon's block entry is for (first + stride j), (blocks, B)
+        self._expected = np.zeros((self.blocks, b), dtype=np.int64)
+        self._late = np.zeros(b, dtype=bool)
+        self._next = self.blocks  # the block entry of the next observation (none yet)
+        self._entries: tuple | None = None  # compact: (platoon, flat index, measurement)
+        self._graphs = -1  # the channel's graph version of the entries
+
+    touches = frozenset({"own", "neighbors"})
 
     def buffers(self, k: int) -> dict[str, np.ndarray]:
         return {"noise_key": np.zeros(k, dtype=np.uint64)}
@@ -606,15 +660,18 @@ class NoiseRuntime(Effect):
         keys = draws["noise_key"]
         self.keys[0, index] = (keys & np.uint64(0xFFFFFFFF)).astype(np.uint32)
         self.keys[1, index] = (keys >> np.uint64(32)).astype(np.uint32)
+        self._first[index] = _STALE  # their block is drawn again at their next observation
+        self._expected[:, index] = _STALE
+        self._entries = None  # (compact) the entries' keys are gathered again
 
-    def sample(self, sel: Any) -> tuple[np.ndarray, np.ndarray]:
-        """The noise of the current period, `(own (2, k, N), received (2, D+1, k, N))`."""
-        steps = self.channel.steps[sel].astype(np.uint32)
-        # (D+2, k, N) counters; uint32 array arithmetic wraps mod 2**32 (no warning for arrays)
-        x = steps[None, :, None] * self._pairs + self._measurement
-        x ^= self.keys[0, sel][None, :, None]
+    def gaussians(self, counters: np.ndarray, key0: np.ndarray, key1: np.ndarray) -> np.ndarray:
+        """Standard-deviation-scaled normal pairs (2, *counters.shape) of uint32 counters
+        `period * measurements + measurement` and their platoons' keys (broadcast to them):
+        lowbias32 hashes of (key, counter), then Box-Muller on 24-bit uniforms. Element-wise:
+        a number depends on its counter and keys only."""
+        x = counters ^ key0
         lowbias32(x)
-        y = x ^ self.keys[1, sel][None, :, None]
+        y = x ^ key1
         lowbias32(y)
         radius = (x >> np.uint32(8)).astype(np.float32)
         radius += np.float32(0.5)
@@ -624,17 +681,87 @@ class NoiseRuntime(Effect):
         np.sqrt(radius, out=radius)
         angle = (y >> np.uint32(8)).astype(np.float32)
         angle *= np.float32(2.0 * math.pi * 2.0**-24)
-        noise = np.empty((2, *angle.shape))  # (2, D+2, k, N), float64
+        noise = np.empty((2, *angle.shape))  # float64
         noise[0] = np.cos(angle)
         noise[1] = np.sin(angle)
         noise *= radius
-        noise *= self.std[:, None, None, None]
-        return noise[:, 0], noise[:, 1:]
+        noise *= self.std.reshape(2, *(1,) * angle.ndim)
+        return noise
+
+    def noise(self, steps: np.ndarray, key0: np.ndarray, key1: np.ndarray) -> np.ndarray:
+        """The noise (2, D+2, k, N) of platoons with period counters `steps` and keys
+        `key0, key1` (k,): entry 0 the own measurement, then one per received slot."""
+        # (D+2, k, N) counters; uint32 array arithmetic wraps mod 2**32 (no warning for arrays)
+        counters = steps.astype(np.uint32)[None, :, None] * self._pairs + self._measurement
+        return self.gaussians(counters, key0[None, :, None], key1[None, :, None])
+
+    def sample(self, rows: np.ndarray | None) -> np.ndarray:
+        """The noise of the current period, (2, D+2, k, N) (of `rows`; all: None)."""
+        steps = self.channel.steps
+        if rows is not None:
+            return self.noise(steps[rows], self.keys[0, rows], self.keys[1, rows])
+        if self.compact:
+            return self._sample_taken(steps)
+        j, n = self._next, self.blocks
+        if j < n:
+            late = np.not_equal(self._expected[j], steps, out=self._late)  # reset since drawn
+            if np.logical_or.reduce(late):
+                self._draw_block(np.flatnonzero(late), j)
+        else:
+            j = 0
+            self._draw_block(None, 0)
+        self._next = j + 1
+        return self._block[:, :, j]
+
+    def _draw_block(self, rows: np.ndarray | None, j: int) -> None:
+        """The block of platoons `rows` (all: None) so that its entry `j` is the current period
+        (entry `i` is `stride (i - j)` periods after it)."""
+        sel = slice(None) if rows is None else rows
+        first = self.channel.steps[sel] - self.stride * j
+        self._first[sel] = first
+        n, k = self.blocks, first.shape[0]
+        periods = first[None, :] + self.stride * np.arange(n)[:, None]  # (blocks, k)
+        key0 = np.broadcast_to(self.keys[0, sel], (n, k)).ravel()
+        key1 = np.broadcast_to(self.keys[1, sel], (n, k)).ravel()
+        noise = self.noise(periods.ravel(), key0, key1)  # (2, D+2, blocks k, N)
+        noise = noise.reshape(*noise.shape[:2], n, k, -1)
+        noise[:, 1:] *= self.channel.used[:, sel][:, None]  # slots without a link get none
+        self._block[:, :, :, sel] = noise
+        self._expected[:, sel] = periods
+
+    def _sample_taken(self, steps: np.ndarray) -> np.ndarray:
+        """Compact: the noise of the measurements taken (every own state, the slots with a
+        link) in a grid of zeros (2, D+2, B, N), the others zero."""
+        ch = self.channel
+        out = self._block[:, :, 0]
+        if self._graphs != ch.graph_version or self._entries is None:
+            taken = np.concatenate([np.ones((1, *ch.used.shape[1:]), bool), ch.used])
+            flat = np.flatnonzero(taken)
+            per_platoon = taken.shape[2]
+            platoon = (flat // per_platoon) % taken.shape[1]
+            measurement = (flat // (taken.shape[1] * per_platoon)) * per_platoon + (
+                flat % per_platoon
+            )
+            both = np.concatenate([flat, flat + taken.size])  # the entries of both components
+            keys = (np.take(self.keys[0], platoon), np.take(self.keys[1], platoon))
+            self._entries = (platoon, both, measurement.astype(np.uint32), keys)
+            self._graphs = ch.graph_version
+            out[...] = 0.0
+        platoon, both, measurement, (key0, key1) = self._entries
+        counters = np.take(steps, platoon).astype(np.uint32)
+        counters *= self._pairs
+        counters += measurement
+        noise = self.gaussians(counters, key0, key1)
+        out.reshape(-1)[both] = noise.reshape(-1)
+        return out
 
     def measure(self, m: Any) -> None:
-        own_noise, nb_noise = self.sample(m.sel)
-        m.own[:2] += own_noise
-        m.neighbor[:2] += nb_noise * m.used  # empty slots stay zero
+        noise = self.sample(m.rows)
+        m.own[:2] += noise[:, 0]
+        if m.rows is None:  # the slots without a link have zero noise already
+            m.neighbor[:2] += noise[:, 1:]
+        else:
+            m.neighbor[:2] += noise[:, 1:] * m.used  # empty slots stay zero
 
     def state(self) -> dict[str, np.ndarray]:
         return {"noise_keys": self.keys}
@@ -649,6 +776,8 @@ class QuantizationRuntime(Effect):
         active = steps > 0
         self._components = np.flatnonzero(active)
         self._steps = steps[active][:, None, None, None]
+
+    touches = frozenset({"neighbors"})
 
     def measure(self, m: Any) -> None:
         c = self._components

@@ -150,6 +150,7 @@ class PlatoonEngine:
             self.plant.steps,
             scenario.effects,
             self.plant,
+            config.action_repeat,
         )
         loss = scenario.effect(CommLoss)
         self.observer = self._make_observer(masked=loss is not None)
@@ -189,7 +190,13 @@ class PlatoonEngine:
     def _make_observer(self, masked: bool) -> Observer:
         """The observer of this engine's signals (`masked`: some input may be missing)."""
         constant = {"weight"} if masked else {"weight", "received"}
-        return Observer(self.layout, self.channel.sources(), constant, inputs_masked=masked)
+        return Observer(
+            self.layout,
+            self.channel.sources(),
+            constant,
+            inputs_masked=masked,
+            overrides=self.channel.observed(),
+        )
 
     # -- platoons --------------------------------------------------------------------------------
     def graph_table(self, graph: CommunicationGraph | DrawnGraph, n: int) -> SlotTable:

@@ -339,6 +339,9 @@ class Observer:
     inputs_masked : bool
         Whether some link's input can be missing (`received_input = received * u`); otherwise
         it is the neighbour's input as is.
+    overrides : dict of str to ndarray
+        Per-agent fields read from another signal than their source, `(entries, B, N)` (the
+        own input under actuator lag: the applied input).
 
     Notes
     -----
@@ -353,9 +356,11 @@ class Observer:
         sources: dict[str, np.ndarray],
         constant: set[str],
         inputs_masked: bool,
+        overrides: dict[str, np.ndarray] | None = None,
     ):
         self.layout = layout
         self.inputs_masked = bool(inputs_masked)
+        overrides = dict(overrides or {})
         b, n = sources["own"].shape[1:]
         self._shape = (b, n, layout.size)
         self._cols = np.zeros((layout.size, b, n), dtype=np.float32)
@@ -374,6 +379,8 @@ class Observer:
             source, components = f.source, f.components
             if source == "received_input":  # every input arrives: the input itself
                 source, components = "neighbor", (2,)
+            if f.name in overrides:  # a per-agent field read from another signal
+                source, components = f"field:{f.name}", tuple(range(f.size))
             first = components[0]
             if components != tuple(range(first, first + f.size)):
                 raise ValueError(f"field {f.name!r}: its components must be consecutive")
@@ -391,7 +398,7 @@ class Observer:
         self._copies: list[tuple[np.ndarray, np.ndarray]] = []
         self._constant: list[tuple[np.ndarray, np.ndarray]] = []
         for lo, hi, source, slot, first in runs:
-            src = sources[source]
+            src = overrides.get(source[6:]) if source.startswith("field:") else sources[source]
             if slot is not None:
                 src = src[:, slot] if src.ndim == 4 else src[slot]
             src = src[first : first + hi - lo] if src.ndim == 3 else src[None]

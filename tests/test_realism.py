@@ -68,16 +68,27 @@ def test_effects_at_zero_are_the_env_as_it_was(scenario, same):
         same(venv.step(a)[:4], vzero.step(a)[:4])
 
 
-@pytest.mark.parametrize("scenario", REALISM)
-def test_batched_platoons_equal_parallel_envs_with_effects(scenario):
-    b, seed = 3, 20
-    kwargs = {"max_cycles": 60}
+@pytest.mark.parametrize(
+    ("scenario", "b", "action_repeat"),
+    [(name, 3, 1) for name in REALISM]
+    + [
+        ("realistic", 200, 1),  # a large batch: the noise of the measurements taken only
+        ("realistic", 3, 3),  # noise blocks of observations 3 periods apart
+        ("paper-noise", 200, 2),
+    ],
+)
+def test_batched_platoons_equal_parallel_envs_with_effects(scenario, b, action_repeat):
+    """Platoon k of a batch is, bitwise, the ParallelEnv seeded with seed + k, across
+    auto-resets, for each effect, for small and large batches (two ways of drawing the noise)
+    and with action repeats (observations every few periods)."""
+    seed = 20
+    kwargs = {"max_cycles": 60 // action_repeat, "action_repeat": action_repeat}
     venv = PlatoonVectorEnv(b, scenario=scenario, **kwargs)
     envs = [platoon_v0.parallel_env(scenario=scenario, **kwargs) for _ in range(b)]
     obs, _ = venv.reset(seed=seed)
     singles = [env.reset(seed=seed + k)[0] for k, env in enumerate(envs)]
     rng = np.random.default_rng(2)
-    for t in range(150):  # two auto-resets
+    for t in range(150 // action_repeat):  # two auto-resets
         for k, o in enumerate(singles):
             assert obs[k].tobytes() == np.stack(list(o.values())).tobytes(), (t, k)
         actions = rng.uniform(-0.3, 0.3, size=(b, venv.n_agents, 1)).astype(np.float32)

@@ -220,6 +220,13 @@ def _same_platoons(wide, singles, reward, diverged, t):
         ("random", {"reference": {"kind": "square"}, "comm_loss_prob": 0.3}, {}, np.float64),
         ("random", {}, {"action_repeat": 2}, np.float32),
         ("random-size", {}, {}, np.float64),
+        (
+            "paper",
+            {"actuator_lag": 0.05, "reference": {"kind": "sine"}},
+            {"substeps": 2},
+            np.float64,
+        ),
+        ("random", {"actuator_lag": (0.05, 0.2)}, {}, np.float32),
     ],
 )
 def test_large_batch_forms_equal_small_batch_forms(scenario, changes, config, dtype):
