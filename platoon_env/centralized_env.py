@@ -145,7 +145,12 @@ class PlatoonCentralizedEnv(gym.Env):
         return info
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        a = np.asarray(action, dtype=np.float32)
+        raw = np.asarray(action)
+        if raw.dtype.kind not in "fiu":  # no bools, strings or objects
+            raise ValueError(
+                f"action must be an array of real numbers in [-1, 1], got dtype {raw.dtype}"
+            )
+        a = raw.astype(np.float32)
         if a.shape != self.action_space.shape:
             raise ValueError(
                 f"action must have shape {self.action_space.shape} (one entry per possible "

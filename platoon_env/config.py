@@ -102,6 +102,12 @@ def _set(obj: Any, name: str, value: Any) -> None:
 MAX_MAGNITUDE = 1e30
 """Largest ``u_max`` and ``divergence_bound`` [SI units]: float32 observations hold them."""
 
+MAX_STEPS = 10**9
+"""Most env steps an episode may have (``max_cycles``)."""
+MAX_COST = 1e30
+"""Largest running cost a config may allow per second (rewards must fit float32, ~3.4e38, over
+any horizon: with ``MAX_STEPS`` steps the sum of any episode's rewards stays below 1e39)."""
+
 TERMINATION_PENALTIES = ("horizon",)
 """Named termination penalties (:attr:`EnvConfig.termination_penalty`); else a number."""
 
@@ -207,6 +213,19 @@ class EnvConfig:
             raise ValueError(
                 f"horizon {self.horizon} s is shorter than one decision period "
                 f"({self.decision_period} s)"
+            )
+        steps = self.horizon / self.decision_period
+        if not steps <= MAX_STEPS:
+            raise ValueError(
+                f"horizon {self.horizon:g} s at a decision period of {self.decision_period:g} s "
+                f"is {steps:.3g} steps; at most {MAX_STEPS:g} (raise control_period or "
+                "action_repeat, or shorten the horizon)"
+            )
+        effort = self.effort_weight * self.u_max * self.u_max
+        if not effort <= MAX_COST:
+            raise ValueError(
+                f"effort_weight * u_max**2 = {effort:.3g} per second; at most {MAX_COST:g} "
+                "(rewards must stay finite in float32)"
             )
 
     @property

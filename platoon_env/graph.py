@@ -32,6 +32,11 @@ from functools import cached_property
 
 import numpy as np
 
+MAX_GRAPH_FOLLOWERS = 512
+"""Largest platoon a graph may describe (the scenarios' limit too)."""
+MAX_WEIGHT = 1e6
+"""Largest link weight: observations (float32) hold the errors it weighs."""
+
 TOPOLOGIES = ("chain", "dag", "two_predecessor", "star", "tree", "leader_broadcast")
 
 
@@ -88,7 +93,11 @@ class CommunicationGraph:
                 f"({type(adjacency).__name__})"
             )
         a = np.array(raw, dtype=float, copy=True)
-        if a.ndim != 2 or a.shape[0] != a.shape[1] or not 2 <= a.shape[0] <= 513:
+        if (
+            a.ndim != 2
+            or a.shape[0] != a.shape[1]
+            or not 2 <= a.shape[0] <= MAX_GRAPH_FOLLOWERS + 1
+        ):
             raise ValueError(
                 f"adjacency must be a square (N+1, N+1) matrix with N >= 1 followers and the "
                 f"leader as node 0, got shape {a.shape}"
@@ -101,6 +110,11 @@ class CommunicationGraph:
             raise ValueError(
                 f"edge {j} -> {i} has negative weight {a[i, j]}; weights must be >= 0 "
                 "(0 means no edge)"
+            )
+        if (a > MAX_WEIGHT).any():
+            i, j = np.argwhere(a > MAX_WEIGHT)[0]
+            raise ValueError(
+                f"edge {j} -> {i} has weight {a[i, j]:g}; weights must be in [0, {MAX_WEIGHT:g}]"
             )
         loops = np.flatnonzero(np.diag(a))
         if loops.size:
@@ -278,8 +292,10 @@ class CommunicationGraph:
 
 
 def _check_n_followers(n_followers: int) -> int:
-    if not _is_node(n_followers, 10**6) or n_followers < 1:
-        raise ValueError(f"n_followers must be a positive integer, got {n_followers!r}")
+    if not _is_node(n_followers, MAX_GRAPH_FOLLOWERS) or n_followers < 1:
+        raise ValueError(
+            f"n_followers must be an integer in [1, {MAX_GRAPH_FOLLOWERS}], got {n_followers!r}"
+        )
     return int(n_followers)
 
 

@@ -53,14 +53,14 @@ from platoon_env.effects import (
     Quantization,
     effect_specs,
 )
-from platoon_env.graph import TOPOLOGIES, CommunicationGraph, random_adjacency
+from platoon_env.graph import MAX_GRAPH_FOLLOWERS, TOPOLOGIES, CommunicationGraph, random_adjacency
 from platoon_env.parameters import PlantParameters
 from platoon_env.reference import Constant, Reference, make_reference
 from platoon_env.uncertainty import get_uncertainty_family
 
 E = TypeVar("E", bound=EffectSpec)
 
-MAX_FOLLOWERS = 512
+MAX_FOLLOWERS = MAX_GRAPH_FOLLOWERS
 """Largest platoon a scenario may describe."""
 MAX_PARAMETER = 1e6
 """Largest magnitude of a plant parameter, initial state or uncertainty coefficient."""
@@ -690,7 +690,8 @@ def make_scenario(
     if rand_changes:
         if base.randomization is None:
             raise ValueError(f"{sorted(rand_changes)} apply to randomized scenarios only")
-        if isinstance(rand_changes.get("n_followers"), int):
+        size = rand_changes.get("n_followers")
+        if isinstance(size, (int, np.integer)) and not isinstance(size, (bool, np.bool_)):
             rand_changes["n_followers"] = (rand_changes["n_followers"],) * 2
         scenario_changes["randomization"] = dataclasses.replace(base.randomization, **rand_changes)
     if "reference" in scenario_changes:

@@ -27,6 +27,7 @@ import sys
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from platoon_env.config import integer
 from platoon_env.observations import ObservationLayout
 from platoon_env.scenarios import SCENARIOS, ScenarioConfig
 from platoon_env.vector_env import split_env_kwargs
@@ -38,7 +39,9 @@ EVAL_SEED_BASE = 2**31
 def check_training_seed(seed: int, n_platoons: int = 1) -> None:
     """``ValueError`` unless the seeds ``seed .. seed + n_platoons - 1`` of a training run are
     below :data:`EVAL_SEED_BASE` (and not negative)."""
-    if seed < 0 or seed + n_platoons > EVAL_SEED_BASE:
+    seed = integer("seed", seed, 0, None)
+    n_platoons = integer("n_platoons", n_platoons, 1, None)
+    if seed + n_platoons > EVAL_SEED_BASE:
         raise ValueError(
             f"training seeds must be in [0, {EVAL_SEED_BASE}) (evaluation seeds start there); "
             f"seed {seed} with {n_platoons} platoons uses {seed}..{seed + n_platoons - 1}"

@@ -96,8 +96,8 @@ from gymnasium.error import ResetNeeded
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode
 
-from platoon_env.config import EnvConfig, from_dict
-from platoon_env.engine import PlatoonEngine
+from platoon_env.config import MAX_STEPS, EnvConfig, from_dict
+from platoon_env.engine import PlatoonEngine, scenario_weight_bound
 from platoon_env.parameters import KnownParameters, PlantParameters
 from platoon_env.scenarios import LEADER, ScenarioConfig, make_scenario
 
@@ -150,10 +150,13 @@ def initial_state_bound(scenario: ScenarioConfig) -> float:
 
 
 def check_max_cycles(max_cycles: Any) -> None:
+    """`None`, or an integer (numpy integers welcome) in [1, `MAX_STEPS`]."""
     if max_cycles is not None and (
-        isinstance(max_cycles, bool) or not isinstance(max_cycles, int) or max_cycles < 1
+        isinstance(max_cycles, (bool, np.bool_))
+        or not isinstance(max_cycles, (int, np.integer))
+        or not 1 <= max_cycles <= MAX_STEPS
     ):
-        raise ValueError(f"max_cycles must be an integer >= 1, got {max_cycles!r}")
+        raise ValueError(f"max_cycles must be an integer in [1, {MAX_STEPS:g}], got {max_cycles!r}")
 
 
 def _loss_key(rng: np.random.Generator) -> np.uint64:
@@ -230,10 +233,10 @@ class PlatoonVectorEnv:
         self._horizon = np.empty(self.num_envs, dtype=np.int64)
         self.max_cycles = self.config.max_cycles if max_cycles is None else max_cycles
         try:
-            self.dtype = np.dtype(dtype)
+            self.dtype = np.dtype(dtype) if dtype is not None else None
         except TypeError:
             self.dtype = None
-        if self.dtype not in (np.dtype(np.float64), np.dtype(np.float32)):
+        if self.dtype is None or self.dtype.name not in ("float64", "float32"):
             raise ValueError(f"dtype must be np.float64 or np.float32, got {dtype!r}")
         try:
             self.autoreset_mode = AutoresetMode(autoreset_mode)
@@ -268,8 +271,31 @@ class PlatoonVectorEnv:
         self._needs_reset = True
         self._finals: dict[str, list] = {}  # reusable final_obs / final_info buffers
         self._u_max = float(self.config.u_max)
+        self._check_reward_range()
         self._reward_scale = self.config.reward_scale
         self._input_dtype = np.float32 if self.dtype == np.float32 else np.float64
+
+    def _check_reward_range(self) -> None:
+        """A `ValueError` unless every reward (and an episode's sum) fits float32: the largest
+        running cost the bound and the graphs allow, over the horizon."""
+        config, layout = self.config, self.layout
+        degree = scenario_weight_bound(self.scenario) * (layout.slots + 1)
+        worst = float(config.running_cost_bound(degree)) * config.horizon * config.reward_scale
+        if config.termination_penalty != "horizon":
+            worst += config.reward_scale * float(config.termination_penalty)
+        if not worst <= 1e38:
+            raise ValueError(
+                f"an episode could cost {worst:.3g} (the largest running cost the divergence "
+                f"bound {config.divergence_bound:g}, u_max {config.u_max:g} and the weights "
+                "allow, over the horizon): rewards must stay finite in float32 (below 1e38); "
+                "lower divergence_bound, u_max, the weights or reward_scale"
+            )
+        if not np.isfinite(self.single_agent_observation_space.high).all():
+            raise ValueError(
+                f"the observation bounds overflow float32 (divergence_bound "
+                f"{config.divergence_bound:g} times the largest link weight and the slots): "
+                "lower divergence_bound"
+            )
 
     @property
     def max_cycles(self) -> int:

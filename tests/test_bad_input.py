@@ -201,9 +201,9 @@ def test_clipping_gives_the_trajectory_of_the_bound(high, bound, same):
     "kwargs, message",
     [
         ({"render_mode": "rgb"}, r"render_mode must be one of \['human', 'rgb_array'\]"),
-        ({"max_cycles": 0}, r"max_cycles must be an integer >= 1"),
-        ({"max_cycles": 2.5}, r"max_cycles must be an integer >= 1"),
-        ({"max_cycles": True}, r"max_cycles must be an integer >= 1"),
+        ({"max_cycles": 0}, r"max_cycles must be an integer in \[1, 1e\+09\]"),
+        ({"max_cycles": 2.5}, r"max_cycles must be an integer in \[1, 1e\+09\]"),
+        ({"max_cycles": True}, r"max_cycles must be an integer in \[1, 1e\+09\]"),
         ({"contol_period": 0.1}, r"unknown scenario key\(s\) \['contol_period'\].*env keys"),
         ({"config": [0.01]}, r"config must be an EnvConfig or a dict"),
         ({"config": {"u_maximum": 1.0}}, r"unknown EnvConfig key\(s\) \['u_maximum'\]"),
@@ -286,9 +286,9 @@ def re_shape(shape):
             {"communicated": [(0, 2)]},
             r"communicated link 0 -> 2 is not an edge",
         ),
-        ([(0, 1)], 0, {}, r"n_followers must be a positive integer, got 0"),
-        ([(0, 1)], 1.5, {}, r"n_followers must be a positive integer, got 1.5"),
-        ([(0, 1)], True, {}, r"n_followers must be a positive integer, got True"),
+        ([(0, 1)], 0, {}, r"n_followers must be an integer in \[1, 512\], got 0"),
+        ([(0, 1)], 1.5, {}, r"n_followers must be an integer in \[1, 512\], got 1.5"),
+        ([(0, 1)], True, {}, r"n_followers must be an integer in \[1, 512\], got True"),
     ],
 )
 def test_invalid_edge_lists(edges, n, kwargs, message):
@@ -534,7 +534,7 @@ def test_invalid_signals_and_families(make, message):
             r"communicated must be True/False",
         ),
         (lambda: CommunicationGraph(np.eye(3, dtype=bool)), r"adjacency must be a matrix of real"),
-        (lambda: CommunicationGraph.named("chain", math.inf), r"n_followers must be a positive"),
+        (lambda: CommunicationGraph.named("chain", math.inf), r"n_followers must be an integer in"),
         (lambda: make_scenario("random", n_followers=(4, math.inf)), r"n_followers\[1\] must be"),
         (lambda: platoon_v0.parallel_env(inputs_communicated="no"), r"inputs_communicated must be"),
         (lambda: platoon_v0.parallel_env(comm_loss_prob=True), r"comm_loss_prob must be a real"),
@@ -585,3 +585,72 @@ def test_float32_batch_clips_large_finite_actions():
     actions[1, 2] = 1e39  # finite in float64, inf in float32: still a large finite action
     _, _, _, _, info = env.step(actions)
     assert info["applied_input"][1, 2] == env.config.u_max
+
+
+# -- limits: a value that would overflow later is refused when it is given ---------------------
+@pytest.mark.parametrize(
+    ("make", "error", "message"),
+    [
+        (
+            lambda: platoon_v0.parallel_env(graph=np.diag(np.full(6, 1e308), -1)),
+            ValueError,
+            r"weight 1e\+308; weights must be in \[0, 1e\+06\]",
+        ),
+        (
+            lambda: platoon_v0.parallel_env(u_max=1e30, effort_weight=1e12),
+            ValueError,
+            r"effort_weight \* u_max\*\*2 = 1e\+72 per second; at most 1e\+30",
+        ),
+        (
+            lambda: platoon_v0.parallel_env(divergence_bound=1e30, error_scale=None),
+            ValueError,
+            r"rewards must stay finite in float32",
+        ),
+        (
+            lambda: platoon_v0.parallel_env(control_period=5e-324),
+            ValueError,
+            r"steps; at most 1e\+09",
+        ),
+        (
+            lambda: platoon_v0.parallel_env(horizon=1e7, control_period=1e-6),
+            ValueError,
+            r"1e\+13 steps; at most 1e\+09",
+        ),
+        (lambda: platoon_v0.parallel_env(max_cycles=10**30), ValueError, r"max_cycles must be an"),
+        (lambda: platoon_v0.vector_env(2, dtype="bogus"), ValueError, r"dtype must be np.float64"),
+        (lambda: platoon_v0.vector_env(2, dtype=None), ValueError, r"dtype must be np.float64"),
+        (
+            lambda: CommunicationGraph.named("chain", 10**6),
+            ValueError,
+            r"n_followers must be an integer in \[1, 512\]",
+        ),
+    ],
+)
+def test_values_that_would_overflow_later_are_refused(make, error, message):
+    with pytest.raises(error, match=message):
+        make()
+
+
+def test_numpy_integers_are_integers():
+    env = platoon_v0.parallel_env(max_cycles=np.int64(10))
+    assert env.max_cycles == 10
+    env = platoon_v0.parallel_env(scenario="random", n_followers=np.int64(5))
+    assert env.reset(seed=0) and len(env.agents) == 5
+
+
+@pytest.mark.parametrize("seed", [math.nan, True, 1.5, "3", -1])
+def test_training_seeds_are_integers(seed):
+    from platoon_env.suite import check_training_seed
+
+    with pytest.raises((TypeError, ValueError), match="seed must be an integer"):
+        check_training_seed(seed)
+
+
+@pytest.mark.parametrize("action", [np.array([True] * 6), np.array(["0.1"] * 6)])
+def test_the_centralized_env_takes_real_actions_only(action):
+    from platoon_env import PlatoonCentralizedEnv
+
+    env = PlatoonCentralizedEnv()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="real numbers"):
+        env.step(action)

@@ -327,7 +327,7 @@ def test_observations_in_space_long_random_rollouts(scenario, actions):
     [
         {"control_period": 1e4, "substeps": 100, "horizon": 1e4},  # overflows to inf, then NaN
         {"action_repeat": 20_000, "horizon": 200.0},  # 200 s of open-loop growth in one step
-        {"u_max": 1e30, "control_period": 1.0},
+        {"u_max": 1e30, "control_period": 1.0, "effort_weight": 0.0},
     ],
 )
 def test_overflowing_step_returns_finite_values(config):

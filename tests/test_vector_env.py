@@ -166,7 +166,7 @@ def test_final_obs_rows_and_no_aliasing():
 def test_divergence_to_overflow_keeps_rewards_finite_and_obs_in_space():
     """Inputs of 1e30 drive the state to 1e30 in 150 steps: the terminal cost (e^2 ~ 1e60) is
     floored at float32's lowest, as in the ParallelEnv."""
-    kwargs = {"u_max": 1e30, "divergence_bound": 1e30}
+    kwargs = {"u_max": 1e30, "divergence_bound": 1e30, "effort_weight": 0.0}
     counts = compare_with_parallel_envs(3, "paper", 170, 1.0, **kwargs)
     assert counts["terminated"] > 0
     env = PlatoonVectorEnv(3, scenario="paper", **kwargs)
