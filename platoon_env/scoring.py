@@ -20,18 +20,23 @@ about the normalizer than about the policy: the cap keeps these few cells from d
 mean (a surviving policy scores the cap there).
 
 :func:`episode_metrics` gives every raw metric of a recorded episode that the benchmark tables
-keep beside the score. No RL dependency; aggregation over runs and tasks (``rliable``) lives in
-``scripts/benchmark.py``.
+keep beside the score, and :func:`seed_scores` the score of a task's episodes. No RL dependency;
+aggregation over runs and tasks (``rliable``) lives in ``baselines.benchmark``.
 """
 
 from __future__ import annotations
 
 import warnings
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from platoon_env.metrics import RolloutMetrics, compute_metrics
 from platoon_env.recording import Trajectory
+
+if TYPE_CHECKING:
+    from platoon_env.suite import Suite
 
 METRICS = (
     "tracking_iae",
@@ -138,3 +143,31 @@ def follower_summary(m: RolloutMetrics) -> dict[str, float]:
             "overshoot": float(np.max(m.overshoot)),
             "string_ratio": float(np.nanmax(m.string_ratio)),
         }
+
+
+REFERENCE_POLICY = "mrac"
+"""The registry name of the policy whose tracking IAE normalizes every score: every benchmark
+runs it first, and it scores 1 on every task and seed by definition."""
+
+
+def seed_scores(
+    suite: Suite,
+    task: str,
+    metrics: Mapping[str, np.ndarray],
+    reference: Mapping[str, np.ndarray] | None,
+) -> np.ndarray:
+    """The score of each seed of one policy's episodes on one task of a suite.
+
+    `metrics` and `reference` map [`METRICS`][platoon_env.scoring.METRICS] keys to arrays over
+    the same seeds: those of the policy and of the reference policy
+    ([`REFERENCE_POLICY`][platoon_env.scoring.REFERENCE_POLICY]; `None`: the policy is the
+    reference). The one place where a suite's score rule lives.
+    """
+    if reference is None:
+        return np.ones(np.shape(metrics["tracking_iae"]))
+    return normalized_score(
+        reference["tracking_iae"],
+        metrics["tracking_iae"],
+        np.asarray(metrics["diverged"]) > 0,
+        cap=suite.score_cap,
+    )

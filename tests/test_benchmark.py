@@ -1,5 +1,6 @@
 """The benchmark protocol: the suite's definition, the normalized score, the rliable
-aggregation, the marl-eval JSON and ``scripts/benchmark.py`` end to end."""
+aggregation, the marl-eval JSON and ``scripts/benchmark.py`` end to end (the library,
+``baselines.benchmark``, has its own tests in ``tests/test_benchmark_api.py``)."""
 
 from __future__ import annotations
 
@@ -13,14 +14,14 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from baselines.benchmark import aggregation, tables
+from baselines.benchmark.results import Results
 from platoon_env.recording import record_batch
 from platoon_env.scoring import normalized_score
 from platoon_env.suite import EVAL_SEED_BASE, SUITES, check_training_seed, get_suite
 from platoon_env.vector_env import PlatoonVectorEnv
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "scripts"))
-import benchmark  # noqa: E402
 
 PINNED_HASHES = {
     "PlatoonSuite-v0": "15da73422766f692b39ec3b991950b625050d2aae8cf2ae2e181628e1e3a39b6",
@@ -79,7 +80,7 @@ def test_normalized_score_rules():
     )
 
 
-def _fake_results(tasks: list[str], matrices: dict[str, np.ndarray]) -> benchmark.Results:
+def _fake_results(tasks: list[str], matrices: dict[str, np.ndarray]) -> Results:
     """Results whose per-seed tracking IAEs give the score matrix ``matrices[label]`` exactly
     (one seed: score = IAE_mrac / IAE = 1 / IAE with IAE_mrac = 1)."""
     ones = {t: {"tracking_iae": np.ones(1), "diverged": np.zeros(1)} for t in tasks}
@@ -92,7 +93,7 @@ def _fake_results(tasks: list[str], matrices: dict[str, np.ndarray]) -> benchmar
              for j, t in enumerate(tasks)}
             for k in range(x.shape[0])
         ]  # fmt: skip
-    return benchmark.Results(get_suite(), [EVAL_SEED_BASE], tasks, groups, metrics)
+    return Results(get_suite(), [EVAL_SEED_BASE], tasks, groups, metrics)
 
 
 def test_aggregation_is_rliables_on_a_hand_made_score_matrix():
@@ -104,7 +105,7 @@ def test_aggregation_is_rliables_on_a_hand_made_score_matrix():
     x = rng.uniform(0.2, 3.0, size=(5, len(tasks)))
     results = _fake_results(tasks, {"algo": x})
     np.testing.assert_allclose(results.score_matrix("algo"), x, rtol=1e-12)
-    agg = benchmark.aggregate(results, reps=300, seed=3)
+    agg = aggregation.aggregate(results, reps=300, seed=3)
 
     iqm, (lo, hi) = agg["aggregates"]["algo"]["IQM"]
     assert iqm == pytest.approx(stats.trim_mean(x.ravel(), 0.25), rel=1e-12)
@@ -134,10 +135,10 @@ def test_aggregation_is_rliables_on_a_hand_made_score_matrix():
         expected = np.mean((x[:, j] > 1) + 0.5 * (x[:, j] == 1))
         assert poi[task][0] == pytest.approx(expected)
     assert agg["aggregates"]["mrac"]["IQM"] == (1.0, [1.0, 1.0])
-    again = benchmark.aggregate(results, reps=300, seed=3)  # reproducible intervals
+    again = aggregation.aggregate(results, reps=300, seed=3)  # reproducible intervals
     assert again["aggregates"]["algo"] == agg["aggregates"]["algo"]
     assert again["probability_of_improvement"] == agg["probability_of_improvement"]
-    other = benchmark.aggregate(results, reps=300, seed=4)
+    other = aggregation.aggregate(results, reps=300, seed=4)
     assert other["aggregates"]["algo"]["IQM"][1] != agg["aggregates"]["algo"]["IQM"][1]
 
 
@@ -209,7 +210,7 @@ def test_marl_eval_json_has_its_keys_and_loads_back(benchmark_run):
             run = runs["run_1"]
             assert set(run) == {"step_1", "absolute_metrics"}
             assert isinstance(run["step_1"]["step_count"], int)
-            for metric in benchmark.MARL_EVAL_METRICS:
+            for metric in tables.MARL_EVAL_METRICS:
                 values = run["absolute_metrics"][metric]
                 assert values == run["step_1"][metric] and len(values) == 2
                 assert np.isfinite(values).all()

@@ -433,17 +433,14 @@ def test_training_resumes_from_a_checkpoint_and_per_vehicle_policies(
 def test_rllib_agent_appears_in_the_evaluation_table(shared_run, tmp_path):
     """``scripts/evaluate.py --policies rllib:<run>``: the same table as every other policy; a
     layout the agent was not trained on (``random``: two neighbour slots) is not applicable."""
-    sys.path.insert(0, str(ROOT / "scripts"))
-    try:
-        import evaluate
-    finally:
-        sys.path.pop(0)
+    from baselines.evaluation import run_evaluation
+    from baselines.rl.env_options import EnvOptions
+
     _, summary = shared_run
     name = f"rllib:{summary['run_dir']}"
-    argv = ["--policies", "mrac", name, "--scenarios", "paper", "random", "--n-seeds", "2",
-            "--env.horizon", "2.0", "--env.divergence-bound", "1000", "--trust-checkpoint",
-            "--output-dir", str(tmp_path), "--no-plots"]  # fmt: skip
-    evaluate.main(tyro.cli(evaluate.Args, args=argv))
+    options = EnvOptions(horizon=2.0, divergence_bound=1000.0)
+    run_evaluation(["mrac", name], ["paper", "random"], [20_000, 20_001], options, tmp_path,
+                   plots=False, trust_checkpoint=True, log=lambda line: None)  # fmt: skip
     rows = {(r["policy"], r["scenario"]): r for r in evaluate_rows(tmp_path / "table.csv")}
     assert set(rows) == {(p, s) for p in ("mrac", name) for s in ("paper", "random")}
     assert rows[(name, "random")]["note"].startswith("n/a")

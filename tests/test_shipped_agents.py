@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import csv
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -80,18 +79,16 @@ def test_agent_loads_by_name(name):
 def test_first_run_reproduces_its_benchmark_rows(algo):
     """Two recorded episodes (two tasks, the first evaluation seed) of each algorithm's first
     run, re-run through the benchmark's own evaluation."""
-    sys.path.insert(0, str(ROOT / "scripts"))
-    try:
-        from benchmark import evaluate
-    finally:
-        sys.path.pop(0)
+    from baselines import make_policy
+    from baselines.benchmark import evaluate_task
+
     with BENCHMARK_RUNS.open() as f:
         rows = [r for r in csv.DictReader(f) if r["policy"] == f"{algo}-1"]
     suite = get_suite()
     seed = suite.eval_seeds[0]
     for task in ("paper", "random"):
         (old,) = [r for r in rows if r["task"] == task and int(r["seed"]) == seed]
-        new = evaluate(f"{algo}-1", suite, task, [seed])
+        new = evaluate_task(make_policy(f"{algo}-1"), suite, task, [seed])
         for key in ("tracking_iae", "energy", "return", "diverged"):
             assert float(new[key][0]) == pytest.approx(float(old[key]), rel=RTOL), (task, key)
         assert np.isfinite(new["tracking_iae"]).all()

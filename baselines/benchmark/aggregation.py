@@ -1,0 +1,103 @@
+"""Aggregate scores over runs and tasks with `rliable` (Agarwal et al. 2021).
+
+Per run and task the score is the mean over the seeds; `rliable` aggregates each algorithm's
+`(runs, tasks)` matrix: the IQM (interquartile mean), the mean and the optimality gap (to 1, the
+reference), each with a 95 % stratified-bootstrap confidence interval, the probability of
+improvement over the reference per task and over all tasks. One bootstrap serves the aggregates
+and per-task IQMs, one the probabilities of improvement. `rliable` is imported when called.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+
+from baselines.benchmark.results import Results
+from platoon_env.scoring import REFERENCE_POLICY
+
+AGGREGATES = ("IQM", "Mean", "Optimality Gap")
+"""The aggregate metrics of every algorithm, in table order."""
+
+
+def aggregate(results: Results, reps: int, seed: int) -> dict[str, Any]:
+    """Point estimates and 95 % stratified-bootstrap intervals of IQM, mean and optimality gap
+    per algorithm, per-task IQM, and the probability of improvement over the reference (per
+    task and over all), all from `rliable`; reproducible for a `seed`.
+
+    `results` must have every episode
+    ([`Results.complete`][baselines.benchmark.results.Results.complete] gives the part that
+    has).
+    """
+    if isinstance(reps, bool) or not isinstance(reps, int) or reps < 1:
+        raise ValueError(f"reps must be an int >= 1, got {reps!r}")
+    with global_numpy_seed(seed):
+        out = _aggregate(results, reps)
+    out["reps"] = reps
+    return out
+
+
+@contextlib.contextmanager
+def global_numpy_seed(seed: int) -> Iterator[None]:
+    """Seed numpy's global generator for the block, then restore it: rliable 1.2's stratified
+    bootstrap draws its resamples from `np.random.choice` and ignores `random_state`, so
+    without this the intervals would change from run to run."""
+    state = np.random.get_state()  # noqa: NPY002 (the global generator is what rliable uses)
+    np.random.seed(seed)  # noqa: NPY002
+    try:
+        yield
+    finally:
+        np.random.set_state(state)  # noqa: NPY002
+
+
+def _aggregate(results: Results, reps: int) -> dict[str, Any]:
+    from rliable import library as rly
+    from rliable import metrics as rlm
+
+    scores = {label: results.score_matrix(label) for label in results.groups}
+    tasks = results.tasks
+
+    # One bootstrap per quantity family: every estimate of an algorithm comes from the same
+    # resamples (runs resampled within each task: a per-task column's resamples are distributed
+    # as those of a bootstrap of that task alone).
+    def aggregates(x: np.ndarray) -> np.ndarray:
+        per_task = [rlm.aggregate_iqm(x[:, [j]]) for j in range(len(tasks))]
+        overall = [rlm.aggregate_iqm(x), rlm.aggregate_mean(x), rlm.aggregate_optimality_gap(x)]
+        return np.array(overall + per_task)
+
+    def improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        per_task = [rlm.probability_of_improvement(x[:, [j]], y[:, [j]]) for j in range(len(tasks))]
+        return np.array([rlm.probability_of_improvement(x, y), *per_task])
+
+    point, interval = rly.get_interval_estimates(scores, aggregates, reps=reps)
+
+    def estimate(label: str, k: int) -> tuple[float, list[float]]:
+        return float(point[label][k]), interval[label][:, k].tolist()
+
+    n = len(AGGREGATES)
+    per_task = {
+        task: {label: estimate(label, n + j) for label in scores} for j, task in enumerate(tasks)
+    }
+    reference = scores[REFERENCE_POLICY]
+    pairs = {label: (x, reference) for label, x in scores.items() if label != REFERENCE_POLICY}
+    poi_point, poi_interval = (
+        rly.get_interval_estimates(pairs, improvement, reps=reps) if pairs else ({}, {})
+    )
+    probability = {
+        label: {
+            name: (float(poi_point[label][k]), poi_interval[label][:, k].tolist())
+            for k, name in enumerate(["all", *tasks])
+        }
+        for label in pairs
+    }
+    return {
+        "scores": scores,
+        "aggregates": {
+            label: {name: estimate(label, i) for i, name in enumerate(AGGREGATES)}
+            for label in scores
+        },
+        "per_task_iqm": per_task,
+        "probability_of_improvement": probability,
+    }
