@@ -35,6 +35,7 @@ nav:
       - Scenarios: scenarios.md
       - The MRAC baseline: mrac.md
       - Benchmark protocol: benchmark.md
+      - Evaluate your own policy: evaluate-your-policy.md
       - RL libraries: rl-libraries.md
       - Realism effects: realism.md
       - Speed: speed.md
@@ -46,6 +47,7 @@ nav:
       - Observations, plant and engine: api/engine.md
       - Metrics, recording, rendering: api/analysis.md
       - Benchmark suite and score: api/benchmark.md
+      - Benchmark runner: api/benchmark-runner.md
       - Baselines: api/baselines.md
       - RL adapters: api/rl.md
 

@@ -51,7 +51,7 @@ class CallablePolicy(PlatoonPolicy):
         decides every `k` periods and holds its action in between; the benchmark steps at the
         control period).
     name
-        Shown in error messages.
+        Shown in error messages (default: the function's qualified name).
     """
 
     def __init__(self, function: BatchedFunction, decision_period: int = 1, name: str = ""):
@@ -93,8 +93,8 @@ class CallablePolicy(PlatoonPolicy):
         expected = (*obs.shape[:-1], 1)
         if actions.shape != expected:
             raise ValueError(
-                f"policy {self.name!r} returned actions of shape {actions.shape} for "
-                f"observations of shape {obs.shape}; expected {expected}"
+                f"{self.name} returned actions of shape {actions.shape} for observations of "
+                f"shape {obs.shape}; expected {expected}"
             )
         return actions
 
@@ -301,7 +301,7 @@ def adapt(obj: Any, name: str = "") -> PlatoonPolicy:
     if is_torchrl_module(obj):
         return TorchRLPolicy(obj)
     if callable(obj) and not isinstance(obj, type) and required_positional(obj) == 1:
-        return CallablePolicy(obj, name=name)
+        return CallablePolicy(obj)
     raise TypeError(
         f"{name or 'the policy'} is a {type(obj).__name__}: give a PlatoonPolicy, a function "
         "obs (B, N, obs_dim) -> actions (B, N, 1), an SB3 model, a TorchRL module, or a "

@@ -158,12 +158,31 @@ def spec_kind(spec: str) -> str:
         return "file"
     if _MODULE_SPEC.fullmatch(spec):
         return "module"
-    installed = sorted(entry_points())
+    installed = ", ".join(sorted(entry_points())) or "none installed"
+    registry = ", ".join([*compact(names), *(p + "..." for p in prefixes)])
     raise PolicyError(
-        f"unknown policy {spec!r}: give a registry name ({sorted(names)}, or "
-        f"{[p + '...' for p in prefixes]}), path/to/file.py:factory, package.module:factory, "
-        f"or an installed entry point of {ENTRY_POINT_GROUP!r} ({installed or 'none installed'})"
+        f"unknown policy {spec!r}: give a registry name ({registry}), path/to/file.py:factory, "
+        f"package.module:factory, or an entry point of {ENTRY_POINT_GROUP!r} ({installed})"
     )
+
+
+def compact(names: set[str] | list[str]) -> list[str]:
+    """Names sorted, runs `<algo>-1 .. <algo>-k` written `<algo>-1..k`."""
+    runs: dict[str, list[int]] = {}
+    alone = []
+    for name in names:
+        match = re.fullmatch(r"(.+)-(\d+)", name)
+        if match:
+            runs.setdefault(match.group(1), []).append(int(match.group(2)))
+        else:
+            alone.append(name)
+    for algo, ks in runs.items():
+        ks.sort()
+        if len(ks) > 1 and ks == list(range(ks[0], ks[0] + len(ks))):
+            alone.append(f"{algo}-{ks[0]}..{ks[-1]}")
+        else:
+            alone += [f"{algo}-{k}" for k in ks]
+    return sorted(alone, key=_natural)
 
 
 def spec_factory(spec: str, trust_checkpoint: bool = False) -> Callable[[], PlatoonPolicy]:

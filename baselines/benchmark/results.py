@@ -281,10 +281,11 @@ def manifest(
 class RunsFile:
     """`runs.csv` and `benchmark.json` of a benchmark being run in `directory`.
 
-    Opening it checks what is there: without `resume` an existing `runs.csv` is an error
-    unless `overwrite`; with `resume` its rows must belong to this benchmark (the same suite
-    hash, the same policy behind each (algorithm, run), no task or seed outside those asked
-    for), and become [`done`][baselines.benchmark.results.RunsFile.done].
+    Making one only checks what is there (nothing is written until
+    [`start`][baselines.benchmark.results.RunsFile.start]): without `resume` an existing
+    `runs.csv` is an error unless `overwrite`; with `resume` its rows must belong to this
+    benchmark (the same suite hash, the same policy behind each (algorithm, run), no task or
+    seed outside those asked for), and become `done` (the rows read back).
     """
 
     def __init__(
@@ -298,8 +299,10 @@ class RunsFile:
     ):
         self.directory = Path(directory)
         self.path = self.directory / RUNS_FILE
+        self.results = results
+        self.command = command
         self.done: list[dict[str, str]] = []
-        self.directory.mkdir(parents=True, exist_ok=True)
+        self._file: Any = None
         if self.path.exists():
             if resume:
                 self.done = self._check_resume(results, runs)
@@ -310,12 +313,17 @@ class RunsFile:
                 )
         elif resume:
             raise ValueError(f"nothing to resume: {self.path} does not exist")
+
+    def start(self) -> None:
+        """Write `benchmark.json` and the rows read back (an interrupted last line is gone),
+        then keep `runs.csv` open to append."""
+        results = self.results
+        self.directory.mkdir(parents=True, exist_ok=True)
         text = json.dumps(
-            manifest(results.suite, results.tasks, results.seeds, results.groups, command),
+            manifest(results.suite, results.tasks, results.seeds, results.groups, self.command),
             indent=1,
         )
         (self.directory / MANIFEST_FILE).write_text(text + "\n")
-        # Rewritten from the rows read back: an interrupted last line is gone before appending.
         self.path.write_text(_csv_text([dict(r) for r in self.done], header=True))
         self._file = self.path.open("a", newline="")
 
@@ -364,7 +372,8 @@ class RunsFile:
         os.fsync(self._file.fileno())
 
     def close(self) -> None:
-        self._file.close()
+        if self._file is not None:
+            self._file.close()
 
     def __enter__(self) -> RunsFile:
         return self

@@ -229,6 +229,8 @@ def run_benchmark(
         if runs_file is not None:
             fill_from_rows(results, runs_file.done)
         check_policies(runs, suite, tasks, seeds[0])
+        if runs_file is not None:
+            runs_file.start()
         _evaluate(runs, results, runs_file, progress)
     return report(results, reps, bootstrap_seed, output_dir, plots)
 
