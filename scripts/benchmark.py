@@ -26,6 +26,7 @@ import cli
 
 from baselines.benchmark.policies import parse_policy_args
 from baselines.benchmark.runner import (
+    BENCHMARK_MODULES,
     BenchmarkResult,
     command_line,
     print_summary,
@@ -70,6 +71,16 @@ class Args:
 
 
 def main(args: Args) -> BenchmarkResult:
+    try:
+        return benchmark(args)
+    except ModuleNotFoundError as err:
+        if err.name not in BENCHMARK_MODULES:
+            raise
+        print(f"error: {err}", file=sys.stderr)  # the message names the install command
+        sys.exit(2)
+
+
+def benchmark(args: Args) -> BenchmarkResult:
     if args.from_runs is not None:
         result = report_runs(
             args.from_runs, args.suite, args.output_dir, args.overwrite, args.reps,

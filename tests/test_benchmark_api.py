@@ -319,6 +319,33 @@ def test_a_bad_policy_fails_in_one_line_before_any_episode(policy_file, tmp_path
     assert not (out / "runs.csv").exists()  # nothing evaluated, nothing to overwrite later
 
 
+_WITHOUT = """
+import importlib.abc, runpy, sys
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] in {blocked!r}:
+            raise ModuleNotFoundError(f"No module named {{name!r}}", name=name)
+sys.meta_path.insert(0, Block())
+sys.path.insert(0, "scripts")  # as `python scripts/benchmark.py` does
+sys.argv = ["scripts/benchmark.py", *{argv!r}]
+runpy.run_path("scripts/benchmark.py", run_name="__main__")
+"""
+
+
+@pytest.mark.parametrize("blocked", [{"rliable", "tqdm"}, {"tqdm"}])
+def test_a_missing_benchmark_dependency_is_one_line_naming_the_install(tmp_path, blocked):
+    argv = ["--policies", "zero", "--tasks", "paper", "--output-dir", str(tmp_path)]
+    code = _WITHOUT.format(blocked=sorted(blocked), argv=argv)
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, timeout=60)  # fmt: skip
+    assert proc.returncode == 2
+    names = " and ".join(n for n in ("rliable", "tqdm") if n in blocked)
+    assert proc.stderr == (
+        f'error: the benchmark needs {names}, not installed: pip install -e ".[benchmark]"\n'
+    )
+    assert not (tmp_path / "runs.csv").exists()
+
+
 # -- results survive -----------------------------------------------------------------------------
 
 

@@ -12,6 +12,7 @@ actions of the wrong shape fails there, in one line, before anything is evaluate
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import json
 import shutil
 import sys
@@ -126,6 +127,30 @@ def check_policies(
                 ) from err
 
 
+BENCHMARK_MODULES = ("rliable", "tqdm")
+"""What the benchmark needs beyond the env (the extra `benchmark`)."""
+
+
+def require_modules(progress: bool = True) -> None:
+    """`ModuleNotFoundError` naming the install command unless `rliable` (and `tqdm` for the
+    progress bar) can be imported: checked before anything runs, not after the episodes."""
+    wanted = BENCHMARK_MODULES if progress else BENCHMARK_MODULES[:1]
+    missing = [name for name in wanted if not _importable(name)]
+    if missing:
+        raise ModuleNotFoundError(
+            f"the benchmark needs {' and '.join(missing)}, not installed: "
+            'pip install -e ".[benchmark]"',
+            name=missing[0],
+        )
+
+
+def _importable(name: str) -> bool:
+    try:
+        return importlib.util.find_spec(name) is not None
+    except ImportError:
+        return False
+
+
 def _suite_tasks_seeds(
     suite: Suite | str, tasks: Sequence[str] | None, seeds: int | Sequence[int] | None
 ) -> tuple[Suite, list[str], list[int]]:
@@ -212,6 +237,7 @@ def run_benchmark(
     BenchmarkResult
         The episodes, the aggregates and the tables.
     """
+    require_modules(progress)
     suite, tasks, seeds = _suite_tasks_seeds(suite, tasks, seeds)
     if isinstance(reps, bool) or not isinstance(reps, int) or reps < 1:
         raise ValueError(f"reps must be an int >= 1, got {reps!r}")
@@ -330,6 +356,7 @@ def report_runs(
 ) -> BenchmarkResult:
     """[`report`][baselines.benchmark.runner.report] of a saved `runs.csv` (no evaluation;
     a partial file gives the tables of what it has and says what is missing)."""
+    require_modules(progress=False)
     path = Path(path)
     results = load_runs(path, suite)
     if output_dir is not None:
