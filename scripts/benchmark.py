@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 import cli
 
@@ -97,11 +98,13 @@ def benchmark(args: Args) -> BenchmarkResult:
             command=command_line(),
         )  # fmt: skip
     except KeyboardInterrupt:
-        print(
-            f"\ninterrupted: the finished episodes are in {args.output_dir}/runs.csv; the same "
-            "command with --resume runs the rest",
-            file=sys.stderr,
+        runs = Path(args.output_dir) / "runs.csv"
+        kept = (
+            f"the finished episodes are in {runs}; the same command with --resume runs the rest"
+            if runs.is_file()
+            else "no episode had finished"
         )
+        print(f"\ninterrupted: {kept}", file=sys.stderr)
         sys.exit(130)
     print_summary(result)
     return result

@@ -101,7 +101,7 @@ class CallablePolicy(PlatoonPolicy):
     def act(self, obs: np.ndarray) -> np.ndarray:
         obs = np.asarray(obs, dtype=np.float32)
         if self._held is None or self._counter is None:
-            self.reset_platoons_for(obs)
+            self._start(obs)
         assert self._held is not None and self._counter is not None
         if obs.shape[:2] != self._held.shape[:2]:
             raise ValueError(
@@ -116,8 +116,8 @@ class CallablePolicy(PlatoonPolicy):
         self._counter = (self._counter + 1) % self.decision_period
         return self._held.copy()
 
-    def reset_platoons_for(self, obs: np.ndarray) -> None:
-        """Start holding from `obs` when `act` comes before any reset (plain env loops)."""
+    def _start(self, obs: np.ndarray) -> None:
+        # `act` before any reset (a loop over a plain env): decide now, as after a reset.
         b, n = obs.shape[:2]
         self._counter = np.zeros(b, dtype=np.int64)
         self._held = np.zeros((b, n, 1), dtype=np.float32)

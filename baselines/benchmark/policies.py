@@ -191,7 +191,8 @@ def spec_factory(spec: str, trust_checkpoint: bool = False) -> Callable[[], Plat
     if kind == "registry":
         from baselines import make_policy
 
-        trusted = {"trust_checkpoint": True} if trust_checkpoint and ":" in spec else {}
+        pickled = spec.startswith(("sb3:", "rllib:"))  # the names that take the keyword
+        trusted = {"trust_checkpoint": True} if trust_checkpoint and pickled else {}
         return lambda: make_policy(spec, **trusted)
     if kind == "entry point":
         try:
