@@ -394,6 +394,79 @@ class PlatoonVectorEnv:
             rng.bit_generator.state = state
             self._rngs[k] = rng
 
+    def state_dict(self) -> dict[str, Any]:
+        """The state of every episode, to continue it later (a copy).
+
+        Returns ``{"arrays": {name: ndarray}, "meta": {...}}``: numeric numpy arrays (the
+        platoons' plants, graphs, plant states, step counters, loss keys, realism states; all
+        storable with safetensors) and JSON-able metadata (the env's identity, the generators'
+        states, the graph names). :meth:`load_state_dict` on an env made with the same
+        arguments continues every episode bitwise, auto-resets included (tested). Nothing in it
+        is code: a stored state can be loaded from an untrusted file (it is validated).
+        """
+        engine = self._engine
+        arrays = engine.state_dict()
+        arrays["cycles"] = self._cycles.copy()
+        arrays["ended"] = self._ended.copy()
+        meta = {
+            "identity": self._identity(),
+            "needs_reset": self._needs_reset,
+            "max_cycles": self._max_cycles,
+            "rng_states": self.rng_states(),
+            "seeds": list(self.np_random_seeds),
+            "graph_names": [g.name for g in engine.graphs],
+        }
+        return {"arrays": arrays, "meta": meta}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Continue the episodes of a :meth:`state_dict` (of an env made with the same
+        arguments: a ``ValueError`` names what differs)."""
+        if not isinstance(state, dict) or set(state) != {"arrays", "meta"}:
+            raise ValueError("state must be a dict {'arrays': ..., 'meta': ...} of state_dict()")
+        arrays, meta = dict(state["arrays"]), state["meta"]
+        keys = {"identity", "needs_reset", "max_cycles", "rng_states", "seeds", "graph_names"}
+        if not isinstance(meta, dict) or set(meta) != keys:
+            raise ValueError(f"state['meta'] must have the keys {sorted(keys)}")
+        if meta["identity"] != self._identity():
+            raise ValueError(
+                f"the state is of another env: {meta['identity']} (this env: {self._identity()})"
+            )
+        b = self.num_envs
+        for key, dtype in (("cycles", np.int64), ("ended", np.bool_)):
+            value = arrays.pop(key, None)
+            if not isinstance(value, np.ndarray) or value.shape != (b,) or value.dtype != dtype:
+                raise ValueError(f"state array {key!r} must have shape ({b},) and dtype {dtype}")
+            arrays[f"_{key}"] = value
+        check_max_cycles(meta["max_cycles"])
+        if not isinstance(meta["needs_reset"], bool):
+            raise ValueError("state['meta']['needs_reset'] must be a bool")
+        seeds = meta["seeds"]
+        if not isinstance(seeds, list) or len(seeds) != b:
+            raise ValueError(f"state['meta']['seeds'] must be a list of {b} entries")
+        cycles, ended = arrays.pop("_cycles"), arrays.pop("_ended")
+        self._engine.load_state_dict(arrays, list(meta["graph_names"]))
+        try:
+            self.set_rng_states(meta["rng_states"])
+        except (TypeError, ValueError, KeyError) as err:
+            raise ValueError(
+                f"state['meta']['rng_states'] are not generator states: {err}"
+            ) from None
+        self.np_random_seeds = [None if s is None else int(s) for s in seeds]
+        self.max_cycles = meta["max_cycles"]
+        self._cycles[...] = cycles
+        self._ended[...] = ended
+        self._needs_reset = meta["needs_reset"]
+
+    def _identity(self) -> dict[str, Any]:
+        """What an env must share with the one a state came from (JSON-able)."""
+        return {
+            "num_envs": self.num_envs,
+            "scenario": repr(self.scenario),
+            "config": repr(self.config),
+            "dtype": self.dtype.name,
+            "autoreset_mode": self.autoreset_mode.value,
+        }
+
     def _reset_platoons(self, index: np.ndarray) -> None:
         """New episodes for platoons ``index``, drawn from their own generators: the loss key,
         then (randomized scenarios) the platoon."""
@@ -402,29 +475,25 @@ class PlatoonVectorEnv:
         engine = self._engine
         keys = np.empty(index.size, dtype=np.uint64)
         key = _loss_key_raw if _raw_keys_match() else _loss_key
-        realism = engine.realism_arrays(index.size) if self.scenario.realistic else None
+        draws = engine.effect_buffers(index.size)
+        platoons = None
         if self.scenario.randomized:
-            draws = engine.draws
-            arrays = draws.arrays(index.size)
+            arrays = engine.draws.arrays(index.size)
             graphs, sizes = [], []
             for j, k in enumerate(index.tolist()):
                 rng = self._rngs[k]
                 keys[j] = key(rng)
-                n, graph = draws.draw(rng, j, arrays)
+                n, graph = engine.draws.draw(rng, j, arrays)
                 sizes.append(n)
                 graphs.append(graph)
-                if realism is not None:
-                    engine.draw_realism(rng, j, realism, n)
-            engine.load(index, arrays, graphs, sizes, keys)
+                engine.draw_effects(rng, j, draws, n)
+            platoons = (arrays, graphs, sizes)
         else:
             n = self.n_agents
             for j, k in enumerate(index.tolist()):
                 keys[j] = key(self._rngs[k])
-                if realism is not None:
-                    engine.draw_realism(self._rngs[k], j, realism, n)
-            engine.reset(index, keys)
-        if realism is not None:
-            engine.load_realism(index, realism)
+                engine.draw_effects(self._rngs[k], j, draws, n)
+        engine.start(index, keys, draws, platoons)
         self._cycles[index] = 0
         self._ended[index] = False
 
@@ -467,21 +536,26 @@ class PlatoonVectorEnv:
         return self._checked_inputs(a.reshape(b, n))
 
     def _transition(
-        self, u: np.ndarray, pending: np.ndarray | None = None
+        self, u: np.ndarray, pending: np.ndarray | None = None, held: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """One decision period of every platoon with inputs ``u`` (B, N): the MDP's transition.
 
-        ``pending`` (NEXT_STEP): platoons that ended at the previous step, reset here. Returns
-        ``obs`` (B, N, obs_dim), ``reward`` (B, N), ``terminated`` and ``truncated`` (B,): a
-        terminal step's reward is finite (floored) and its observation within bounds.
+        ``pending`` (NEXT_STEP): platoons that ended at the previous step, reset here; ``held``
+        (DISABLED): ended platoons that wait (their outputs are zero). Returns ``obs`` (B, N,
+        obs_dim), ``reward`` (B, N), ``terminated`` and ``truncated`` (B,): a terminal step's
+        reward is finite (floored) and its observation within bounds.
         """
         engine = self._engine
-        if pending is None:
+        if pending is None and held is None:
             reward, terminated = engine.advance(u)
         else:
             with np.errstate(all="ignore"):  # ended platoons may hold inf/NaN: stepped, dropped
                 reward, terminated = engine.advance(u)
         cycles = self._cycles
+        if held is not None:
+            cycles[held] -= 1  # a held platoon's episode does not go on
+            terminated &= ~held
+            reward[held] = 0.0
         np.add(cycles, self._ones, out=cycles)
         truncated = np.greater_equal(cycles, self._horizon)
         any_terminated = engine.any_diverged
@@ -500,6 +574,9 @@ class PlatoonVectorEnv:
             rows = np.flatnonzero(terminated)
             reward[rows] = self._terminal_reward(rows, reward[rows])
             obs[rows] = engine.clip_observation(obs[rows])
+        if held is not None:
+            obs[held] = 0.0
+            truncated &= ~held
         if self.variable_size:  # the padding of smaller platoons: zero, not -0.0
             np.copyto(reward, 0.0, where=~engine.active)
         return obs, reward, terminated, truncated
@@ -520,9 +597,18 @@ class PlatoonVectorEnv:
         return floored
 
     def step(
-        self, actions: np.ndarray
+        self, actions: np.ndarray, *, hold: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """Apply actions (B, N, 1) in [-1, 1] for one decision period.
+
+        Parameters
+        ----------
+        actions : array, shape (B, N, 1) or (B, N)
+        hold : bool array (B,) or None
+            With `autoreset_mode` `DISABLED`: ended platoons that wait for their reset while
+            the others step (a `ValueError` for a platoon that has not ended). Their entries
+            of the returned arrays are zero (no termination or truncation) and
+            `infos["held"]` marks them; their episode is over, so nothing of it changes.
 
         Returns
         -------
@@ -541,13 +627,19 @@ class PlatoonVectorEnv:
         u = self._inputs(actions)
         mode = self.autoreset_mode
         pending = self._ended if mode is AutoresetMode.NEXT_STEP and self._ended.any() else None
+        held = None
+        if hold is not None:
+            held = self._held_platoons(hold)
         if mode is AutoresetMode.DISABLED and self._ended.any():
-            raise ResetNeeded(
-                f"platoon(s) {np.flatnonzero(self._ended).tolist()} ended; with autoreset_mode "
-                "DISABLED reset them first: env.reset(options={'reset_mask': mask})"
-            )
+            waiting = self._ended if held is None else self._ended & ~held
+            if waiting.any():
+                raise ResetNeeded(
+                    f"platoon(s) {np.flatnonzero(waiting).tolist()} ended; with autoreset_mode "
+                    "DISABLED reset them first (env.reset(options={'reset_mask': mask})) or "
+                    "hold them (env.step(actions, hold=mask))"
+                )
         reset_mask = None if pending is None else pending.copy()
-        obs, reward, terminated, truncated = self._transition(u, pending)
+        obs, reward, terminated, truncated = self._transition(u, pending, held)
         engine = self._engine
         ended = (terminated | truncated) if (terminated.any() or truncated.any()) else None
         infos: dict[str, Any] = {"applied_input": u}
@@ -570,12 +662,33 @@ class PlatoonVectorEnv:
         elif ended is not None:
             self._ended |= ended
         infos["tracking_error"] = engine.tracking_error()
+        if held is not None:
+            infos["tracking_error"][held] = 0.0
+            infos["held"] = held
         infos["reset_mask"] = (
             np.zeros(self.num_envs, dtype=bool) if reset_mask is None else reset_mask
         )
         if self.variable_size:
             infos["active"] = engine.active.copy()
         return obs, reward, terminated, truncated, infos
+
+    def _held_platoons(self, hold: Any) -> np.ndarray | None:
+        """The checked `hold` mask of `step` (None when it holds nothing)."""
+        hold = np.asarray(hold)
+        if hold.shape != (self.num_envs,) or hold.dtype != np.bool_:
+            raise ValueError(
+                f"hold must be a bool array of shape ({self.num_envs},), got {hold.dtype} "
+                f"{hold.shape}"
+            )
+        if not hold.any():
+            return None
+        if self.autoreset_mode is not AutoresetMode.DISABLED or (hold & ~self._ended).any():
+            raise ValueError(
+                "hold is for ended platoons that wait for their reset (autoreset_mode "
+                f"DISABLED); platoon(s) {np.flatnonzero(hold & ~self._ended).tolist()} have "
+                "not ended"
+            )
+        return hold.copy()
 
     def _final_buffer(self, name: str, shape: tuple, dtype: Any, index: np.ndarray) -> np.ndarray:
         """A zero array for ``infos["final_obs"]`` / ``final_info``, rows ``index`` to be filled.
@@ -663,7 +776,7 @@ class PlatoonVectorEnv:
     def plant(self) -> PlantParameters:
         """True plants of the current episodes (leader at index 0), shapes (B, N+1) (a copy;
         the padding of smaller platoons included)."""
-        plant = self._engine.integrator.plant
+        plant = self._engine.plant.parameters
         return PlantParameters(
             *(np.array(getattr(plant, k), dtype=np.float64) for k in ("a1", "a2", "b1", "x0")),
             family=plant.family,

@@ -28,7 +28,7 @@ from baselines.benchmark import (
 )
 from baselines.benchmark.policies import ENTRY_POINT_GROUP, entry_points, parse_policy_args
 from baselines.benchmark.runner import check_policies
-from platoon_env.observations import SYNC_P, SYNC_V
+from platoon_env.observations import ObservationLayout
 from platoon_env.suite import get_suite
 from platoon_env.vector_env import PlatoonVectorEnv
 
@@ -42,11 +42,15 @@ import time
 
 import numpy as np
 
+from platoon_env.observations import ObservationLayout
+
 CALLS = {"batched": 0}
+SYNC_ERROR = ObservationLayout(0).index("sync_error")
 
 
 def pd(obs, kp=100.0, kd=30.0):
-    return np.clip(-(kp * obs[..., 3:4] + kd * obs[..., 4:5]) / 50.0, -1.0, 1.0)
+    e = obs[..., SYNC_ERROR]
+    return np.clip(-(kp * e[..., :1] + kd * e[..., 1:]) / 50.0, -1.0, 1.0)
 
 
 def make_policy():
@@ -78,9 +82,12 @@ def only_six(obs):
 '''
 
 
+SYNC_ERROR = ObservationLayout(0).index("sync_error")
+
+
 def pd(obs: np.ndarray) -> np.ndarray:
-    return np.clip(-(100.0 * obs[..., SYNC_P : SYNC_P + 1] + 30.0 * obs[..., SYNC_V : SYNC_V + 1])
-                   / 50.0, -1.0, 1.0)  # fmt: skip
+    e = obs[..., SYNC_ERROR]
+    return np.clip(-(100.0 * e[..., :1] + 30.0 * e[..., 1:]) / 50.0, -1.0, 1.0)
 
 
 class PD(PlatoonPolicy):
