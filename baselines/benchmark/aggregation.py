@@ -31,12 +31,17 @@ def aggregate(results: Results, reps: int, seed: int) -> dict[str, Any]:
     ([`Results.complete`][baselines.benchmark.results.Results.complete] gives the part that
     has).
     """
-    if isinstance(reps, bool) or not isinstance(reps, int) or reps < 1:
-        raise ValueError(f"reps must be an int >= 1, got {reps!r}")
+    check_reps(reps)
     with global_numpy_seed(seed):
         out = _aggregate(results, reps)
     out["reps"] = reps
     return out
+
+
+def check_reps(reps: int) -> None:
+    """`ValueError` unless `reps` (bootstrap resamples) is an int >= 1."""
+    if isinstance(reps, bool) or not isinstance(reps, int) or reps < 1:
+        raise ValueError(f"reps must be an int >= 1, got {reps!r}")
 
 
 @contextlib.contextmanager

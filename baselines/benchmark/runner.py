@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from baselines.benchmark.aggregation import aggregate
+from baselines.benchmark.aggregation import aggregate, check_reps
 from baselines.benchmark.policies import PolicyError, PolicyRun, resolve_policies
 from baselines.benchmark.results import (
     MANIFEST_FILE,
@@ -239,8 +239,7 @@ def run_benchmark(
     """
     require_modules(progress)
     suite, tasks, seeds = _suite_tasks_seeds(suite, tasks, seeds)
-    if isinstance(reps, bool) or not isinstance(reps, int) or reps < 1:
-        raise ValueError(f"reps must be an int >= 1, got {reps!r}")
+    check_reps(reps)  # before the episodes, not after them
     if (resume or overwrite) and output_dir is None:
         raise ValueError("resume and overwrite need an output_dir")
     runs = resolve_policies(policies, trust_checkpoint)
