@@ -407,6 +407,8 @@ def test_ctrl_c_keeps_the_finished_episodes(policy_file, tmp_path):
         [sys.executable, "scripts/benchmark.py", "--no-progress", "--no-plots", *argv],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "SLEEP": "0.002"},  # the policy's tasks take 8 s or more
+        # a parent that ignores SIGINT (a background job of a shell) would pass that on
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
