@@ -329,6 +329,10 @@ class Channel:
             self.measured_nb[:, :, sel] = m.neighbor
         self.measured_e[:, sel] = e
 
+    def state_margin(self) -> float:
+        """How far measured and received states can lie beyond the true ones (the effects')."""
+        return sum(effect.state_margin() for effect in self.effects)
+
     def observed(self) -> dict[str, np.ndarray]:
         """Observation fields that the effects read from another signal (field -> source)."""
         return dict(self._observed)

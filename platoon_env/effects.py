@@ -108,6 +108,10 @@ _SP_SV = "(s_p, s_v)"
 _QP_QV = "(q_p, q_v)"
 
 
+NOISE_RADIUS = 6.0
+"""A bound of the standard normal draws of the noise (their largest is sqrt(-2 ln 2^-25) =
+5.89: the uniforms have 24 bits)."""
+
 _STALE = 2**62  # a block start no period counter meets: the block is drawn again
 
 
@@ -451,6 +455,11 @@ class Effect:
         its source, `(components, B, N)`), e.g. the own input under actuator lag."""
         return {}
 
+    def state_margin(self) -> float:
+        """How far beyond the true state a measured or received state can be [m, m/s]: the
+        observation's state bounds are the divergence bound plus the effects' margins."""
+        return 0.0
+
 
 class LossRuntime(Effect):
     """Which communicated inputs arrive: a SplitMix64 hash of (episode key, period, link)
@@ -755,6 +764,10 @@ class NoiseRuntime(Effect):
         out.reshape(-1)[both] = noise.reshape(-1)
         return out
 
+    def state_margin(self) -> float:
+        # Box-Muller on 24-bit uniforms: |n| <= std sqrt(-2 ln(2^-25)) < 5.9 std, exactly
+        return NOISE_RADIUS * float(self.std.max())
+
     def measure(self, m: Any) -> None:
         noise = self.sample(m.rows)
         m.own[:2] += noise[:, 0]
@@ -778,6 +791,9 @@ class QuantizationRuntime(Effect):
         self._steps = steps[active][:, None, None, None]
 
     touches = frozenset({"neighbors"})
+
+    def state_margin(self) -> float:
+        return 0.5 * float(self._steps.max())  # rounding to the nearest multiple
 
     def measure(self, m: Any) -> None:
         c = self._components

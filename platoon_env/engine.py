@@ -176,8 +176,10 @@ class PlatoonEngine:
         self._lead = self.signals[:, b * n : size]
         self._lead_t = self._lead[:2].T[:, None, :]  # (B, 1, 2)
         self._variable_size = scenario.n_followers_range[0] != n
+        # States are observed as measured and received: within the bound plus the effects'
+        # margins (noise, rounding) while the true states are within the bound.
         self.observation_low, self.observation_high = self.layout.bounds(
-            state_bound=config.divergence_bound,
+            state_bound=config.divergence_bound + self.channel.state_margin(),
             input_bound=config.u_max,
             reference_bound=scenario.reference.bound,
             weight_bound=scenario_weight_bound(scenario),

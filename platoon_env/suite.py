@@ -39,9 +39,9 @@ EVAL_SEED_BASE = 2**31
 def check_training_seed(seed: int, n_platoons: int = 1) -> None:
     """``ValueError`` unless the seeds ``seed .. seed + n_platoons - 1`` of a training run are
     below :data:`EVAL_SEED_BASE` (and not negative)."""
-    seed = integer("seed", seed, 0, None)
+    seed = integer("seed", seed)
     n_platoons = integer("n_platoons", n_platoons, 1, None)
-    if seed + n_platoons > EVAL_SEED_BASE:
+    if seed < 0 or seed + n_platoons > EVAL_SEED_BASE:
         raise ValueError(
             f"training seeds must be in [0, {EVAL_SEED_BASE}) (evaluation seeds start there); "
             f"seed {seed} with {n_platoons} platoons uses {seed}..{seed + n_platoons - 1}"

@@ -638,7 +638,7 @@ def test_numpy_integers_are_integers():
     assert env.reset(seed=0) and len(env.agents) == 5
 
 
-@pytest.mark.parametrize("seed", [math.nan, True, 1.5, "3", -1])
+@pytest.mark.parametrize("seed", [math.nan, True, 1.5, "3"])
 def test_training_seeds_are_integers(seed):
     from platoon_env.suite import check_training_seed
 
