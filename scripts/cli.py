@@ -1,57 +1,49 @@
 """How every script of ``scripts/`` starts: ``tyro`` arguments, and user errors in one line.
 
 A known user error (a bad name or value, a file that is not an agent, a missing optional
-dependency) prints one line, ``error: ...``, to stderr and exits with status 2. What counts as
-one: a ``ValueError`` or ``TypeError`` raised by this project's own code (the validation of
-configs, names and files: every such message names the field and what is valid), a
-``FileNotFoundError``, and a ``ModuleNotFoundError`` of an optional dependency (the message says
-which extra to install). Anything else is a bug and keeps its traceback; ``--debug`` (or
-``PLATOON_DEBUG=1``) shows the traceback of user errors too.
+dependency, a flag tyro cannot parse) prints one line, ``error: ...``, to stderr and exits with
+status 2. What counts as one: a ``ValueError`` or ``TypeError`` raised by this project's own
+code (the validation of configs, names, flags and files: every such message names the field and
+what is valid), a ``FileNotFoundError``, and a ``ModuleNotFoundError`` of an optional dependency
+(the message gives the install command, :mod:`baselines.extras`). Anything else is a bug and
+keeps its traceback; ``--debug`` (or ``PLATOON_DEBUG=1``) shows the traceback of user errors
+too.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
+import re
 import sys
 import traceback
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
-import tyro
+from baselines.extras import EXTRAS, MissingExtraError, missing_extra_message
+
+try:
+    import tyro
+except ModuleNotFoundError as _err:  # the scripts' own extra
+    print(f"error: {missing_extra_message(_err)}", file=sys.stderr)
+    sys.exit(2)
 
 ROOT = Path(__file__).resolve().parents[1]
 _OWN = tuple(str(ROOT / d) for d in ("platoon_env", "baselines", "scripts"))
 
-#: Optional dependencies and the extra that installs each.
-EXTRAS = {
-    "torch": "rl",
-    "stable_baselines3": "rl",
-    "sb3_contrib": "rl",
-    "safetensors": "rl",
-    "tensorboard": "rl",
-    "ray": "rllib",
-    "torchrl": "torchrl",
-    "tensordict": "torchrl",
-    "benchmarl": "benchmarl",
-    "tianshou": "tianshou",
-    "rliable": "scripts",
-    "imageio": "video",
-    "imageio_ffmpeg": "video",
-    "mpe2": "bench",
-    "vmas": "bench",
-}
+__all__ = ["EXTRAS", "missing_dependency", "run", "trust", "user_error"]
 
 T = TypeVar("T")
 
 
 def user_error(err: BaseException) -> str | None:
     """The one-line message of a known user error, or ``None`` for a bug."""
+    if isinstance(err, MissingExtraError):
+        return str(err)
     if isinstance(err, ModuleNotFoundError):
-        top = (err.name or "").partition(".")[0]
-        if top in EXTRAS:
-            return f'{err} (install with: pip install -e ".[{EXTRAS[top]}]")'
-        return None
+        return missing_extra_message(err)
     if isinstance(err, FileNotFoundError):
         return str(err)
     if isinstance(err, (ValueError, TypeError)):
@@ -63,7 +55,16 @@ def user_error(err: BaseException) -> str | None:
 
 def trust(policy: str, args: Any) -> dict[str, bool]:
     """The keyword that lets a learned-agent name (``sb3:``, ``rllib:``) load a checkpoint with
-    pickles, when the script was given ``--trust-checkpoint`` (controllers take none)."""
+    pickles, when the script was given ``--trust-checkpoint`` (controllers take none).
+
+    ``--trust-checkpoint`` is the only switch: a ``trust_checkpoint`` given among a script's
+    ``--policy-kwargs`` is a ``ValueError``."""
+    for item in getattr(args, "policy_kwargs", ()) or ():
+        if str(item).partition("=")[0].strip() == "trust_checkpoint":
+            raise ValueError(
+                "--policy-kwargs may not set trust_checkpoint: give --trust-checkpoint (the one "
+                "switch that lets a checkpoint with pickles load, after its warning)"
+            )
     if getattr(args, "trust_checkpoint", False) and policy.startswith(("sb3:", "rllib:")):
         return {"trust_checkpoint": True}
     return {}
@@ -79,18 +80,60 @@ def missing_dependency(err: ModuleNotFoundError) -> None:
     sys.exit(2)
 
 
-def run(main: Callable[[T], Any], args_type: type[T], argv: list[str] | None = None) -> Any:
-    """Parse ``args_type`` with tyro (plus ``--debug``) and run ``main``; exit 2 with one line
-    on a user error."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    debug = "--debug" in argv or os.environ.get("PLATOON_DEBUG") == "1"
-    argv = [a for a in argv if a != "--debug"]
-    args = tyro.cli(args_type, args=argv)
+_BOX = re.compile(r"^[\s│╭╮╰╯─]*(.*?)[\s│╭╮╰╯─]*$")
+
+
+def _parse_error(text: str) -> str:
+    """The first message of a tyro error box, on one line."""
+    lines = [_BOX.match(line).group(1) for line in text.splitlines()]
+    lines = [line for line in lines if line]
+    body: list[str] = []
+    for line in lines[1:]:  # lines[0] is the box's title
+        if line.startswith(("Argument helptext", "For full helptext")):
+            break
+        body.append(line)
+    message = " ".join(body) or (lines[0] if lines else "could not parse the arguments")
+    return f"{message} (see --help)"
+
+
+def parse(args_type: type[T], argv: list[str]) -> T:
+    """``tyro.cli`` with its errors on one line (``error: ...``, exit 2); ``--help`` as tyro
+    prints it."""
+    captured = io.StringIO()
     try:
-        return main(args)
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(args_type, args=argv)
+    except SystemExit as stop:
+        if stop.code in (0, None):
+            sys.stderr.write(captured.getvalue())
+            raise
+        print(f"error: {_parse_error(captured.getvalue())}", file=sys.stderr)
+        sys.exit(2)
+
+
+def guard(main: Callable[..., Any], *args: Any, debug: bool = False) -> Any:
+    """``main(*args)``, a user error printed in one line with exit status 2 (``debug``: the
+    traceback instead)."""
+    try:
+        return main(*args)
     except Exception as err:
         message = user_error(err)
         if message is None or debug:
             raise
         print(f"error: {message}", file=sys.stderr)
         sys.exit(2)
+
+
+def debug_requested(argv: list[str]) -> tuple[bool, list[str]]:
+    """Whether ``--debug`` (or ``PLATOON_DEBUG=1``) was given, and ``argv`` without it."""
+    debug = "--debug" in argv or os.environ.get("PLATOON_DEBUG") == "1"
+    return debug, [a for a in argv if a != "--debug"]
+
+
+def run(main: Callable[[T], Any], args_type: type[T], argv: list[str] | None = None) -> Any:
+    """Parse ``args_type`` with tyro (plus ``--debug``) and run ``main``; exit 2 with one line
+    on a user error (a flag tyro rejects, or a check of the arguments that fails while they
+    are built, included)."""
+    debug, argv = debug_requested(list(sys.argv[1:] if argv is None else argv))
+    args = guard(parse, args_type, argv, debug=debug)
+    return guard(main, args, debug=debug)

@@ -1,22 +1,29 @@
 """Learned agents as weights and plain data: save them, and load them without running any code.
 
-:func:`save_agent` writes an agent directory in the safe format (:mod:`baselines.rl.cards`):
-the card as JSON and, in ``weights.safetensors``, the policy's state dict, the observation
-normalization statistics and the observation bounds. :func:`load_agent_policy` reads them back
-(``safetensors`` and ``json``: no ``pickle``, no ``cloudpickle``) and rebuilds the SB3 policy
-from the card's architecture (an allowlist of policy classes, keyword arguments and activation
-functions), then loads the tensors into it with ``strict=True``.
+[`save_agent`][baselines.rl.checkpoint.save_agent] writes an agent directory in the safe format
+([`baselines.rl.cards`][baselines.rl.cards]): in ``weights.safetensors`` the policy's state
+dict, the observation normalization statistics and the observation bounds, then the card
+(atomically, the card last: [`baselines.rl.storage`][baselines.rl.storage]).
+[`load_agent_policy`][baselines.rl.checkpoint.load_agent_policy] reads them back (``json`` and
+``safetensors`` only: no ``pickle``, no ``cloudpickle``): the card is checked and bounded first,
+the policy is rebuilt from its architecture (an allowlist of policy classes, keyword arguments
+and activation functions), the header of the weights is compared with the rebuilt policy's
+tensors before any tensor is made, and the tensors, finite, are loaded with ``strict=True``.
 
-Training state, for ``scripts/train.py --resume-from`` (:func:`save_training_state`): the
-optimizers' state (tensors in safetensors, the rest in JSON), the running normalization
-statistics, the step counters, the random generators and, for off-policy algorithms, the replay
-buffer (``numpy.savez``, read back with ``allow_pickle=False``).
+Training state, for ``scripts/train.py --resume-from``
+([`save_training_state`][baselines.rl.checkpoint.save_training_state]): the optimizers' state
+(tensors in safetensors, the rest in JSON), the running normalization statistics, the step
+counters, the random generators and, for off-policy algorithms, the replay buffer
+(``numpy.savez``, read back with ``allow_pickle=False``), indexed by ``resume/state.json`` with
+every file's SHA-256 and checked against it, shape by shape, at load.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
+import math
 import random
 from pathlib import Path
 from typing import Any
@@ -24,40 +31,47 @@ from typing import Any
 import numpy as np
 import torch
 from gymnasium import spaces
-from safetensors.numpy import load_file as load_numpy
-from safetensors.numpy import save_file as save_numpy
-from safetensors.torch import load_file, save_file
+from safetensors.numpy import load as load_numpy
+from safetensors.numpy import save as save_numpy
+from safetensors.torch import save as save_torch
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.sac.policies import SACPolicy
 from stable_baselines3.td3.policies import TD3Policy
 from torch import nn
 
-from baselines.rl.cards import CARD_FILE, WEIGHTS_FILE, AgentCard, sha256
-
-ACTIVATIONS: dict[str, type[nn.Module]] = {
-    cls.__name__: cls for cls in (nn.Tanh, nn.ReLU, nn.ELU, nn.LeakyReLU, nn.GELU, nn.SiLU)
-}
-"""Activation functions a card may name."""
-
-#: Policy keyword arguments a card may hold (JSON values; ``activation_fn`` by name).
-POLICY_KWARGS = (
-    "net_arch",
-    "activation_fn",
-    "log_std_init",
-    "ortho_init",
-    "use_sde",
-    "squash_output",
-    "share_features_extractor",
-    "n_critics",
-    "lstm_hidden_size",
-    "n_lstm_layers",
-    "shared_lstm",
-    "enable_critic_lstm",
+from baselines.rl import cards
+from baselines.rl.cards import (
+    CARD_FILE,
+    SB3_ALGORITHMS,
+    WEIGHTS_FILE,
+    AgentCard,
+    AgentFiles,
+    check_obs_dim,
+    read_agent,
 )
+from baselines.rl.storage import (
+    PartialSaveError,
+    is_sha256,
+    read_bytes,
+    read_verified,
+    write_atomic,
+)
+from baselines.rl.tensors import TensorSpec, check_positive, load_tensors, read_header, spec_dict
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {name: getattr(nn, name) for name in cards.ACTIVATIONS}
+"""Activation functions a card may name ([`cards.ACTIVATIONS`][baselines.rl.cards.ACTIVATIONS])."""
+
+POLICY_KWARGS = tuple(dict.fromkeys(k for a in SB3_ALGORITHMS for k in cards.POLICY_KWARGS[a]))
+"""Policy keyword arguments an SB3 agent's card may hold (JSON values; ``activation_fn`` by
+name); which of them each algorithm takes:
+[`cards.POLICY_KWARGS`][baselines.rl.cards.POLICY_KWARGS]."""
+
+OBSERVATION_BOUNDS = ("observation_space.low", "observation_space.high")
 
 
 def policy_class(algo: str) -> type[BasePolicy]:
-    """The SB3 policy class of an algorithm of :data:`~baselines.rl.cards.ALGORITHMS`."""
+    """The SB3 policy class of an algorithm of
+    [`SB3_ALGORITHMS`][baselines.rl.cards.SB3_ALGORITHMS]."""
     if algo == "ppo":
         return ActorCriticPolicy
     if algo == "sac":
@@ -68,7 +82,7 @@ def policy_class(algo: str) -> type[BasePolicy]:
         from sb3_contrib.common.recurrent.policies import RecurrentActorCriticPolicy
 
         return RecurrentActorCriticPolicy
-    raise ValueError(f"no policy class for algorithm {algo!r}")
+    raise ValueError(f"no SB3 policy class for algorithm {algo!r}")
 
 
 def algorithm_class(algo: str) -> type:
@@ -97,21 +111,13 @@ def policy_kwargs_to_json(kwargs: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def policy_kwargs_from_json(kwargs: dict[str, Any]) -> dict[str, Any]:
-    """A card's policy keyword arguments for the policy class (only allowlisted ones)."""
-    out = {}
-    for key, value in kwargs.items():
-        if key not in POLICY_KWARGS:
-            raise ValueError(
-                f"a card may not set policy argument {key!r}; allowed: {POLICY_KWARGS}"
-            )
-        if key == "activation_fn":
-            if value not in ACTIVATIONS:
-                raise ValueError(
-                    f"unknown activation {value!r}; a card may name {sorted(ACTIVATIONS)}"
-                )
-            value = ACTIVATIONS[value]
-        out[key] = value
+def policy_kwargs_from_json(algo: str, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """A card's policy keyword arguments for the policy class (checked by
+    [`check_policy_kwargs`][baselines.rl.cards.check_policy_kwargs]; the activation by name from
+    [`ACTIVATIONS`][baselines.rl.checkpoint.ACTIVATIONS])."""
+    out = cards.check_policy_kwargs(algo, kwargs)
+    if "activation_fn" in out:
+        out["activation_fn"] = ACTIVATIONS[out["activation_fn"]]
     return out
 
 
@@ -119,22 +125,37 @@ def _constant_schedule(_: float) -> float:
     return 0.0
 
 
-def build_policy(card: AgentCard, observation_space: spaces.Box) -> BasePolicy:
-    """An untrained SB3 policy of the card's algorithm and architecture, on the CPU."""
+class _NoOptimizer:
+    """Stands in for the optimizer of a policy that is loaded to act, never trained (a torch
+    optimizer's first construction imports ``torch._dynamo``: seconds)."""
+
+    def __init__(self, params: Any, **_: Any):
+        pass
+
+
+def build_policy(
+    card: AgentCard, observation_space: spaces.Box, initialize: bool = True
+) -> BasePolicy:
+    """An SB3 policy of the card's algorithm and architecture, on the CPU (``initialize``:
+    with SB3's orthogonal initialization and its optimizer, which a policy about to be loaded
+    to act skips)."""
+    if card.algo not in SB3_ALGORITHMS:
+        raise ValueError(f"a {card.algo} agent is not an SB3 policy (load it with torchrl:<dir>)")
+    check_obs_dim(card.algo, card.policy_kwargs, observation_space.shape[0])
     action_space = spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
-    cls = policy_class(card.algo)
-    return cls(
-        observation_space,
-        action_space,
-        _constant_schedule,
-        **policy_kwargs_from_json(card.policy_kwargs),
-    )
+    kwargs = policy_kwargs_from_json(card.algo, card.policy_kwargs)
+    if not initialize:  # a policy to load: no init, no optimizer
+        kwargs["optimizer_class"] = _NoOptimizer
+        if card.algo in ("ppo", "recurrent-ppo"):
+            kwargs["ortho_init"] = False
+    return policy_class(card.algo)(observation_space, action_space, _constant_schedule, **kwargs)
 
 
 @dataclasses.dataclass
 class LoadedAgent:
-    """What :func:`load_agent_policy` reads: the card, the rebuilt policy and the observation
-    normalization statistics (``None`` when the agent saw raw observations)."""
+    """What [`load_agent_policy`][baselines.rl.checkpoint.load_agent_policy] reads: the card,
+    the rebuilt policy and the observation normalization statistics (``None`` when the agent
+    saw raw observations)."""
 
     card: AgentCard
     policy: BasePolicy
@@ -149,8 +170,8 @@ def save_agent(
     obs_mean: np.ndarray | None = None,
     obs_var: np.ndarray | None = None,
 ) -> AgentCard:
-    """Write ``weights.safetensors`` and ``agent.json`` into ``directory``; return the card
-    (with the SHA-256 of the weights)."""
+    """Write ``weights.safetensors`` and then ``agent.json`` into ``directory``, each
+    atomically; return the card (with the SHA-256 of the weights)."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     space = policy.observation_space
@@ -160,54 +181,64 @@ def save_agent(
     if obs_mean is not None:
         tensors["obs_rms.mean"] = torch.from_numpy(np.asarray(obs_mean, np.float64).copy())
         tensors["obs_rms.var"] = torch.from_numpy(np.asarray(obs_var, np.float64).copy())
-    path = directory / WEIGHTS_FILE
-    save_file(tensors, str(path), metadata={"format": card.format, "algo": card.algo})
+    data = save_torch(tensors, metadata={"format": card.format, "algo": card.algo})
+    digest = write_atomic(directory / WEIGHTS_FILE, data)
     card = dataclasses.replace(
-        card, normalize_observations=obs_mean is not None, files={WEIGHTS_FILE: sha256(path)}
+        card, normalize_observations=obs_mean is not None, files={WEIGHTS_FILE: digest}
     )
     card.save(directory)
     return card
 
 
-def load_agent_policy(directory: str | Path) -> LoadedAgent:
-    """Read an agent directory of the safe format (no code runs: JSON and safetensors only).
+def load_agent_policy(agent: str | Path | AgentFiles) -> LoadedAgent:
+    """Read an agent directory of the safe format (no code runs: JSON and safetensors only),
+    or the files [`read_agent`][baselines.rl.cards.read_agent] /
+    [`read_shipped`][baselines.rl.cards.read_shipped] read and verified.
 
-    The weights must match the card's SHA-256; the policy is rebuilt from the card and loaded
-    with ``strict=True`` (a tensor of the wrong name or shape is an error).
+    The weights must match the card's SHA-256 and, tensor by tensor, the dtypes and shapes of
+    the policy the card describes (checked on the file's header, before any tensor is made);
+    they must be finite, the variances >= 0; they are loaded with ``strict=True``.
     """
-    directory = Path(directory)
-    card = AgentCard.load(directory)
-    path = directory / WEIGHTS_FILE
-    if not path.is_file():
-        raise ValueError(f"{path} not found: a saved agent is {CARD_FILE} with {WEIGHTS_FILE}")
-    expected = card.files.get(WEIGHTS_FILE)
-    if expected is not None and sha256(path) != expected:
-        raise ValueError(f"{path} does not match the SHA-256 in its {CARD_FILE}")
-    tensors = load_file(str(path))
-    low = tensors.pop("observation_space.low").numpy()
-    high = tensors.pop("observation_space.high").numpy()
-    space = spaces.Box(low, high, dtype=np.float32)
+    files = agent if isinstance(agent, AgentFiles) else read_agent(agent)
+    card, source = files.card, str(files.directory / WEIGHTS_FILE)
+    if card.algo not in SB3_ALGORITHMS:
+        raise ValueError(
+            f"{files.directory} is a {card.algo} agent, not an SB3 one: load it as "
+            f"torchrl:{files.directory}"
+        )
+    low = read_header(files.weights, source).get(OBSERVATION_BOUNDS[0])
+    if low is None or low.dtype != "F32" or len(low.shape) != 1:
+        raise ValueError(f"{source} has no float32 vector {OBSERVATION_BOUNDS[0]!r}")
+    obs_dim = check_obs_dim(card.algo, card.policy_kwargs, low.shape[0])
+    unbounded = spaces.Box(-np.inf, np.inf, (obs_dim,), dtype=np.float32)
+    policy = build_policy(card, unbounded, initialize=False)
+    expected = spec_dict(policy.state_dict(), "policy.")
+    expected.update(dict.fromkeys(OBSERVATION_BOUNDS, TensorSpec("F32", (obs_dim,))))
+    if card.normalize_observations:
+        expected.update(
+            dict.fromkeys(("obs_rms.mean", "obs_rms.var"), TensorSpec("F64", (obs_dim,)))
+        )
+    tensors = load_tensors(files.weights, expected, source, unbounded=OBSERVATION_BOUNDS)
+    low_bound, high_bound = (tensors.pop(name).numpy() for name in OBSERVATION_BOUNDS)
+    if (low_bound > high_bound).any():
+        raise ValueError(f"{source}: an observation bound has low > high")
+    policy.observation_space = spaces.Box(low_bound, high_bound, dtype=np.float32)
     mean = var = None
-    if "obs_rms.mean" in tensors:
-        mean = tensors.pop("obs_rms.mean").numpy()
-        var = tensors.pop("obs_rms.var").numpy()
-    if card.normalize_observations != (mean is not None):
-        raise ValueError(f"{path}: the card and the weights disagree on observation statistics")
-    policy = build_policy(card, space)
-    state = {k.removeprefix("policy."): v for k, v in tensors.items() if k.startswith("policy.")}
-    unknown = sorted(k for k in tensors if not k.startswith("policy."))
-    if unknown:
-        raise ValueError(f"{path} holds unexpected tensors {unknown}")
-    try:
-        policy.load_state_dict(state, strict=True)
-    except RuntimeError as err:
-        raise ValueError(f"{path} does not fit the card's architecture: {err}") from None
+    if card.normalize_observations:
+        check_positive("obs_rms.var", tensors["obs_rms.var"], source)
+        mean, var = tensors.pop("obs_rms.mean").numpy(), tensors.pop("obs_rms.var").numpy()
+    state = {k.removeprefix("policy."): v for k, v in tensors.items()}
+    policy.load_state_dict(state, strict=True)
     policy.set_training_mode(False)
     return LoadedAgent(card, policy, mean, var)
 
 
 # -- training state ------------------------------------------------------------------------------
 RESUME_DIR = "resume"
+RESUME_INDEX = "state.json"
+RESUME_FORMAT = "platoon-resume/1"
+MAX_RESUME_BYTES = 1 << 34
+"""Largest resume file read (16 GiB: a replay buffer of a million transitions is about 1 GB)."""
 
 
 def _optimizers(model: Any) -> dict[str, torch.optim.Optimizer]:
@@ -232,17 +263,68 @@ def _split_optimizer(name: str, state: dict) -> tuple[dict[str, torch.Tensor], d
     return tensors, plain
 
 
-def _join_optimizer(name: str, tensors: dict, plain: dict) -> dict:
-    state = {}
+def _like(template: Any, value: Any, where: str) -> Any:
+    """``value`` if it has the structure and types of ``template`` (floats finite), else a
+    ``ValueError`` naming ``where``."""
+    if isinstance(template, bool) or template is None:
+        if value is not template and not (isinstance(template, bool) and isinstance(value, bool)):
+            raise ValueError(f"{where} must be {template!r}-like, got {value!r}")
+        return value
+    if isinstance(template, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{where} must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"{where} must be finite, got {value!r}")
+        return type(template)(value) if isinstance(template, float) else value
+    if isinstance(template, str):
+        if not isinstance(value, str):
+            raise ValueError(f"{where} must be a string, got {value!r}")
+        return value
+    if isinstance(template, (list, tuple)):
+        if not isinstance(value, list) or len(value) != len(template):
+            raise ValueError(f"{where} must be a list of {len(template)}, got {value!r}")
+        items = [_like(t, v, f"{where}[{k}]") for k, (t, v) in enumerate(zip(template, value))]
+        return tuple(items) if isinstance(template, tuple) else items
+    if isinstance(template, dict):
+        if not isinstance(value, dict) or sorted(value) != sorted(template):
+            raise ValueError(f"{where} must have the keys {sorted(template)}")
+        return {k: _like(template[k], value[k], f"{where}[{k!r}]") for k in template}
+    raise ValueError(f"{where}: cannot check a {type(template).__name__}")
+
+
+def _optimizer_state(
+    name: str, optimizer: torch.optim.Optimizer, plain: Any
+) -> tuple[dict, dict[str, TensorSpec]]:
+    """The state dict of ``optimizer`` from a resume index, checked against the fresh
+    optimizer's parameter groups and parameters (its tensors still to be filled in), and the
+    specs of those tensors."""
+    fresh = optimizer.state_dict()
+    if not isinstance(plain, dict) or sorted(plain) != ["param_groups", "state"]:
+        raise ValueError(f"resume optimizer {name!r} must have param_groups and state")
+    groups = _like(fresh["param_groups"], plain["param_groups"], f"optimizer {name!r} groups")
+    for group, fresh_group in zip(groups, fresh["param_groups"]):
+        if group["params"] != fresh_group["params"]:
+            raise ValueError(f"resume optimizer {name!r}: its parameters are another model's")
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    if not isinstance(plain["state"], dict):
+        raise ValueError(f"resume optimizer {name!r}: state must be a dict")
+    state, specs = {}, {}
     for index, entries in plain["state"].items():
-        state[int(index)] = {
-            key: tensors[f"{name}.{index}.{key}"] if value is None else value
-            for key, value in entries.items()
-        }
-    groups = [
-        {**g, "betas": tuple(g["betas"])} if "betas" in g else g for g in plain["param_groups"]
-    ]
-    return {"state": state, "param_groups": groups}
+        if not index.isdigit() or int(index) >= len(params) or not isinstance(entries, dict):
+            raise ValueError(f"resume optimizer {name!r}: no parameter {index!r}")
+        if sorted(entries) != ["exp_avg", "exp_avg_sq", "step"]:
+            raise ValueError(f"resume optimizer {name!r}: Adam state has exp_avg, exp_avg_sq, step")
+        param = params[int(index)]
+        entry = {}
+        for key in entries:
+            if entries[key] is not None:
+                raise ValueError(f"resume optimizer {name!r}: {key} must be a tensor")
+            tensor_name = f"optim.{name}.{index}.{key}"
+            shape = () if key == "step" else tuple(param.shape)
+            specs[tensor_name] = TensorSpec("F32", shape)
+            entry[key] = None
+        state[int(index)] = entry
+    return {"state": state, "param_groups": groups}, specs
 
 
 def _rms(rms: Any) -> dict[str, np.ndarray]:
@@ -253,52 +335,25 @@ def _rms(rms: Any) -> dict[str, np.ndarray]:
     }
 
 
-def save_training_state(run_dir: str | Path, model: Any, vecnorm: Any, env_rngs: list) -> Path:
-    """Everything ``--resume-from`` needs beyond the agent itself, in ``run_dir/resume/``."""
-    out = Path(run_dir) / RESUME_DIR
-    out.mkdir(parents=True, exist_ok=True)
-    tensors = {f"policy.{k}": v.detach().cpu() for k, v in model.policy.state_dict().items()}
-    plain: dict[str, Any] = {"optimizers": {}}
-    for name, optimizer in _optimizers(model).items():
-        t, p = _split_optimizer(name, optimizer.state_dict())
-        tensors.update({f"optim.{k}": v for k, v in t.items()})
-        plain["optimizers"][name] = p
-    if getattr(model, "log_ent_coef", None) is not None:
-        tensors["log_ent_coef"] = model.log_ent_coef.detach().cpu()
-    tensors["torch_rng"] = torch.get_rng_state()
-    save_file({k: v.contiguous() for k, v in tensors.items()}, str(out / "state.safetensors"))
-    arrays: dict[str, np.ndarray] = {}
-    if vecnorm is not None:
-        for key, value in _rms(vecnorm.obs_rms).items():
-            arrays[f"obs_rms.{key}"] = value
-        for key, value in _rms(vecnorm.ret_rms).items():
-            arrays[f"ret_rms.{key}"] = value
-        arrays["returns"] = np.asarray(vecnorm.returns, np.float64)
-    if arrays:
-        save_numpy(arrays, str(out / "normalization.safetensors"))
-    np_state = np.random.get_state()  # noqa: NPY002 (the global generator SB3 uses)
-    plain.update(
-        num_timesteps=int(model.num_timesteps),
-        n_updates=int(getattr(model, "_n_updates", 0)),
-        episode_num=int(getattr(model, "_episode_num", 0)),
-        python_rng=_jsonable(random.getstate()),
-        numpy_rng=[np_state[0], np_state[1].tolist(), *np_state[2:]],
-        env_rngs=env_rngs,
-    )
-    (out / "state.json").write_text(json.dumps(plain) + "\n")
-    buffer = getattr(model, "replay_buffer", None)
-    if buffer is not None:
-        np.savez(
-            out / "replay.npz",
-            observations=buffer.observations,
-            next_observations=buffer.next_observations,
-            actions=buffer.actions,
-            rewards=buffer.rewards,
-            dones=buffer.dones,
-            timeouts=buffer.timeouts,
-            position=np.array([buffer.pos, int(buffer.full)]),
-        )
-    return out
+def _normalization_arrays(vecnorm: Any) -> dict[str, np.ndarray]:
+    arrays = {}
+    for prefix in ("obs_rms", "ret_rms"):
+        for key, value in _rms(getattr(vecnorm, prefix)).items():
+            arrays[f"{prefix}.{key}"] = value
+    arrays["returns"] = np.asarray(vecnorm.returns, np.float64)
+    return arrays
+
+
+def _replay_arrays(buffer: Any) -> dict[str, np.ndarray]:
+    return {
+        "observations": buffer.observations,
+        "next_observations": buffer.next_observations,
+        "actions": buffer.actions,
+        "rewards": buffer.rewards,
+        "dones": buffer.dones,
+        "timeouts": buffer.timeouts,
+        "position": np.array([buffer.pos, int(buffer.full)]),
+    }
 
 
 def _jsonable(value: Any) -> Any:
@@ -307,50 +362,242 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def _tuples(value: Any) -> Any:
-    if isinstance(value, list):
-        return tuple(_tuples(v) for v in value)
+def save_training_state(
+    run_dir: str | Path, model: Any, vecnorm: Any, env_rngs: Any, extra: dict | None = None
+) -> str:
+    """Everything ``--resume-from`` needs beyond the agent itself, in ``run_dir/resume/``: the
+    data files first, each atomically, then the index ``state.json`` with their SHA-256.
+    Returns the SHA-256 of the index (the card records it: the card is written last)."""
+    out = Path(run_dir) / RESUME_DIR
+    out.mkdir(parents=True, exist_ok=True)
+    tensors = {f"policy.{k}": v.detach().cpu() for k, v in model.policy.state_dict().items()}
+    plain: dict[str, Any] = {"format": RESUME_FORMAT, "optimizers": {}, "files": {}}
+    for name, optimizer in _optimizers(model).items():
+        t, p = _split_optimizer(name, optimizer.state_dict())
+        tensors.update({f"optim.{k}": v for k, v in t.items()})
+        plain["optimizers"][name] = p
+    if getattr(model, "log_ent_coef", None) is not None:
+        tensors["log_ent_coef"] = model.log_ent_coef.detach().cpu()
+    tensors["torch_rng"] = torch.get_rng_state()
+    blobs = {"state.safetensors": save_torch({k: v.contiguous() for k, v in tensors.items()})}
+    if vecnorm is not None:
+        blobs["normalization.safetensors"] = save_numpy(_normalization_arrays(vecnorm))
+    buffer = getattr(model, "replay_buffer", None)
+    if buffer is not None:
+        stream = io.BytesIO()
+        np.savez(stream, **_replay_arrays(buffer))
+        blobs["replay.npz"] = stream.getvalue()
+    for name, data in blobs.items():
+        plain["files"][name] = write_atomic(out / name, data)
+    np_state = np.random.get_state()  # noqa: NPY002 (the global generator SB3 uses)
+    plain.update(
+        num_timesteps=int(model.num_timesteps),
+        n_updates=int(getattr(model, "_n_updates", 0)),
+        episode_num=int(getattr(model, "_episode_num", 0)),
+        python_rng=_jsonable(random.getstate()),
+        numpy_rng=[np_state[0], np_state[1].tolist(), *np_state[2:]],
+        env_rngs=env_rngs,
+        extra=extra or {},
+    )
+    return write_atomic(out / RESUME_INDEX, (json.dumps(plain) + "\n").encode())
+
+
+def _python_rng(value: Any) -> tuple:
+    if (
+        not isinstance(value, list)
+        or len(value) != 3
+        or value[0] != 3
+        or not isinstance(value[1], list)
+        or len(value[1]) != 625
+        or not all(isinstance(k, int) and 0 <= k < 2**32 for k in value[1])
+        or not (value[2] is None or isinstance(value[2], float))
+    ):
+        raise ValueError("resume state: python_rng is not a state of Python's random module")
+    return (3, tuple(value[1]), value[2])
+
+
+def _numpy_rng(value: Any) -> tuple:
+    if (
+        not isinstance(value, list)
+        or len(value) != 5
+        or value[0] != "MT19937"
+        or not isinstance(value[1], list)
+        or len(value[1]) != 624
+        or not all(isinstance(k, int) and 0 <= k < 2**32 for k in value[1])
+        or not (isinstance(value[2], int) and 0 <= value[2] <= 624)
+        or value[3] not in (0, 1)
+        or not isinstance(value[4], float)
+    ):
+        raise ValueError("resume state: numpy_rng is not a state of numpy's global generator")
+    return (value[0], np.array(value[1], dtype=np.uint32), value[2], value[3], value[4])
+
+
+def _count(plain: dict, key: str) -> int:
+    value = plain.get(key)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"resume state: {key} must be an integer >= 0, got {value!r}")
     return value
 
 
-def load_training_state(run_dir: str | Path, model: Any, vecnorm: Any) -> dict[str, Any]:
+def read_resume_index(run_dir: str | Path, expected_sha256: str | None) -> dict[str, Any]:
+    """The index ``resume/state.json`` of a run, read once and checked against the SHA-256 its
+    card records (``expected_sha256``; ``None`` for a card of the first release, which
+    recorded none)."""
+    path = Path(run_dir) / RESUME_DIR / RESUME_INDEX
+    if not path.is_file():
+        raise ValueError(f"{run_dir} has no {RESUME_DIR}/{RESUME_INDEX}: it cannot be resumed")
+    if expected_sha256 is None:
+        data = read_bytes(path, cards.MAX_CARD_BYTES)
+    else:
+        data = read_verified(path, expected_sha256, cards.MAX_CARD_BYTES)
+    try:
+        plain = json.loads(data)
+    except (ValueError, RecursionError) as err:
+        raise ValueError(f"{path} is not valid JSON: {err}") from None
+    if not isinstance(plain, dict) or plain.get("format") != RESUME_FORMAT:
+        raise ValueError(f"{path} is not a resume index of {RESUME_FORMAT!r}")
+    files = plain.get("files")
+    if not isinstance(files, dict) or not all(is_sha256(v) for v in files.values()):
+        raise ValueError(f"{path}: files must map file names to SHA-256")
+    allowed = {"state.safetensors", "normalization.safetensors", "replay.npz"}
+    if "state.safetensors" not in files or not set(files) <= allowed:
+        raise ValueError(f"{path}: files must be state.safetensors and some of {sorted(allowed)}")
+    return plain
+
+
+def load_training_state(
+    run_dir: str | Path, model: Any, vecnorm: Any, expected_sha256: str | None = None
+) -> dict[str, Any]:
     """Put the training state of ``run_dir/resume/`` into a freshly built ``model`` (and its
-    ``VecNormalize``); return the plain part (step counters, env generator states)."""
+    ``VecNormalize``); return the plain part (step counters, env generator states, ``extra``).
+
+    Every file is read once and checked against the index's SHA-256 (the index against
+    ``expected_sha256``, which the card records), and every tensor and array against the shape
+    of the fresh model's; nothing is put into the model before all of it is checked."""
     root = Path(run_dir) / RESUME_DIR
-    if not (root / "state.json").is_file():
-        raise ValueError(f"{run_dir} has no {RESUME_DIR}/state.json: it cannot be resumed")
-    plain = json.loads((root / "state.json").read_text())
-    tensors = load_file(str(root / "state.safetensors"))
-    policy = {k.removeprefix("policy."): v for k, v in tensors.items() if k.startswith("policy.")}
-    model.policy.load_state_dict(policy, strict=True)
-    optim = {k.removeprefix("optim."): v for k, v in tensors.items() if k.startswith("optim.")}
-    for name, optimizer in _optimizers(model).items():
-        optimizer.load_state_dict(_join_optimizer(name, optim, plain["optimizers"][name]))
+    plain = read_resume_index(run_dir, expected_sha256)
+    blobs = {
+        name: read_verified(root / name, digest, MAX_RESUME_BYTES)
+        for name, digest in plain["files"].items()
+    }
+    source = str(root / "state.safetensors")
+    expected = spec_dict(model.policy.state_dict(), "policy.")
+    expected["torch_rng"] = TensorSpec("U8", tuple(torch.get_rng_state().shape))
+    if getattr(model, "log_ent_coef", None) is not None:
+        expected["log_ent_coef"] = TensorSpec.of(model.log_ent_coef.detach())
+    optimizers = _optimizers(model)
+    saved = plain.get("optimizers")
+    if not isinstance(saved, dict) or sorted(saved) != sorted(optimizers):
+        raise ValueError(f"resume state: optimizers must be {sorted(optimizers)}")
+    optimizer_states = {}
+    for name, optimizer in optimizers.items():
+        state, specs = _optimizer_state(name, optimizer, saved[name])
+        expected.update(specs)
+        optimizer_states[name] = state
+    tensors = load_tensors(blobs["state.safetensors"], expected, source)
+    for name, state in optimizer_states.items():
+        for index, entry in state["state"].items():
+            for key in entry:
+                entry[key] = tensors[f"optim.{name}.{index}.{key}"]
+    python_rng = _python_rng(plain.get("python_rng"))
+    numpy_rng = _numpy_rng(plain.get("numpy_rng"))
+    counters = {key: _count(plain, key) for key in ("num_timesteps", "n_updates", "episode_num")}
+    arrays = None
+    if vecnorm is not None:
+        if "normalization.safetensors" not in blobs:
+            raise ValueError(f"{root} lacks normalization.safetensors")
+        arrays = _checked_arrays(
+            load_numpy(blobs["normalization.safetensors"]),
+            _normalization_arrays(vecnorm),
+            str(root / "normalization.safetensors"),
+        )
+        for prefix in ("obs_rms", "ret_rms"):
+            check_positive(f"{prefix}.var", torch.from_numpy(arrays[f"{prefix}.var"]), source)
+            check_positive(f"{prefix}.count", torch.from_numpy(arrays[f"{prefix}.count"]), source)
+    buffer = getattr(model, "replay_buffer", None)
+    replay = None
+    if buffer is not None and "replay.npz" in blobs:
+        with np.load(io.BytesIO(blobs["replay.npz"]), allow_pickle=False) as data:
+            replay = _checked_arrays(
+                {k: data[k] for k in data.files}, _replay_arrays(buffer), str(root / "replay.npz")
+            )
+        pos, full = (int(x) for x in replay["position"])
+        if not (0 <= pos < buffer.buffer_size and full in (0, 1)):
+            raise ValueError(f"{root / 'replay.npz'}: position {pos, full} is out of range")
+
+    # Everything is checked: put it into the model.
+    model.policy.load_state_dict(
+        {k.removeprefix("policy."): v for k, v in tensors.items() if k.startswith("policy.")},
+        strict=True,
+    )
+    for name, optimizer in optimizers.items():
+        optimizer.load_state_dict(optimizer_states[name])
     if "log_ent_coef" in tensors:
         with torch.no_grad():
             model.log_ent_coef.copy_(tensors["log_ent_coef"])
     torch.set_rng_state(tensors["torch_rng"])
-    if vecnorm is not None and (root / "normalization.safetensors").is_file():
-        arrays = load_numpy(str(root / "normalization.safetensors"))
+    if arrays is not None:
         for rms, prefix in ((vecnorm.obs_rms, "obs_rms"), (vecnorm.ret_rms, "ret_rms")):
             rms.mean = arrays[f"{prefix}.mean"]
             rms.var = arrays[f"{prefix}.var"]
             rms.count = float(arrays[f"{prefix}.count"][0])
         vecnorm.returns = arrays["returns"]
-    model.num_timesteps = int(plain["num_timesteps"])
+    model.num_timesteps = counters["num_timesteps"]
     if hasattr(model, "_n_updates"):
-        model._n_updates = int(plain["n_updates"])
+        model._n_updates = counters["n_updates"]
     if hasattr(model, "_episode_num"):
-        model._episode_num = int(plain["episode_num"])
-    random.setstate(_tuples(plain["python_rng"]))
-    kind, keys, *rest = plain["numpy_rng"]
-    np.random.set_state((kind, np.array(keys, dtype=np.uint32), *rest))  # noqa: NPY002
-    buffer = getattr(model, "replay_buffer", None)
-    if buffer is not None and (root / "replay.npz").is_file():
-        with np.load(root / "replay.npz", allow_pickle=False) as data:
-            for key in ("observations", "next_observations", "actions", "rewards", "dones"):
-                getattr(buffer, key)[...] = data[key]
-            buffer.timeouts[...] = data["timeouts"]
-            buffer.pos, full = (int(x) for x in data["position"])
-            buffer.full = bool(full)
+        model._episode_num = counters["episode_num"]
+    random.setstate(python_rng)
+    np.random.set_state(numpy_rng)  # noqa: NPY002
+    if replay is not None:
+        for key in ("observations", "next_observations", "actions", "rewards", "dones"):
+            getattr(buffer, key)[...] = replay[key]
+        buffer.timeouts[...] = replay["timeouts"]
+        buffer.pos, full = (int(x) for x in replay["position"])
+        buffer.full = bool(full)
+    if not isinstance(plain.get("extra", {}), dict):
+        raise ValueError("resume state: extra must be a dict")
     return plain
+
+
+def _checked_arrays(
+    arrays: dict[str, np.ndarray], template: dict[str, np.ndarray], source: str
+) -> dict[str, np.ndarray]:
+    """``arrays`` if they have exactly the names, dtypes and shapes of ``template`` and are
+    finite; else a ``ValueError`` naming the array."""
+    if sorted(arrays) != sorted(template):
+        raise ValueError(f"{source} holds {sorted(arrays)}, expected {sorted(template)}")
+    for name, like in template.items():
+        value = arrays[name]
+        if value.dtype != like.dtype or value.shape != like.shape:
+            raise ValueError(
+                f"{source}: {name} is {value.dtype}{list(value.shape)}, expected "
+                f"{like.dtype}{list(like.shape)}"
+            )
+        if value.dtype.kind == "f" and not np.isfinite(value).all():
+            raise ValueError(f"{source}: {name} holds NaN or infinite values")
+    return arrays
+
+
+def resume_sha256(card: AgentCard) -> str | None:
+    """The SHA-256 of ``resume/state.json`` a run's card records (``None`` if it records none)."""
+    value = card.extra.get("resume_state")
+    if value is not None and not is_sha256(value):
+        raise PartialSaveError(f"the card's extra.resume_state is not a SHA-256: {value!r}")
+    return value
+
+
+__all__ = [
+    "ACTIVATIONS",
+    "CARD_FILE",
+    "LoadedAgent",
+    "algorithm_class",
+    "build_policy",
+    "load_agent_policy",
+    "load_training_state",
+    "policy_class",
+    "policy_kwargs_from_json",
+    "policy_kwargs_to_json",
+    "save_agent",
+    "save_training_state",
+]

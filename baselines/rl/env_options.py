@@ -14,9 +14,26 @@ from typing import Any
 
 import numpy as np
 
-from platoon_env.config import from_dict
+from platoon_env.config import EnvConfig, from_dict, integer
 from platoon_env.env import PlatoonParallelEnv
+from platoon_env.scenarios import MAX_FOLLOWERS, SCENARIOS
 from platoon_env.vector_env import PlatoonVectorEnv
+
+#: The fields of [`EnvOptions`][baselines.rl.env_options.EnvOptions] that are
+#: [`EnvConfig`][platoon_env.config.EnvConfig] fields (validated by it).
+_CONFIG_FIELDS = (
+    "control_period",
+    "action_repeat",
+    "horizon",
+    "u_max",
+    "position_weight",
+    "velocity_weight",
+    "effort_weight",
+    "error_scale",
+    "divergence_bound",
+    "termination_penalty",
+    "reward_scale",
+)
 
 
 @dataclass(frozen=True)
@@ -68,6 +85,18 @@ class EnvOptions:
     reward_scale: float = 1.0
     n_followers: int | None = None
     observation_slots: int | None = None
+
+    def __post_init__(self) -> None:
+        # Checked when made (a flag, a card, an env_config), not when an env is first built.
+        if not isinstance(self.scenario, str) or self.scenario not in SCENARIOS:
+            raise ValueError(
+                f"unknown scenario {self.scenario!r}; choose one of {sorted(SCENARIOS)}"
+            )
+        EnvConfig(**{name: getattr(self, name) for name in _CONFIG_FIELDS})
+        if self.n_followers is not None:
+            integer("n_followers", self.n_followers, 1, MAX_FOLLOWERS)
+        if self.observation_slots is not None:
+            integer("observation_slots", self.observation_slots, 0, MAX_FOLLOWERS)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> EnvOptions:

@@ -34,9 +34,10 @@ from baselines.rl.cards import (
     CARD_FILE,
     AgentCard,
     is_safe_agent,
+    missing_agent_error,
+    read_shipped,
     require_trust,
     shipped_agents,
-    verify_shipped,
 )
 from baselines.rl.checkpoint import algorithm_class, load_agent_policy, policy_kwargs_to_json
 from baselines.rl.residual import ResidualController
@@ -110,10 +111,7 @@ class SB3Policy(PlatoonPolicy):
             return cls(loaded.policy, loaded.card, loaded.obs_mean, loaded.obs_var, deterministic)
         model_path = path if path.suffix == ".zip" else directory / MODEL_FILE
         if not model_path.is_file():
-            raise ValueError(
-                f"{directory} holds no agent: an agent is a directory with {CARD_FILE} and "
-                "weights.safetensors, as scripts/train.py writes it"
-            )
+            raise missing_agent_error(directory)
         return cls(*load_native(directory, model_path, trust_checkpoint), deterministic)
 
     # -- PlatoonPolicy ---------------------------------------------------------------------------
@@ -259,8 +257,9 @@ def load_agent(
     text = str(name_or_path)
     if text.startswith("sb3:"):
         return SB3Policy.load(text[4:], deterministic, trust_checkpoint)
-    if text in shipped_agents():
-        return SB3Policy.load(verify_shipped(text), deterministic)
+    if text in shipped_agents():  # its files read once, checked against the manifest
+        loaded = load_agent_policy(read_shipped(text))
+        return SB3Policy(loaded.policy, loaded.card, loaded.obs_mean, loaded.obs_var, deterministic)
     path = Path(text)
     if path.exists():
         return SB3Policy.load(path, deterministic, trust_checkpoint)
