@@ -19,9 +19,9 @@ try:
     from baselines.rl.cards import README_FILE
     from baselines.rl.checkpoint import save_agent
     from baselines.rl.sb3_policy import MODEL_FILE, load_native
+    from baselines.rl.training import write_agent_md
 except ModuleNotFoundError as _err:
     cli.missing_dependency(_err)
-from train import write_agent_md
 
 
 @dataclass

@@ -18,8 +18,10 @@ decision held over the decision period), with the observation statistics frozen.
 
 Outputs under ``<output-dir>/<run-name>/``: ``curve.csv`` (one row per iteration: agent-steps,
 env steps, wall time, mean training return per follower of the episodes ended in the batch and
-their length, losses, and the evaluation columns where evaluated), ``args.json`` and
-``model.pt`` (actor, critic and observation statistics; :func:`load_policy`).
+their length, losses, and the evaluation columns where evaluated), ``args.json``, and the agent in
+the safe format (``agent.json``, ``weights.safetensors``: the actor and the observation
+statistics, no pickle; :mod:`baselines.rl.torchrl_agent`), loadable as
+``make_policy("torchrl:<run dir>")``.
 
 Example::
 
@@ -42,35 +44,43 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cli
 import numpy as np
-import torch
-import tyro
-from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
-from tensordict.nn.distributions import AddStateIndependentNormalScale
-from torch import nn
-from torchrl.collectors import SyncDataCollector
-from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement
-from torchrl.envs import (
-    ClipTransform,
-    Compose,
-    ExplorationType,
-    RewardScaling,
-    RewardSum,
-    StepCounter,
-    TransformedEnv,
-    VecNorm,
-    set_exploration_type,
-)
-from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor
-from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
-from baselines.policy import PlatoonPolicy
-from baselines.rl.curves import EVAL_FIELDS, evaluate_episode
+try:
+    import torch
+    from torchrl.collectors import SyncDataCollector
+    from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement
+    from torchrl.envs import (
+        ClipTransform,
+        Compose,
+        RewardScaling,
+        RewardSum,
+        StepCounter,
+        TransformedEnv,
+        VecNorm,
+    )
+    from torchrl.objectives import ClipPPOLoss, ValueEstimators
+
+    from baselines.rl.cards import AgentCard
+    from baselines.rl.curves import EVAL_FIELDS, evaluate_episode
+    from baselines.rl.torchrl_agent import (
+        ALGO,
+        OBS,
+        TorchRLPolicy,
+        load_torchrl_agent,
+        make_actor,
+        make_critic,
+        save_torchrl_agent,
+    )
+    from baselines.rl.torchrl_env import GROUP, make_torchrl_env
+except ModuleNotFoundError as _err:
+    cli.missing_dependency(_err)
 from baselines.rl.env_options import EnvOptions
-from baselines.rl.torchrl_env import GROUP, make_torchrl_env
+from platoon_env.config import integer, real
+from platoon_env.suite import check_training_seed
 
-OBS = (GROUP, "observation")
+__all__ = ["Args", "TorchRLPolicy", "load_policy", "main", "make_actor", "make_critic", "train"]
 
 
 @dataclass
@@ -138,76 +148,33 @@ class Args:
     """print a progress line every this many iterations"""
 
 
-# -- the policy ------------------------------------------------------------------------------------
-def make_actor(obs_dim: int, args: Args) -> ProbabilisticActor:
-    """Shared actor: an MLP on each follower's observation -> the mean of a Normal with a
-    state-independent scale (CleanRL's continuous PPO); the env clips actions to [-1, 1]."""
-    net = nn.Sequential(
-        MLP(
-            in_features=obs_dim,
-            out_features=1,
-            num_cells=list(args.net_arch),
-            activation_class=nn.Tanh,
-        ),
-        AddStateIndependentNormalScale(1, init_value=math.log(args.init_std)),
-    )
-    module = TensorDictModule(net, in_keys=[OBS], out_keys=[(GROUP, "loc"), (GROUP, "scale")])
-    return ProbabilisticActor(
-        module,
-        in_keys=[(GROUP, "loc"), (GROUP, "scale")],
-        out_keys=[(GROUP, "action")],
-        distribution_class=IndependentNormal,
-        return_log_prob=True,
-        log_prob_key=(GROUP, "action_log_prob"),
-    )
+def check_args(args: Args) -> None:
+    """``ValueError``/``TypeError`` naming the flag of a setting out of range (before anything
+    is built or written)."""
+    integer("--total-timesteps", args.total_timesteps, 1)
+    integer("--frames-per-batch", args.frames_per_batch, 1, 10**7)
+    integer("--minibatch-size", args.minibatch_size, 1, args.frames_per_batch)
+    integer("--num-epochs", args.num_epochs, 1, 10**4)
+    integer("--torch-threads", args.torch_threads, 1, 1024)
+    integer("--eval-every", args.eval_every, 0)
+    integer("--log-every", args.log_every, 1)
+    check_training_seed(args.seed)
+    check_training_seed(args.eval_seed)
+    real("--learning-rate", args.learning_rate, 0.0, 1.0, low_open=True)
+    real("--gamma", args.gamma, 0.0, 1.0)
+    real("--gae-lambda", args.gae_lambda, 0.0, 1.0)
+    real("--clip-epsilon", args.clip_epsilon, 0.0, 10.0, low_open=True)
+    real("--ent-coef", args.ent_coef, 0.0, 1e6)
+    real("--critic-coef", args.critic_coef, 0.0, 1e6)
+    real("--max-grad-norm", args.max_grad_norm, 0.0, 1e6, low_open=True)
+    real("--init-std", args.init_std, 0.0, 1e3, low_open=True)
+    real("--obs-norm-decay", args.obs_norm_decay, 0.0, 1.0, low_open=True)
+    real("--obs-clip", args.obs_clip, 0.0, 1e6, low_open=True)
+    real("--reward-scale", args.reward_scale, 0.0, 1e12, low_open=True)
+    real("--eval-horizon", args.eval_horizon, 0.0, 1e7, low_open=True)
+    from baselines.rl.cards import check_policy_kwargs
 
-
-def make_critic(obs_dim: int, args: Args) -> TensorDictModule:
-    """Shared critic on each follower's own observation (IPPO)."""
-    net = MLP(
-        in_features=obs_dim, out_features=1, num_cells=list(args.net_arch), activation_class=nn.Tanh
-    )
-    return TensorDictModule(net, in_keys=[OBS], out_keys=[(GROUP, "state_value")])
-
-
-class TorchRLPolicy(PlatoonPolicy):
-    """The deterministic actor as a :class:`~baselines.policy.PlatoonPolicy`: observations
-    normalized with frozen statistics, a fresh decision every ``decision_period`` control
-    periods (in an env with ``action_repeat = 1``), held in between."""
-
-    def __init__(
-        self,
-        actor: ProbabilisticActor,
-        loc: torch.Tensor | None,
-        scale: torch.Tensor | None,
-        decision_period: int,
-        clip: float = math.inf,
-    ):
-        self.actor, self.decision_period, self.clip = actor, decision_period, clip
-        self.loc = None if loc is None else loc.detach().clone()
-        self.scale = None if scale is None else scale.detach().clone()
-        self._count = 0
-        self._held: np.ndarray | None = None
-
-    def reset_platoons(self, known, plant=None, index=None, seed=None) -> None:
-        self._count, self._held = 0, None
-
-    def decide(self, obs: np.ndarray) -> np.ndarray:
-        x = torch.as_tensor(np.asarray(obs), dtype=torch.float32)
-        if self.loc is not None:
-            x = ((x - self.loc[: x.shape[1]]) / self.scale[: x.shape[1]]).clamp(
-                -self.clip, self.clip
-            )
-        td = TensorDict({OBS: x}, batch_size=x.shape[:1])
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            action = self.actor(td)[GROUP, "action"]
-        return action.clamp(-1.0, 1.0).numpy()
-
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        if self._count % self.decision_period == 0 or self._held is None:
-            self._held = self.decide(obs)
-        self._count += 1
-        return self._held.copy()
+    check_policy_kwargs(ALGO, {"net_arch": list(args.net_arch)})
 
 
 def obs_stats(env: TransformedEnv, args: Args) -> tuple[torch.Tensor | None, torch.Tensor | None]:
@@ -219,15 +186,9 @@ def obs_stats(env: TransformedEnv, args: Args) -> tuple[torch.Tensor | None, tor
 
 
 def load_policy(run_dir: str | Path) -> TorchRLPolicy:
-    """The deterministic policy saved in ``<run_dir>/model.pt``."""
-    saved = torch.load(Path(run_dir) / "model.pt", weights_only=False)
-    fields = saved["args"]
-    args = Args(**{**fields, "env": EnvOptions(**fields["env"]), "net_arch": fields["net_arch"]})
-    actor = make_actor(saved["obs_dim"], args)
-    actor.load_state_dict(saved["actor"])
-    return TorchRLPolicy(
-        actor, saved["obs_loc"], saved["obs_scale"], args.env.action_repeat, args.obs_clip
-    )
+    """The deterministic policy saved in ``run_dir``
+    (:func:`baselines.rl.torchrl_agent.load_torchrl_agent`)."""
+    return load_torchrl_agent(run_dir)
 
 
 # -- training --------------------------------------------------------------------------------------
@@ -247,6 +208,7 @@ def make_env(args: Args) -> TransformedEnv:
 
 
 def train(args: Args) -> dict[str, Any]:
+    check_args(args)
     random.seed(args.seed)
     np.random.seed(args.seed)  # noqa: NPY002 (the global generator, CleanRL-style)
     torch.manual_seed(args.seed)
@@ -270,7 +232,8 @@ def train(args: Args) -> dict[str, Any]:
     env = make_env(args)
     n_agents = env.full_action_spec[GROUP, "action"].shape[0]
     obs_dim = env.observation_spec[OBS].shape[-1]
-    actor, critic = make_actor(obs_dim, args), make_critic(obs_dim, args)
+    actor = make_actor(obs_dim, args.net_arch, args.init_std)
+    critic = make_critic(obs_dim, args.net_arch)
     with torch.no_grad():  # initialise lazy shapes
         critic(actor(env.reset()))
     total_frames = max(args.frames_per_batch, args.total_timesteps // n_agents)
@@ -370,18 +333,22 @@ def train(args: Args) -> dict[str, Any]:
     csv_file.close()
     collector.shutdown()
     loc, scale = obs_stats(env, args)
-    torch.save(
-        {
-            "args": dataclasses.asdict(args),
-            "obs_dim": obs_dim,
-            "actor": actor.state_dict(),
-            "critic": critic.state_dict(),
-            "obs_loc": loc,
-            "obs_scale": scale,
-        },
-        run_dir / "model.pt",
-    )
     final = {k: rows[-1][f"eval_{k}"] for k in EVAL_FIELDS}
+    card = AgentCard(
+        algo=ALGO,
+        env=args.env.to_dict(),
+        policy_kwargs={"net_arch": list(args.net_arch), "activation_fn": "Tanh"},
+        normalize_observations=args.norm_obs,
+        clip_obs=args.obs_clip,
+        seed=args.seed,
+        total_timesteps=args.total_timesteps,
+        agent_steps=rows[-1]["agent_steps"],
+        hyperparameters=record["args"],
+        command=record["command"],
+        wall_time_s=time.perf_counter() - start,
+        extra={"final_eval": final, "framework": "torchrl", "torchrl_algo": "ippo"},
+    )
+    save_torchrl_agent(run_dir, actor, card, loc, scale)
     record.update(
         wall_time_s=time.perf_counter() - start,
         agent_steps=rows[-1]["agent_steps"],
@@ -398,4 +365,4 @@ def main(args: Args) -> dict[str, Any]:
 
 if __name__ == "__main__":
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    main(tyro.cli(Args))
+    cli.run(main, Args)

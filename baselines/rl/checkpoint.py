@@ -25,6 +25,7 @@ import io
 import json
 import math
 import random
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -362,12 +363,77 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def _monitor(model: Any) -> Any:
+    from stable_baselines3.common.vec_env import VecMonitor, unwrap_vec_wrapper
+
+    return unwrap_vec_wrapper(model.env, VecMonitor)
+
+
+def _rollout_arrays(model: Any) -> dict[str, np.ndarray]:
+    """Where the next rollout starts: the last observations and episode starts of the model,
+    and the episode sums of its ``VecMonitor``."""
+    arrays = {
+        "last_obs": np.asarray(model._last_obs),
+        "last_episode_starts": np.asarray(model._last_episode_starts),
+    }
+    if getattr(model, "_last_original_obs", None) is not None:
+        arrays["last_original_obs"] = np.asarray(model._last_original_obs)
+    monitor = _monitor(model)
+    if monitor is not None:
+        arrays["monitor.returns"] = monitor.episode_returns
+        arrays["monitor.lengths"] = monitor.episode_lengths
+    return arrays
+
+
+def _rollout_template(model: Any) -> dict[str, np.ndarray]:
+    """Arrays of the dtypes and shapes :func:`_rollout_arrays` gives for ``model``'s env."""
+    n, shape = model.env.num_envs, model.env.observation_space.shape
+    arrays = {
+        "last_obs": np.zeros((n, *shape), np.float32),
+        "last_episode_starts": np.zeros(n, bool),
+    }
+    if model._vec_normalize_env is not None:  # SB3 keeps the observations before normalization
+        arrays["last_original_obs"] = np.zeros((n, *shape), np.float32)
+    monitor = _monitor(model)
+    if monitor is not None:
+        arrays["monitor.returns"] = np.zeros(n, monitor.episode_returns.dtype)
+        arrays["monitor.lengths"] = np.zeros(n, monitor.episode_lengths.dtype)
+    return arrays
+
+
+def _lstm_tensors(model: Any) -> dict[str, torch.Tensor]:
+    states = getattr(model, "_last_lstm_states", None)
+    if states is None:
+        return {}
+    return {
+        f"lstm.{net}.{k}": tensor.detach().cpu().contiguous()
+        for net in ("pi", "vf")
+        for k, tensor in zip("hc", getattr(states, net))
+    }
+
+
+def _env_arrays(states: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    return {
+        f"env.{k}.{name}": np.array(array, order="C")  # (ascontiguousarray makes 0-d 1-d)
+        for k, state in enumerate(states)
+        for name, array in state["arrays"].items()
+    }
+
+
 def save_training_state(
-    run_dir: str | Path, model: Any, vecnorm: Any, env_rngs: Any, extra: dict | None = None
+    run_dir: str | Path,
+    model: Any,
+    vecnorm: Any,
+    vec_env: Any,
+    extra: dict | None = None,
 ) -> str:
-    """Everything ``--resume-from`` needs beyond the agent itself, in ``run_dir/resume/``: the
-    data files first, each atomically, then the index ``state.json`` with their SHA-256.
-    Returns the SHA-256 of the index (the card records it: the card is written last)."""
+    """Everything ``--resume-from`` needs beyond the agent itself, in ``run_dir/resume/``, at a
+    rollout boundary: the model's tensors and optimizers, every generator, the normalization
+    statistics, where the next rollout starts (the last observations, the episodes of every
+    platoon of ``vec_env``, a [`PlatoonVecEnv`][baselines.rl.sb3_adapter.PlatoonVecEnv]) and
+    the replay buffer. The data files go first, each atomically, then the index
+    ``state.json`` with their SHA-256. Returns the SHA-256 of the index (the card records it:
+    the card is written last)."""
     out = Path(run_dir) / RESUME_DIR
     out.mkdir(parents=True, exist_ok=True)
     tensors = {f"policy.{k}": v.detach().cpu() for k, v in model.policy.state_dict().items()}
@@ -379,9 +445,15 @@ def save_training_state(
     if getattr(model, "log_ent_coef", None) is not None:
         tensors["log_ent_coef"] = model.log_ent_coef.detach().cpu()
     tensors["torch_rng"] = torch.get_rng_state()
+    tensors.update(_lstm_tensors(model))
     blobs = {"state.safetensors": save_torch({k: v.contiguous() for k, v in tensors.items()})}
     if vecnorm is not None:
         blobs["normalization.safetensors"] = save_numpy(_normalization_arrays(vecnorm))
+    if model._last_obs is not None:
+        blobs["rollout.safetensors"] = save_numpy(_rollout_arrays(model))
+    env_states = vec_env.state_dicts()
+    if env_states is not None:
+        blobs["env.safetensors"] = save_numpy(_env_arrays(env_states))
     buffer = getattr(model, "replay_buffer", None)
     if buffer is not None:
         stream = io.BytesIO()
@@ -390,13 +462,20 @@ def save_training_state(
     for name, data in blobs.items():
         plain["files"][name] = write_atomic(out / name, data)
     np_state = np.random.get_state()  # noqa: NPY002 (the global generator SB3 uses)
+    monitor = _monitor(model)
     plain.update(
         num_timesteps=int(model.num_timesteps),
         n_updates=int(getattr(model, "_n_updates", 0)),
         episode_num=int(getattr(model, "_episode_num", 0)),
         python_rng=_jsonable(random.getstate()),
         numpy_rng=[np_state[0], np_state[1].tolist(), *np_state[2:]],
-        env_rngs=env_rngs,
+        action_space_rng=model.action_space.np_random.bit_generator.state,
+        env_rngs=vec_env.rng_states(),
+        env_meta=None if env_states is None else [state["meta"] for state in env_states],
+        monitor_episodes=None if monitor is None else int(monitor.episode_count),
+        ep_info_buffer=[
+            {k: float(v) for k, v in info.items()} for info in (model.ep_info_buffer or ())
+        ],
         extra=extra or {},
     )
     return write_atomic(out / RESUME_INDEX, (json.dumps(plain) + "\n").encode())
@@ -459,21 +538,79 @@ def read_resume_index(run_dir: str | Path, expected_sha256: str | None) -> dict[
     files = plain.get("files")
     if not isinstance(files, dict) or not all(is_sha256(v) for v in files.values()):
         raise ValueError(f"{path}: files must map file names to SHA-256")
-    allowed = {"state.safetensors", "normalization.safetensors", "replay.npz"}
+    allowed = {
+        "state.safetensors",
+        "normalization.safetensors",
+        "rollout.safetensors",
+        "env.safetensors",
+        "replay.npz",
+    }
     if "state.safetensors" not in files or not set(files) <= allowed:
         raise ValueError(f"{path}: files must be state.safetensors and some of {sorted(allowed)}")
     return plain
 
 
+def _generator_state(value: Any, what: str) -> dict:
+    """``value`` if it is the state of a numpy PCG64 generator (checked by setting it)."""
+    try:
+        np.random.Generator(np.random.PCG64()).bit_generator.state = value
+    except (TypeError, ValueError, KeyError) as err:
+        raise ValueError(f"resume state: {what} is not a PCG64 state ({err})") from None
+    return value
+
+
+def _ep_infos(value: Any) -> list[dict[str, float]]:
+    if not isinstance(value, list) or not all(
+        isinstance(info, dict)
+        and set(info) == {"r", "l", "t"}
+        and all(isinstance(v, float) and math.isfinite(v) for v in info.values())
+        for info in value
+    ):
+        raise ValueError("resume state: ep_info_buffer must be a list of {r, l, t} numbers")
+    return value
+
+
+def _env_states(
+    blob: bytes | None, meta: Any, vec_env: Any, source: str
+) -> list[dict[str, Any]] | None:
+    """The env states of a resume state (``None`` if it has none), their array names those of
+    ``vec_env``'s envs (the env checks the rest when it loads them)."""
+    fresh = vec_env.state_dicts()
+    if blob is None or fresh is None:
+        if (blob is None) != (meta is None) or (blob is not None and fresh is None):
+            raise ValueError(f"{source}: the env state and the env do not go together")
+        return None
+    if not isinstance(meta, list) or len(meta) != len(fresh):
+        raise ValueError(f"resume state: env_meta must be a list of {len(fresh)} env states")
+    arrays = load_numpy(blob)
+    expected = {f"env.{k}.{name}" for k, state in enumerate(fresh) for name in state["arrays"]}
+    if set(arrays) != expected:
+        raise ValueError(f"{source} holds other env arrays than the env's")
+    return [
+        {
+            "arrays": {name: arrays[f"env.{k}.{name}"] for name in fresh[k]["arrays"]},
+            "meta": meta[k],
+        }
+        for k in range(len(fresh))
+    ]
+
+
 def load_training_state(
-    run_dir: str | Path, model: Any, vecnorm: Any, expected_sha256: str | None = None
+    run_dir: str | Path,
+    model: Any,
+    vecnorm: Any,
+    vec_env: Any,
+    expected_sha256: str | None = None,
 ) -> dict[str, Any]:
     """Put the training state of ``run_dir/resume/`` into a freshly built ``model`` (and its
-    ``VecNormalize``); return the plain part (step counters, env generator states, ``extra``).
+    ``VecNormalize`` and [`PlatoonVecEnv`][baselines.rl.sb3_adapter.PlatoonVecEnv]); return
+    the index (step counters, ``extra``).
 
     Every file is read once and checked against the index's SHA-256 (the index against
-    ``expected_sha256``, which the card records), and every tensor and array against the shape
-    of the fresh model's; nothing is put into the model before all of it is checked."""
+    ``expected_sha256``, which the card records), and every tensor and array against the
+    shape of the fresh model's; nothing is put into the model before all of it is checked.
+    With the episodes of the env and the last observations, ``model.learn`` continues where
+    the saved run stood, without a reset."""
     root = Path(run_dir) / RESUME_DIR
     plain = read_resume_index(run_dir, expected_sha256)
     blobs = {
@@ -485,6 +622,8 @@ def load_training_state(
     expected["torch_rng"] = TensorSpec("U8", tuple(torch.get_rng_state().shape))
     if getattr(model, "log_ent_coef", None) is not None:
         expected["log_ent_coef"] = TensorSpec.of(model.log_ent_coef.detach())
+    if "rollout.safetensors" in blobs:
+        expected.update(spec_dict(_lstm_tensors(model)))
     optimizers = _optimizers(model)
     saved = plain.get("optimizers")
     if not isinstance(saved, dict) or sorted(saved) != sorted(optimizers):
@@ -501,6 +640,7 @@ def load_training_state(
                 entry[key] = tensors[f"optim.{name}.{index}.{key}"]
     python_rng = _python_rng(plain.get("python_rng"))
     numpy_rng = _numpy_rng(plain.get("numpy_rng"))
+    action_rng = _generator_state(plain.get("action_space_rng"), "action_space_rng")
     counters = {key: _count(plain, key) for key in ("num_timesteps", "n_updates", "episode_num")}
     arrays = None
     if vecnorm is not None:
@@ -514,6 +654,25 @@ def load_training_state(
         for prefix in ("obs_rms", "ret_rms"):
             check_positive(f"{prefix}.var", torch.from_numpy(arrays[f"{prefix}.var"]), source)
             check_positive(f"{prefix}.count", torch.from_numpy(arrays[f"{prefix}.count"]), source)
+    rollout = ep_infos = None
+    if "rollout.safetensors" in blobs:
+        rollout = _checked_arrays(
+            load_numpy(blobs["rollout.safetensors"]),
+            _rollout_template(model),
+            str(root / "rollout.safetensors"),
+        )
+        ep_infos = _ep_infos(plain.get("ep_info_buffer"))
+    monitor = _monitor(model)
+    episodes = plain.get("monitor_episodes")
+    if rollout is not None and monitor is not None:
+        _count(plain, "monitor_episodes")
+    env_states = _env_states(
+        blobs.get("env.safetensors"), plain.get("env_meta"), vec_env, str(root / "env.safetensors")
+    )
+    if env_states is None:
+        env_rngs = plain.get("env_rngs")
+        if not isinstance(env_rngs, list) or len(env_rngs) != vec_env.num_platoons:
+            raise ValueError(f"resume state: env_rngs must be a list of {vec_env.num_platoons}")
     buffer = getattr(model, "replay_buffer", None)
     replay = None
     if buffer is not None and "replay.npz" in blobs:
@@ -524,8 +683,14 @@ def load_training_state(
         pos, full = (int(x) for x in replay["position"])
         if not (0 <= pos < buffer.buffer_size and full in (0, 1)):
             raise ValueError(f"{root / 'replay.npz'}: position {pos, full} is out of range")
+    if not isinstance(plain.get("extra", {}), dict):
+        raise ValueError("resume state: extra must be a dict")
 
-    # Everything is checked: put it into the model.
+    # Everything is checked: put it into the model (the env checks its own state as it loads).
+    if env_states is not None:
+        vec_env.load_state_dicts(env_states)
+    else:  # a run of the first release, or a residual env: the episodes start afresh
+        vec_env.set_rng_states(plain["env_rngs"])
     model.policy.load_state_dict(
         {k.removeprefix("policy."): v for k, v in tensors.items() if k.startswith("policy.")},
         strict=True,
@@ -542,6 +707,23 @@ def load_training_state(
             rms.var = arrays[f"{prefix}.var"]
             rms.count = float(arrays[f"{prefix}.count"][0])
         vecnorm.returns = arrays["returns"]
+    if rollout is not None and env_states is not None:  # else the env is reset: no last obs
+        model._last_obs = rollout["last_obs"]
+        model._last_episode_starts = rollout["last_episode_starts"]
+        if "last_original_obs" in rollout:
+            model._last_original_obs = rollout["last_original_obs"]
+        if getattr(model, "_last_lstm_states", None) is not None:
+            states = model._last_lstm_states
+            for net in ("pi", "vf"):
+                for tensor, k in zip(getattr(states, net), "hc"):
+                    tensor.copy_(tensors[f"lstm.{net}.{k}"])
+        if monitor is not None:
+            monitor.episode_returns = rollout["monitor.returns"]
+            monitor.episode_lengths = rollout["monitor.lengths"]
+            monitor.episode_count = episodes
+        model.ep_info_buffer = deque(ep_infos, maxlen=model._stats_window_size)
+        model.ep_success_buffer = deque(maxlen=model._stats_window_size)  # the env has none
+    model.action_space.np_random.bit_generator.state = action_rng
     model.num_timesteps = counters["num_timesteps"]
     if hasattr(model, "_n_updates"):
         model._n_updates = counters["n_updates"]
@@ -555,8 +737,6 @@ def load_training_state(
         buffer.timeouts[...] = replay["timeouts"]
         buffer.pos, full = (int(x) for x in replay["position"])
         buffer.full = bool(full)
-    if not isinstance(plain.get("extra", {}), dict):
-        raise ValueError("resume state: extra must be a dict")
     return plain
 
 

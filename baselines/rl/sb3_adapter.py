@@ -108,6 +108,15 @@ class _BatchedBackend:
     def set_rng_states(self, states: list) -> None:
         self.env.set_rng_states(states)
 
+    def state_dicts(self) -> list[dict[str, Any]] | None:
+        if not isinstance(self.env, PlatoonVectorEnv):  # a residual env's base keeps state
+            return None
+        return [self.env.state_dict()]
+
+    def load_state_dicts(self, states: list[dict[str, Any]]) -> None:
+        (state,) = states
+        self.env.load_state_dict(state)
+
     def close(self) -> None:
         self.env.close()
 
@@ -171,6 +180,16 @@ class _MixtureBackend:
     def set_rng_states(self, states: list) -> None:
         for p, part in zip(self.parts, self._split(states)):
             p.set_rng_states(list(part))
+
+    def state_dicts(self) -> list[dict[str, Any]] | None:
+        states = [p.state_dicts() for p in self.parts]
+        return None if any(s is None for s in states) else [s for (s,) in states]
+
+    def load_state_dicts(self, states: list[dict[str, Any]]) -> None:
+        if len(states) != len(self.parts):
+            raise ValueError(f"got {len(states)} env states for {len(self.parts)} envs")
+        for part, state in zip(self.parts, states):
+            part.load_state_dicts([state])
 
     def close(self) -> None:
         for p in self.parts:
@@ -315,6 +334,18 @@ class PlatoonVecEnv(VecEnv):
         """Continue the platoons' generators from :meth:`rng_states` at the next reset (no
         reseeding: the seeds given by :meth:`seed` are dropped)."""
         self.backend.set_rng_states(states)
+        self._seeds = [None] * self.num_envs
+
+    def state_dicts(self) -> list[dict[str, Any]] | None:
+        """The episodes of every batched env (one per part of a mixture) as
+        :meth:`PlatoonVectorEnv.state_dict` gives them, or ``None`` when an env cannot save
+        them (a residual env: its base controller's adaptive state is not part of it)."""
+        return self.backend.state_dicts()
+
+    def load_state_dicts(self, states: list[dict[str, Any]]) -> None:
+        """Continue the episodes of :meth:`state_dicts` (an env made with the same settings);
+        no reset is pending any more."""
+        self.backend.load_state_dicts(states)
         self._seeds = [None] * self.num_envs
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
