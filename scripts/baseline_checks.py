@@ -38,14 +38,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cli
 import numpy as np
-import tyro
 
 from baselines import make_policy
 from baselines.continuous import ContinuousMRAC
 from baselines.mrac import MRACConfig, MRACPolicy, ideal_gains
 from platoon_env import platoon_v0
-from platoon_env.config import EnvConfig
+from platoon_env.config import EnvConfig, integer, real
 from platoon_env.graph import CommunicationGraph
 from platoon_env.metrics import final_error, iae
 from platoon_env.parameters import PlantParameters
@@ -311,10 +311,29 @@ def check_timing(args: Args) -> dict[str, Any]:
     return out
 
 
-def main(args: Args) -> dict[str, Any]:
+def check_args(args: Args) -> None:
+    """``ValueError``/``TypeError`` naming the flag of a setting out of range."""
     unknown = sorted(set(args.checks) - set(CHECKS))
     if unknown:
         raise ValueError(f"unknown checks {unknown}; choose from {list(CHECKS)}")
+    integer("--seeds", args.seeds, 1, 10**6)
+    integer("--timing-steps", args.timing_steps, 1, 10**8)
+    for name in ("horizon", "consistency_horizon", "ideal_horizon"):
+        real(f"--{name.replace('_', '-')}", getattr(args, name), 0.0, 1e7, low_open=True)
+    real("--sync-tol", args.sync_tol, 0.0, 1e6, low_open=True)
+    for name, values in (
+        ("gammas", args.gammas),
+        ("periods", args.periods),
+        ("consistency_periods", args.consistency_periods),
+    ):
+        if not values:
+            raise ValueError(f"--{name.replace('_', '-')} needs at least one value")
+        for k, value in enumerate(values):
+            real(f"--{name.replace('_', '-')}[{k}]", value, 0.0, 1e6, low_open=True)
+
+
+def main(args: Args) -> dict[str, Any]:
+    check_args(args)
     funcs = {
         "paper": check_paper,
         "random": check_random,
@@ -338,4 +357,4 @@ def main(args: Args) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    cli.run(main, Args)

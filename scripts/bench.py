@@ -62,11 +62,12 @@ from typing import Any
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # before numpy (and torch) are imported
 
+import cli  # noqa: E402
 import numpy as np  # noqa: E402
-import tyro  # noqa: E402
 
 from platoon_env import platoon_v0  # noqa: E402
-from platoon_env.scenarios import make_scenario  # noqa: E402
+from platoon_env.config import integer, real  # noqa: E402
+from platoon_env.scenarios import MAX_FOLLOWERS, make_scenario  # noqa: E402
 from platoon_env.vector_env import PlatoonVectorEnv  # noqa: E402
 
 CLOCK = time.perf_counter  # set by Args (--clock)
@@ -132,6 +133,44 @@ class Args:
     json: str | None = None
     """Also write every result to this JSON file."""
 
+    def check(self) -> None:
+        """``ValueError``/``TypeError`` naming the flag of a size or duration out of range."""
+        real("--duration", self.duration, 0.0, 3600.0, low_open=True)
+        real("--warmup-seconds", self.warmup_seconds, 0.0, 3600.0)
+        for name in ("repeats", "parallel_repeats"):
+            integer(f"--{name.replace('_', '-')}", getattr(self, name), 1, 1000)
+        for name in (
+            "parallel_steps",
+            "closed_loop_steps",
+            "realism_steps",
+            "realism_parallel_steps",
+            "horizon_steps",
+            "size_steps",
+        ):
+            integer(f"--{name.replace('_', '-')}", getattr(self, name), 1, 10**8)
+        integer("--warmup-steps", self.warmup_steps, 0, 10**8)
+        for name in ("horizon_batch", "size_batch", "size_agents"):
+            integer(f"--{name.replace('_', '-')}", getattr(self, name), 1, 1 << 20)
+        for name in (
+            "batch_sizes",
+            "closed_loop_batch_sizes",
+            "mrac_batch_sizes",
+            "realism_batch_sizes",
+            "vmas_envs",
+            "memory_batch_sizes",
+        ):
+            for k, size in enumerate(getattr(self, name)):
+                integer(f"--{name.replace('_', '-')}[{k}]", size, 1, 1 << 20)
+        for k, size in enumerate(self.sizes):
+            integer(f"--sizes[{k}]", size, 1, MAX_FOLLOWERS)
+        integer("--seed", self.seed, 0, 2**63 - 1)
+        for name in ("scenarios", "dtypes"):
+            if not getattr(self, name):
+                raise ValueError(f"--{name} needs at least one value")
+        for dtype in self.dtypes:
+            if dtype not in ("float64", "float32"):
+                raise ValueError(f"--dtypes are float64 or float32, got {dtype!r}")
+
     def __post_init__(self) -> None:
         if self.clock not in ("wall", "cpu"):
             raise ValueError(f"clock must be 'wall' or 'cpu', got {self.clock!r}")
@@ -140,6 +179,7 @@ class Args:
         unknown = sorted(set(self.parts) - set(PARTS))
         if unknown:
             raise ValueError(f"unknown part(s) {unknown}; choose from {list(PARTS)}")
+        self.check()
         if self.quick:
             self.duration = min(self.duration, 0.15)
             self.repeats = 1
@@ -693,4 +733,4 @@ def main(args: Args) -> Report:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    cli.run(main, Args)

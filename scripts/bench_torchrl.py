@@ -25,24 +25,31 @@ timed runs; the overhead is ``torchrl - bare`` per step. Needs torchrl (see
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
 import statistics
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # before numpy and torch are imported
 
+import cli  # noqa: E402
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
 
-from baselines.rl.torchrl_env import GROUP, make_torchrl_env  # noqa: E402
+try:
+    import torch
+
+    from baselines.rl.torchrl_env import GROUP, make_torchrl_env
+except ModuleNotFoundError as _err:
+    cli.missing_dependency(_err)
 from platoon_env import platoon_v0  # noqa: E402
+from platoon_env.config import integer  # noqa: E402
+from platoon_env.scenarios import make_scenario  # noqa: E402
 
 N_ACTIONS = 64
 
@@ -169,14 +176,27 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scenario", default="paper")
-    parser.add_argument("--steps", type=int, default=2000, help="steps per timed run")
-    parser.add_argument("--repeats", type=int, default=5, help="timed runs per loop")
-    parser.add_argument("--action-repeat", type=int, default=1, help="control periods per step")
-    parser.add_argument("--json", type=Path, default=None, help="also write the results here")
-    args = parser.parse_args(argv)
+@dataclass
+class Args:
+    """Overhead of the TorchRL env over the bare ParallelEnv."""
+
+    scenario: str = "paper"
+    """the scenario"""
+    steps: int = 2000
+    """steps per timed run"""
+    repeats: int = 5
+    """timed runs per loop"""
+    action_repeat: int = 1
+    """control periods per step"""
+    json: Path | None = None
+    """also write the results here"""
+
+
+def run(args: Args) -> dict[str, Any]:
+    integer("--steps", args.steps, 1, 10**8)
+    integer("--repeats", args.repeats, 1, 1000)
+    integer("--action-repeat", args.action_repeat, 1, 100_000)
+    make_scenario(args.scenario)  # a known name
     result = measure_overhead(
         scenario=args.scenario,
         steps=args.steps,
@@ -201,6 +221,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """The command line (``argv``: the flags, default ``sys.argv[1:]``)."""
+    return cli.run(run, Args, argv)
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cli
 import numpy as np
 import tyro
 
@@ -129,6 +130,8 @@ def plot(curves: list[dict[str, np.ndarray]], labels: list[str], reference: floa
 
 
 def main(args: Args) -> None:
+    if not args.curves:
+        raise ValueError("give at least one curve.csv")
     labels = list(args.labels) or [Path(c).parent.name or Path(c).stem for c in args.curves]
     if len(labels) != len(args.curves):
         raise ValueError("--labels needs one label per curve")
@@ -147,4 +150,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    cli.run(main, Args)

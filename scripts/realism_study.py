@@ -64,8 +64,10 @@ import cli
 import numpy as np
 
 from platoon_env import platoon_v0
+from platoon_env.config import integer, real
 from platoon_env.metrics import final_error
 from platoon_env.recording import Trajectory, record_batch
+from platoon_env.scenarios import MAX_DELAY, MAX_LAG, MAX_NOISE
 from platoon_env.scoring import episode_metrics
 
 EFFECTS = {"delay": "comm_delay", "noise": "measurement_noise", "lag": "actuator_lag"}
@@ -194,14 +196,18 @@ def episode_rows(
 
 def run_study(args: Args) -> tuple[list[dict[str, Any]], float]:
     """Every episode of every (effect, level, controller, scenario): rows of ``runs.csv``."""
-    if args.n_seeds < 1:
-        raise ValueError(f"n_seeds must be >= 1, got {args.n_seeds}")
+    integer("--n-seeds", args.n_seeds, 1, 10**6)
     if not args.controllers:
-        raise ValueError("controllers: give at least one controller")
-    if args.sync_tol <= 0 or args.loose_tol <= 0:
-        raise ValueError(
-            f"sync_tol and loose_tol must be > 0, got {args.sync_tol}, {args.loose_tol}"
-        )
+        raise ValueError("--controllers: give at least one controller")
+    real("--horizon", args.horizon, 0.0, 1e7, low_open=True)
+    real("--sync-tol", args.sync_tol, 0.0, 1e6, low_open=True)
+    real("--loose-tol", args.loose_tol, 0.0, 1e6, low_open=True)
+    for k, delay in enumerate(args.delays):
+        integer(f"--delays[{k}]", delay, 0, MAX_DELAY)
+    for k, noise in enumerate(args.noises):
+        real(f"--noises[{k}]", noise, 0.0, MAX_NOISE)
+    for k, lag in enumerate(args.lags):
+        real(f"--lags[{k}]", lag, 0.0, MAX_LAG, low_open=True)
     bound = platoon_v0.parallel_env(scenario="paper").config.divergence_bound
     rows: list[dict[str, Any]] = []
     start = time.perf_counter()

@@ -35,13 +35,14 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
+import cli
 import matplotlib.pyplot as plt
 import numpy as np
-import tyro
 
 from baselines.continuous import ContinuousMRAC, ContinuousSolution
 from baselines.mrac import PAPER_GAINS, MRACConfig
 from platoon_env import metrics
+from platoon_env.config import integer, real
 
 
 @dataclass
@@ -174,7 +175,27 @@ def synchronizing_run(
     }
 
 
+METHODS = ("LSODA", "BDF", "Radau", "RK45", "RK23", "DOP853")
+"""The ``solve_ivp`` methods."""
+
+
+def check_args(args: Args) -> None:
+    """``ValueError``/``TypeError`` naming the flag of a setting out of range (a NaN tolerance
+    included: the solver would never finish)."""
+    real("--horizon", args.horizon, 0.0, 1e5, low_open=True)
+    integer("--seed", args.seed, 0, 2**32 - 1)
+    if args.method not in METHODS:
+        raise ValueError(f"--method must be one of {list(METHODS)}, got {args.method!r}")
+    real("--rtol", args.rtol, 1e-14, 1.0)
+    real("--atol", args.atol, 1e-300, 1e3)
+    real("--window", args.window, 0.0, args.horizon, low_open=True)
+    real("--sync-tol", args.sync_tol, 0.0, 1e6, low_open=True)
+    real("--blowup-input", args.blowup_input, 0.0, 1e300, low_open=True)
+    real("--blowup-horizon", args.blowup_horizon, 0.0, 1e5, low_open=True)
+
+
 def run(args: Args) -> dict:
+    check_args(args)
     if not args.horizon > args.window:
         raise ValueError(f"--horizon ({args.horizon}) must exceed --window ({args.window})")
     out = args.output_dir
@@ -271,4 +292,4 @@ def run(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    run(tyro.cli(Args))
+    cli.run(run, Args)

@@ -30,6 +30,8 @@ from pathlib import Path
 
 import cli
 
+from platoon_env.config import integer
+
 ROOT = Path(__file__).resolve().parents[1]
 
 COMMON = [
@@ -112,8 +114,8 @@ def main(args: Args) -> int:
         write_manifest(names)
         print(f"wrote {AGENTS_DIR / 'manifest.json'}: {len(names)} agents")
         return 0
-    if args.runs < 1 or args.jobs < 1:
-        raise ValueError(f"runs and jobs must be >= 1, got runs={args.runs}, jobs={args.jobs}")
+    integer("--runs", args.runs, 1, 1000)
+    integer("--jobs", args.jobs, 1, 256)
     todo = commands(args)
     if args.dry_run:
         for _, command in todo:

@@ -47,7 +47,7 @@ import cli
 import numpy as np
 
 try:
-    from baselines.rl.cards import require_trust
+    from baselines.rl.cards import check_layers, require_trust
     from baselines.rl.env_options import EnvOptions
     from baselines.rl.rllib_env import (
         ENV_NAME,
@@ -59,6 +59,8 @@ try:
     from baselines.rl.rllib_policy import METADATA_FILE, resolve_checkpoint
 except ModuleNotFoundError as _err:
     cli.missing_dependency(_err)
+from platoon_env.config import integer, real
+from platoon_env.suite import check_training_seed
 
 
 @dataclass
@@ -208,35 +210,41 @@ def ppo_config(args: Args, num_env_runners: int | None = None):
 
 
 def check_args(args: Args) -> None:
-    """Range checks (``ValueError`` naming the flag) before Ray starts."""
-    positive = {
-        "total_timesteps": args.total_timesteps,
-        "train_batch_size": args.train_batch_size,
-        "minibatch_size": args.minibatch_size,
-        "n_epochs": args.n_epochs,
-        "torch_threads": args.torch_threads,
-        "num_envs_per_env_runner": args.num_envs_per_env_runner,
-        "bench_steps": args.bench_steps,
-    }
-    for name, value in positive.items():
-        if value < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
-    if args.num_env_runners < 0:
-        raise ValueError(f"--num-env-runners must be >= 0, got {args.num_env_runners}")
-    if args.num_iterations is not None and args.num_iterations < 1:
-        raise ValueError(f"--num-iterations must be >= 1, got {args.num_iterations}")
-    if args.checkpoint_every < 0:
-        raise ValueError(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
-    if not (math.isfinite(args.reward_scale) and args.reward_scale > 0):
-        raise ValueError(f"--reward-scale must be > 0, got {args.reward_scale}")
-    if args.eval_every < 0 or args.eval_horizon <= 0:
-        raise ValueError("--eval-every must be >= 0 and --eval-horizon > 0")
+    """Type and range checks (``ValueError``/``TypeError`` naming the flag) before Ray starts."""
+    for name, value, low in (
+        ("total_timesteps", args.total_timesteps, 1),
+        ("train_batch_size", args.train_batch_size, 1),
+        ("minibatch_size", args.minibatch_size, 1),
+        ("n_epochs", args.n_epochs, 1),
+        ("torch_threads", args.torch_threads, 1),
+        ("num_envs_per_env_runner", args.num_envs_per_env_runner, 1),
+        ("bench_steps", args.bench_steps, 1),
+        ("num_env_runners", args.num_env_runners, 0),
+        ("checkpoint_every", args.checkpoint_every, 0),
+        ("eval_every", args.eval_every, 0),
+    ):
+        integer(f"--{name.replace('_', '-')}", value, low, 10**12)
+    if args.num_iterations is not None:
+        integer("--num-iterations", args.num_iterations, 1, 10**9)
+    if args.num_cpus is not None:
+        integer("--num-cpus", args.num_cpus, 1, 1 << 16)
+    check_training_seed(args.seed)
+    real("--reward-scale", args.reward_scale, 0.0, 1e12, low_open=True)
+    real("--eval-horizon", args.eval_horizon, 0.0, 1e7, low_open=True)
+    real("--learning-rate", args.learning_rate, 0.0, 1.0, low_open=True)
+    real("--gamma", args.gamma, 0.0, 1.0, low_open=True)
+    real("--gae-lambda", args.gae_lambda, 0.0, 1.0)
+    real("--clip-range", args.clip_range, 0.0, 10.0, low_open=True)
+    real("--vf-clip-param", args.vf_clip_param, 0.0, 1e12, low_open=True)
+    real("--ent-coef", args.ent_coef, 0.0, 1e3)
+    real("--max-grad-norm", args.max_grad_norm, 0.0, 1e6, low_open=True)
     if args.address is not None and args.num_cpus is not None:
         raise ValueError("--num-cpus sizes a local Ray instance; drop it with --address")
-    if not args.net_arch or min(args.net_arch) < 1:
-        raise ValueError(f"--net-arch must be positive integers, got {args.net_arch}")
-    if any(n < 0 for n in args.bench_runners):
-        raise ValueError(f"--bench-runners must be >= 0, got {args.bench_runners}")
+    if not args.net_arch:
+        raise ValueError("--net-arch needs at least one layer")
+    check_layers("--net-arch", list(args.net_arch))
+    for k, runners in enumerate(args.bench_runners):
+        integer(f"--bench-runners[{k}]", runners, 0, 1024)
     PlatoonMultiAgentEnv(args.env).close()  # the env options are valid
     if args.resume_from is not None:
         require_trust(

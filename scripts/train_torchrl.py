@@ -62,7 +62,7 @@ try:
     )
     from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
-    from baselines.rl.cards import AgentCard
+    from baselines.rl.cards import AgentCard, check_layers
     from baselines.rl.curves import EVAL_FIELDS, evaluate_episode
     from baselines.rl.torchrl_agent import (
         ALGO,
@@ -172,9 +172,7 @@ def check_args(args: Args) -> None:
     real("--obs-clip", args.obs_clip, 0.0, 1e6, low_open=True)
     real("--reward-scale", args.reward_scale, 0.0, 1e12, low_open=True)
     real("--eval-horizon", args.eval_horizon, 0.0, 1e7, low_open=True)
-    from baselines.rl.cards import check_policy_kwargs
-
-    check_policy_kwargs(ALGO, {"net_arch": list(args.net_arch)})
+    check_layers("--net-arch", list(args.net_arch))
 
 
 def obs_stats(env: TransformedEnv, args: Args) -> tuple[torch.Tensor | None, torch.Tensor | None]:

@@ -152,7 +152,10 @@ def require_trust(what: str, why: str, trust_checkpoint: bool) -> None:
 RESIDUAL_BASES = ("mrac", "mrac-no-nn", "mrac-paper", "nominal", "oracle", "zero")
 
 
-def _layers(name: str, value: Any) -> list[int]:
+def check_layers(name: str, value: Any) -> list[int]:
+    """The hidden layer sizes ``value`` (a list) if there are at most
+    [`MAX_HIDDEN_LAYERS`][baselines.rl.cards.MAX_HIDDEN_LAYERS] of them, each an integer in
+    ``[1, MAX_UNITS]``; else a ``ValueError``/``TypeError`` naming ``name``."""
     if not isinstance(value, list):
         raise TypeError(f"{name} must be a list of layer sizes, got {value!r}")
     if len(value) > MAX_HIDDEN_LAYERS:
@@ -160,21 +163,21 @@ def _layers(name: str, value: Any) -> list[int]:
     return [integer(f"{name}[{k}]", units, 1, MAX_UNITS) for k, units in enumerate(value)]
 
 
-def net_arch_layers(algo: str, net_arch: Any) -> dict[str, list[int]]:
+def net_archcheck_layers(algo: str, net_arch: Any) -> dict[str, list[int]]:
     """The hidden layers of each network of a card's ``net_arch`` (a list for all of them, or
     a dict by network: ``pi``/``vf`` for PPO, ``pi``/``qf`` for SAC and TD3), checked against
     [`MAX_HIDDEN_LAYERS`][baselines.rl.cards.MAX_HIDDEN_LAYERS] and
     [`MAX_UNITS`][baselines.rl.cards.MAX_UNITS]."""
     if algo in TORCHRL_ALGORITHMS:
-        return {"pi": _layers("net_arch", net_arch)}
+        return {"pi": check_layers("net_arch", net_arch)}
     keys = _NET_KEYS[algo]
     if isinstance(net_arch, dict):
         if sorted(net_arch) != sorted(keys):
             raise ValueError(
                 f"a {algo} net_arch dict has the keys {list(keys)}, got {sorted(net_arch)}"
             )
-        return {key: _layers(f"net_arch[{key!r}]", net_arch[key]) for key in keys}
-    layers = _layers("net_arch", net_arch)
+        return {key: check_layers(f"net_arch[{key!r}]", net_arch[key]) for key in keys}
+    layers = check_layers("net_arch", net_arch)
     return dict.fromkeys(keys, layers)
 
 
@@ -192,7 +195,7 @@ def _lstm(n_in: int, hidden: int, layers: int) -> int:
 def parameter_count(algo: str, policy_kwargs: dict[str, Any], obs_dim: int) -> int:
     """The number of parameters of the policy a card describes, from its architecture alone
     (before anything is built; one action)."""
-    nets = net_arch_layers(algo, policy_kwargs.get("net_arch", [64, 64]))
+    nets = net_archcheck_layers(algo, policy_kwargs.get("net_arch", [64, 64]))
     if algo in ("ppo", "recurrent-ppo"):
         features = obs_dim
         count = 1  # log_std (one action)
@@ -230,7 +233,7 @@ def check_policy_kwargs(algo: str, policy_kwargs: Any) -> dict[str, Any]:
         )
     kwargs = dict(policy_kwargs)
     if "net_arch" in kwargs:
-        net_arch_layers(algo, kwargs["net_arch"])
+        net_archcheck_layers(algo, kwargs["net_arch"])
     if "activation_fn" in kwargs:
         name = kwargs["activation_fn"]
         if not isinstance(name, str) or name not in ACTIVATIONS:

@@ -57,14 +57,13 @@ from torch import nn
 from baselines import resolve_policy
 from baselines.rl.cards import (
     CARD_FILE,
-    MAX_HIDDEN_LAYERS,
     MAX_LSTM_LAYERS,
     MAX_LSTM_UNITS,
-    MAX_UNITS,
     README_FILE,
     RESIDUAL_BASES,
     WEIGHTS_FILE,
     AgentCard,
+    check_layers,
     read_agent,
 )
 from baselines.rl.checkpoint import (
@@ -271,12 +270,7 @@ def check_args(args: Args) -> None:
     real("--clip-obs", args.clip_obs, 0.0, 1e6, low_open=True)
     real("--gamma", args.gamma, 0.0, 1.0, low_open=True)
     real("--learning-rate", args.learning_rate, 0.0, 1.0, low_open=True)
-    if not 0 <= len(args.net_arch) <= MAX_HIDDEN_LAYERS:
-        raise ValueError(
-            f"--net-arch has at most {MAX_HIDDEN_LAYERS} layers, got {len(args.net_arch)}"
-        )
-    for k, units in enumerate(args.net_arch):
-        integer(f"--net-arch[{k}]", units, 1, MAX_UNITS)
+    check_layers("--net-arch", list(args.net_arch))
     integer("--n-steps", args.n_steps, 1, 10**7)
     integer("--batch-size", args.batch_size, 2, 10**8)
     integer("--n-epochs", args.n_epochs, 1, 10**4)
