@@ -111,6 +111,8 @@ class SB3Policy(PlatoonPolicy):
             return cls(loaded.policy, loaded.card, loaded.obs_mean, loaded.obs_var, deterministic)
         model_path = path if path.suffix == ".zip" else directory / MODEL_FILE
         if not model_path.is_file():
+            if (directory / CARD_FILE).is_file():
+                AgentCard.load(directory)  # a card not of the safe format: says what is wrong
             raise missing_agent_error(directory)
         return cls(*load_native(directory, model_path, trust_checkpoint), deterministic)
 
