@@ -47,7 +47,9 @@ def install_command(extra: str) -> str:
     return command
 
 
-def missing_extra_message(err: ModuleNotFoundError, what: str | None = None) -> str | None:
+def missing_extra_message(
+    err: ModuleNotFoundError, what: str | None = None, extra: str | None = None
+) -> str | None:
     """The one-line message for a missing optional dependency, or `None` if the missing module
     is not one (a bug, or a dependency every install has).
 
@@ -57,22 +59,27 @@ def missing_extra_message(err: ModuleNotFoundError, what: str | None = None) -> 
         The import error.
     what
         What needed it (e.g. `"policy 'ppo-1'"`), put at the front of the message.
+    extra
+        The extra that installs everything the caller needs (e.g. `"torchrl"` for a script
+        that imports torch first and torchrl next); default: the missing module's own.
     """
     top = (err.name or "").partition(".")[0]
     if top not in EXTRAS:
         return None
     head = f"{what} needs {top}" if what else f"No module named {top!r}"
-    return f"{head} (install with: {install_command(EXTRAS[top])})"
+    return f"{head} (install with: {install_command(extra or EXTRAS[top])})"
 
 
 class MissingExtraError(ModuleNotFoundError):
     """An optional dependency is missing; the message names the install command."""
 
 
-def missing_extra(err: ModuleNotFoundError, what: str | None = None) -> ModuleNotFoundError:
+def missing_extra(
+    err: ModuleNotFoundError, what: str | None = None, extra: str | None = None
+) -> ModuleNotFoundError:
     """A [`MissingExtraError`][baselines.extras.MissingExtraError] with the one-line message of
     `err` (raise it `from err`), or `err` itself when the module is not an optional one."""
-    message = missing_extra_message(err, what)
+    message = missing_extra_message(err, what, extra)
     if message is None:
         return err
     return MissingExtraError(message, name=err.name)

@@ -46,7 +46,7 @@ try:
 
     from baselines.rl.torchrl_env import GROUP, make_torchrl_env
 except ModuleNotFoundError as _err:
-    cli.missing_dependency(_err)
+    cli.missing_dependency(_err, "torchrl")
 from platoon_env import platoon_v0  # noqa: E402
 from platoon_env.config import integer  # noqa: E402
 from platoon_env.scenarios import make_scenario  # noqa: E402

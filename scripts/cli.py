@@ -70,10 +70,11 @@ def trust(policy: str, args: Any) -> dict[str, bool]:
     return {}
 
 
-def missing_dependency(err: ModuleNotFoundError) -> None:
+def missing_dependency(err: ModuleNotFoundError, extra: str | None = None) -> None:
     """For a script's optional imports: one line and exit 2 if the module is an optional
-    dependency, else the error as it is."""
-    message = user_error(err)
+    dependency (naming the install command of ``extra``, the script's extra, or else of the
+    module's own), else the error as it is."""
+    message = missing_extra_message(err, extra=extra) if extra else user_error(err)
     if message is None:
         raise err
     print(f"error: {message}", file=sys.stderr)

@@ -58,7 +58,7 @@ try:
     )
     from baselines.rl.rllib_policy import METADATA_FILE, resolve_checkpoint
 except ModuleNotFoundError as _err:
-    cli.missing_dependency(_err)
+    cli.missing_dependency(_err, "rllib")
 from platoon_env.config import integer, real
 from platoon_env.suite import check_training_seed
 

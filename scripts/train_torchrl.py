@@ -75,7 +75,7 @@ try:
     )
     from baselines.rl.torchrl_env import GROUP, make_torchrl_env
 except ModuleNotFoundError as _err:
-    cli.missing_dependency(_err)
+    cli.missing_dependency(_err, "torchrl")
 from baselines.rl.env_options import EnvOptions
 from platoon_env.config import integer, real
 from platoon_env.suite import check_training_seed

@@ -56,7 +56,7 @@ def _torchrl_run(path: str, seed: int | None = None) -> PlatoonPolicy:
     try:
         from baselines.rl.torchrl_agent import load_torchrl_agent
     except ModuleNotFoundError as err:
-        raise missing_extra(err, f"policy 'torchrl:{path}'") from err
+        raise missing_extra(err, f"policy 'torchrl:{path}'", "torchrl") from err
     return load_torchrl_agent(path)
 
 
@@ -68,7 +68,7 @@ def _rllib_checkpoint(
     try:
         from baselines.rl.rllib_policy import RLlibPolicy
     except ModuleNotFoundError as err:
-        raise missing_extra(err, f"policy 'rllib:{path}'") from err
+        raise missing_extra(err, f"policy 'rllib:{path}'", "rllib") from err
     return RLlibPolicy(path, trust_checkpoint=trust_checkpoint)
 
 

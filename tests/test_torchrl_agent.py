@@ -1,0 +1,139 @@
+"""TorchRL agents in the safe format: saved as a card and safetensors, rebuilt from the card's
+allowlisted architecture, checked on the header before any tensor is made; a pickle beside them
+(the first release's ``model.pt``) is never opened."""
+
+from __future__ import annotations
+
+import json
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torchrl", reason="the torchrl extra is not installed")
+import torch
+from safetensors.torch import load as load_tensor_bytes
+from safetensors.torch import save as save_tensor_bytes
+
+from baselines import make_policy
+from baselines.rl import storage
+from baselines.rl.cards import CARD_FILE, WEIGHTS_FILE, AgentCard
+from baselines.rl.env_options import EnvOptions
+from baselines.rl.torchrl_agent import (
+    ALGO,
+    TorchRLPolicy,
+    load_torchrl_agent,
+    make_actor,
+    save_torchrl_agent,
+)
+
+OBS_DIM, FOLLOWERS = 14, 6
+
+
+class _Payload:
+    def __init__(self, code: str):
+        self.code = code
+
+    def __reduce__(self):
+        return (exec, (self.code,))
+
+
+def _saved(tmp_path: Path, normalize: bool = True) -> tuple[Path, TorchRLPolicy]:
+    torch.manual_seed(0)
+    actor = make_actor(OBS_DIM, [16, 16], init_std=0.5)
+    loc = torch.randn(FOLLOWERS, OBS_DIM) if normalize else None
+    scale = torch.rand(FOLLOWERS, OBS_DIM) + 0.5 if normalize else None
+    card = AgentCard(
+        algo=ALGO,
+        env=EnvOptions(action_repeat=5).to_dict(),
+        policy_kwargs={"net_arch": [16, 16], "activation_fn": "Tanh"},
+        clip_obs=5.0,
+    )
+    directory = tmp_path / "agent"
+    save_torchrl_agent(directory, actor, card, loc, scale)
+    return directory, TorchRLPolicy(actor, loc, scale, 5, 5.0)
+
+
+def test_a_saved_torchrl_agent_acts_as_the_trained_one(tmp_path):
+    directory, original = _saved(tmp_path)
+    loaded = make_policy(f"torchrl:{directory}")
+    obs = np.random.default_rng(1).normal(size=(3, FOLLOWERS, OBS_DIM)).astype(np.float32)
+    for _ in range(7):  # decisions held over the decision period of the card
+        np.testing.assert_array_equal(loaded.act(obs), original.act(obs))
+    assert loaded.decision_period == 5 and loaded.clip == 5.0
+    raw, _ = _saved(tmp_path / "raw", normalize=False)
+    assert load_torchrl_agent(raw).loc is None
+
+
+def test_a_pickle_beside_a_torchrl_agent_is_never_opened(tmp_path):
+    directory, _ = _saved(tmp_path)
+    marker = tmp_path / "marker"
+    payload = _Payload(f"open({str(marker)!r}, 'w').write('ran')")
+    (directory / "model.pt").write_bytes(pickle.dumps(payload))
+    torch.save({"actor": payload}, directory / "other.pt")
+    make_policy(f"torchrl:{directory}")
+    assert not marker.exists()
+
+
+def _rewrite(directory: Path, weights=None, **card_changes) -> None:
+    card = json.loads((directory / CARD_FILE).read_text())
+    if weights is not None:
+        data = save_tensor_bytes(weights)
+        (directory / WEIGHTS_FILE).write_bytes(data)
+        card["files"] = {WEIGHTS_FILE: storage.sha256_bytes(data)}
+    card.update(card_changes)
+    (directory / CARD_FILE).write_text(json.dumps(card))
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda w: w["obs_norm.scale"].__setitem__((0, 0), 0.0), "obs_norm.scale must be > 0"),
+        (lambda w: w["obs_norm.scale"].__setitem__((0, 0), -1.0), "obs_norm.scale must be > 0"),
+        (lambda w: w["obs_norm.loc"].__setitem__((0, 0), float("nan")), "NaN or infinite"),
+        (lambda w: w.update({"obs_norm.loc": torch.zeros(FOLLOWERS, OBS_DIM + 1)}), "is F32"),
+        (lambda w: w.update({"obs_norm.loc": torch.zeros(600, OBS_DIM)}), "obs_norm.loc must be"),
+        (lambda w: w.pop("obs_norm.scale"), r"lacks the tensors \['obs_norm.scale'\]"),
+        (lambda w: w.update(x=torch.zeros(1)), r"unexpected tensors \['x'\]"),
+        (lambda w: w.pop("actor.module.0.module.0.0.weight"), "has no first layer"),
+        (
+            lambda w: w.update({"actor.module.0.module.0.0.weight": torch.zeros(16, 10**5)}),
+            "observation size must be an integer",
+        ),
+    ],
+)
+def test_torchrl_weights_must_match_the_card(tmp_path, change, message):
+    directory, _ = _saved(tmp_path)
+    weights = load_tensor_bytes((directory / WEIGHTS_FILE).read_bytes())
+    change(weights)
+    _rewrite(directory, weights)
+    with pytest.raises(ValueError, match=message):
+        make_policy(f"torchrl:{directory}")
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"net_arch": [16] * 100}, "at most 8 are allowed"),
+        ({"net_arch": [16, 16], "activation_fn": "Identity"}, "unknown activation"),
+        ({"net_arch": [16, 16], "log_std_init": 0.0}, "may not set policy argument"),
+        ({"net_arch": [16, 32]}, r"is F32\[16, 16\], the card's architecture needs"),
+    ],
+)
+def test_torchrl_cards_are_bounded_and_allowlisted(tmp_path, kwargs, message):
+    directory, _ = _saved(tmp_path)
+    _rewrite(directory, policy_kwargs=kwargs)
+    with pytest.raises(ValueError, match=message):
+        make_policy(f"torchrl:{directory}")
+
+
+def test_an_agent_of_another_library_is_named_by_its_prefix(tmp_path):
+    directory, _ = _saved(tmp_path)
+    with pytest.raises(ValueError, match=f"is a torchrl-ippo agent.*torchrl:{directory}"):
+        make_policy(f"sb3:{directory}")
+    root = Path(__file__).resolve().parents[1]
+    with pytest.raises(ValueError, match="not a TorchRL one"):
+        make_policy(f"torchrl:{root / 'agents' / 'ppo-1'}")
+    with pytest.raises(ValueError, match="named 'torchrl:<run directory>'"):
+        make_policy("torchrl:")
