@@ -20,7 +20,7 @@ on the command line) only.
 
 Ctrl-C or SIGTERM stops the run at the next rollout boundary (after the update on the rollout
 in progress; a second Ctrl-C stops at once, unsaved) and saves all of it
-([`save_training_state`][baselines.rl.checkpoint.save_training_state]): the model, the
+([`save_training_state`][baselines.rl.resume.save_training_state]): the model, the
 optimizers, every generator, the normalization statistics, the last observations and the
 episodes of every platoon (``PlatoonVectorEnv.state_dict``). ``--resume-from`` continues from
 there without a reset, so that a cut and resumed run ends with the tensors of an uncut one,
@@ -66,16 +66,10 @@ from baselines.rl.cards import (
     check_layers,
     read_agent,
 )
-from baselines.rl.checkpoint import (
-    algorithm_class,
-    load_training_state,
-    policy_kwargs_to_json,
-    resume_sha256,
-    save_agent,
-    save_training_state,
-)
+from baselines.rl.checkpoint import algorithm_class, policy_kwargs_to_json, save_agent
 from baselines.rl.env_options import EnvOptions, env_kwargs
 from baselines.rl.residual import ResidualOptions
+from baselines.rl.resume import load_training_state, resume_sha256, save_training_state
 from baselines.rl.sb3_adapter import make_vec_env
 from baselines.rl.sb3_policy import SB3Policy
 from baselines.rl.storage import PartialSaveError, write_atomic
