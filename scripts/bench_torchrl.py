@@ -31,9 +31,8 @@ import platform
 import statistics
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # before numpy and torch are imported
@@ -176,8 +175,7 @@ def _versions() -> dict[str, str]:
     return out
 
 
-@dataclass
-class Args:
+class Args(NamedTuple):  # not a dataclass: tests load this file without a module entry
     """Overhead of the TorchRL env over the bare ParallelEnv."""
 
     scenario: str = "paper"

@@ -595,8 +595,10 @@ def test_save_writes_the_card_last_and_atomically(tmp_path, monkeypatch):
     original = storage.os.replace
 
     def recording(src, dst):
-        assert Path(src).name.endswith(storage.TEMP_SUFFIX) and Path(src).parent == Path(dst).parent
-        order.append(Path(dst).name)
+        src, dst = Path(src), Path(dst)
+        assert src.parent == dst.parent  # a rename within the directory: atomic
+        assert src.name.startswith(f".{dst.name}.") and src.name.endswith(storage.TEMP_SUFFIX)
+        order.append(dst.name)
         original(src, dst)
 
     monkeypatch.setattr(storage.os, "replace", recording)
@@ -636,8 +638,55 @@ def test_storage_reads_are_bounded_and_verified(tmp_path):
         storage.read_verified(path, storage.sha256_bytes(b"abd"))
     with pytest.raises(PartialSaveError, match="is missing"):
         storage.read_verified(tmp_path / "g", "0" * 64)
-    assert storage.is_sha256("0" * 64) and not storage.is_sha256("0" * 63)
-    assert not storage.is_sha256("g" * 64) and not storage.is_sha256(None)
+    assert storage.is_sha256("0123456789abcdef" * 4) and not storage.is_sha256("0" * 63)
+    for bad in ("g" * 64, "X" * 64, "A" * 64, "0" * 65, None, 0):
+        assert not storage.is_sha256(bad), bad
+    with pytest.raises(ValueError, match="has 3 bytes, more than the 2 allowed"):
+        storage.read_verified(path, storage.sha256_bytes(b"abc"), 2)
+    message = (
+        f"{path} does not match its SHA-256 on record: the save that wrote it was "
+        "interrupted, or the file was changed afterwards"
+    )
+    with pytest.raises(PartialSaveError) as caught:
+        storage.read_verified(path, "0" * 64)
+    assert str(caught.value) == message
+
+
+def test_a_file_that_grows_is_read_no_further_than_the_bound(tmp_path, monkeypatch):
+    """A file whose size says little (a device, a file still being written) is read up to one
+    byte past the bound, never to its end."""
+    path = tmp_path / "f"
+    path.write_bytes(b"x" * 1000)
+    requested: list[int | None] = []
+    real_open, real_fstat = Path.open, storage.os.fstat
+
+    class Recorder:
+        def __init__(self, fh):
+            self.fh = fh
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.fh.close()
+
+        def fileno(self):
+            return self.fh.fileno()
+
+        def read(self, size=None):
+            requested.append(size)
+            return self.fh.read(size)
+
+    monkeypatch.setattr(Path, "open", lambda self, *a, **k: Recorder(real_open(self, *a, **k)))
+    monkeypatch.setattr(storage.os, "fstat", lambda fd: type("S", (), {"st_size": 0})())
+    with pytest.raises(ValueError) as caught:
+        storage.read_bytes(path, 10)
+    assert str(caught.value) == f"{path} has more than the 10 bytes allowed"
+    assert requested == [11]
+    monkeypatch.setattr(storage.os, "fstat", real_fstat)
+    with pytest.raises(ValueError) as caught:
+        storage.read_bytes(path, 10)
+    assert str(caught.value) == f"{path} has 1000 bytes, more than the 10 allowed"
 
 
 def test_the_trust_switch_is_only_true(tmp_path):

@@ -60,7 +60,7 @@ def write_atomic(path: str | Path, data: bytes) -> str:
             os.fsync(fh.fileno())
         os.replace(temp, path)
     except BaseException:
-        Path(temp).unlink(missing_ok=True)
+        os.unlink(temp)  # still there: the rename is the last step that can fail
         raise
     _sync_directory(path.parent)
     return sha256_bytes(data)

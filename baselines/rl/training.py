@@ -245,6 +245,8 @@ def check_args(args: Args) -> None:
     of range, and of bad combinations (before anything is built or written)."""
     for item in dataclasses.fields(Args):
         _check_type(item.name, getattr(args, item.name), _HINTS[item.name])
+    if args.total_timesteps < 1:
+        raise ValueError(f"--total-timesteps must be >= 1 agent-step, got {args.total_timesteps}")
     integer("--total-timesteps", args.total_timesteps, 1, 10**12)
     integer("--n-platoons", args.n_platoons, 1, 4096)
     check_training_seed(args.seed, args.n_platoons)
