@@ -2,14 +2,14 @@
 manifest. No RL library is imported here.
 
 An agent directory (``agents/<name>/`` for the shipped ones, ``runs/<run>/`` for a training run)
-in the safe format (:data:`FORMAT`) holds
+in the safe format ([`FORMAT`][baselines.rl.cards.FORMAT]) holds
 
-* ``agent.json``: the :class:`AgentCard`: algorithm, policy architecture, observation
-  normalization settings, the env options of training (scenario, decision period, reward),
-  residual settings, seed, budget, command line, wall time, throughput, whether the run was
-  interrupted, and the SHA-256 of the weights file;
+* ``agent.json``: the [`AgentCard`][baselines.rl.cards.AgentCard]: algorithm, policy
+  architecture, observation normalization settings, the env options of training (scenario,
+  decision period, reward), residual settings, seed, budget, command line, wall time,
+  throughput, whether the run was interrupted, and the SHA-256 of the weights file;
 * ``weights.safetensors``: the policy's tensors, the observation normalization statistics and
-  the observation bounds (:mod:`baselines.rl.checkpoint`);
+  the observation bounds ([`baselines.rl.checkpoint`][baselines.rl.checkpoint]);
 * ``agent.md``: the card for people.
 
 Nothing in it is code: the policy is rebuilt from the card's architecture and the tensors are

@@ -197,7 +197,7 @@ def _rollout_arrays(model: Any) -> dict[str, np.ndarray]:
 
 
 def _rollout_template(model: Any) -> dict[str, np.ndarray]:
-    """Arrays of the dtypes and shapes :func:`_rollout_arrays` gives for ``model``'s env."""
+    """Arrays of the dtypes and shapes ``_rollout_arrays`` gives for ``model``'s env."""
     n, shape = model.env.num_envs, model.env.observation_space.shape
     arrays = {
         "last_obs": np.zeros((n, *shape), np.float32),

@@ -338,12 +338,13 @@ class PlatoonVecEnv(VecEnv):
 
     def state_dicts(self) -> list[dict[str, Any]] | None:
         """The episodes of every batched env (one per part of a mixture) as
-        :meth:`PlatoonVectorEnv.state_dict` gives them, or ``None`` when an env cannot save
-        them (a residual env: its base controller's adaptive state is not part of it)."""
+        [`PlatoonVectorEnv.state_dict`][platoon_env.vector_env.PlatoonVectorEnv.state_dict]
+        gives them, or ``None`` when an env cannot save them (a residual env: its base
+        controller's adaptive state is not part of it)."""
         return self.backend.state_dicts()
 
     def load_state_dicts(self, states: list[dict[str, Any]]) -> None:
-        """Continue the episodes of :meth:`state_dicts` (an env made with the same settings);
+        """Continue the episodes of ``state_dicts()`` (an env made with the same settings);
         no reset is pending any more."""
         self.backend.load_state_dicts(states)
         self._seeds = [None] * self.num_envs

@@ -409,7 +409,8 @@ def algorithm_kwargs(args: Args, n_slots: int) -> dict[str, Any]:
 class Run:
     """One training run: its env, model, card and files, and how they are saved."""
 
-    def __init__(self, args: Args, run_dir: Path, command: str, resumed: bool):
+    def __init__(self, args: Args, run_dir: Path, command: str, previous: AgentCard | None):
+        """``previous``: the card of the run to continue (``None`` for a new run)."""
         self.args, self.run_dir, self.command = args, run_dir, command
         self.options, mixture = training_options(args)
         residual = (
@@ -459,8 +460,7 @@ class Run:
         )
         self.wall_before = 0.0  # wall time of earlier sessions of a resumed run
         self.resumed_extra: dict[str, Any] = {}
-        if resumed:
-            previous = read_agent(run_dir).card  # the card and its weights agree (no torn save)
+        if previous is not None:
             plain = load_training_state(
                 run_dir, self.model, self.env, self.vec_env, resume_sha256(previous)
             )
@@ -716,9 +716,10 @@ def main(args: Args, callbacks: Sequence[BaseCallback] = ()) -> Path:
             raise ValueError(f"--resume-from {run_dir}: no {CARD_FILE} there (not a run)")
         if args.save_to is not None:
             _check_type("save_to", args.save_to, str)
-        card = AgentCard.load(run_dir)
-        args = args_from_json(card.hyperparameters.get("args"), run_dir, args.save_to)
+        previous = read_agent(run_dir).card  # the card and its weights agree (no torn save)
+        args = args_from_json(previous.hyperparameters.get("args"), run_dir, args.save_to)
     else:
+        previous = None
         check_args(args)
         run_name = args.run_name or default_run_name(args)
         _run_name(run_name)
@@ -732,7 +733,7 @@ def main(args: Args, callbacks: Sequence[BaseCallback] = ()) -> Path:
     torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.set_num_threads(args.torch_threads)
 
-    run = Run(args, run_dir, command, resumed)
+    run = Run(args, run_dir, command, previous)
     done = run.model.num_timesteps
     remaining = args.total_timesteps - done
     if remaining <= 0:
