@@ -71,7 +71,20 @@ from platoon_env.scenarios import MAX_FOLLOWERS, make_scenario  # noqa: E402
 from platoon_env.vector_env import PlatoonVectorEnv  # noqa: E402
 
 CLOCK = time.perf_counter  # set by Args (--clock)
-PARTS = ("parallel", "batched", "mrac", "realism", "mpe2", "vmas", "memory", "horizon", "size")
+PARTS = (
+    "parallel",
+    "batched",
+    "mrac",
+    "agents",
+    "realism",
+    "mpe2",
+    "vmas",
+    "memory",
+    "horizon",
+    "size",
+)
+AGENTS = ("ppo-1", "residual-ppo-1", "recurrent-ppo-1", "sac-1")
+"""One shipped agent of each kind, timed by the ``agents`` part."""
 REALISM = ("comm_delay", "measurement_noise", "actuator_lag")
 """The effects of SPEC section 6, timed at the values of the ``realistic`` scenario."""
 MPE2_VERSIONS = ("simple_spread_v4", "simple_spread_v3")
@@ -363,6 +376,58 @@ def bench_mrac(args: Args, report: Report) -> None:
             report.results.append(
                 Result(f"MRAC closed loop ({scenario})", b, env.n_agents, "float64", med, best)
             )
+
+
+def bench_agents(args: Args, report: Report) -> None:
+    """Loading a shipped agent (its files read once and checked against the manifest, the card
+    checked and bounded, the weights' header against the rebuilt policy, the tensors finite)
+    and the agent's closed loop (no check runs per step)."""
+    start = time.perf_counter()
+    try:
+        import torch  # noqa: F401  (the import is timed apart from the load)
+        from stable_baselines3.common.policies import ActorCriticPolicy  # noqa: F401
+
+        from baselines import make_policy
+        from platoon_env.suite import get_suite
+    except ImportError as err:
+        report.say(f"agents: skipped, the rl extra is missing ({err})")
+        return
+    report.say(
+        f"agents: importing torch and stable-baselines3 took {time.perf_counter() - start:.2f} s"
+    )
+    suite = get_suite()
+    for name in AGENTS:
+        start = time.perf_counter()
+        make_policy(name)
+        first = time.perf_counter() - start
+        times = []
+        for _ in range(max(3, args.repeats)):
+            start = time.perf_counter()
+            policy = make_policy(name)
+            times.append(time.perf_counter() - start)
+        report.say(
+            f"agents: make_policy({name!r}) first {1e3 * first:.1f} ms, then median "
+            f"{1e3 * float(np.median(times)):.1f} ms"
+        )
+        report.extra.setdefault("agent_load_ms", {})[name] = {
+            "first": 1e3 * first,
+            "median": 1e3 * float(np.median(times)),
+        }
+        b = min(args.mrac_batch_sizes)
+        env = PlatoonVectorEnv(b, **suite.env_kwargs("random"))
+        state = {"obs": env.reset(seed=2**31)[0]}
+        env.reset_policy(policy)
+
+        def step(env=env, policy=policy, state=state) -> None:
+            obs, _, _, _, info = env.step(policy.act(state["obs"]))
+            state["obs"] = obs
+            if info["reset_mask"].any():
+                env.reset_policy(policy, info["reset_mask"])
+
+        med, best = timed_rate(step, args.duration, args.repeats)
+        report.results.append(
+            Result(f"{name} closed loop (random)", b, env.n_agents, "", med, best)
+        )
 
 
 def realism_variants() -> dict[str, dict[str, Any]]:
@@ -702,6 +767,7 @@ def main(args: Args) -> Report:
         "parallel": bench_parallel,
         "batched": bench_batched,
         "mrac": bench_mrac,
+        "agents": bench_agents,
         "realism": bench_realism,
         "mpe2": bench_mpe2,
         "vmas": bench_vmas,
