@@ -696,3 +696,120 @@ def test_the_trust_switch_is_only_true(tmp_path):
         cards.require_trust("x", "it holds pickles", 1)
     with pytest.warns(cards.TrustedCheckpointWarning, match="arbitrary code"):
         cards.require_trust("x", "it holds pickles", True)
+
+
+# -- what the mutation run found untested ----------------------------------------------------
+def test_a_residual_without_a_base_sits_on_the_mrac(tmp_path):
+    directory = _copy(tmp_path, "residual-ppo-1")
+    card = _card(directory)
+    card["residual"] = {"u_max": 10.0}
+    _write_card(directory, card)
+    assert AgentCard.load(directory).residual_options.base == "mrac"
+    for residual, message in (
+        ({"base": "mrac", "u_max": 1e31}, r"residual u_max must be in \(0, 1e\+30\]"),
+        ({1: 2}, r"unknown residual key\(s\) \[1\]"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            cards._residual(residual)
+
+
+def test_the_trust_error_and_warning_say_what_to_do():
+    with pytest.raises(cards.UntrustedCheckpointError) as caught:
+        cards.require_trust("x.zip", "it holds pickles", False)
+    assert str(caught.value) == (
+        "x.zip: it holds pickles. Load it only if you trust its source, with "
+        "trust_checkpoint=True (--trust-checkpoint in the scripts)"
+    )
+
+    def loader() -> None:  # a loader calls require_trust; the warning names its caller
+        cards.require_trust("x.zip", "it holds pickles", True)
+
+    with pytest.warns(cards.TrustedCheckpointWarning) as record:
+        loader()
+        line = __import__("inspect").currentframe().f_lineno - 1
+    assert record[0].filename == __file__ and record[0].lineno == line
+    assert str(record[0].message) == (
+        "loading x.zip with trust_checkpoint=True: its pickles can run arbitrary code"
+    )
+
+
+def test_a_partial_directory_names_its_temporary_files(tmp_path):
+    (tmp_path / f".agent.json.1{storage.TEMP_SUFFIX}").write_text("{")
+    error = cards.missing_agent_error(tmp_path)
+    assert isinstance(error, PartialSaveError)
+    assert str(error) == (
+        f"{tmp_path} has no {CARD_FILE} but the temporary files "
+        f"['.agent.json.1{storage.TEMP_SUFFIX}'] of an interrupted save: it is not a complete "
+        "agent"
+    )
+    assert not isinstance(cards.missing_agent_error(tmp_path / "none"), PartialSaveError)
+
+
+def test_save_agent_writes_the_dtypes_of_the_format(tmp_path):
+    from safetensors import safe_open
+
+    loaded = load_agent_policy(cards.read_shipped("ppo-1"))
+    policy = loaded.policy
+    policy.observation_space = __import__("gymnasium").spaces.Box(
+        policy.observation_space.low.astype(np.float64),
+        policy.observation_space.high.astype(np.float64),
+        dtype=np.float64,
+    )
+    target = tmp_path / "a" / "b"  # parents made
+    card = dataclasses.replace(loaded.card, files={})
+    mean, var = loaded.obs_mean.astype(np.float32), loaded.obs_var.astype(np.float32)
+    checkpoint.save_agent(target, policy, card, mean, var)
+    with safe_open(target / WEIGHTS_FILE, "pt") as fh:
+        assert fh.metadata() == {"format": cards.FORMAT, "algo": "ppo"}
+        dtypes = {name: fh.get_slice(name).get_dtype() for name in fh.keys()}
+    assert dtypes["observation_space.low"] == dtypes["observation_space.high"] == "F32"
+    assert dtypes["obs_rms.mean"] == dtypes["obs_rms.var"] == "F64"
+    again = load_agent_policy(target)
+    np.testing.assert_array_equal(again.obs_mean, mean.astype(np.float64))
+
+
+def test_the_sb3_names_of_the_algorithms_and_their_keywords():
+    from sb3_contrib import RecurrentPPO
+    from sb3_contrib.common.recurrent.policies import RecurrentActorCriticPolicy
+    from stable_baselines3 import PPO, SAC, TD3
+    from stable_baselines3.common.policies import ActorCriticPolicy
+    from stable_baselines3.sac.policies import SACPolicy
+    from stable_baselines3.td3.policies import TD3Policy
+
+    classes = {"ppo": PPO, "sac": SAC, "td3": TD3, "recurrent-ppo": RecurrentPPO}
+    policies = {
+        "ppo": ActorCriticPolicy,
+        "sac": SACPolicy,
+        "td3": TD3Policy,
+        "recurrent-ppo": RecurrentActorCriticPolicy,
+    }
+    for algo in cards.SB3_ALGORITHMS:
+        assert checkpoint.algorithm_class(algo) is classes[algo]
+        assert checkpoint.policy_class(algo) is policies[algo]
+    with pytest.raises(ValueError) as caught:
+        checkpoint.algorithm_class("a2c")
+    assert str(caught.value) == (
+        "unknown algorithm 'a2c'; choose one of ['ppo', 'sac', 'td3', 'recurrent-ppo']"
+    )
+    with pytest.raises(ValueError, match="no SB3 policy class for algorithm 'torchrl-ippo'"):
+        checkpoint.policy_class("torchrl-ippo")
+    kwargs = {"net_arch": [8], "activation_fn": torch.nn.ReLU, "n_critics": 2}
+    assert checkpoint.policy_kwargs_to_json(kwargs) == {
+        "net_arch": [8],
+        "activation_fn": "ReLU",
+        "n_critics": 2,
+    }
+    with pytest.raises(ValueError) as caught:
+        checkpoint.policy_kwargs_to_json({"optimizer_class": torch.optim.SGD})
+    assert str(caught.value) == (
+        f"policy argument 'optimizer_class' cannot be saved; savable: {checkpoint.POLICY_KWARGS}"
+    )
+    assert set(checkpoint.POLICY_KWARGS) == {
+        key for algo in cards.SB3_ALGORITHMS for key in cards.POLICY_KWARGS[algo]
+    }
+
+
+def test_verify_shipped_returns_the_checked_directory(agents_dir):
+    assert cards.verify_shipped("ppo-1") == agents_dir / "ppo-1"
+    with pytest.raises(ValueError, match=r"no shipped agent 'x'; shipped agents are \['ppo-1'\]"):
+        cards.verify_shipped("x")

@@ -137,3 +137,62 @@ def test_an_agent_of_another_library_is_named_by_its_prefix(tmp_path):
         make_policy(f"torchrl:{root / 'agents' / 'ppo-1'}")
     with pytest.raises(ValueError, match="named 'torchrl:<run directory>'"):
         make_policy("torchrl:")
+
+
+def test_the_critic_and_the_actor_are_the_cards_networks():
+    from baselines.rl.torchrl_agent import make_critic
+
+    critic = make_critic(OBS_DIM, [8, 4], activation="ReLU")
+    shapes = {k: tuple(v.shape) for k, v in critic.state_dict().items()}
+    assert shapes == {
+        "module.0.weight": (8, OBS_DIM),
+        "module.0.bias": (8,),
+        "module.2.weight": (4, 8),
+        "module.2.bias": (4,),
+        "module.4.weight": (1, 4),
+        "module.4.bias": (1,),
+    }
+    assert isinstance(critic.module[1], torch.nn.ReLU)
+    assert isinstance(make_critic(OBS_DIM, [8]).module[1], torch.nn.Tanh)
+    actor = make_actor(OBS_DIM, [8], activation="ELU")
+    assert isinstance(actor.module[0].module[0][1], torch.nn.ELU)  # MLP: Linear, ELU, Linear
+    with pytest.raises(ValueError, match=r"unknown activation 'Identity'; a card may name \["):
+        make_critic(OBS_DIM, [8], activation="Identity")
+    td = __import__("tensordict").TensorDict(
+        {("follower", "observation"): torch.zeros(2, FOLLOWERS, OBS_DIM)}, batch_size=[2]
+    )
+    scale = make_actor(OBS_DIM, [8], init_std=0.25).module[0](td)["follower", "scale"]
+    assert torch.allclose(scale, torch.full_like(scale, 0.25))
+
+
+def test_a_reset_starts_the_decision_period_afresh(tmp_path):
+    directory, _ = _saved(tmp_path)
+    policy = load_torchrl_agent(directory)
+    rng = np.random.default_rng(3)
+    first, second = (rng.normal(size=(2, FOLLOWERS, OBS_DIM)).astype(np.float32) for _ in "ab")
+    held = policy.act(first)
+    np.testing.assert_array_equal(policy.act(second), held)  # held within the period
+    policy.reset_platoons(None)
+    fresh = policy.act(second)
+    assert not np.array_equal(fresh, held)
+    np.testing.assert_array_equal(fresh, policy.decide(second))
+
+
+def test_save_torchrl_agent_writes_float32_statistics_and_its_format(tmp_path):
+    from safetensors import safe_open
+
+    actor = make_actor(OBS_DIM, [4])
+    card = AgentCard(algo=ALGO, env={}, policy_kwargs={"net_arch": [4]})
+    loc = torch.zeros(FOLLOWERS, OBS_DIM, dtype=torch.float64)
+    target = tmp_path / "a" / "b"
+    saved = save_torchrl_agent(target, actor, card, loc, loc + 2.0)
+    with safe_open(target / WEIGHTS_FILE, "pt") as fh:
+        assert fh.metadata() == {"format": "platoon-agent/1", "algo": ALGO}
+        assert fh.get_slice("obs_norm.scale").get_dtype() == "F32"
+    assert saved.normalize_observations and saved.files[WEIGHTS_FILE]
+    policy = load_torchrl_agent(target)
+    assert policy.scale.dtype == torch.float32 and float(policy.scale[0, 0]) == 2.0
+    assert policy.clip == card.clip_obs and policy.decision_period == 1
+    unnormalized = save_torchrl_agent(tmp_path / "c", actor, card)
+    assert not unnormalized.normalize_observations
+    assert load_torchrl_agent(tmp_path / "c").clip == float("inf")

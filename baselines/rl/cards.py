@@ -408,7 +408,7 @@ class AgentCard:
     @property
     def decision_period(self) -> int:
         """Control periods per decision."""
-        return int(self.env["action_repeat"])
+        return self.env_options.action_repeat
 
     def to_json(self) -> bytes:
         """The card as ``agent.json`` holds it."""
