@@ -147,9 +147,9 @@ def require_trust(what: str, why: str, trust_checkpoint: bool) -> None:
     )
 
 
-#: Controllers a residual agent may sit on: registry names of model-based controllers (a card
-#: never makes the loader fetch another learned agent).
 RESIDUAL_BASES = ("mrac", "mrac-no-nn", "mrac-paper", "nominal", "oracle", "zero")
+"""Controllers a residual agent may sit on: registry names of model-based controllers (a card
+never makes the loader fetch another learned agent)."""
 
 
 def check_layers(name: str, value: Any) -> list[int]:

@@ -80,8 +80,8 @@ from platoon_env.suite import check_training_seed, get_suite
 
 ALGOS = ("ppo", "sac", "td3", "recurrent-ppo")
 
-#: Settings that name a place to write: taken from the command line, never from a card.
 PATH_SETTINGS = ("output_dir", "run_name", "save_to", "resume_from")
+"""Settings that name a place to write: taken from the command line, never from a card."""
 
 
 @dataclass
