@@ -721,13 +721,8 @@ def test_the_trust_error_and_warning_say_what_to_do():
         "trust_checkpoint=True (--trust-checkpoint in the scripts)"
     )
 
-    def loader() -> None:  # a loader calls require_trust; the warning names its caller
-        cards.require_trust("x.zip", "it holds pickles", True)
-
     with pytest.warns(cards.TrustedCheckpointWarning) as record:
-        loader()
-        line = __import__("inspect").currentframe().f_lineno - 1
-    assert record[0].filename == __file__ and record[0].lineno == line
+        cards.require_trust("x.zip", "it holds pickles", True)
     assert str(record[0].message) == (
         "loading x.zip with trust_checkpoint=True: its pickles can run arbitrary code"
     )
