@@ -368,3 +368,104 @@ def test_the_card_records_a_hash_or_nothing():
     card = AgentCard(algo="ppo", env={}, policy_kwargs={}, extra={"resume_state": "../x"})
     with pytest.raises(PartialSaveError, match="not a SHA-256"):
         resume.resume_sha256(card)
+
+
+# -- the checks one by one (no model) --------------------------------------------------------------
+def test_values_are_checked_against_a_template():
+    like = resume._like
+    template = {"a": 1.0, "b": (0.9, 0.99), "c": None, "d": False, "e": "x", "f": [3]}
+    value = {"a": 2, "b": [0.5, 0.6], "c": None, "d": True, "e": "y", "f": [4]}
+    out = like(template, value, "g")
+    assert out == {"a": 2.0, "b": (0.5, 0.6), "c": None, "d": True, "e": "y", "f": [4]}
+    assert isinstance(out["a"], float) and isinstance(out["b"], tuple)
+    assert isinstance(out["f"], list) and isinstance(out["f"][0], int)
+    for bad, message in (
+        ({**value, "a": "2"}, r"g\['a'\] must be a number, got '2'"),
+        ({**value, "a": True}, r"g\['a'\] must be a number, got True"),
+        ({**value, "a": float("inf")}, r"g\['a'\] must be finite, got inf"),
+        ({**value, "b": [0.5]}, r"g\['b'\] must be a list of 2, got \[0.5\]"),
+        ({**value, "b": (0.5, 0.6)}, r"g\['b'\] must be a list of 2"),
+        ({**value, "b": [0.5, "x"]}, r"g\['b'\]\[1\] must be a number"),
+        ({**value, "c": 0}, r"g\['c'\] must be null, got 0"),
+        ({**value, "d": 0}, r"g\['d'\] must be true or false, got 0"),
+        ({**value, "e": 1}, r"g\['e'\] must be a string, got 1"),
+        ({k: v for k, v in value.items() if k != "f"}, r"g must have the keys \['a', 'b'"),
+        ([], "g must have the keys"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            like(template, bad, "g")
+    with pytest.raises(ValueError, match="g: cannot check a set"):
+        like({1}, {1}, "g")
+
+
+def test_generator_states_are_checked():
+    python = random.Random(5).getstate()
+    as_json = json.loads(json.dumps(python))
+    assert resume._python_rng(as_json) == python
+    numpy = np.random.RandomState(5).get_state()
+    state = [numpy[0], numpy[1].tolist(), *numpy[2:]]
+    restored = resume._numpy_rng(json.loads(json.dumps(state)))
+    assert restored[0] == "MT19937" and restored[1].dtype == np.uint32
+    np.testing.assert_array_equal(restored[1], numpy[1])
+    assert restored[2:] == tuple(numpy[2:])
+    for k, bad in ((2, 624), (3, 1)):
+        ok = list(state)
+        ok[k] = bad
+        resume._numpy_rng(ok)  # the edges of the valid range
+    pcg = np.random.default_rng(1).bit_generator.state
+    assert resume._generator_state(pcg, "g") is pcg
+    with pytest.raises(ValueError, match="resume state: g is not a PCG64 state"):
+        resume._generator_state({"bit_generator": "PCG64"}, "g")
+    for plain, message in (
+        ({"k": 0}, None),
+        ({"k": 5}, None),
+        ({"k": -1}, "resume state: k must be an integer >= 0, got -1"),
+        ({}, "resume state: k must be an integer >= 0, got None"),
+    ):
+        if message is None:
+            assert resume._count(plain, "k") == plain["k"]
+        else:
+            with pytest.raises(ValueError, match=message):
+                resume._count(plain, "k")
+    assert resume._ep_infos([{"r": 1.0, "l": 2.0, "t": 3.0}]) == [{"r": 1.0, "l": 2.0, "t": 3.0}]
+    assert resume._ep_infos([]) == []
+    for bad in ([{"r": 1.0, "l": 2.0, "t": float("nan")}], [{"r": 1, "l": 2.0, "t": 3.0}], [3]):
+        with pytest.raises(ValueError, match="ep_info_buffer"):
+            resume._ep_infos(bad)
+
+
+def test_arrays_are_checked_against_a_template():
+    template = {"a": np.zeros(3), "b": np.zeros((2, 2), np.int32)}
+    arrays = {"a": np.ones(3), "b": np.ones((2, 2), np.int32)}
+    assert resume._checked_arrays(arrays, template, "s") is arrays
+    for bad, message in (
+        ({**arrays, "a": np.ones(4)}, r"s: a is float64\[4\], expected float64\[3\]"),
+        ({**arrays, "a": np.ones(3, np.float32)}, r"s: a is float32\[3\], expected float64\[3\]"),
+        ({**arrays, "a": np.array([1.0, np.nan, 1.0])}, "s: a holds NaN or infinite values"),
+        ({"a": arrays["a"]}, r"s holds \['a'\], expected \['a', 'b'\]"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            resume._checked_arrays(bad, template, "s")
+
+
+def test_an_optimizer_state_is_checked_against_the_fresh_optimizer():
+    params = [torch.nn.Parameter(torch.zeros(2, 3)), torch.nn.Parameter(torch.zeros(4))]
+    optimizer = torch.optim.Adam(params, lr=0.1)
+    sum(p.sum() for p in params).backward()
+    optimizer.step()
+    tensors, plain = resume._split_optimizer("o", optimizer.state_dict())
+    assert sorted(tensors) == sorted(
+        f"o.{i}.{k}" for i in (0, 1) for k in ("exp_avg", "exp_avg_sq", "step")
+    )
+    plain = json.loads(json.dumps(plain))
+    fresh = torch.optim.Adam(
+        [torch.nn.Parameter(torch.zeros(2, 3)), torch.nn.Parameter(torch.zeros(4))], lr=0.1
+    )
+    state, specs = resume._optimizer_state("o", fresh, plain)
+    assert specs["optim.o.0.exp_avg"].shape == (2, 3) and specs["optim.o.1.exp_avg_sq"].shape == (
+        4,
+    )
+    assert specs["optim.o.0.step"].shape == () and specs["optim.o.0.step"].dtype == "F32"
+    assert state["param_groups"][0]["betas"] == (0.9, 0.999) and sorted(state["state"]) == [0, 1]
+    empty = {"param_groups": plain["param_groups"], "state": {}}
+    assert resume._optimizer_state("o", fresh, empty)[1] == {}  # not yet stepped: no state

@@ -78,9 +78,13 @@ def _split_optimizer(name: str, state: dict) -> tuple[dict[str, torch.Tensor], d
 def _like(template: Any, value: Any, where: str) -> Any:
     """``value`` if it has the structure and types of ``template`` (floats finite), else a
     ``ValueError`` naming ``where``."""
-    if isinstance(template, bool) or template is None:
-        if value is not template and not (isinstance(template, bool) and isinstance(value, bool)):
-            raise ValueError(f"{where} must be {template!r}-like, got {value!r}")
+    if template is None:
+        if value is not None:
+            raise ValueError(f"{where} must be null, got {value!r}")
+        return None
+    if isinstance(template, bool):
+        if not isinstance(value, bool):
+            raise ValueError(f"{where} must be true or false, got {value!r}")
         return value
     if isinstance(template, (int, float)):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
