@@ -65,13 +65,25 @@ def _number(value: object) -> float:
 
 
 def load_curve(path: str | Path) -> dict[str, np.ndarray]:
-    """The :data:`COLUMNS` of a curve file as float arrays (NaN where missing)."""
+    """The :data:`COLUMNS` of a curve file as float arrays (NaN where missing); a
+    ``ValueError`` for a file that is not a curve (no row with an agent-step count)."""
     path = Path(path)
     if path.suffix == ".jsonl":
-        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        try:
+            rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path} is not a JSON-lines curve: {err}") from None
+        if not all(isinstance(r, dict) for r in rows):
+            raise ValueError(f"{path} is not a JSON-lines curve: a line is not an object")
     else:
         with path.open(newline="") as f:
             rows = list(csv.DictReader(f))
+    steps = [_number(r.get("agent_steps", "")) for r in rows]
+    if not rows or all(math.isnan(x) for x in steps):
+        raise ValueError(
+            f"{path} is not a learning curve: no agent_steps column with numbers "
+            "(give the curve.csv of train_torchrl.py or the progress.jsonl of train_rllib.py)"
+        )
     return {
         c: np.array([_number(r.get(c, r.get(_RLLIB_NAMES.get(c, ""), ""))) for r in rows])
         for c in COLUMNS

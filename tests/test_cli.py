@@ -104,6 +104,7 @@ def test_bugs_keep_their_traceback():
         ("reproduce_paper.py", ["--rtol", "nan"], "--rtol must be finite"),
         ("reproduce_paper.py", ["--horizon", "0"], "--horizon must be in (0"),
         ("plot_learning_curves.py", ["/no/such/curve.csv"], "No such file or directory"),
+        ("plot_learning_curves.py", [str(ROOT / "pyproject.toml")], "is not a learning curve"),
         ("realism_study.py", ["--delays", "-1"], "--delays[0] must be an integer in [0, 100]"),
         ("convert_agent.py", ["/no/such", "/tmp/x"], "--trust-checkpoint"),
         (
