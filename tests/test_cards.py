@@ -152,8 +152,10 @@ def test_a_recurrent_agent_cannot_be_residual(tmp_path):
 def test_a_card_that_is_not_json_or_not_an_object(tmp_path):
     directory = _copy(tmp_path)
     (directory / CARD_FILE).write_text("{" * 100_000)  # deep nesting: RecursionError in json
-    with pytest.raises(ValueError, match="not valid JSON"):
+    with pytest.raises(ValueError, match=f"^{directory / CARD_FILE} is not valid JSON"):
         make_policy(f"sb3:{directory}")
+    with pytest.raises(ValueError, match=f"^{directory / CARD_FILE} is not valid JSON"):
+        AgentCard.load(directory)
     (directory / CARD_FILE).write_text("[1, 2]")
     with pytest.raises(ValueError, match="must hold a JSON object"):
         make_policy(f"sb3:{directory}")
@@ -707,7 +709,7 @@ def test_a_residual_without_a_base_sits_on_the_mrac(tmp_path):
     assert AgentCard.load(directory).residual_options.base == "mrac"
     for residual, message in (
         ({"base": "mrac", "u_max": 1e31}, r"residual u_max must be in \(0, 1e\+30\]"),
-        ({1: 2}, r"unknown residual key\(s\) \[1\]"),
+        ({1: 2, "code": 3}, r"unknown residual key\(s\) \[1, 'code'\]"),
     ):
         with pytest.raises(ValueError, match=message):
             cards._residual(residual)
@@ -761,6 +763,8 @@ def test_save_agent_writes_the_dtypes_of_the_format(tmp_path):
     assert dtypes["obs_rms.mean"] == dtypes["obs_rms.var"] == "F64"
     again = load_agent_policy(target)
     np.testing.assert_array_equal(again.obs_mean, mean.astype(np.float64))
+    raw = checkpoint.save_agent(tmp_path / "raw", policy, card)  # no statistics
+    assert card.normalize_observations and not raw.normalize_observations
 
 
 def test_the_sb3_names_of_the_algorithms_and_their_keywords():

@@ -153,6 +153,8 @@ def test_the_critic_and_the_actor_are_the_cards_networks():
         "module.4.bias": (1,),
     }
     assert isinstance(critic.module[1], torch.nn.ReLU)
+    assert critic.out_keys == [("follower", "state_value")]
+    assert critic.in_keys == [("follower", "observation")]
     assert isinstance(make_critic(OBS_DIM, [8]).module[1], torch.nn.Tanh)
     actor = make_actor(OBS_DIM, [8], activation="ELU")
     assert isinstance(actor.module[0].module[0][1], torch.nn.ELU)  # MLP: Linear, ELU, Linear
@@ -176,6 +178,29 @@ def test_a_reset_starts_the_decision_period_afresh(tmp_path):
     fresh = policy.act(second)
     assert not np.array_equal(fresh, held)
     np.testing.assert_array_equal(fresh, policy.decide(second))
+    for _ in range(4):  # the rest of the decision period of 5: held
+        np.testing.assert_array_equal(policy.act(first), fresh)
+    np.testing.assert_array_equal(policy.act(first), policy.decide(first))
+
+
+def test_observations_are_normalized_and_clipped_as_in_training(tmp_path):
+    """The policy's actions are the actor's on ``clip((obs - loc) / scale)``, computed here
+    without the policy."""
+    from tensordict import TensorDict
+    from torchrl.envs import ExplorationType, set_exploration_type
+
+    directory, _ = _saved(tmp_path)
+    policy = load_torchrl_agent(directory)
+    obs = np.random.default_rng(4).normal(scale=20.0, size=(3, FOLLOWERS - 2, OBS_DIM))
+    x = torch.as_tensor(obs, dtype=torch.float32)  # float64 in: float32 to the actor
+    n = FOLLOWERS - 2  # fewer followers than in training: their own statistics
+    x = ((x - policy.loc[:n]) / policy.scale[:n]).clamp(-5.0, 5.0)
+    assert (x == 5.0).any() and (x == -5.0).any()
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = policy.actor(TensorDict({("follower", "observation"): x}, batch_size=[3]))
+    expected = td["follower", "action"].clamp(-1.0, 1.0).numpy()
+    np.testing.assert_array_equal(policy.decide(obs), expected)
+    assert (np.abs(expected) <= 1.0).all()
 
 
 def test_save_torchrl_agent_writes_float32_statistics_and_its_format(tmp_path):
