@@ -812,3 +812,32 @@ def test_verify_shipped_returns_the_checked_directory(agents_dir):
     assert cards.verify_shipped("ppo-1") == agents_dir / "ppo-1"
     with pytest.raises(ValueError, match=r"no shipped agent 'x'; shipped agents are \['ppo-1'\]"):
         cards.verify_shipped("x")
+
+
+def test_is_safe_agent_reads_only_a_bounded_card_of_the_format(tmp_path):
+    assert cards.is_safe_agent(cards.AGENTS_DIR / "ppo-1")
+    assert not cards.is_safe_agent(tmp_path / "none")
+    directory = _copy(tmp_path)
+    card = _card(directory)
+    for text in ("{", "[1]", json.dumps({**card, "format": "other"})):
+        (directory / CARD_FILE).write_text(text)
+        assert not cards.is_safe_agent(directory), text
+    card["extra"] = {"pad": "x" * cards.MAX_CARD_BYTES}
+    _write_card(directory, card)
+    assert not cards.is_safe_agent(directory)  # too large to be read
+
+
+def test_write_manifest_reproduces_the_shipped_manifest(tmp_path, monkeypatch):
+    agents = tmp_path / "agents"
+    shutil.copytree(cards.AGENTS_DIR, agents)
+    monkeypatch.setattr(cards, "AGENTS_DIR", agents)
+    monkeypatch.setattr(cards, "MANIFEST", agents / "manifest.json")
+    names = cards.shipped_agents()
+    (agents / "manifest.json").unlink()
+    assert cards.manifest() == {}
+    cards.write_manifest(names)
+    shipped = (Path(__file__).resolve().parents[1] / "agents" / "manifest.json").read_bytes()
+    assert (agents / "manifest.json").read_bytes() == shipped
+    (agents / "manifest.json").write_text(" " * (cards.MAX_CARD_BYTES + 1))
+    with pytest.raises(ValueError, match="allowed"):
+        cards.manifest()

@@ -221,3 +221,12 @@ def test_save_torchrl_agent_writes_float32_statistics_and_its_format(tmp_path):
     unnormalized = save_torchrl_agent(tmp_path / "c", actor, card)
     assert not unnormalized.normalize_observations
     assert load_torchrl_agent(tmp_path / "c").clip == float("inf")
+
+
+def test_actions_are_clipped_to_the_action_bounds(tmp_path):
+    obs = np.zeros((2, 3, 7), np.float32)
+    for bias, bound in ((10.0, 1.0), (-10.0, -1.0)):
+        actor = make_actor(7, [4])
+        with torch.no_grad():
+            actor.module[0].module[0][-1].bias.fill_(bias)
+        np.testing.assert_array_equal(TorchRLPolicy(actor, None, None, 1).decide(obs), bound)
