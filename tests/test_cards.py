@@ -529,6 +529,9 @@ def test_a_manifest_entry_lists_both_files_with_hashes(agents_dir, entry, messag
 
 
 def test_a_manifest_of_another_format_is_refused(agents_dir):
+    cards.MANIFEST.write_text(json.dumps({"format": cards.FORMAT, "agents": []}))
+    with pytest.raises(TypeError, match=r"^manifest agents must be a JSON object, got list$"):
+        cards.manifest()
     cards.MANIFEST.write_text(json.dumps({"format": "x", "agents": {}}))
     with pytest.raises(ValueError, match="is not a manifest"):
         cards.manifest()

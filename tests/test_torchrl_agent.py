@@ -230,3 +230,74 @@ def test_actions_are_clipped_to_the_action_bounds(tmp_path):
         with torch.no_grad():
             actor.module[0].module[0][-1].bias.fill_(bias)
         np.testing.assert_array_equal(TorchRLPolicy(actor, None, None, 1).decide(obs), bound)
+
+
+def test_a_card_without_architecture_gets_the_defaults(tmp_path):
+    from baselines.rl.cards import read_agent
+
+    actor = make_actor(OBS_DIM, [64, 64])  # the defaults: two layers of 64, tanh
+    card = AgentCard(algo=ALGO, env={}, policy_kwargs={})
+    save_torchrl_agent(tmp_path / "a", actor, card)
+    policy = load_torchrl_agent(read_agent(tmp_path / "a"))  # verified files are taken as such
+    assert isinstance(policy.actor.module[0].module[0][1], torch.nn.Tanh)
+    obs = np.random.default_rng(0).normal(size=(1, 2, OBS_DIM)).astype(np.float32)
+    np.testing.assert_array_equal(
+        policy.decide(obs), TorchRLPolicy(actor, None, None, 1).decide(obs)
+    )
+    save_torchrl_agent(tmp_path / "a", actor, card)  # over an existing agent
+    default = make_actor(OBS_DIM, [8])
+    td = __import__("tensordict").TensorDict(
+        {("follower", "observation"): torch.zeros(1, 2, OBS_DIM)}, batch_size=[1]
+    )
+    assert torch.allclose(default.module[0](td)["follower", "scale"], torch.ones(1, 2, 1))
+    sampled = default(td)  # training samples actions and needs their log-probabilities
+    assert ("follower", "action_log_prob") in sampled.keys(include_nested=True)
+
+
+@pytest.mark.parametrize("followers", [1, 512])
+def test_statistics_of_one_to_the_most_followers_load(tmp_path, followers):
+    actor = make_actor(OBS_DIM, [4])
+    card = AgentCard(algo=ALGO, env={}, policy_kwargs={"net_arch": [4]})
+    loc = torch.zeros(followers, OBS_DIM)
+    save_torchrl_agent(tmp_path / "a", actor, card, loc, loc + 1.0)
+    assert load_torchrl_agent(tmp_path / "a").loc.shape == (followers, OBS_DIM)
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        lambda w: w.update({"obs_norm.loc": torch.zeros(OBS_DIM)}),
+        lambda w: w.pop("obs_norm.loc"),
+        lambda w: w.update({"obs_norm.loc": torch.zeros(513, OBS_DIM)}),
+        lambda w: w.update({"obs_norm.loc": torch.zeros(0, OBS_DIM)}),
+    ],
+)
+def test_statistics_must_be_per_follower(tmp_path, change):
+    directory, _ = _saved(tmp_path)
+    weights = load_tensor_bytes((directory / WEIGHTS_FILE).read_bytes())
+    change(weights)
+    _rewrite(directory, weights)
+    source = str(directory / WEIGHTS_FILE)
+    with pytest.raises(ValueError) as caught:
+        load_torchrl_agent(directory)
+    assert str(caught.value) == f"{source}: obs_norm.loc must be (followers, {OBS_DIM}) float32"
+
+
+def test_errors_name_the_weights_file(tmp_path):
+    directory, _ = _saved(tmp_path)
+    weights = load_tensor_bytes((directory / WEIGHTS_FILE).read_bytes())
+    weights["obs_norm.scale"][0, 0] = 0.0
+    _rewrite(directory, weights)
+    with pytest.raises(ValueError, match=f"^{directory / WEIGHTS_FILE}: obs_norm.scale must be"):
+        load_torchrl_agent(directory)
+    weights["obs_norm.scale"][0, 0] = float("nan")
+    _rewrite(directory, weights)
+    with pytest.raises(ValueError, match=f"^{directory / WEIGHTS_FILE}: tensor 'obs_norm.scale'"):
+        load_torchrl_agent(directory)
+    (directory / WEIGHTS_FILE).write_bytes(b"xx")
+    _rewrite(directory, None)
+    card = json.loads((directory / CARD_FILE).read_text())
+    card["files"] = {WEIGHTS_FILE: storage.sha256_bytes(b"xx")}
+    (directory / CARD_FILE).write_text(json.dumps(card))
+    with pytest.raises(ValueError, match=f"^{directory / WEIGHTS_FILE} is not a safetensors"):
+        load_torchrl_agent(directory)
