@@ -844,3 +844,68 @@ def test_write_manifest_reproduces_the_shipped_manifest(tmp_path, monkeypatch):
     (agents / "manifest.json").write_text(" " * (cards.MAX_CARD_BYTES + 1))
     with pytest.raises(ValueError, match="allowed"):
         cards.manifest()
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_a_card_round_trips_byte_for_byte(name):
+    data = (cards.AGENTS_DIR / name / CARD_FILE).read_bytes()
+    card = AgentCard.from_bytes(data)
+    assert card.to_json() == data
+    assert json.loads(card.to_json())["decision_period_s"] == 0.05  # 5 periods of 0.01 s
+
+
+def test_a_policy_to_load_is_built_without_init_or_optimizer():
+    from gymnasium import spaces
+
+    card = AgentCard.from_bytes((cards.AGENTS_DIR / "ppo-1" / CARD_FILE).read_bytes())
+    space = spaces.Box(-1.0, 1.0, (19,), np.float32)
+    trained = build_policy(card, space)
+    assert isinstance(trained.optimizer, torch.optim.Adam) and trained.ortho_init is True
+    assert trained.optimizer.param_groups[0]["lr"] == 0.0
+    assert trained.action_space == spaces.Box(-1.0, 1.0, (1,), np.float32)
+    loaded = build_policy(card, space, initialize=False)
+    assert not isinstance(loaded.optimizer, torch.optim.Optimizer) and loaded.ortho_init is False
+    recurrent = AgentCard.from_bytes(
+        (cards.AGENTS_DIR / "recurrent-ppo-1" / CARD_FILE).read_bytes()
+    )
+    assert build_policy(recurrent, space, initialize=False).ortho_init is False
+    assert not isinstance(load_agent_policy(cards.read_shipped("sac-1")).policy.actor.optimizer,
+                          torch.optim.Optimizer)  # fmt: skip
+    assert not isinstance(make_policy("ppo-1").policy.optimizer, torch.optim.Optimizer)
+    with pytest.raises(ValueError) as caught:
+        build_policy(dataclasses.replace(card, algo="torchrl-ippo", policy_kwargs={}), space)
+    assert str(caught.value) == (
+        "a torchrl-ippo agent is not an SB3 policy (load it with torchrl:<dir>)"
+    )
+
+
+def test_zero_variances_and_equal_bounds_load(tmp_path):
+    directory = _copy(tmp_path)
+    weights = _weights(directory)
+    weights["obs_rms.var"][0] = 0.0  # a constant observation component
+    weights["observation_space.low"][1] = weights["observation_space.high"][1]
+    _write_weights(directory, weights)
+    assert make_policy(f"sb3:{directory}").obs_dim == 19
+    tensors.check_positive("x.scale", torch.zeros(0), "s")  # nothing to check
+    tensors.check_positive("x.var", torch.zeros(3), "s")
+    with pytest.raises(ValueError, match=r"^s: x.scale must be > 0 \(min 0\)$"):
+        tensors.check_positive("x.scale", torch.zeros(3), "s")
+    with pytest.raises(ValueError, match=r"^s: x.var holds negative variances \(min -1\)$"):
+        tensors.check_positive("x.var", -torch.ones(3), "s")
+
+
+def test_load_errors_name_the_weights_file(tmp_path):
+    directory = _copy(tmp_path)
+    weights = _weights(directory)
+    weights.pop("observation_space.low")
+    _write_weights(directory, weights)
+    with pytest.raises(ValueError) as caught:
+        make_policy(f"sb3:{directory}")
+    assert str(caught.value) == (
+        f"{directory / WEIGHTS_FILE} has no float32 vector 'observation_space.low'"
+    )
+    weights = _weights(_copy(tmp_path / "b"))
+    weights["policy.log_std"][0] = float("nan")
+    _write_weights(tmp_path / "b" / "ppo-1", weights)
+    with pytest.raises(ValueError, match=f"^{tmp_path / 'b' / 'ppo-1' / WEIGHTS_FILE}: tensor"):
+        make_policy(f"sb3:{tmp_path / 'b' / 'ppo-1'}")
