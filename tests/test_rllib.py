@@ -240,10 +240,11 @@ def test_script_rejects_bad_flags():
         (["--num-env-runners", "-1"], "num-env-runners"),
         (["--train-batch-size", "0"], "train-batch-size"),
         (["--address", "auto", "--num-cpus", "2"], "num-cpus"),
-        (["--env.scenario", "nope"], "scenario"),
     ]:
         with pytest.raises(ValueError, match=flag):
             train_rllib.check_args(tyro.cli(train_rllib.Args, args=argv))
+    with pytest.raises(ValueError, match="unknown scenario 'nope'"):  # when the flag is parsed
+        EnvOptions(scenario="nope")
 
 
 def test_wrapper_overhead_bench_runs():
