@@ -261,6 +261,7 @@ def test_each_algorithm_takes_its_own_keywords_only():
             {"lstm_hidden_size": 8, "enable_critic_lstm": False, "shared_lstm": True},
         ),
         ("recurrent-ppo", {"net_arch": {"pi": [8], "vf": [4, 4]}, "lstm_hidden_size": 4}),
+        ("recurrent-ppo", {"net_arch": [8]}),  # SB3's default LSTM: one layer of 256
         ("sac", {"net_arch": [32, 16], "n_critics": 3}),
         ("sac", {"net_arch": {"pi": [8], "qf": [4, 4]}}),
         ("sac", {"net_arch": []}),
@@ -909,3 +910,48 @@ def test_load_errors_name_the_weights_file(tmp_path):
     _write_weights(tmp_path / "b" / "ppo-1", weights)
     with pytest.raises(ValueError, match=f"^{tmp_path / 'b' / 'ppo-1' / WEIGHTS_FILE}: tensor"):
         make_policy(f"sb3:{tmp_path / 'b' / 'ppo-1'}")
+
+
+def test_an_agent_without_statistics_loads_without_them(tmp_path):
+    directory = _copy(tmp_path)
+    weights = _weights(directory)
+    del weights["obs_rms.mean"], weights["obs_rms.var"]
+    _write_weights(directory, weights)
+    card = _card(directory)
+    card["normalize_observations"] = False
+    _write_card(directory, card)
+    loaded = load_agent_policy(directory)
+    assert loaded.obs_mean is None and loaded.obs_var is None
+    assert loaded.policy.training is False
+    assert make_policy(f"sb3:{directory}").normalize(np.full((1, 19), 3.0))[0, 0] == 3.0
+
+
+def test_header_errors_list_at_most_five_names_and_the_file(tmp_path):
+    directory = _copy(tmp_path)
+    weights = _weights(directory)
+    source = directory / WEIGHTS_FILE
+    _write_weights(directory, {**weights, **{f"x{k}": torch.zeros(1) for k in range(7)}})
+    with pytest.raises(ValueError) as caught:
+        make_policy(f"sb3:{directory}")
+    assert str(caught.value) == f"{source} holds unexpected tensors ['x0', 'x1', 'x2', 'x3', 'x4']"
+    names = sorted(k for k in weights if k.startswith("policy.mlp"))
+    _write_weights(directory, {k: v for k, v in weights.items() if k not in names})
+    with pytest.raises(ValueError) as caught:
+        make_policy(f"sb3:{directory}")
+    assert str(caught.value) == (
+        f"{source} lacks the tensors {names[:5]} of the card's architecture"
+    )
+    weights["obs_rms.var"][0] = -2.0
+    _write_weights(directory, weights)
+    with pytest.raises(ValueError) as caught:
+        make_policy(f"sb3:{directory}")
+    assert str(caught.value) == f"{source}: obs_rms.var holds negative variances (min -2)"
+    (directory / WEIGHTS_FILE).write_bytes(b"x")
+    card = _card(directory)
+    card["files"] = {WEIGHTS_FILE: storage.sha256_bytes(b"x")}
+    _write_card(directory, card)
+    with pytest.raises(ValueError) as caught:
+        make_policy(f"sb3:{directory}")
+    assert str(caught.value) == (
+        f"{source} is not a safetensors file (shorter than its header length)"
+    )
