@@ -955,3 +955,64 @@ def test_header_errors_list_at_most_five_names_and_the_file(tmp_path):
     assert str(caught.value) == (
         f"{source} is not a safetensors file (shorter than its header length)"
     )
+
+
+def test_the_parameter_bound_is_inclusive():
+    exactly = {"net_arch": [683] * 7, "n_critics": 1}  # 2^24 parameters with 4081 inputs
+    assert parameter_count("sac", exactly, 4081) == cards.MAX_PARAMETERS
+    assert check_obs_dim("sac", exactly, 4081) == 4081
+    with pytest.raises(ValueError, match="16779265 parameters; at most 16777216"):
+        check_obs_dim("sac", exactly, 4082)
+    assert check_obs_dim("ppo", {}, 1) == 1
+    with pytest.raises(ValueError) as caught:
+        check_policy_kwargs("torchrl-ippo", {"net_arch": [0]})
+    assert str(caught.value) == "net_arch[0] must be an integer in [1, 1024], got 0"
+
+
+def test_card_files_and_sources_in_messages(tmp_path):
+    with pytest.raises(ValueError) as caught:
+        AgentCard(algo="ppo", env={}, policy_kwargs={}, files={1: "0" * 64, "a": "0" * 64})
+    assert str(caught.value).endswith("got [1, 'a']")
+    with pytest.raises(TypeError, match=r"^files must be a JSON object, got list$"):
+        AgentCard(algo="ppo", env={}, policy_kwargs={}, files=[1])
+    with pytest.raises(ValueError, match=r"^x\.json is not valid JSON"):
+        AgentCard.from_bytes(b"[", "x.json")
+    data = json.loads((cards.AGENTS_DIR / "ppo-1" / CARD_FILE).read_bytes())
+    del data["decision_period_s"]  # written for people, not required
+    assert AgentCard.from_bytes(json.dumps(data).encode()).seed == 1
+    directory = _copy(tmp_path)
+    (directory / CARD_FILE).write_text("{")
+    with pytest.raises(ValueError, match=f"^{directory / CARD_FILE} is not valid JSON"):
+        read_agent(directory)
+    with pytest.raises(ValueError) as caught:
+        read_agent(tmp_path / "none")
+    assert str(caught.value).startswith(f"{tmp_path / 'none'} holds no agent")
+
+
+def test_read_agent_bounds_both_files(tmp_path):
+    directory = _copy(tmp_path)
+    card = _card(directory)
+    card["extra"] = {"pad": "x" * cards.MAX_CARD_BYTES}
+    _write_card(directory, card)
+    with pytest.raises(ValueError, match="more than the 1048576 allowed"):
+        read_agent(directory)
+    digest = storage.sha256_bytes((directory / CARD_FILE).read_bytes())
+    with pytest.raises(ValueError, match="more than the 1048576 allowed"):
+        read_agent(directory, {CARD_FILE: digest, WEIGHTS_FILE: "0" * 64})
+    other = _copy(tmp_path / "b")
+    with (other / WEIGHTS_FILE).open("r+b") as fh:
+        fh.truncate(cards.MAX_WEIGHTS_BYTES + 1)  # sparse: nothing of it is read
+    with pytest.raises(ValueError, match=f"more than the {cards.MAX_WEIGHTS_BYTES} allowed"):
+        read_agent(other)
+
+
+def test_header_lengths_at_their_edges():
+    with pytest.raises(ValueError, match="the safetensors header is not valid JSON"):
+        tensors.read_header(bytes(8), "w")  # a header of 0 bytes
+    with pytest.raises(ValueError, match="shorter than its header length"):
+        tensors.read_header(bytes(7), "w")
+    with pytest.raises(ValueError, match="too large or cut"):
+        tensors.read_header((20).to_bytes(8, "little") + b"{}" + bytes(10), "w")
+    header = json.dumps({"a": {"dtype": "F32", "shape": [0, 2], "data_offsets": [0, 0]}})
+    data = len(header).to_bytes(8, "little") + header.encode()
+    assert tensors.read_header(data, "w") == {"a": tensors.TensorSpec("F32", (0, 2))}

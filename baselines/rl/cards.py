@@ -292,7 +292,7 @@ def _residual(value: Any) -> dict[str, Any]:
 
 def _files(value: Any) -> dict[str, str]:
     files = _dict("files", value)
-    if sorted(files) != [WEIGHTS_FILE]:
+    if set(files) != {WEIGHTS_FILE}:
         raise ValueError(
             f"a card's files are {{{WEIGHTS_FILE!r}: <SHA-256>}} (the weights it loads, hashed), "
             f"got {sorted(files, key=str)}"
