@@ -6,6 +6,7 @@
 #   scripts/mutation.sh                 # every module below, 2 workers
 #   JOBS=1 scripts/mutation.sh          # one worker (a shared machine)
 #   MODULES="baselines/rl/storage.py" TESTS="tests/test_cards.py" scripts/mutation.sh
+#   MUTANTS='baselines.rl.resume.*__mutmut_*7' scripts/mutation.sh   # a sample: names ending in 7
 #
 # To add a module: append it to MODULES and the fast test files that exercise it to TESTS
 # (mutmut runs, for each mutant, the tests of TESTS that call the mutated function).
@@ -19,6 +20,7 @@ MODULES=${MODULES:-"baselines/rl/cards.py baselines/rl/checkpoint.py baselines/r
 baselines/rl/tensors.py baselines/rl/resume.py baselines/rl/torchrl_agent.py"}
 TESTS=${TESTS:-"tests/test_cards.py tests/test_resume_state.py tests/test_torchrl_agent.py"}
 JOBS=${JOBS:-2}
+MUTANTS=${MUTANTS:-}  # mutant names or globs (mutmut run's arguments); empty: all
 WORK=${MUTATION_DIR:-$(mktemp -d -t platoon-mutation.XXXXXX)}
 
 command -v mutmut >/dev/null || {
@@ -43,10 +45,13 @@ cd "$WORK"
 } >setup.cfg
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 start=$(date +%s)
-mutmut run --max-children "$JOBS" >mutmut-run.log 2>&1 || {
+# shellcheck disable=SC2086  # MUTANTS is a list of globs for mutmut, not for the shell
+set -f
+mutmut run --max-children "$JOBS" $MUTANTS >mutmut-run.log 2>&1 || {
     tail -40 mutmut-run.log >&2
     exit 1
 }
+set +f
 mutmut results --all true >results.txt
 echo "mutmut run in $WORK: $(($(date +%s) - start)) s"
 for status in killed survived timeout suspicious "no tests" skipped; do
