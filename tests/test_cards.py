@@ -1016,3 +1016,62 @@ def test_header_lengths_at_their_edges():
     header = json.dumps({"a": {"dtype": "F32", "shape": [0, 2], "data_offsets": [0, 0]}})
     data = len(header).to_bytes(8, "little") + header.encode()
     assert tensors.read_header(data, "w") == {"a": tensors.TensorSpec("F32", (0, 2))}
+
+
+@pytest.mark.parametrize(
+    "field, good, bad",
+    [
+        ("seed", 2**63 - 1, 2**63),
+        ("total_timesteps", 10**15, 10**15 + 1),
+        ("agent_steps", 10**15, 10**15 + 1),
+        ("agent_steps", 0, -1),
+        ("n_platoons", 10**6, 10**6 + 1),
+        ("clip_obs", 1e6, 1.0000001e6),
+        ("epsilon", 1.0, 1.0000001),
+    ],
+)
+def test_card_numbers_at_the_edges_of_their_ranges(field, good, bad):
+    base = {"algo": "ppo", "env": {}, "policy_kwargs": {}}
+    assert getattr(AgentCard(**base, **{field: good}), field) == good
+    with pytest.raises(ValueError, match=f"^{field} must be"):
+        AgentCard(**base, **{field: bad})
+
+
+def test_policy_keyword_types_and_combinations():
+    for flag in ("shared_lstm", "enable_critic_lstm"):
+        with pytest.raises(TypeError, match=f"^{flag} must be True or False"):
+            check_policy_kwargs("recurrent-ppo", {flag: 1})
+    assert check_policy_kwargs("ppo", {"squash_output": True, "use_sde": True})
+    with pytest.raises(ValueError) as caught:
+        check_policy_kwargs("ppo", {"squash_output": True})
+    assert str(caught.value) == (
+        "squash_output=true needs use_sde=true (SB3 squashes gSDE actions only)"
+    )
+    with pytest.raises(ValueError) as caught:
+        check_policy_kwargs("recurrent-ppo", {"shared_lstm": True})
+    assert str(caught.value) == (
+        "shared_lstm=true needs enable_critic_lstm=false (one LSTM or two)"
+    )
+    with pytest.raises(ValueError, match=r"policy argument\(s\) \[1, 'x'\]"):
+        check_policy_kwargs("ppo", {1: 2, "x": 3})
+    with pytest.raises(TypeError, match=r"^policy_kwargs must be a dict, got list$"):
+        check_policy_kwargs("ppo", [])
+    with pytest.raises(TypeError, match=r"^command must be a string, got int$"):
+        AgentCard(algo="ppo", env={}, policy_kwargs={}, command=3)
+    with pytest.raises(ValueError) as caught:
+        check_policy_kwargs("ppo", {"net_arch": {"pi": [0], "vf": [1]}})
+    assert str(caught.value) == "net_arch['pi'][0] must be an integer in [1, 1024], got 0"
+    for algo in ("sac", "td3", "ppo"):  # the feed-forward agents may be residual
+        card = AgentCard(algo=algo, env={}, policy_kwargs={}, residual={"base": "mrac"})
+        assert card.residual_options.base == "mrac"
+
+
+def test_tensor_specs_and_header_sources():
+    state = {"a": torch.zeros(2, 3), "b": torch.zeros(1, dtype=torch.float64)}
+    assert tensors.spec_dict(state) == {
+        "a": tensors.TensorSpec("F32", (2, 3)),
+        "b": tensors.TensorSpec("F64", (1,)),
+    }
+    assert set(tensors.spec_dict(state, "p.")) == {"p.a", "p.b"}
+    with pytest.raises(ValueError, match=r"^w\.safetensors is not a safetensors file"):
+        tensors.load_tensors(b"", {}, "w.safetensors")

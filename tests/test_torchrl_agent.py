@@ -301,3 +301,22 @@ def test_errors_name_the_weights_file(tmp_path):
     (directory / CARD_FILE).write_text(json.dumps(card))
     with pytest.raises(ValueError, match=f"^{directory / WEIGHTS_FILE} is not a safetensors"):
         load_torchrl_agent(directory)
+
+
+def test_decisions_every_decision_period_from_the_first_step(tmp_path):
+    actor = make_actor(OBS_DIM, [8], activation="ELU")
+    card = AgentCard(
+        algo=ALGO,
+        env=EnvOptions(action_repeat=4).to_dict(),
+        policy_kwargs={"net_arch": [8], "activation_fn": "ELU"},
+    )
+    save_torchrl_agent(tmp_path / "a", actor, card)
+    policy = load_torchrl_agent(tmp_path / "a")
+    assert isinstance(policy.actor.module[0].module[0][1], torch.nn.ELU)
+    rng = np.random.default_rng(5)
+    decided, previous = [], None
+    for _ in range(9):
+        action = policy.act(rng.normal(size=(1, 2, OBS_DIM)).astype(np.float32))
+        decided.append(previous is None or not np.array_equal(action, previous))
+        previous = action
+    assert decided == [True, False, False, False, True, False, False, False, True]
