@@ -95,6 +95,8 @@ def test_a_loaded_state_is_the_saved_one(run):
     np.testing.assert_array_equal(model._last_original_obs, rollout["last_original_obs"])
     norm = load_numpy((directory / "resume" / "normalization.safetensors").read_bytes())
     np.testing.assert_array_equal(env.obs_rms.var, norm["obs_rms.var"])
+    np.testing.assert_array_equal(env.obs_rms.mean, norm["obs_rms.mean"])
+    np.testing.assert_array_equal(env.ret_rms.mean, norm["ret_rms.mean"])
     assert env.obs_rms.count == norm["obs_rms.count"][0]
     np.testing.assert_array_equal(env.returns, norm["returns"])
     index = _index(directory)
@@ -102,6 +104,7 @@ def test_a_loaded_state_is_the_saved_one(run):
     assert random.getstate()[1] == tuple(index["python_rng"][1])
     assert np.random.get_state()[2] == index["numpy_rng"][2]  # noqa: NPY002
     assert model._n_updates == index["n_updates"] > 0
+    assert model._episode_num == index["episode_num"]
     assert len(model.ep_info_buffer) == len(index["ep_info_buffer"])
     state = vec_env.state_dicts()[0]
     saved_env = load_numpy((directory / "resume" / "env.safetensors").read_bytes())
@@ -120,6 +123,7 @@ def test_the_replay_buffer_of_an_off_policy_run_comes_back(tmp_path):
     with np.load(directory / "resume" / "replay.npz") as data:
         np.testing.assert_array_equal(model.replay_buffer.observations, data["observations"])
         assert model.replay_buffer.pos == data["position"][0] > 0
+        assert model.replay_buffer.full is bool(data["position"][1]) is False
     assert model.log_ent_coef.item() != 0.0
     _replace_file(
         directory, "replay.npz", _npz({**_arrays(directory / "resume" / "replay.npz"),
@@ -342,10 +346,11 @@ def test_a_run_without_env_state_restarts_its_episodes(run):
     _replace_file(directory, "state.safetensors", save_torch(tensors))
     _, model, _, _ = _load(directory, None)
     assert model._last_obs is None  # learn() resets the env
-    index["env_rngs"] = "x"
-    _write_index(directory, index)
-    with pytest.raises(ValueError, match="env_rngs must be a list of 2"):
-        _load(directory, None)
+    for bad in ("x", [None] * 3):
+        index["env_rngs"] = bad
+        _write_index(directory, index)
+        with pytest.raises(ValueError, match="env_rngs must be a list of 2"):
+            _load(directory, None)
 
 
 def test_the_index_is_read_bounded(run):
