@@ -36,6 +36,25 @@ EVAL_SEED_BASE = 2**31
 """Every evaluation seed is at least this; every training seed is below it."""
 
 
+TRAINING_BLOCK = 2**20
+"""Platoons per training run: run `r` draws its platoons from the seeds `[r 2^20, (r+1) 2^20)`."""
+MAX_TRAINING_RUN = EVAL_SEED_BASE // TRAINING_BLOCK - 1
+"""The largest run seed (2047): every run's block is below the evaluation seeds."""
+
+
+def training_seeds(run_seed: int, n_platoons: int) -> list[int]:
+    """The platoon seeds of training run `run_seed`: `run_seed * 2^20 + b` for its platoons `b`.
+
+    Runs with different run seeds draw their platoons from disjoint blocks of seeds (each
+    platoon's generator is seeded with its own seed, and auto-resets continue it: no two runs
+    share a platoon), all below [`EVAL_SEED_BASE`][platoon_env.suite.EVAL_SEED_BASE]. A
+    `ValueError` for a run seed outside `[0, 2047]` or more than 2^20 platoons."""
+    run = integer("run seed", run_seed, 0, MAX_TRAINING_RUN)
+    n = integer("n_platoons", n_platoons, 1, TRAINING_BLOCK)
+    first = run * TRAINING_BLOCK
+    return list(range(first, first + n))
+
+
 def check_training_seed(seed: int, n_platoons: int = 1) -> None:
     """``ValueError`` unless the seeds ``seed .. seed + n_platoons - 1`` of a training run are
     below :data:`EVAL_SEED_BASE` (and not negative)."""

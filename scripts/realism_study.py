@@ -65,9 +65,9 @@ import numpy as np
 
 from platoon_env import platoon_v0
 from platoon_env.config import integer, real
+from platoon_env.effects import MAX_DELAY, MAX_LAG, MAX_NOISE
 from platoon_env.metrics import final_error
 from platoon_env.recording import Trajectory, record_batch
-from platoon_env.scenarios import MAX_DELAY, MAX_LAG, MAX_NOISE
 from platoon_env.scoring import episode_metrics
 
 EFFECTS = {"delay": "comm_delay", "noise": "measurement_noise", "lag": "actuator_lag"}

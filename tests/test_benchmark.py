@@ -51,6 +51,21 @@ def test_evaluation_seeds_are_out_of_every_training_range():
             check_training_seed(seed, platoons)
 
 
+def test_training_runs_draw_disjoint_platoon_blocks_below_the_evaluation_seeds():
+    from platoon_env.suite import MAX_TRAINING_RUN, TRAINING_BLOCK, training_seeds
+
+    assert training_seeds(0, 3) == [0, 1, 2]
+    assert training_seeds(1, 2) == [TRAINING_BLOCK, TRAINING_BLOCK + 1]
+    # Runs 1 and 2 share no platoon (v0's runs k and k+1 shared 31 of 32).
+    assert not set(training_seeds(1, 32)) & set(training_seeds(2, 32))
+    last = training_seeds(MAX_TRAINING_RUN, TRAINING_BLOCK)
+    assert last[-1] == EVAL_SEED_BASE - 1
+    check_training_seed(last[0], len(last))
+    for run, platoons in ((MAX_TRAINING_RUN + 1, 1), (-1, 1), (0, TRAINING_BLOCK + 1)):
+        with pytest.raises(ValueError, match=r"run seed|n_platoons"):
+            training_seeds(run, platoons)
+
+
 def test_every_task_presents_the_same_observation_layout():
     suite = get_suite()
     shapes = set()

@@ -59,7 +59,8 @@ def test_shapes_dtypes_and_spaces():
 
 
 def test_agent_ordering_matches_independent_parallel_envs():
-    """Slot k is follower k % N + 1 of platoon k // N; platoon b is ParallelEnv(seed + b)."""
+    """Slot k is follower k % N + 1 of platoon k // N; platoon b of run seed r is
+    ParallelEnv(training_seeds(r, B)[b]) = ParallelEnv(r * 2**20 + b)."""
     options = EnvOptions(scenario="random", action_repeat=3, horizon=0.12)  # 4 steps
     venv = make_vec_env(options, 3)
     assert venv.slot_agents[:7] == [(0, f"follower_{i}") for i in range(1, 7)] + [(1, "follower_1")]
@@ -67,7 +68,7 @@ def test_agent_ordering_matches_independent_parallel_envs():
     seed = 40
     venv.seed(seed)
     obs = venv.reset()
-    ref_obs = [env.reset(seed=seed + b)[0] for b, env in enumerate(refs)]
+    ref_obs = [env.reset(seed=seed * 2**20 + b)[0] for b, env in enumerate(refs)]
     rng = np.random.default_rng(1)
     for step in range(10):  # crosses two auto-resets
         for k, (b, agent) in enumerate(venv.slot_agents):
@@ -143,7 +144,8 @@ def test_seeding_same_seed_same_rollout():
 def test_seed_returns_platoon_seeds_per_slot():
     venv = make_vec_env(SHORT, 3)
     seeds = venv.seed(100)
-    assert seeds == [100] * 6 + [101] * 6 + [102] * 6
+    first = 100 * 2**20  # run 100's block of platoon seeds
+    assert seeds == [first] * 6 + [first + 1] * 6 + [first + 2] * 6
     venv.reset()
     assert venv._seeds == [None] * 18  # used once, as SB3's VecEnvs do
 

@@ -136,7 +136,7 @@ def test_interrupted_run_is_saved_and_resumes_to_the_same_step_count(tmp_path):
 def test_zero_budget_and_eval_range_seeds_are_one_line_errors(tmp_path):
     for bad, message in (
         (["--total-timesteps", "0"], "--total-timesteps must be >= 1"),
-        (["--seed", str(2**31)], "training seeds must be in [0, 2147483648)"),
+        (["--seed", "2048"], "run seed must be an integer in [0, 2047]"),
         (["--suite", "PlatoonSuite-v9"], "unknown suite"),
     ):
         proc = subprocess.run(

@@ -36,12 +36,14 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
 
 from baselines.rl.env_options import EnvOptions, env_kwargs
 from baselines.rl.residual import ResidualOptions, ResidualVectorEnv
+from platoon_env.suite import MAX_TRAINING_RUN, training_seeds
 from platoon_env.vector_env import PlatoonVectorEnv
 
 # A back end steps B platoons with actions (B, N, 1) and returns, per platoon and follower:
@@ -136,14 +138,21 @@ class _MixtureBackend:
         for part in self.parts[1:]:
             if part.n_followers != first.n_followers:
                 raise ValueError("every env of a mixture needs the same platoon size")
-            if part.observation_space != first.observation_space:
+            if part.observation_space.shape != first.observation_space.shape:
                 raise ValueError(
-                    "every env of a mixture needs the same observation space (give them the "
-                    "same observation_slots and divergence bound)"
+                    "every env of a mixture needs the same observation layout (give them the "
+                    "same observation_slots)"
                 )
         self.agents = first.agents
         self.n_followers = first.n_followers
-        self.observation_space = first.observation_space
+        # The smallest Box that holds every part's (parts with noise observe states a margin
+        # beyond the divergence bound).
+        spaces_ = [p.observation_space for p in self.parts]
+        self.observation_space = spaces.Box(
+            np.min([b.low for b in spaces_], axis=0),
+            np.max([b.high for b in spaces_], axis=0),
+            dtype=first.observation_space.dtype,
+        )
         self.action_space = first.action_space
         self.num_platoons = sum(p.num_platoons for p in self.parts)
         self._bounds = np.cumsum([0] + [p.num_platoons for p in self.parts])
@@ -270,13 +279,16 @@ class PlatoonVecEnv(VecEnv):
 
     # -- VecEnv API ------------------------------------------------------------------------------
     def seed(self, seed: int | None = None) -> list[int | None]:
-        """Seed platoon ``b`` with ``seed + b`` at the next :meth:`reset`.
+        """Seed the platoons of training run ``seed`` at the next :meth:`reset`: platoon ``b``
+        gets ``platoon_env.suite.training_seeds(seed, B)[b]`` (disjoint blocks per run, below
+        every evaluation seed).
 
-        Returns the seed of every slot (its platoon's). ``None`` draws a seed, as SB3 does.
+        Returns the seed of every slot (its platoon's). ``None`` draws a run seed, as SB3 does,
+        from the training runs' range.
         """
         if seed is None:
-            seed = int(np.random.randint(0, np.iinfo(np.uint32).max, dtype=np.uint32))  # noqa: NPY002 (SB3's draw)
-        platoon_seeds = [seed + b for b in range(self.num_platoons)]
+            seed = int(np.random.randint(0, MAX_TRAINING_RUN + 1))  # noqa: NPY002 (SB3's draw)
+        platoon_seeds = training_seeds(seed, self.num_platoons)
         self._seeds = [platoon_seeds[b] for b, _ in self.slot_agents]
         return list(self._seeds)
 

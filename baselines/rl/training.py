@@ -76,7 +76,7 @@ from baselines.rl.storage import PartialSaveError, write_atomic
 from platoon_env.config import MAX_MAGNITUDE, boolean, from_dict, integer, real
 from platoon_env.env import PlatoonParallelEnv
 from platoon_env.recording import Trajectory, record_episode
-from platoon_env.suite import check_training_seed, get_suite
+from platoon_env.suite import check_training_seed, get_suite, training_seeds
 
 ALGOS = ("ppo", "sac", "td3", "recurrent-ppo")
 
@@ -103,7 +103,8 @@ class Args:
     total_timesteps: int = 2_000_000
     """training budget in agent-steps"""
     seed: int = 1
-    """seed of everything (platoon b of the VecEnv starts from seed + b; below 2**31)"""
+    """seed of the run, in [0, 2047]: the model's initialization and the platoons (platoon b of
+    the VecEnv starts from seed * 2**20 + b, a block no other run draws from)"""
     n_platoons: int = 8
     """platoons simulated in parallel (n_platoons * N VecEnv slots)"""
     exp_name: str = "train"
@@ -249,7 +250,7 @@ def check_args(args: Args) -> None:
         raise ValueError(f"--total-timesteps must be >= 1 agent-step, got {args.total_timesteps}")
     integer("--total-timesteps", args.total_timesteps, 1, 10**12)
     integer("--n-platoons", args.n_platoons, 1, 4096)
-    check_training_seed(args.seed, args.n_platoons)
+    training_seeds(args.seed, args.n_platoons)  # the run's block of platoon seeds exists
     for seed in args.eval_seeds:
         check_training_seed(seed)
     if args.run_name is not None:
@@ -325,14 +326,11 @@ def run_episodes(
 
 def score(episodes: list[Trajectory]) -> dict[str, float]:
     """Mean return, tracking-error IAE and divergence fraction of evaluation episodes."""
-    from platoon_env.metrics import iae
-
-    def tracking_iae(ep: Trajectory) -> float:  # mean over followers
-        return float(np.mean(iae(ep.time, ep.tracking_error[0])))
+    from platoon_env.metrics import tracking_iae
 
     return {
         "return": float(np.mean([ep.rewards.sum() for ep in episodes])),
-        "tracking_iae": float(np.mean([tracking_iae(ep) for ep in episodes])),
+        "tracking_iae": float(np.mean([tracking_iae(ep.time, ep.states[0]) for ep in episodes])),
         "diverged": float(np.mean([ep.diverged.mean() for ep in episodes])),
     }
 
