@@ -146,8 +146,11 @@ class RK4Integrator:
         self._b1_leader = plant.b1[:, 0].copy()
         self._b1_followers = plant.b1[:, 1:].copy()
         self._make_forcing()
-        # b1 * input, held over a period; the leader's entries are b1_0 r for a constant r.
-        self._drive_held = np.zeros(plant.a1.size, dtype=self.dtype)
+        # The stacked kernel's coefficient rows [a1, a2, drive, b1 c1, b1 c2] (filled when that
+        # kernel is made); its drive row is b1 * input, held over a period (the leader's
+        # entries b1_0 r for a constant r), which every kernel reads.
+        self._coef = np.zeros((5, plant.a1.size), dtype=self.dtype)
+        self._drive_held = self._coef[2]
         if self.reference.is_constant:
             self._leaders(self._drive_held)[...] = self._b1_leader * self.reference.value
         self._views()
@@ -204,14 +207,17 @@ class RK4Integrator:
             # rare (zero forcing so far, or a generic family): rebuild it whole
             self._make_forcing()
             self._stack = None
+            self._lag_stack = None
             self._chunks = None
         else:  # gain * coefficient, as Forcing computes it
             for flat, k in ((forcing.k1, 0), (forcing.k2, 1)):
                 self._followers(flat)[index] = b1[:, 1:] * coefficients[:, 1:, k]
                 self._leaders(flat)[index] = b1[:, 0] * coefficients[:, 0, k]
             if self._stack is not None:  # its coefficient rows are copies
-                coef = self._stack[4]
-                coef[0], coef[1], coef[2], coef[3] = self._a1, self._a2, forcing.k1, forcing.k2
+                coef = self._coef
+                coef[0], coef[1], coef[3], coef[4] = self._a1, self._a2, forcing.k1, forcing.k2
+            if self._lag_stack is not None:
+                self._lag_coef()
         if self.reference.is_constant:
             self._leaders(self._drive_held)[index] = self._b1_leader[index] * self.reference.value
 
@@ -231,9 +237,11 @@ class RK4Integrator:
 
     def _views(self) -> None:
         self._p, self._v = self._pv[0], self._pv[1]
+        self._drive_held = self._coef[2]
         self._drive_followers = self._followers(self._drive_held)
         self._chunks = None  # chunked kernel views, made on first use
         self._stack = None  # stacked kernel buffers, made on first use
+        self._lag_stack = None  # the lagged stacked kernel's, made on first use
 
     def reset(self, index: np.ndarray | None = None) -> None:
         """Put platoons (all, or those in ``index``) at their initial states and time 0."""
@@ -309,7 +317,10 @@ class RK4Integrator:
     def step(self, u: np.ndarray) -> None:
         """Advance every platoon by one control period with followers' inputs ``u`` (B, N) held."""
         if self._lag is not None:
-            self._step_lagged(u)
+            if self._stacked:
+                self._step_stacked_lagged(u)
+            else:
+                self._step_lagged(u)
         else:
             np.multiply(self._b1_followers, u, out=self._drive_followers)
             if self._stacked:
@@ -319,9 +330,10 @@ class RK4Integrator:
         # t = steps * period exactly: no drift from adding h again and again
         np.add(self.steps, self._one_step, out=self.steps)
 
-    def _stage_drives(self, t: np.ndarray, h: float) -> tuple:
-        """The drive at the first, middle and last stage times of a substep starting at ``t``."""
-        b1u = self._drive_held
+    def _stage_drives(self, t: np.ndarray, h: float, b1u: np.ndarray | None = None) -> tuple:
+        """The drive at the first, middle and last stage times of a substep starting at ``t``
+        (followers' entries from ``b1u``, default the held drive)."""
+        b1u = self._drive_held if b1u is None else b1u
         return (
             self._drive(b1u, t + _INSIDE * h),
             self._drive(b1u, t + 0.5 * h),
@@ -329,43 +341,46 @@ class RK4Integrator:
         )
 
     def _step_stacked(self) -> None:
-        """The stacked kernel (default family ``c1 sin p + c2 tanh v``).
+        """The stacked kernel (default family `c1 sin p + c2 tanh v`).
 
-        Stage ``s`` lives in the rows ``[p_s, v_s, sin p_s, tanh v_s, k_s]`` of one buffer, so
-        that one multiply by the rows ``[a1, a2, c1, c2]`` forms every product of the
-        acceleration and the rows ``[v_s, k_s]`` (a strided view) are the stage's derivative.
-        Every element goes through the operations of the chunked kernel in the same order:
-        ``(((a1 p + a2 v) + d) + c1 sin p) + c2 tanh v``. (Summing the five terms with one
-        ``np.add.reduce`` takes fewer calls but more instructions: measured with callgrind.)
+        Stage `s` lives in the rows `[p_s, v_s, 1, sin p_s, tanh v_s, k_s]` of one buffer, so
+        that one multiply by the rows `[a1, a2, d, b1 c1, b1 c2]` (the drive `d` multiplied by
+        the constant row, exactly) forms every term of the acceleration, one `np.add.reduce`
+        over the rows sums them in the chunked kernel's order, `(((a1 p + a2 v) + d) + c1 sin
+        p) + c2 tanh v` (a reduction over the leading axis adds row after row: bitwise that
+        order, tested), and the rows `[v_s, k_s]` (a strided view) are the stage's
+        derivative: four numpy calls per stage, where numpy's per-call cost is the step's.
         """
         if self._stack is None:
             self._make_stack()
-        x, stages, derivs, (a1p, a2v, c1s, c2t), coef, prod, acc_sum, h6, two = self._stack
-        mul, add, sin, tanh = np.multiply, np.add, np.sin, np.tanh
-        b1u = self._drive_held
+        x, stages, derivs, coef, prod, acc_sum, h6, two = self._stack
+        mul, add, sin, tanh, reduce = np.multiply, np.add, np.sin, np.tanh, np.add.reduce
         np.copyto(x, self._pv)
         constant_r = self.reference.is_constant
-        drives = (b1u, b1u, b1u, b1u)
         h = self.control_period / self.substeps
         t = None if constant_r else self.t
+        drive = self._drive_held
+        held = None if constant_r else drive.copy()
         for sub in range(self.substeps):
+            drives = (None, None, None, None)
             if not constant_r:
-                d1, d2, d4 = self._stage_drives(t, h)
+                d1, d2, d4 = self._stage_drives(t, h, held)
                 drives = (d1, d2, d2, d4)
                 t = t + h
             for (p, v, sin_p, tanh_v, y, k, deriv, to, nxt), d in zip(stages, drives):
                 sin(p, out=sin_p)
                 tanh(v, out=tanh_v)
+                if d is not None:
+                    drive[...] = d
                 mul(coef, y, out=prod)
-                add(a1p, a2v, out=k)
-                add(k, d, out=k)
-                add(k, c1s, out=k)
-                add(k, c2t, out=k)
+                reduce(prod, axis=0, out=k)
                 if nxt is not None:
                     mul(to, deriv, out=nxt)
                     add(x, nxt, out=nxt)
             out = x if sub + 1 < self.substeps else self._pv
             _rk4_update(x, *derivs, h6, acc_sum, out=out, two=two)
+        if held is not None:
+            drive[...] = held  # the held drive of the period, for the next
 
     def _make_stack(self) -> None:
         """Buffers, their views and the row-stacked constants of the stacked kernel, made once
@@ -374,25 +389,121 @@ class RK4Integrator:
         size, dt = self._pv.shape[1], self.dtype
         h = self.control_period / self.substeps
         forcing = self._forcing
-        z = np.zeros((4, 5, size), dtype=dt)
+        z = np.zeros((4, 6, size), dtype=dt)
+        z[:, 2] = 1.0  # the constant row that carries the drive through the multiply
         hh_, h_, h6, two = (np.full((2, size), c, dtype=dt) for c in (0.5 * h, h, h / 6.0, 2.0))
         steps_to = (hh_, hh_, h_, None)  # stage s + 1 starts at x + steps_to[s] * deriv_s
-        deriv = [z[s, 1::3] for s in range(4)]  # rows v_s and k_s: the derivative of stage s
+        deriv = [z[s, 1::4] for s in range(4)]  # rows v_s and k_s: the derivative of stage s
         stages = tuple(
             (
-                *(z[s, r] for r in range(4)),  # p_s, v_s, sin p_s, tanh v_s
-                z[s, :4],
-                z[s, 4],  # k_s
+                z[s, 0],  # p_s
+                z[s, 1],  # v_s
+                z[s, 3],  # sin p_s
+                z[s, 4],  # tanh v_s
+                z[s, :5],
+                z[s, 5],  # k_s
                 deriv[s],
                 steps_to[s],
                 z[s + 1, :2] if s < 3 else None,
             )
             for s in range(4)
         )
-        prod = np.zeros((4, size), dtype=dt)
-        coef = np.stack([self._a1, self._a2, forcing.k1, forcing.k2]).astype(dt)
+        prod = np.zeros((5, size), dtype=dt)
+        coef = self._coef
+        coef[0], coef[1], coef[3], coef[4] = self._a1, self._a2, forcing.k1, forcing.k2
         acc_sum = np.zeros((2, size), dtype=dt)
-        self._stack = (z[0, :2], stages, tuple(deriv), tuple(prod), coef, prod, acc_sum, h6, two)
+        self._stack = (z[0, :2], stages, tuple(deriv), coef, prod, acc_sum, h6, two)
+
+    def _step_stacked_lagged(self, u: np.ndarray) -> None:
+        """The stacked kernel with first-order actuators ([`set_time_constants`][
+        platoon_env.dynamics.RK4Integrator.set_time_constants]; the default family).
+
+        The state has a third row, `u_a` (the followers' applied inputs; the leaders' entries
+        hold `r`), and stage `s` lives in the rows `[p, v, u_a, sin p, tanh v, k, ., ., ., w]`
+        of one buffer: one multiply by `[a1, a2, b1, b1 c1, b1 c2]` forms every term of the
+        acceleration (the drive `b1 u_a`, the leaders' `b1_0 r`), `np.add.reduce` sums them in
+        the other kernels' order, `w = (u - u_a) / tau` is the followers' `du_a/dt` (the
+        leaders' stays 0), and the rows `[v, k, w]` (a strided view) are the derivative of
+        `[p, v, u_a]`: each element goes through the operations of the unstacked lagged kernel
+        in its order (bitwise, tested)."""
+        if self._lag_stack is None:
+            self._make_lag_stack()
+        x, stages, derivs, prod, acc_sum, h6, two, bn = self._lag_stack
+        coef = self._lag_coef_rows
+        mul, add, sub, sin, tanh = np.multiply, np.add, np.subtract, np.sin, np.tanh
+        reduce = np.add.reduce
+        np.copyto(x[:2], self._pv)
+        x[2, :bn] = self._ua.reshape(-1)
+        u_flat, inv_tau = u.reshape(-1), self._lag.reshape(-1)
+        constant_r = self.reference.is_constant
+        h = self.control_period / self.substeps
+        t = None if constant_r else self.t
+        for _ in range(self.substeps):
+            refs = (None, None, None, None)
+            if not constant_r:
+                r1, r2, r4 = (self.reference(t + f * h) for f in (_INSIDE, 0.5, 1.0 - _INSIDE))
+                refs = (r1, r2, r2, r4)
+                t = t + h
+            for (p, v, sin_p, tanh_v, y, k, w, ua, lead_r, deriv, to, nxt), r in zip(stages, refs):
+                sin(p, out=sin_p)
+                tanh(v, out=tanh_v)
+                if r is not None:
+                    lead_r[...] = r
+                mul(coef, y, out=prod)
+                reduce(prod, axis=0, out=k)
+                sub(u_flat, ua, out=w)
+                mul(w, inv_tau, out=w)
+                if nxt is not None:
+                    mul(to, deriv, out=nxt)
+                    add(x, nxt, out=nxt)
+            _rk4_update(x, *derivs, h6, acc_sum, two=two)
+        np.copyto(self._pv, x[:2])
+        self._ua.reshape(-1)[...] = x[2, :bn]
+
+    def _lag_coef(self) -> None:
+        forcing = self._forcing
+        coef = self._lag_coef_rows
+        coef[0], coef[1], coef[2], coef[3], coef[4] = (
+            self._a1,
+            self._a2,
+            self._flat(self.plant.b1),
+            forcing.k1,
+            forcing.k2,
+        )
+
+    def _make_lag_stack(self) -> None:
+        """Buffers and views of the lagged stacked kernel, made once per plant."""
+        size, dt = self._pv.shape[1], self.dtype
+        bn = self.batch_size * (self.n_vehicles - 1)
+        h = self.control_period / self.substeps
+        z = np.zeros((4, 10, size), dtype=dt)
+        if self.reference.is_constant:
+            z[0, 2, bn:] = self.reference.value  # the leaders' r, carried through every stage
+        hh_, h_, h6, two = (np.full((3, size), c, dtype=dt) for c in (0.5 * h, h, h / 6.0, 2.0))
+        steps_to = (hh_, hh_, h_, None)
+        deriv = [z[s, 1::4] for s in range(4)]  # rows v, k, w: the derivative of p, v, u_a
+        stages = tuple(
+            (
+                z[s, 0],  # p
+                z[s, 1],  # v
+                z[s, 3],  # sin p
+                z[s, 4],  # tanh v
+                z[s, :5],  # [p, v, u_a, sin p, tanh v]
+                z[s, 5],  # k
+                z[s, 9, :bn],  # w of the followers
+                z[s, 2, :bn],  # u_a of the followers
+                z[s, 2, bn:],  # the leaders' r
+                deriv[s],
+                steps_to[s],
+                z[s + 1, :3] if s < 3 else None,
+            )
+            for s in range(4)
+        )
+        self._lag_coef_rows = np.zeros((5, size), dtype=dt)
+        self._lag_coef()
+        prod = np.zeros((5, size), dtype=dt)
+        acc_sum = np.zeros((3, size), dtype=dt)
+        self._lag_stack = (z[0, :3], stages, tuple(deriv), prod, acc_sum, h6, two, bn)
 
     def _step_chunked(self) -> None:
         """The chunked kernel: in place, into preallocated buffers, chunk by chunk."""
@@ -534,7 +645,7 @@ class RK4Integrator:
 
     def __getstate__(self) -> dict:
         # views would unpickle as copies, detached from their base: rebuild them instead
-        skip = ("_chunks", "_stack", "_p", "_v", "_drive_followers")
+        skip = ("_chunks", "_stack", "_lag_stack", "_p", "_v", "_drive_held", "_drive_followers")
         return {k: v for k, v in self.__dict__.items() if k not in skip}
 
     def __setstate__(self, state: dict) -> None:

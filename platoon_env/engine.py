@@ -150,6 +150,7 @@ class PlatoonEngine:
             self.plant.steps,
             scenario.effects,
             self.plant,
+            config.action_repeat,
         )
         loss = scenario.effect(CommLoss)
         self.observer = self._make_observer(masked=loss is not None)
@@ -175,8 +176,10 @@ class PlatoonEngine:
         self._lead = self.signals[:, b * n : size]
         self._lead_t = self._lead[:2].T[:, None, :]  # (B, 1, 2)
         self._variable_size = scenario.n_followers_range[0] != n
+        # States are observed as measured and received: within the bound plus the effects'
+        # margins (noise, rounding) while the true states are within the bound.
         self.observation_low, self.observation_high = self.layout.bounds(
-            state_bound=config.divergence_bound,
+            state_bound=config.divergence_bound + self.channel.state_margin(),
             input_bound=config.u_max,
             reference_bound=scenario.reference.bound,
             weight_bound=scenario_weight_bound(scenario),
@@ -189,7 +192,13 @@ class PlatoonEngine:
     def _make_observer(self, masked: bool) -> Observer:
         """The observer of this engine's signals (`masked`: some input may be missing)."""
         constant = {"weight"} if masked else {"weight", "received"}
-        return Observer(self.layout, self.channel.sources(), constant, inputs_masked=masked)
+        return Observer(
+            self.layout,
+            self.channel.sources(),
+            constant,
+            inputs_masked=masked,
+            overrides=self.channel.observed(),
+        )
 
     # -- platoons --------------------------------------------------------------------------------
     def graph_table(self, graph: CommunicationGraph | DrawnGraph, n: int) -> SlotTable:

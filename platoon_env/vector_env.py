@@ -96,8 +96,8 @@ from gymnasium.error import ResetNeeded
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode
 
-from platoon_env.config import EnvConfig, from_dict
-from platoon_env.engine import PlatoonEngine
+from platoon_env.config import MAX_STEPS, EnvConfig, from_dict
+from platoon_env.engine import PlatoonEngine, scenario_weight_bound
 from platoon_env.parameters import KnownParameters, PlantParameters
 from platoon_env.scenarios import LEADER, ScenarioConfig, make_scenario
 
@@ -150,10 +150,13 @@ def initial_state_bound(scenario: ScenarioConfig) -> float:
 
 
 def check_max_cycles(max_cycles: Any) -> None:
+    """`None`, or an integer (numpy integers welcome) in [1, `MAX_STEPS`]."""
     if max_cycles is not None and (
-        isinstance(max_cycles, bool) or not isinstance(max_cycles, int) or max_cycles < 1
+        isinstance(max_cycles, (bool, np.bool_))
+        or not isinstance(max_cycles, (int, np.integer))
+        or not 1 <= max_cycles <= MAX_STEPS
     ):
-        raise ValueError(f"max_cycles must be an integer >= 1, got {max_cycles!r}")
+        raise ValueError(f"max_cycles must be an integer in [1, {MAX_STEPS:g}], got {max_cycles!r}")
 
 
 def _loss_key(rng: np.random.Generator) -> np.uint64:
@@ -230,10 +233,10 @@ class PlatoonVectorEnv:
         self._horizon = np.empty(self.num_envs, dtype=np.int64)
         self.max_cycles = self.config.max_cycles if max_cycles is None else max_cycles
         try:
-            self.dtype = np.dtype(dtype)
+            self.dtype = np.dtype(dtype) if dtype is not None else None
         except TypeError:
             self.dtype = None
-        if self.dtype not in (np.dtype(np.float64), np.dtype(np.float32)):
+        if self.dtype is None or self.dtype.name not in ("float64", "float32"):
             raise ValueError(f"dtype must be np.float64 or np.float32, got {dtype!r}")
         try:
             self.autoreset_mode = AutoresetMode(autoreset_mode)
@@ -268,8 +271,31 @@ class PlatoonVectorEnv:
         self._needs_reset = True
         self._finals: dict[str, list] = {}  # reusable final_obs / final_info buffers
         self._u_max = float(self.config.u_max)
+        self._check_reward_range()
         self._reward_scale = self.config.reward_scale
         self._input_dtype = np.float32 if self.dtype == np.float32 else np.float64
+
+    def _check_reward_range(self) -> None:
+        """A `ValueError` unless every reward (and an episode's sum) fits float32: the largest
+        running cost the bound and the graphs allow, over the horizon."""
+        config, layout = self.config, self.layout
+        degree = scenario_weight_bound(self.scenario) * (layout.slots + 1)
+        worst = float(config.running_cost_bound(degree)) * config.horizon * config.reward_scale
+        if config.termination_penalty != "horizon":
+            worst += config.reward_scale * float(config.termination_penalty)
+        if not worst <= 1e38:
+            raise ValueError(
+                f"an episode could cost {worst:.3g} (the largest running cost the divergence "
+                f"bound {config.divergence_bound:g}, u_max {config.u_max:g} and the weights "
+                "allow, over the horizon): rewards must stay finite in float32 (below 1e38); "
+                "lower divergence_bound, u_max, the weights or reward_scale"
+            )
+        if not np.isfinite(self.single_agent_observation_space.high).all():
+            raise ValueError(
+                f"the observation bounds overflow float32 (divergence_bound "
+                f"{config.divergence_bound:g} times the largest link weight and the slots): "
+                "lower divergence_bound"
+            )
 
     @property
     def max_cycles(self) -> int:
@@ -538,8 +564,10 @@ class PlatoonVectorEnv:
             a = np.clip(a, -1.0, 1.0)
         return np.multiply(a, self._u_max, dtype=self._input_dtype)  # = a.astype(dtype) * u_max
 
-    def _inputs(self, actions: Any) -> np.ndarray:
-        """Validate actions (B, N, 1) or (B, N) and return the clipped inputs (B, N)."""
+    def inputs(self, actions: Any) -> np.ndarray:
+        """The inputs (B, N) [physical units] of actions (B, N, 1) or (B, N) in [-1, 1]: checked
+        (shape, real type, finite: a `ValueError` names the platoon and agent), clipped to
+        [-1, 1], scaled by `u_max`; the padding of a smaller platoon at 0. `step` uses it."""
         b, n = self.num_envs, self.n_agents
         a = actions if isinstance(actions, np.ndarray) else np.asarray(actions)
         if a.shape != (b, n, 1) and a.shape != (b, n):
@@ -550,10 +578,13 @@ class PlatoonVectorEnv:
             raise ValueError(f"actions must be real numbers, got dtype {a.dtype}")
         return self._checked_inputs(a.reshape(b, n))
 
-    def _transition(
+    def transition(
         self, u: np.ndarray, pending: np.ndarray | None = None, held: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """One decision period of every platoon with inputs ``u`` (B, N): the MDP's transition.
+        """One decision period of every platoon with inputs ``u`` (B, N) (of
+        [`inputs`][platoon_env.vector_env.PlatoonVectorEnv.inputs]): the MDP's transition, the
+        primitive [`step`][platoon_env.vector_env.PlatoonVectorEnv.step] and the dict faces
+        build on (no auto-reset, no infos: a face that calls it owns the episodes' ends).
 
         ``pending`` (NEXT_STEP): platoons that ended at the previous step, reset here; ``held``
         (DISABLED): ended platoons that wait (their outputs are zero). Returns ``obs`` (B, N,
@@ -639,7 +670,7 @@ class PlatoonVectorEnv:
         """
         if self._needs_reset:
             raise ResetNeeded("step() called before reset(); call reset() first")
-        u = self._inputs(actions)
+        u = self.inputs(actions)
         mode = self.autoreset_mode
         ended_before = self._any_ended
         pending = self._ended if ended_before and mode is AutoresetMode.NEXT_STEP else None
@@ -655,7 +686,7 @@ class PlatoonVectorEnv:
                     "hold them (env.step(actions, hold=mask))"
                 )
         reset_mask = None if pending is None else pending.copy()
-        obs, reward, terminated, truncated = self._transition(u, pending, held)
+        obs, reward, terminated, truncated = self.transition(u, pending, held)
         engine = self._engine
         ended = (terminated | truncated) if (_any(terminated) or _any(truncated)) else None
         infos: dict[str, Any] = {"applied_input": u}
@@ -804,6 +835,11 @@ class PlatoonVectorEnv:
     def graphs(self) -> list:
         """Communication graph of every platoon's current episode."""
         return list(self._engine.graphs)
+
+    def tracking_error(self) -> np.ndarray:
+        """``x_i - x_0`` of every follower now, shape (B, N, 2), ``dtype`` (new; zero for the
+        padding of smaller platoons)."""
+        return self._engine.tracking_error()
 
     @property
     def platoon_sizes(self) -> np.ndarray:

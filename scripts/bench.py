@@ -64,15 +64,29 @@ from typing import Any
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # before numpy (and torch) are imported
 
+import cli  # noqa: E402
 import numpy as np  # noqa: E402
-import tyro  # noqa: E402
 
 from platoon_env import platoon_v0  # noqa: E402
-from platoon_env.scenarios import make_scenario  # noqa: E402
+from platoon_env.config import integer, real  # noqa: E402
+from platoon_env.scenarios import MAX_FOLLOWERS, make_scenario  # noqa: E402
 from platoon_env.vector_env import PlatoonVectorEnv  # noqa: E402
 
 CLOCK = time.perf_counter  # set by Args (--clock)
-PARTS = ("parallel", "batched", "mrac", "realism", "mpe2", "vmas", "memory", "horizon", "size")
+PARTS = (
+    "parallel",
+    "batched",
+    "mrac",
+    "agents",
+    "realism",
+    "mpe2",
+    "vmas",
+    "memory",
+    "horizon",
+    "size",
+)
+AGENTS = ("ppo-1", "residual-ppo-1", "recurrent-ppo-1", "sac-1")
+"""One shipped agent of each kind, timed by the ``agents`` part."""
 REALISM = ("comm_delay", "measurement_noise", "actuator_lag")
 """The realism effects (docs/model.md), timed at the values of the ``realistic`` scenario."""
 MPE2_VERSIONS = ("simple_spread_v4", "simple_spread_v3")
@@ -134,6 +148,44 @@ class Args:
     json: str | None = None
     """Also write every result to this JSON file."""
 
+    def check(self) -> None:
+        """``ValueError``/``TypeError`` naming the flag of a size or duration out of range."""
+        real("--duration", self.duration, 0.0, 3600.0, low_open=True)
+        real("--warmup-seconds", self.warmup_seconds, 0.0, 3600.0)
+        for name in ("repeats", "parallel_repeats"):
+            integer(f"--{name.replace('_', '-')}", getattr(self, name), 1, 1000)
+        for name in (
+            "parallel_steps",
+            "closed_loop_steps",
+            "realism_steps",
+            "realism_parallel_steps",
+            "horizon_steps",
+            "size_steps",
+        ):
+            integer(f"--{name.replace('_', '-')}", getattr(self, name), 1, 10**8)
+        integer("--warmup-steps", self.warmup_steps, 0, 10**8)
+        for name in ("horizon_batch", "size_batch", "size_agents"):
+            integer(f"--{name.replace('_', '-')}", getattr(self, name), 1, 1 << 20)
+        for name in (
+            "batch_sizes",
+            "closed_loop_batch_sizes",
+            "mrac_batch_sizes",
+            "realism_batch_sizes",
+            "vmas_envs",
+            "memory_batch_sizes",
+        ):
+            for k, size in enumerate(getattr(self, name)):
+                integer(f"--{name.replace('_', '-')}[{k}]", size, 1, 1 << 20)
+        for k, size in enumerate(self.sizes):
+            integer(f"--sizes[{k}]", size, 1, MAX_FOLLOWERS)
+        integer("--seed", self.seed, 0, 2**63 - 1)
+        for name in ("scenarios", "dtypes"):
+            if not getattr(self, name):
+                raise ValueError(f"--{name} needs at least one value")
+        for dtype in self.dtypes:
+            if dtype not in ("float64", "float32"):
+                raise ValueError(f"--dtypes are float64 or float32, got {dtype!r}")
+
     def __post_init__(self) -> None:
         if self.clock not in ("wall", "cpu"):
             raise ValueError(f"clock must be 'wall' or 'cpu', got {self.clock!r}")
@@ -142,6 +194,7 @@ class Args:
         unknown = sorted(set(self.parts) - set(PARTS))
         if unknown:
             raise ValueError(f"unknown part(s) {unknown}; choose from {list(PARTS)}")
+        self.check()
         if self.quick:
             self.duration = min(self.duration, 0.15)
             self.repeats = 1
@@ -337,6 +390,58 @@ def bench_mrac(args: Args, report: Report) -> None:
                 else:
                     result.note = f"{med / plain.steps_per_s:.0%} of the MRAC's rate"
                 report.results.append(result)
+
+
+def bench_agents(args: Args, report: Report) -> None:
+    """Loading a shipped agent (its files read once and checked against the manifest, the card
+    checked and bounded, the weights' header against the rebuilt policy, the tensors finite)
+    and the agent's closed loop (no check runs per step)."""
+    start = time.perf_counter()
+    try:
+        import torch  # noqa: F401  (the import is timed apart from the load)
+        from stable_baselines3.common.policies import ActorCriticPolicy  # noqa: F401
+
+        from baselines import make_policy
+        from platoon_env.suite import get_suite
+    except ImportError as err:
+        report.say(f"agents: skipped, the rl extra is missing ({err})")
+        return
+    report.say(
+        f"agents: importing torch and stable-baselines3 took {time.perf_counter() - start:.2f} s"
+    )
+    suite = get_suite()
+    for name in AGENTS:
+        start = time.perf_counter()
+        make_policy(name)
+        first = time.perf_counter() - start
+        times = []
+        for _ in range(max(3, args.repeats)):
+            start = time.perf_counter()
+            policy = make_policy(name)
+            times.append(time.perf_counter() - start)
+        report.say(
+            f"agents: make_policy({name!r}) first {1e3 * first:.1f} ms, then median "
+            f"{1e3 * float(np.median(times)):.1f} ms"
+        )
+        report.extra.setdefault("agent_load_ms", {})[name] = {
+            "first": 1e3 * first,
+            "median": 1e3 * float(np.median(times)),
+        }
+        b = min(args.mrac_batch_sizes)
+        env = PlatoonVectorEnv(b, **suite.env_kwargs("random"))
+        state = {"obs": env.reset(seed=2**31)[0]}
+        env.reset_policy(policy)
+
+        def step(env=env, policy=policy, state=state) -> None:
+            obs, _, _, _, info = env.step(policy.act(state["obs"]))
+            state["obs"] = obs
+            if info["reset_mask"].any():
+                env.reset_policy(policy, info["reset_mask"])
+
+        med, best = timed_rate(step, args.duration, args.repeats)
+        report.results.append(
+            Result(f"{name} closed loop (random)", b, env.n_agents, "", med, best)
+        )
 
 
 def realism_variants() -> dict[str, dict[str, Any]]:
@@ -676,6 +781,7 @@ def main(args: Args) -> Report:
         "parallel": bench_parallel,
         "batched": bench_batched,
         "mrac": bench_mrac,
+        "agents": bench_agents,
         "realism": bench_realism,
         "mpe2": bench_mpe2,
         "vmas": bench_vmas,
@@ -707,4 +813,4 @@ def main(args: Args) -> Report:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    cli.run(main, Args)

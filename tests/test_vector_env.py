@@ -166,7 +166,7 @@ def test_final_obs_rows_and_no_aliasing():
 def test_divergence_to_overflow_keeps_rewards_finite_and_obs_in_space():
     """Inputs of 1e30 drive the state to 1e30 in 150 steps: the terminal cost (e^2 ~ 1e60) is
     floored at float32's lowest, as in the ParallelEnv."""
-    kwargs = {"u_max": 1e30, "divergence_bound": 1e30}
+    kwargs = {"u_max": 1e30, "divergence_bound": 1e30, "effort_weight": 0.0}
     counts = compare_with_parallel_envs(3, "paper", 170, 1.0, **kwargs)
     assert counts["terminated"] > 0
     env = PlatoonVectorEnv(3, scenario="paper", **kwargs)
@@ -220,6 +220,13 @@ def _same_platoons(wide, singles, reward, diverged, t):
         ("random", {"reference": {"kind": "square"}, "comm_loss_prob": 0.3}, {}, np.float64),
         ("random", {}, {"action_repeat": 2}, np.float32),
         ("random-size", {}, {}, np.float64),
+        (
+            "paper",
+            {"actuator_lag": 0.05, "reference": {"kind": "sine"}},
+            {"substeps": 2},
+            np.float64,
+        ),
+        ("random", {"actuator_lag": (0.05, 0.2)}, {}, np.float32),
     ],
 )
 def test_large_batch_forms_equal_small_batch_forms(scenario, changes, config, dtype):

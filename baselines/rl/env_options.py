@@ -16,8 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from platoon_env.config import EnvConfig, from_dict
+from platoon_env.config import EnvConfig, from_dict, integer
 from platoon_env.env import PlatoonParallelEnv
+from platoon_env.scenarios import MAX_FOLLOWERS, SCENARIOS
 from platoon_env.vector_env import PlatoonVectorEnv
 
 
@@ -46,8 +47,15 @@ class EnvOptions(EnvConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if not isinstance(self.scenario, str):
-            raise TypeError(f"scenario must be a scenario name, got {self.scenario!r}")
+        # Checked when made (a flag, a card, an env_config), not when an env is first built.
+        if not isinstance(self.scenario, str) or self.scenario not in SCENARIOS:
+            raise ValueError(
+                f"unknown scenario {self.scenario!r}; choose one of {sorted(SCENARIOS)}"
+            )
+        if self.n_followers is not None:
+            integer("n_followers", self.n_followers, 1, MAX_FOLLOWERS)
+        if self.observation_slots is not None:
+            integer("observation_slots", self.observation_slots, 0, MAX_FOLLOWERS)
 
     @property
     def config(self) -> EnvConfig:

@@ -36,12 +36,14 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
 
 from baselines.rl.env_options import EnvOptions, env_kwargs
 from baselines.rl.residual import ResidualOptions, ResidualVectorEnv
+from platoon_env.suite import MAX_TRAINING_RUN, training_seeds
 from platoon_env.vector_env import PlatoonVectorEnv
 
 # A back end steps B platoons with actions (B, N, 1) and returns, per platoon and follower:
@@ -108,6 +110,15 @@ class _BatchedBackend:
     def set_rng_states(self, states: list) -> None:
         self.env.set_rng_states(states)
 
+    def state_dicts(self) -> list[dict[str, Any]] | None:
+        if not isinstance(self.env, PlatoonVectorEnv):  # a residual env's base keeps state
+            return None
+        return [self.env.state_dict()]
+
+    def load_state_dicts(self, states: list[dict[str, Any]]) -> None:
+        (state,) = states
+        self.env.load_state_dict(state)
+
     def close(self) -> None:
         self.env.close()
 
@@ -127,14 +138,21 @@ class _MixtureBackend:
         for part in self.parts[1:]:
             if part.n_followers != first.n_followers:
                 raise ValueError("every env of a mixture needs the same platoon size")
-            if part.observation_space != first.observation_space:
+            if part.observation_space.shape != first.observation_space.shape:
                 raise ValueError(
-                    "every env of a mixture needs the same observation space (give them the "
-                    "same observation_slots and divergence bound)"
+                    "every env of a mixture needs the same observation layout (give them the "
+                    "same observation_slots)"
                 )
         self.agents = first.agents
         self.n_followers = first.n_followers
-        self.observation_space = first.observation_space
+        # The smallest Box that holds every part's (parts with noise observe states a margin
+        # beyond the divergence bound).
+        spaces_ = [p.observation_space for p in self.parts]
+        self.observation_space = spaces.Box(
+            np.min([b.low for b in spaces_], axis=0),
+            np.max([b.high for b in spaces_], axis=0),
+            dtype=first.observation_space.dtype,
+        )
         self.action_space = first.action_space
         self.num_platoons = sum(p.num_platoons for p in self.parts)
         self._bounds = np.cumsum([0] + [p.num_platoons for p in self.parts])
@@ -171,6 +189,16 @@ class _MixtureBackend:
     def set_rng_states(self, states: list) -> None:
         for p, part in zip(self.parts, self._split(states)):
             p.set_rng_states(list(part))
+
+    def state_dicts(self) -> list[dict[str, Any]] | None:
+        states = [p.state_dicts() for p in self.parts]
+        return None if any(s is None for s in states) else [s for (s,) in states]
+
+    def load_state_dicts(self, states: list[dict[str, Any]]) -> None:
+        if len(states) != len(self.parts):
+            raise ValueError(f"got {len(states)} env states for {len(self.parts)} envs")
+        for part, state in zip(self.parts, states):
+            part.load_state_dicts([state])
 
     def close(self) -> None:
         for p in self.parts:
@@ -251,13 +279,16 @@ class PlatoonVecEnv(VecEnv):
 
     # -- VecEnv API ------------------------------------------------------------------------------
     def seed(self, seed: int | None = None) -> list[int | None]:
-        """Seed platoon ``b`` with ``seed + b`` at the next :meth:`reset`.
+        """Seed the platoons of training run ``seed`` at the next :meth:`reset`: platoon ``b``
+        gets ``platoon_env.suite.training_seeds(seed, B)[b]`` (disjoint blocks per run, below
+        every evaluation seed).
 
-        Returns the seed of every slot (its platoon's). ``None`` draws a seed, as SB3 does.
+        Returns the seed of every slot (its platoon's). ``None`` draws a run seed, as SB3 does,
+        from the training runs' range.
         """
         if seed is None:
-            seed = int(np.random.randint(0, np.iinfo(np.uint32).max, dtype=np.uint32))  # noqa: NPY002 (SB3's draw)
-        platoon_seeds = [seed + b for b in range(self.num_platoons)]
+            seed = int(np.random.randint(0, MAX_TRAINING_RUN + 1))  # noqa: NPY002 (SB3's draw)
+        platoon_seeds = training_seeds(seed, self.num_platoons)
         self._seeds = [platoon_seeds[b] for b, _ in self.slot_agents]
         return list(self._seeds)
 
@@ -318,6 +349,19 @@ class PlatoonVecEnv(VecEnv):
         """Continue the platoons' generators from :meth:`rng_states` at the next reset (no
         reseeding: the seeds given by :meth:`seed` are dropped)."""
         self.backend.set_rng_states(states)
+        self._seeds = [None] * self.num_envs
+
+    def state_dicts(self) -> list[dict[str, Any]] | None:
+        """The episodes of every batched env (one per part of a mixture) as
+        [`PlatoonVectorEnv.state_dict`][platoon_env.vector_env.PlatoonVectorEnv.state_dict]
+        gives them, or ``None`` when an env cannot save them (a residual env: its base
+        controller's adaptive state is not part of it)."""
+        return self.backend.state_dicts()
+
+    def load_state_dicts(self, states: list[dict[str, Any]]) -> None:
+        """Continue the episodes of ``state_dicts()`` (an env made with the same settings);
+        no reset is pending any more."""
+        self.backend.load_state_dicts(states)
         self._seeds = [None] * self.num_envs
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
