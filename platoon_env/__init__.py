@@ -1,7 +1,7 @@
 """platoon-env: a PettingZoo environment of a heterogeneous vehicle platoon (CACC).
 
 The model, the controller, the paper's errata and the assumptions are stated in
-``docs/model.md`` (the paper by Arevalo-Castiblanco et al., corrected). The environment package
+`docs/model.md` (the paper by Arevalo-Castiblanco et al., corrected). The environment package
 needs only numpy, scipy, gymnasium, pettingzoo and matplotlib.
 """
 

@@ -5,12 +5,15 @@ and is rewarded with their summed reward, so it solves the same task as the para
 multi-agent setting without the information constraint of the communication graph (each
 follower's observation is still local, but the policy reads all of them).
 
-Registered with Gymnasium as ``platoon_env/PlatoonCentralized-v0``::
+Registered with Gymnasium as `platoon_env/PlatoonCentralized-v0`:
 
-    import gymnasium as gym
-    import platoon_env  # registers the id
+```python
+import gymnasium as gym
+import platoon_env  # registers the id
 
-    env = gym.make("platoon_env/PlatoonCentralized-v0", scenario="paper", action_repeat=10)
+env = gym.make("platoon_env/PlatoonCentralized-v0", scenario="paper", action_repeat=10)
+```
+
 """
 
 from __future__ import annotations
@@ -26,27 +29,27 @@ from platoon_env.env import PlatoonParallelEnv
 from platoon_env.scenarios import ScenarioConfig
 
 ENV_ID = "platoon_env/PlatoonCentralized-v0"
-"""Gymnasium id of :class:`PlatoonCentralizedEnv`."""
+"""Gymnasium id of [`PlatoonCentralizedEnv`][platoon_env.centralized_env.PlatoonCentralizedEnv]."""
 
 
 class PlatoonCentralizedEnv(gym.Env):
     """## Description
 
-    The platoon of :class:`~platoon_env.env.PlatoonParallelEnv` driven by one agent that sets
-    every follower's input. It runs the ParallelEnv underneath, so dynamics, rewards, seeding,
-    episode ends and rendering are exactly the multi-agent env's.
+    The platoon of [`PlatoonParallelEnv`][platoon_env.env.PlatoonParallelEnv] driven by one agent
+    that sets every follower's input. It runs the ParallelEnv underneath, so dynamics, rewards,
+    seeding, episode ends and rendering are exactly the multi-agent env's.
 
     ## Action Space
 
-    ``Box(-1, 1, (N_max,), float32)``: entry ``i - 1`` is follower ``i``'s action (input
-    ``u_max * a``). ``N_max`` is the scenario's largest platoon; in an episode with fewer
-    followers (``random-size``) the trailing entries are ignored.
+    `Box(-1, 1, (N_max,), float32)`: entry `i - 1` is follower `i`'s action (input
+    `u_max * a`). `N_max` is the scenario's largest platoon; in an episode with fewer
+    followers (`random-size`) the trailing entries are ignored.
 
     ## Observation Space
 
-    ``Box(low, high, (N_max * obs_dim,), float32)``: the concatenation, in follower order, of the
-    followers' observations (layout :mod:`platoon_env.observations`); the blocks of followers
-    that do not exist in the episode are zero.
+    `Box(low, high, (N_max * obs_dim,), float32)`: the concatenation, in follower order, of the
+    followers' observations (layout [`platoon_env.observations`][platoon_env.observations]); the
+    blocks of followers that do not exist in the episode are zero.
 
     ## Rewards
 
@@ -59,13 +62,13 @@ class PlatoonCentralizedEnv(gym.Env):
 
     ## Info
 
-    ``tracking_error`` (N, 2) (``x_i - x_0``), ``applied_input`` (N,) and ``agent_rewards`` (N,),
+    `tracking_error` (N, 2) (`x_i - x_0`), `applied_input` (N,) and `agent_rewards` (N,),
     float64, for the followers of the episode.
 
     ## Arguments
 
-    As :class:`~platoon_env.env.PlatoonParallelEnv`: ``scenario``, ``config``, ``render_mode``,
-    ``max_cycles`` and any ``EnvConfig`` field or scenario override as a keyword.
+    As [`PlatoonParallelEnv`][platoon_env.env.PlatoonParallelEnv]: `scenario`, `config`,
+    `render_mode`, `max_cycles` and any `EnvConfig` field or scenario override as a keyword.
     """
 
     metadata = {  # noqa: RUF012 (Gymnasium reads it from the class)
@@ -109,7 +112,8 @@ class PlatoonCentralizedEnv(gym.Env):
 
     @property
     def known_parameters(self):
-        """What a controller may know (:class:`~platoon_env.parameters.KnownParameters`)."""
+        """What a controller may know
+        ([`KnownParameters`][platoon_env.parameters.KnownParameters])."""
         return self.parallel_env.known_parameters
 
     @property
@@ -177,6 +181,6 @@ class PlatoonCentralizedEnv(gym.Env):
 
 
 def register_envs() -> None:
-    """Register :data:`ENV_ID` with Gymnasium (idempotent)."""
+    """Register [`ENV_ID`][platoon_env.centralized_env.ENV_ID] with Gymnasium (idempotent)."""
     if ENV_ID not in gym.registry:
         gym.register(id=ENV_ID, entry_point="platoon_env.centralized_env:PlatoonCentralizedEnv")

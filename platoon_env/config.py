@@ -2,12 +2,13 @@
 value a user gives.
 
 Configs are frozen dataclasses: every field has a default, every value is type- and
-range-checked, and an unknown key is a ``ValueError`` (never silently ignored). :func:`from_dict`
-builds any config dataclass from a plain dict (RLlib's ``env_config``, a JSON file, keyword
-arguments). :func:`real`, :func:`integer` and :func:`boolean` are the checks every public entry
-of the package uses: a boolean only from a real boolean, a number only from a real number (numpy
-scalars welcome, ``True`` and strings not), finite and in range, or a ``TypeError`` /
-``ValueError`` naming the field, the value and what is valid.
+range-checked, and an unknown key is a `ValueError` (never silently ignored).
+[`from_dict`][platoon_env.config.from_dict] builds any config dataclass from a plain dict (RLlib's
+`env_config`, a JSON file, keyword arguments). [`real`][platoon_env.config.real],
+[`integer`][platoon_env.config.integer] and [`boolean`][platoon_env.config.boolean] are the checks
+every public entry of the package uses: a boolean only from a real boolean, a number only from a
+real number (numpy scalars welcome, `True` and strings not), finite and in range, or a `TypeError` /
+`ValueError` naming the field, the value and what is valid.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ T = TypeVar("T")
 
 
 def from_dict(cls: type[T], values: dict[str, Any] | None = None, **kwargs: Any) -> T:
-    """``cls(**values, **kwargs)`` with unknown keys reported as a ``ValueError``."""
+    """`cls(**values, **kwargs)` with unknown keys reported as a `ValueError`."""
     if values is not None and not isinstance(values, dict):
         raise TypeError(f"{cls.__name__} needs a dict of its fields, got {type(values).__name__}")
     merged = {**(values or {}), **kwargs}
@@ -36,7 +37,7 @@ def from_dict(cls: type[T], values: dict[str, Any] | None = None, **kwargs: Any)
 
 
 def replace(config: T, **changes: Any) -> T:
-    """``dataclasses.replace`` with unknown keys reported as a ``ValueError``."""
+    """`dataclasses.replace` with unknown keys reported as a `ValueError`."""
     return from_dict(type(config), {**dataclasses.asdict(config), **changes})  # type: ignore[call-overload]
 
 
@@ -53,9 +54,9 @@ def real(
     low_open: bool = False,
     high_open: bool = False,
 ) -> float:
-    """``value`` as a float, if it is a real number (int, float or a numpy scalar of either, not
-    a bool), finite and in ``[low, high]`` (open ends where asked); else a ``TypeError`` or
-    ``ValueError`` naming ``name``, the value and the valid range."""
+    """`value` as a float, if it is a real number (int, float or a numpy scalar of either, not
+    a bool), finite and in `[low, high]` (open ends where asked); else a `TypeError` or
+    `ValueError` naming `name`, the value and the valid range."""
     if _is_bool(value) or not isinstance(value, numbers.Real):
         raise TypeError(f"{name} must be a real number, got {value!r} ({type(value).__name__})")
     x = float(value)
@@ -73,8 +74,8 @@ def real(
 
 
 def integer(name: str, value: Any, low: int | None = None, high: int | None = None) -> int:
-    """``value`` as an int, if it is an integer (int or numpy integer, not a bool) in
-    ``[low, high]``; else a ``TypeError`` or ``ValueError`` naming ``name``."""
+    """`value` as an int, if it is an integer (int or numpy integer, not a bool) in
+    `[low, high]`; else a `TypeError` or `ValueError` naming `name`."""
     if _is_bool(value) or not isinstance(value, numbers.Integral):
         raise TypeError(f"{name} must be an integer, got {value!r} ({type(value).__name__})")
     k = int(value)
@@ -86,7 +87,7 @@ def integer(name: str, value: Any, low: int | None = None, high: int | None = No
 
 
 def boolean(name: str, value: Any) -> bool:
-    """``value`` as a bool, if it is one (``bool`` or ``numpy.bool_``: no string, no number)."""
+    """`value` as a bool, if it is one (`bool` or `numpy.bool_`: no string, no number)."""
     if not _is_bool(value):
         raise TypeError(
             f"{name} must be True or False, got {value!r} ({type(value).__name__}); strings "
@@ -100,16 +101,16 @@ def _set(obj: Any, name: str, value: Any) -> None:
 
 
 MAX_MAGNITUDE = 1e30
-"""Largest ``u_max`` and ``divergence_bound`` [SI units]: float32 observations hold them."""
+"""Largest `u_max` and `divergence_bound` [SI units]: float32 observations hold them."""
 
 MAX_STEPS = 10**9
-"""Most env steps an episode may have (``max_cycles``)."""
+"""Most env steps an episode may have (`max_cycles`)."""
 MAX_COST = 1e30
 """Largest running cost a config may allow per second (rewards must fit float32, ~3.4e38, over
-any horizon: with ``MAX_STEPS`` steps the sum of any episode's rewards stays below 1e39)."""
+any horizon: with `MAX_STEPS` steps the sum of any episode's rewards stays below 1e39)."""
 
 TERMINATION_PENALTIES = ("horizon",)
-"""Named termination penalties (:attr:`EnvConfig.termination_penalty`); else a number."""
+"""Named termination penalties (`EnvConfig.termination_penalty`); else a number."""
 
 
 @dataclass(frozen=True)
@@ -125,39 +126,41 @@ class EnvConfig:
         RK4 steps per control period.
     action_repeat : int
         Control periods per env step: a learning agent's decision period is
-        ``action_repeat * control_period``. The baseline uses 1.
+        `action_repeat * control_period`. The baseline uses 1.
     horizon : float
-        Episode length [s]; ``max_cycles = round(horizon / (action_repeat * control_period))``
-        unless ``max_cycles`` is given to the env.
+        Episode length [s]; `max_cycles = round(horizon / (action_repeat * control_period))`
+        unless `max_cycles` is given to the env.
     u_max : float
-        Input bound: an action ``a`` in [-1, 1] is the input ``u = u_max * a``; at most
-        :data:`MAX_MAGNITUDE`, like ``divergence_bound`` (both appear in float32 observations).
+        Input bound: an action `a` in [-1, 1] is the input `u = u_max * a`; at most
+        [`MAX_MAGNITUDE`][platoon_env.config.MAX_MAGNITUDE], like `divergence_bound` (both appear in
+        float32 observations).
     position_weight, velocity_weight : float
-        Weights of the local synchronization error ``e_i = sum_j a_ij (x_i - x_j)`` in the
-        running cost, each component through :meth:`error_cost`.
+        Weights of the local synchronization error `e_i = sum_j a_ij (x_i - x_j)` in the
+        running cost, each component through
+        [`error_cost`][platoon_env.config.EnvConfig.error_cost].
     error_scale : float or None
-        Where the running cost of an error saturates [m and m/s]: a component ``e`` costs
-        ``rho(e) = e^2 s^2 / (s^2 + e^2)`` (Geman-McClure), about ``e^2`` for ``|e| << s``, at
-        least ``e^2 / 2`` up to ``|e| = s``, and never more than ``s^2``. Default 5, about half the
+        Where the running cost of an error saturates [m and m/s]: a component `e` costs
+        `rho(e) = e^2 s^2 / (s^2 + e^2)` (Geman-McClure), about `e^2` for `|e| << s`, at
+        least `e^2 / 2` up to `|e| = s`, and never more than `s^2`. Default 5, about half the
         MRAC's largest excursion, so that a synchronizing transient is costed almost
         quadratically while the costliest step within the bound, and with it the termination
         penalty, stays within a few hundred times a good policy's return (rewards bounded
-        like dm_control's). ``None``: the plain quadratic ``e^2`` of the first release.
+        like dm_control's). `None`: the plain quadratic `e^2` of the first release.
     effort_weight : float
-        Weight of ``u_i^2`` in the running cost.
+        Weight of `u_i^2` in the running cost.
     divergence_bound : float
-        The episode terminates when any ``|p|`` or ``|v|`` exceeds this (or is not finite).
+        The episode terminates when any `|p|` or `|v|` exceeds this (or is not finite).
         Default 50: the MRAC baseline's largest excursion on the tasks where it synchronizes
         is about 11 (measured, README), so a controller that keeps the platoon together never
         meets it.
     termination_penalty : "horizon" or float
-        The reward of a step that terminates (divergence). ``"horizon"`` (default): the most
-        the rest of the episode could cost within the bound, ``-c_i (T - t)`` for agent ``i``,
-        where ``t`` is the step's start, ``T`` the horizon and ``c_i = (w_p + w_v)
-        rho(2 bound d_i) + w_u u_max^2`` the largest running cost the bound allows (``|e_i| <=
-        2 bound d_i``, ``d_i`` the in-degree): from any step on, diverging returns no more than
+        The reward of a step that terminates (divergence). `"horizon"` (default): the most
+        the rest of the episode could cost within the bound, `-c_i (T - t)` for agent `i`,
+        where `t` is the step's start, `T` the horizon and `c_i = (w_p + w_v)
+        rho(2 bound d_i) + w_u u_max^2` the largest running cost the bound allows (`|e_i| <=
+        2 bound d_i`, `d_i` the in-degree): from any step on, diverging returns no more than
         any way of staying within the bound, so ending an episode early never pays. A number
-        ``p >= 0``: the step's own reward (floored at float32's lowest) minus ``p`` (``0``: no
+        `p >= 0`: the step's own reward (floored at float32's lowest) minus `p` (`0`: no
         penalty, the first release's MDP).
     reward_scale : float
         Multiplies every reward (the penalty included); > 0.
@@ -235,12 +238,12 @@ class EnvConfig:
 
     @property
     def max_cycles(self) -> int:
-        """Env steps in an episode of ``horizon`` seconds."""
+        """Env steps in an episode of `horizon` seconds."""
         return max(1, round(self.horizon / self.decision_period))
 
     def error_cost(self, error: np.ndarray) -> np.ndarray:
-        """The running cost ``rho(e)`` of an error component (before its weight): ``e^2 s^2 /
-        (s^2 + e^2)`` with ``s = error_scale``, or ``e^2`` when ``error_scale`` is None."""
+        """The running cost `rho(e)` of an error component (before its weight): `e^2 s^2 /
+        (s^2 + e^2)` with `s = error_scale`, or `e^2` when `error_scale` is None."""
         sq = np.square(np.asarray(error, dtype=np.float64))
         if self.error_scale is None:
             return sq
@@ -249,9 +252,9 @@ class EnvConfig:
 
     def running_cost_bound(self, degree: np.ndarray) -> np.ndarray:
         """The largest running cost per second within the divergence bound, per agent of
-        in-degree ``degree`` (sum of its link weights): ``(w_p + w_v) rho(2 bound d) + w_u
-        u_max^2`` (``|x| <= bound`` gives ``|e_i| <= 2 bound d_i``, ``|u| <= u_max``, and
-        ``rho`` grows with ``|e|``)."""
+        in-degree `degree` (sum of its link weights): `(w_p + w_v) rho(2 bound d) + w_u
+        u_max^2` (`|x| <= bound` gives `|e_i| <= 2 bound d_i`, `|u| <= u_max`, and
+        `rho` grows with `|e|`)."""
         e = 2.0 * self.divergence_bound * np.asarray(degree, dtype=np.float64)
         return (self.position_weight + self.velocity_weight) * self.error_cost(e) + (
             self.effort_weight * self.u_max * self.u_max

@@ -1,8 +1,8 @@
-"""The platoon as a PettingZoo ``ParallelEnv``: a dict face over the batched env with one platoon.
+"""The platoon as a PettingZoo `ParallelEnv`: a dict face over the batched env with one platoon.
 
 Everything but the dicts (seeding, draws, physics, rewards, episode ends) is
-:class:`~platoon_env.vector_env.PlatoonVectorEnv`'s, so the ParallelEnv and platoon ``b`` of a
-batch are the same decision process by construction.
+[`PlatoonVectorEnv`][platoon_env.vector_env.PlatoonVectorEnv]'s, so the ParallelEnv and platoon `b`
+of a batch are the same decision process by construction.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ _DTYPE = operator.attrgetter("dtype")
 
 
 def _all_real(values: list) -> bool:
-    """Every action value of a real type (:func:`_is_real`); fast when all are numpy arrays."""
+    """Every action value of a real type (`_is_real`); fast when all are numpy arrays."""
     try:
         return all(d.kind in "fiu" for d in set(map(_DTYPE, values)))
     except AttributeError:  # Python numbers or lists among them
@@ -48,16 +48,16 @@ def _is_real(value: Any) -> bool:
 class PlatoonParallelEnv(ParallelEnv):
     """## Description
 
-    A platoon of ``N`` heterogeneous vehicles with unknown linear second-order dynamics and a
+    A platoon of `N` heterogeneous vehicles with unknown linear second-order dynamics and a
     matched nonlinear input uncertainty must synchronize with a leader (the reference model
-    ``dx_0/dt = A_0 x_0 + b_0 r(t)``) while each follower sees only its in-neighbours on a
+    `dx_0/dt = A_0 x_0 + b_0 r(t)`) while each follower sees only its in-neighbours on a
     directed communication graph (Arevalo-Castiblanco et al., *Adaptive Control for Unknown
-    Heterogeneous Vehicles Synchronization with Unstructured Uncertainty*). Follower ``i``:
+    Heterogeneous Vehicles Synchronization with Unstructured Uncertainty*). Follower `i`:
 
         dx_i/dt = A_i x_i + b_i (u_i + f_i(x_i)),  A_i = [[0, 1], [a1_i, a2_i]],  b_i = [0, b1_i]
 
     integrated with fixed-step RK4 under inputs held over the control period. Agents are
-    ``follower_1 .. follower_N``; all act at once.
+    `follower_1 .. follower_N`; all act at once.
 
     | Import             | `from platoon_env import platoon_v0`                  |
     |--------------------|-------------------------------------------------------|
@@ -74,65 +74,66 @@ class PlatoonParallelEnv(ParallelEnv):
 
     ## Action Space
 
-    ``Box(-1, 1, (1,), float32)`` per agent: the input is ``u_i = u_max * a_i``. Finite actions
-    outside [-1, 1] are clipped; NaN/inf or wrong-shaped actions raise ``ValueError``. Actions
-    for possible agents that are not in the episode (``random-size``) are ignored, as
-    PettingZoo's ``aec_to_parallel`` does; an unknown agent name is an error.
+    `Box(-1, 1, (1,), float32)` per agent: the input is `u_i = u_max * a_i`. Finite actions
+    outside [-1, 1] are clipped; NaN/inf or wrong-shaped actions raise `ValueError`. Actions
+    for possible agents that are not in the episode (`random-size`) are ignored, as
+    PettingZoo's `aec_to_parallel` does; an unknown agent name is an error.
 
     ## Observation Space
 
-    ``Box(low, high, (9 + 5 D,), float32)``, the same for every agent, from local information
-    only: own state and last input, local synchronization error ``e_i``, leader state and ``r``
-    when the leader is an in-neighbour, and ``D`` neighbour slots (state, input when
-    communicated and received). See :mod:`platoon_env.observations` for the layout and
-    :meth:`split_observation` to take one apart.
+    `Box(low, high, (9 + 5 D,), float32)`, the same for every agent, from local information
+    only: own state and last input, local synchronization error `e_i`, leader state and `r`
+    when the leader is an in-neighbour, and `D` neighbour slots (state, input when
+    communicated and received). See [`platoon_env.observations`][platoon_env.observations] for the
+    layout and [`split_observation`][platoon_env.env.PlatoonParallelEnv.split_observation] to take
+    one apart.
 
     ## Rewards
 
-    ``-scale sum_k tau (w_p rho(e_p) + w_v rho(e_v) + w_u u_i^2)`` over the ``action_repeat``
-    control periods of the step (``tau`` the control period, ``e`` the true local
-    synchronization error at the end of each period, ``rho(e) = e^2 s^2 / (s^2 + e^2)`` with
-    ``s = error_scale``, 5 by default: quadratic for small errors, never more than ``s^2``): an
+    `-scale sum_k tau (w_p rho(e_p) + w_v rho(e_v) + w_u u_i^2)` over the `action_repeat`
+    control periods of the step (`tau` the control period, `e` the true local
+    synchronization error at the end of each period, `rho(e) = e^2 s^2 / (s^2 + e^2)` with
+    `s = error_scale`, 5 by default: quadratic for small errors, never more than `s^2`): an
     episode return is minus the integral of the running cost, comparable across decision
-    periods. A terminal step (divergence) instead returns ``-scale c_i (T - t)``: the most the
-    rest of the horizon could cost within the divergence bound (``c_i = (w_p + w_v) rho(2 bound
-    d_i) + w_u u_max^2``, ``t`` the step's start), so that ending an episode early never pays,
-    for any learner (``termination_penalty``). With the defaults the MRAC returns about -5 per
-    agent on ``paper`` (-5.3 with the plain quadratic); the zero input, which diverges at
+    periods. A terminal step (divergence) instead returns `-scale c_i (T - t)`: the most the
+    rest of the horizon could cost within the divergence bound (`c_i = (w_p + w_v) rho(2 bound
+    d_i) + w_u u_max^2`, `t` the step's start), so that ending an episode early never pays,
+    for any learner (`termination_penalty`). With the defaults the MRAC returns about -5 per
+    agent on `paper` (-5.3 with the plain quadratic); the zero input, which diverges at
     1.7 s, about -2.0e3 (measured over the 40 s episode, seed 0).
 
     ## Starting State
 
-    The scenario's initial states (Table I for ``paper``; drawn for ``random``), inputs 0.
+    The scenario's initial states (Table I for `paper`; drawn for `random`), inputs 0.
 
     ## Episode End
 
-    Truncation after ``max_cycles`` steps (``horizon`` seconds); termination of every agent when
-    a state leaves ``[-divergence_bound, divergence_bound]`` (default 50) or stops being finite.
+    Truncation after `max_cycles` steps (`horizon` seconds); termination of every agent when
+    a state leaves `[-divergence_bound, divergence_bound]` (default 50) or stops being finite.
 
     ## Info
 
-    ``tracking_error`` (``x_i - x_0``, float64, shape (2,)) and ``applied_input`` (the clipped,
+    `tracking_error` (`x_i - x_0`, float64, shape (2,)) and `applied_input` (the clipped,
     scaled input actually applied over the step).
 
     ## Arguments
 
-    * ``scenario``: a name of :data:`platoon_env.scenarios.SCENARIOS`, a
-      :class:`~platoon_env.scenarios.ScenarioConfig` or a dict.
-    * ``config``: an :class:`~platoon_env.config.EnvConfig` or a dict.
-    * ``render_mode``: ``None``, ``"rgb_array"`` or ``"human"``.
-    * ``max_cycles``: overrides ``config.max_cycles``.
-    * any other keyword: a field of ``EnvConfig`` or a scenario override.
+    * `scenario`: a name of `platoon_env.scenarios.SCENARIOS`, a
+      [`ScenarioConfig`][platoon_env.scenarios.ScenarioConfig] or a dict.
+    * `config`: an [`EnvConfig`][platoon_env.config.EnvConfig] or a dict.
+    * `render_mode`: `None`, `"rgb_array"` or `"human"`.
+    * `max_cycles`: overrides `config.max_cycles`.
+    * any other keyword: a field of `EnvConfig` or a scenario override.
 
     ## Version History
 
     * v0: the paper's plant and MRAC setting. Since the first release: the termination
       penalty (remaining horizon at the bound's largest running cost), the saturating error
-      cost (``error_scale`` 5) and ``divergence_bound`` 50 by default
-      (``termination_penalty=0, error_scale=None, divergence_bound=1e3`` give the first
+      cost (`error_scale` 5) and `divergence_bound` 50 by default
+      (`termination_penalty=0, error_scale=None, divergence_bound=1e3` give the first
       release's MDP, bitwise); one engine for the ParallelEnv and the batched env; the
-      realism models ([the model](../model.md#realism-models)): ``comm_delay``,
-      ``measurement_noise``, ``actuator_lag``, off by default.
+      realism models ([the model](../model.md#realism-models)): `comm_delay`,
+      `measurement_noise`, `actuator_lag`, off by default.
     """
 
     metadata = {  # noqa: RUF012 (PettingZoo reads it from the class)
@@ -216,7 +217,7 @@ class PlatoonParallelEnv(ParallelEnv):
     # -- seeding ---------------------------------------------------------------------------------
     @property
     def np_random(self) -> np.random.Generator:
-        """The generator of the episodes (seeded by ``reset(seed=...)``)."""
+        """The generator of the episodes (seeded by `reset(seed=...)`)."""
         return self._core.platoon_rng(0)
 
     @np_random.setter
@@ -293,7 +294,7 @@ class PlatoonParallelEnv(ParallelEnv):
         return padded
 
     def _checked_actions(self, actions: Any) -> np.ndarray:
-        """Slow path of :meth:`_actions` when numpy cannot stack the actions: raise the reason,
+        """Slow path of `_actions` when numpy cannot stack the actions: raise the reason,
         or (valid actions of mixed shapes, scalars and (1,)) convert them one by one."""
         error = self._action_error(actions)
         if error is not None:
@@ -363,7 +364,7 @@ class PlatoonParallelEnv(ParallelEnv):
 
     # -- read-outs -------------------------------------------------------------------------------
     def state(self) -> np.ndarray:
-        """Global state: ``[p_0, v_0, p_1, v_1, ...]`` of all vehicles (zero-padded), float32."""
+        """Global state: `[p_0, v_0, p_1, v_1, ...]` of all vehicles (zero-padded), float32."""
         x = self._core.vehicle_states()[0].ravel()
         # Clipped in float64, before the cast: a diverged state may not fit in float32.
         return np.clip(np.nan_to_num(x), -self._bound, self._bound).astype(np.float32)
@@ -380,7 +381,7 @@ class PlatoonParallelEnv(ParallelEnv):
 
     @property
     def known_parameters(self) -> KnownParameters:
-        """What the paper lets a controller know: ``b_i``, the reference model, the period."""
+        """What the paper lets a controller know: `b_i`, the reference model, the period."""
         return self._core.known_parameters[0].followers(self._n)
 
     @property
@@ -393,7 +394,8 @@ class PlatoonParallelEnv(ParallelEnv):
         return self._core.vehicle_states()[0, : self._n + 1]
 
     def split_observation(self, obs: np.ndarray) -> dict[str, np.ndarray]:
-        """Named parts of one or more observations (see :mod:`platoon_env.observations`)."""
+        """Named parts of one or more observations (see
+        [`platoon_env.observations`][platoon_env.observations])."""
         return self.layout.split(obs)
 
     # -- rendering -------------------------------------------------------------------------------

@@ -1,26 +1,26 @@
 """Directed communication graphs of a platoon (leader = node 0, followers = 1..N).
 
-Convention (paper, Notation): ``adjacency[i, j] = a_ij > 0`` iff follower ``i`` receives the
-state of node ``j`` (edge ``j -> i``). Row 0 is the leader's and is empty: the leader is the
+Convention (paper, Notation): `adjacency[i, j] = a_ij > 0` iff follower `i` receives the
+state of node `j` (edge `j -> i`). Row 0 is the leader's and is empty: the leader is the
 reference model and listens to nobody.
 
 Assumption 3 of the paper (acyclic, with a spanning tree rooted at the leader) is checked when a
-graph is built; a violation is a ``ValueError`` that names the offending vehicles or edge.
+graph is built; a violation is a `ValueError` that names the offending vehicles or edge.
 
-Each link also says whether the sender's input ``u_j`` is communicated over it
-(``communicated[i, j]``). Links from the leader carry the reference ``r`` (the leader's input),
+Each link also says whether the sender's input `u_j` is communicated over it
+(`communicated[i, j]`). Links from the leader carry the reference `r` (the leader's input),
 which the leader-connected agent always knows (Proposition 1 of the paper).
 
-Named topologies (``N`` followers):
+Named topologies (`N` followers):
 
-===================== ==============================================================
-``chain``             predecessor following: ``i-1 -> i`` (the default; docs/model.md)
-``dag``               ``0->1, 1->2, 1->3, {2,3}->4``, then ``i-1 -> i`` (docs/model.md)
-``two_predecessor``   ``{i-2, i-1} -> i`` (vehicle 2 hears the leader and vehicle 1)
-``star``              ``0 -> 1`` and ``1 -> i`` for every other follower
-``tree``              binary tree: ``0 -> 1`` and ``i // 2 -> i``
-``leader_broadcast``  ``0 -> i`` for every follower
-===================== ==============================================================
+| name | edges |
+|---|---|
+| `chain` | predecessor following: `i-1 -> i` (the default; docs/model.md) |
+| `dag` | `0->1, 1->2, 1->3, {2,3}->4`, then `i-1 -> i` (docs/model.md) |
+| `two_predecessor` | `{i-2, i-1} -> i` (vehicle 2 hears the leader and vehicle 1) |
+| `star` | `0 -> 1` and `1 -> i` for every other follower |
+| `tree` | binary tree: `0 -> 1` and `i // 2 -> i` |
+| `leader_broadcast` | `0 -> i` for every follower |
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ TOPOLOGIES = ("chain", "dag", "two_predecessor", "star", "tree", "leader_broadca
 
 
 def _named_edges(name: str, n_followers: int) -> list[tuple[int, int]]:
-    """Edges ``(sender, receiver)`` of a named topology."""
+    """Edges `(sender, receiver)` of a named topology."""
     n = n_followers
     if name == "chain":
         return [(i - 1, i) for i in range(1, n + 1)]
@@ -66,10 +66,10 @@ class CommunicationGraph:
     Parameters
     ----------
     adjacency : array_like, shape (N+1, N+1)
-        Non-negative weights ``a_ij`` of the edges ``j -> i``; node 0 is the leader.
+        Non-negative weights `a_ij` of the edges `j -> i`; node 0 is the leader.
     communicated : bool or array_like of bool, shape (N+1, N+1)
-        Whether ``u_j`` is sent over link ``j -> i``. Ignored where there is no edge; links from
-        the leader always carry ``r``.
+        Whether `u_j` is sent over link `j -> i`. Ignored where there is no edge; links from
+        the leader always carry `r`.
     name : str
         A label for reprs and plots.
 
@@ -147,9 +147,9 @@ class CommunicationGraph:
         communicated: bool | Iterable[tuple[int, int]] = True,
         name: str = "custom",
     ) -> CommunicationGraph:
-        """Build from edges ``(sender, receiver)`` or ``(sender, receiver, weight)``.
+        """Build from edges `(sender, receiver)` or `(sender, receiver, weight)`.
 
-        ``communicated`` is a bool for every link, or the set of ``(sender, receiver)`` links
+        `communicated` is a bool for every link, or the set of `(sender, receiver)` links
         over which the input is sent.
         """
         n_followers = _check_n_followers(n_followers)
@@ -192,7 +192,7 @@ class CommunicationGraph:
     def named(
         cls, name: str, n_followers: int, communicated: bool | np.typing.ArrayLike = True
     ) -> CommunicationGraph:
-        """One of :data:`TOPOLOGIES` for ``n_followers`` vehicles."""
+        """One of `TOPOLOGIES` for `n_followers` vehicles."""
         n_followers = _check_n_followers(n_followers)
         edges = _named_edges(name, n_followers)
         graph = cls.from_edges(edges, n_followers, True, name=name)
@@ -205,7 +205,7 @@ class CommunicationGraph:
 
     @cached_property
     def leader_weight(self) -> np.ndarray:
-        """``a_i0`` for followers ``1..N``, shape (N,)."""
+        """`a_i0` for followers `1..N`, shape (N,)."""
         return self.adjacency[1:, 0].copy()
 
     @cached_property
@@ -226,9 +226,9 @@ class CommunicationGraph:
         index : int ndarray, shape (N, slots)
             Node index of each follower neighbour (0 in padded slots; weight 0 there).
         weight : ndarray, shape (N, slots)
-            ``a_ij`` per slot, 0 for padding.
+            `a_ij` per slot, 0 for padding.
         communicated : bool ndarray, shape (N, slots)
-            Whether ``u_j`` is sent over the link.
+            Whether `u_j` is sent over the link.
         """
         slots = self.max_in_degree if slots is None else int(slots)
         if slots < self.max_in_degree:
@@ -249,7 +249,7 @@ class CommunicationGraph:
 
     @cached_property
     def paths_from_leader(self) -> list[list[int]]:
-        """Every maximal directed path ``0 -> ... -> leaf`` (for string-stability metrics)."""
+        """Every maximal directed path `0 -> ... -> leaf` (for string-stability metrics)."""
         children = {
             j: np.flatnonzero(self.adjacency[:, j]).tolist() for j in range(self.n_followers + 1)
         }
@@ -265,7 +265,7 @@ class CommunicationGraph:
         return paths
 
     def edges(self) -> list[tuple[int, int, float]]:
-        """``(sender, receiver, weight)`` of every edge."""
+        """`(sender, receiver, weight)` of every edge."""
         return [
             (int(j), int(i), float(self.adjacency[i, j])) for i, j in np.argwhere(self.adjacency)
         ]
@@ -300,14 +300,14 @@ def _check_n_followers(n_followers: int) -> int:
 
 
 def _is_node(value: object, n_followers: int) -> bool:
-    """An integer (or a float of integral value) in ``0..n_followers`` (no bool, no inf)."""
+    """An integer (or a float of integral value) in `0..n_followers` (no bool, no inf)."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
         return False
     return math.isfinite(value) and int(value) == value and 0 <= value <= n_followers
 
 
 def _communication_flags(communicated: object, shape: tuple[int, int]) -> np.ndarray:
-    """``communicated`` (a bool, or a bool array of the adjacency's shape) as an array."""
+    """`communicated` (a bool, or a bool array of the adjacency's shape) as an array."""
     if isinstance(communicated, (bool, np.bool_)):
         return np.full(shape, bool(communicated))
     flags = np.asarray(communicated)
@@ -358,7 +358,7 @@ def _check_assumption_3(a: np.ndarray) -> None:
 
 
 def _find_cycle(a: np.ndarray, candidates: set[int]) -> list[int]:
-    """A directed cycle among ``candidates`` (nodes left over by Kahn's algorithm)."""
+    """A directed cycle among `candidates` (nodes left over by Kahn's algorithm)."""
     # Every leftover node has a leftover in-neighbour; walk backwards until a node repeats.
     node = min(candidates)
     seen: list[int] = []
@@ -376,11 +376,11 @@ def random_graph(
     max_in_degree: int,
     communicated: bool = True,
 ) -> CommunicationGraph:
-    """A random graph satisfying Assumption 3, follower in-degree at most ``max_in_degree``.
+    """A random graph satisfying Assumption 3, follower in-degree at most `max_in_degree`.
 
-    Followers are visited in order; follower ``i`` gets one sender drawn uniformly from
-    ``{0, ..., i-1}`` (which makes a spanning tree rooted at the leader, acyclic because every
-    edge points to a larger index) and then up to ``max_in_degree - 1`` more distinct follower
+    Followers are visited in order; follower `i` gets one sender drawn uniformly from
+    `{0, ..., i-1}` (which makes a spanning tree rooted at the leader, acyclic because every
+    edge points to a larger index) and then up to `max_in_degree - 1` more distinct follower
     senders, each added with probability 1/2.
     """
     a = random_adjacency(rng, n_followers, max_in_degree)
@@ -388,8 +388,9 @@ def random_graph(
 
 
 def random_adjacency(rng: np.random.Generator, n_followers: int, max_in_degree: int) -> np.ndarray:
-    """The adjacency matrix (N+1, N+1) of :func:`random_graph`, with the same draws from ``rng``
-    (for callers that only need the matrix, e.g. the batched env's fast sampler)."""
+    """The adjacency matrix (N+1, N+1) of [`random_graph`][platoon_env.graph.random_graph], with the
+    same draws from `rng` (for callers that only need the matrix, e.g. the batched env's fast
+    sampler)."""
     a = np.zeros((n_followers + 1, n_followers + 1))
     for i in range(1, n_followers + 1):
         first = int(rng.integers(0, i))

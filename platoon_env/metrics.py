@@ -1,30 +1,29 @@
 """Performance metrics of platoon rollouts, vectorized over runs and vehicles.
 
-Conventions. ``time`` is a 1-D array of sample times ``t_0 < ... < t_{T-1}`` [s] (any spacing).
-Vector signals have shape ``(..., T, N, 2)`` (the last axis ``[p, v]``), scalar signals
-``(..., T, N)``: any leading axes (runs, seeds) are kept, and every metric returns one value per
-vehicle, shape ``(..., N)``. Integrals use the trapezoidal rule on the samples, except for a
-zero-order-hold input given with one sample fewer than ``time`` (``inputs[k]`` held over
-``[t_k, t_{k+1})``), whose integral is exact. Norms are Euclidean: ``|e| = sqrt(e_p^2 + e_v^2)``
-with ``e_p`` in m and ``e_v`` in m/s (the state norm of the paper).
+Conventions. `time` is a 1-D array of sample times `t_0 < ... < t_{T-1}` [s] (any spacing).
+Vector signals have shape `(..., T, N, 2)` (the last axis `[p, v]`), scalar signals
+`(..., T, N)`: any leading axes (runs, seeds) are kept, and every metric returns one value per
+vehicle, shape `(..., N)`. Integrals use the trapezoidal rule on the samples, except for a
+zero-order-hold input given with one sample fewer than `time` (`inputs[k]` held over
+`[t_k, t_{k+1})`), whose integral is exact. Norms are Euclidean: `|e| = sqrt(e_p^2 + e_v^2)`
+with `e_p` in m and `e_v` in m/s (the state norm of the paper).
 
-Errors. The *tracking error* of follower ``i`` is ``x_i - x_0`` (to the leader); the *local
-synchronization error* is ``e_i = sum_j a_ij (x_i - x_j)`` over its in-neighbours (what it sees).
-Samples after a run ended (NaN in a :class:`~platoon_env.recording.Trajectory`) make that run's
-metrics NaN; check ``diverged`` first.
+Errors. The *tracking error* of follower `i` is `x_i - x_0` (to the leader); the *local
+synchronization error* is `e_i = sum_j a_ij (x_i - x_j)` over its in-neighbours (what it sees).
+Samples after a run ended (NaN in a [`Trajectory`][platoon_env.recording.Trajectory]) make that
+run's metrics NaN; check `diverged` first.
 
-========================  ==========================================  ====================
-metric                    definition                                  unit
-========================  ==========================================  ====================
-IAE                       ``int |e(t)| dt``                           m s (state norm)
-ISE                       ``int |e(t)|^2 dt``                         m^2 s
-control energy            ``int u(t)^2 dt``                           u^2 s
-peak input                ``max_t |u(t)|``                            u
-final error               ``max_{t >= t_end - window} |e(t)|``        m
-settling time             ``inf {t : |e(s)| <= band for all s >= t}``  s (inf: never)
-overshoot                 see :func:`overshoot`                       ratio (0.1 = 10 %)
-string-stability ratio    ``|z_k|_L2 / |z_{k-1}|_L2`` along a path    ratio (<= 1: stable)
-========================  ==========================================  ====================
+| metric | definition | unit |
+|---|---|---|
+| IAE | `int |e(t)| dt` | m s (state norm) |
+| ISE | `int |e(t)|^2 dt` | m^2 s |
+| control energy | `int u(t)^2 dt` | u^2 s |
+| peak input | `max_t |u(t)|` | u |
+| final error | `max_{t >= t_end - window} |e(t)|` | m |
+| settling time | `inf {t : |e(s)| <= band for all s >= t}` | s (inf: never) |
+| overshoot | see [`overshoot`][platoon_env.metrics.overshoot] | ratio (0.1 = 10 %) |
+| string-stability ratio | `|z_k|_L2 / |z_{k-1}|_L2` along a path | ratio (<= 1: stable) |
+
 """
 
 from __future__ import annotations
@@ -54,10 +53,10 @@ def _check_axis(name: str, values: np.ndarray, t: np.ndarray, axis: int, extra: 
 
 
 def integrate(time: np.ndarray, values: np.ndarray, axis: int = -2) -> np.ndarray:
-    """``int values dt`` over the time axis by the trapezoidal rule.
+    """`int values dt` over the time axis by the trapezoidal rule.
 
-    With one sample fewer than ``time`` on that axis the values are taken as held over each
-    interval (zero-order hold) and the rectangle sum ``sum_k values[k] (t_{k+1} - t_k)`` is
+    With one sample fewer than `time` on that axis the values are taken as held over each
+    interval (zero-order hold) and the rectangle sum `sum_k values[k] (t_{k+1} - t_k)` is
     returned instead (exact for held signals).
     """
     t = _time(time)
@@ -71,13 +70,13 @@ def integrate(time: np.ndarray, values: np.ndarray, axis: int = -2) -> np.ndarra
 
 
 def error_norm(error: np.ndarray) -> np.ndarray:
-    """``|e|`` over the last (component) axis: (..., T, N, 2) -> (..., T, N)."""
+    """`|e|` over the last (component) axis: (..., T, N, 2) -> (..., T, N)."""
     error = np.asarray(error, dtype=float)
     return np.sqrt(np.einsum("...c,...c->...", error, error))
 
 
 def iae(time: np.ndarray, error: np.ndarray) -> np.ndarray:
-    """Integrated absolute error ``int_0^T |e(t)| dt`` per vehicle, (..., T, N, 2) -> (..., N)."""
+    """Integrated absolute error `int_0^T |e(t)| dt` per vehicle, (..., T, N, 2) -> (..., N)."""
     return integrate(time, error_norm(error), axis=-2)
 
 
@@ -91,24 +90,24 @@ def tracking_iae(time: np.ndarray, states: np.ndarray) -> float:
 
 
 def ise(time: np.ndarray, error: np.ndarray) -> np.ndarray:
-    """Integrated squared error ``int_0^T |e(t)|^2 dt`` per vehicle, (..., T, N, 2) -> (..., N)."""
+    """Integrated squared error `int_0^T |e(t)|^2 dt` per vehicle, (..., T, N, 2) -> (..., N)."""
     error = np.asarray(error, dtype=float)
     return integrate(time, np.einsum("...c,...c->...", error, error), axis=-2)
 
 
 def control_energy(time: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-    """``int_0^T u(t)^2 dt`` per vehicle from inputs (..., T, N) or held inputs (..., T-1, N)."""
+    """`int_0^T u(t)^2 dt` per vehicle from inputs (..., T, N) or held inputs (..., T-1, N)."""
     u = np.asarray(inputs, dtype=float)
     return integrate(time, u * u, axis=-2)
 
 
 def peak(values: np.ndarray, axis: int = -2) -> np.ndarray:
-    """``max_t |values|`` over the time axis (default -2: (..., T, N) -> (..., N))."""
+    """`max_t |values|` over the time axis (default -2: (..., T, N) -> (..., N))."""
     return np.max(np.abs(np.asarray(values, dtype=float)), axis=axis)
 
 
 def final_error(time: np.ndarray, error: np.ndarray, window: float = 5.0) -> np.ndarray:
-    """``max |e(t)|`` over the last ``window`` seconds, (..., T, N, 2) -> (..., N)."""
+    """`max |e(t)|` over the last `window` seconds, (..., T, N, 2) -> (..., N)."""
     t = _time(time)
     norm = error_norm(error)
     _check_axis("error", norm, t, -2)
@@ -121,12 +120,12 @@ def settling_time(
     tol: float | None = None,
     rel_tol: float = 0.02,
 ) -> np.ndarray:
-    """First time after which ``|e(t)|`` stays within a band, per vehicle.
+    """First time after which `|e(t)|` stays within a band, per vehicle.
 
-    ``band = tol`` if given, else ``rel_tol * max_t |e(t)|`` (the 2 % criterion of the peak
-    error). Returns ``t_s = min {t_k : |e(t_j)| <= band for every j >= k}`` (the first sample,
-    0, if the error never leaves the band), or ``inf`` when the last sample is outside the band.
-    ``error`` is (..., T, N, 2) (norm taken) or (..., T, N).
+    `band = tol` if given, else `rel_tol * max_t |e(t)|` (the 2 % criterion of the peak
+    error). Returns `t_s = min {t_k : |e(t_j)| <= band for every j >= k}` (the first sample,
+    0, if the error never leaves the band), or `inf` when the last sample is outside the band.
+    `error` is (..., T, N, 2) (norm taken) or (..., T, N).
     """
     t = _time(time)
     error = np.asarray(error, dtype=float)
@@ -144,13 +143,15 @@ def settling_time(
 def overshoot(error: np.ndarray) -> np.ndarray:
     """Overshoot of a scalar error signal through zero, relative to its peak, per vehicle.
 
-    For ``e`` of shape (..., T, N) (e.g. the position tracking error ``p_i - p_0``): with
-    ``t*`` the time of the peak ``|e|`` and ``s = sign e(t*)``,
+    For `e` of shape (..., T, N) (e.g. the position tracking error `p_i - p_0`): with
+    `t*` the time of the peak `|e|` and `s = sign e(t*)`,
 
-    .. math::  OS = \\max\\Big(0, \\max_{t \\ge t^*} -s\\, e(t)\\Big) / |e(t^*)|,
+    ```text
+    OS = max(0, max_{t >= t*} -s e(t)) / |e(t*)|,
+    ```
 
     how far the error swings past zero after its peak, as a fraction of the peak (0: no
-    overshoot, 0.2: 20 %). This is defined for any initial condition, including ``e(0) = 0``;
+    overshoot, 0.2: 20 %). This is defined for any initial condition, including `e(0) = 0`;
     for a step response measured against its final value it is the classic overshoot.
     """
     e = np.asarray(error, dtype=float)
@@ -170,15 +171,17 @@ def string_stability(
     graph: CommunicationGraph,
     component: str = "position",
 ) -> dict[tuple[int, ...], np.ndarray]:
-    """L2 string-stability ratios along every path ``0 -> i_1 -> ... -> i_k`` of the graph.
+    """L2 string-stability ratios along every path `0 -> i_1 -> ... -> i_k` of the graph.
 
-    For consecutive vehicles of a path the spacing error is ``z_m = x_{i_m} - x_{i_{m-1}}``
-    (``m = 1..k``, ``i_0 = 0`` the leader) and its L2 norm ``|z_m|_L2 = sqrt(int |z_m|^2 dt)``
-    (position only, or the full state with ``component="state"``). The ratios
+    For consecutive vehicles of a path the spacing error is `z_m = x_{i_m} - x_{i_{m-1}}`
+    (`m = 1..k`, `i_0 = 0` the leader) and its L2 norm `|z_m|_L2 = sqrt(int |z_m|^2 dt)`
+    (position only, or the full state with `component="state"`). The ratios
 
-    .. math:: \\gamma_m = |z_m|_{L_2} / |z_{m-1}|_{L_2}, \\qquad m = 2..k,
+    ```text
+    gamma_m = |z_m|_L2 / |z_{m-1}|_L2,    m = 2..k,
+    ```
 
-    say how a disturbance grows along the path (``<= 1`` for every ``m``: L2 string stable).
+    say how a disturbance grows along the path (`<= 1` for every `m`: L2 string stable).
 
     Parameters
     ----------
@@ -186,13 +189,13 @@ def string_stability(
     states : ndarray, shape (..., T, N+1, 2)
         Leader at index 0.
     graph : CommunicationGraph
-        Its :attr:`~platoon_env.graph.CommunicationGraph.paths_from_leader` are used.
+        Its [`paths_from_leader`][platoon_env.graph.CommunicationGraph.paths_from_leader] are used.
     component : "position" or "state"
 
     Returns
     -------
     dict
-        ``{path: ratios}`` with ``ratios`` of shape (..., k - 1) (empty for one-hop paths).
+        `{path: ratios}` with `ratios` of shape (..., k - 1) (empty for one-hop paths).
     """
     if component not in ("position", "state"):
         raise ValueError(f'component must be "position" or "state", got {component!r}')
@@ -224,11 +227,12 @@ def max_string_ratio(ratios: dict[tuple[int, ...], np.ndarray]) -> np.ndarray:
 def _string_ratio_per_vehicle(
     t: np.ndarray, x: np.ndarray, graph: CommunicationGraph
 ) -> np.ndarray:
-    """Per follower ``i``, the largest ratio of :func:`string_stability` ending at ``i``, over
-    every path: ``max |x_i - x_j|_L2 / |x_j - x_k|_L2`` over the two-edge paths ``k -> j -> i``
-    (``j`` a follower). Every such pair of edges lies on a path from the leader (the graph has a
-    spanning tree rooted at it), so this is the same as going through every path, without
-    enumerating them (their number grows exponentially with the platoon on a DAG)."""
+    """Per follower `i`, the largest ratio of
+    [`string_stability`][platoon_env.metrics.string_stability] ending at `i`, over every path:
+    `max |x_i - x_j|_L2 / |x_j - x_k|_L2` over the two-edge paths `k -> j -> i` (`j` a follower).
+    Every such pair of edges lies on a path from the leader (the graph has a spanning tree rooted at
+    it), so this is the same as going through every path, without enumerating them (their number
+    grows exponentially with the platoon on a DAG)."""
     a = graph.adjacency
     receivers, senders = np.nonzero(a)
     z = x[..., receivers, 0] - x[..., senders, 0]  # position spacing of every edge (..., T, E)
@@ -250,15 +254,28 @@ class RolloutMetrics:
 
     Attributes
     ----------
-    tracking_iae, tracking_ise : IAE / ISE of ``x_i - x_0``.
-    sync_iae, sync_ise : IAE / ISE of the local synchronization error ``e_i``.
-    control_energy : ``int u^2 dt``.
-    peak_input : ``max |u|``.
-    final_error : ``max |x_i - x_0|`` over the last ``window`` seconds.
-    settling_time : of ``|x_i - x_0|`` (see :func:`settling_time`).
-    overshoot : of the position tracking error ``p_i - p_0`` (see :func:`overshoot`).
-    string_ratio : largest L2 ratio over the paths through the vehicle (NaN for a vehicle that
-        is first on each of its paths), from :func:`string_stability`.
+    tracking_iae : ndarray
+        IAE of the tracking error `x_i - x_0`.
+    tracking_ise : ndarray
+        ISE of the tracking error.
+    sync_iae : ndarray
+        IAE of the local synchronization error `e_i`.
+    sync_ise : ndarray
+        ISE of `e_i`.
+    control_energy : ndarray
+        `int u^2 dt`.
+    peak_input : ndarray
+        `max |u|`.
+    final_error : ndarray
+        `max |x_i - x_0|` over the last `window` seconds.
+    settling_time : ndarray
+        Of `|x_i - x_0|` (see [`settling_time`][platoon_env.metrics.settling_time]).
+    overshoot : ndarray
+        Of the position tracking error `p_i - p_0` (see
+        [`overshoot`][platoon_env.metrics.overshoot]).
+    string_ratio : ndarray
+        Largest L2 ratio over the paths through the vehicle (NaN for a vehicle that is first on
+        each of its paths), from [`string_stability`][platoon_env.metrics.string_stability].
     """
 
     tracking_iae: np.ndarray
@@ -286,21 +303,23 @@ def compute_metrics(
     settle_tol: float | None = None,
     settle_rel_tol: float = 0.02,
 ) -> RolloutMetrics:
-    """Every metric of :class:`RolloutMetrics` from a rollout.
+    """Every metric of [`RolloutMetrics`][platoon_env.metrics.RolloutMetrics] from a rollout.
 
     Parameters
     ----------
     time : ndarray, shape (T,)
     states : ndarray, shape (..., T, N+1, 2)
-        Leader at index 0; the tracking error is ``states[..., 1:, :] - states[..., :1, :]``.
+        Leader at index 0; the tracking error is `states[..., 1:, :] - states[..., :1, :]`.
     inputs : ndarray, shape (..., T, N) or held (..., T-1, N)
     graph : CommunicationGraph or None
-        For the synchronization error (if ``sync_error`` is not given) and string stability.
+        For the synchronization error (if `sync_error` is not given) and string stability.
     sync_error : ndarray or None, shape (..., T, N, 2)
     window : float
-        Seconds at the end for :attr:`RolloutMetrics.final_error`.
-    settle_tol, settle_rel_tol : float
-        Band of :func:`settling_time`.
+        Seconds at the end for `RolloutMetrics.final_error`.
+    settle_tol : float or None
+        Absolute band of [`settling_time`][platoon_env.metrics.settling_time] (its `tol`).
+    settle_rel_tol : float
+        Band relative to the peak error, where `settle_tol` is None (its `rel_tol`).
     """
     t = _time(time)
     x = np.asarray(states, dtype=float)

@@ -1,25 +1,23 @@
 """The two contracts between the environment and its controllers: the true plant and what a
 controller may know of it.
 
-:class:`PlantParameters` is the true platoon ([the plant](../model.md#the-plant)), unknown to
-the controller; the engine integrates it and only the privileged ``oracle`` comparison
-controller reads it.
-:class:`KnownParameters` is what the paper lets a controller know: its input gain ``b_i``
-(hence ``sgn k*_ri = +1``), the reference model and the sampling period. Both are plain data:
-the engine (:mod:`platoon_env.engine`) writes them, the baselines read them, and neither side
-imports the other.
+[`PlantParameters`][platoon_env.parameters.PlantParameters] is the true platoon ([the
+plant](../model.md#the-plant)), unknown to the controller; the engine integrates it and only the
+privileged `oracle` comparison controller reads it.
+[`KnownParameters`][platoon_env.parameters.KnownParameters] is what the paper lets a controller
+know: its input gain `b_i` (hence `sgn k*_ri = +1`), the reference model and the sampling period.
+Both are plain data: the engine ([`platoon_env.engine`][platoon_env.engine]) writes them, the
+baselines read them, and neither side imports the other.
 
-Vehicle ``i`` (0 = leader, 1..N = followers), state ``x_i = [p_i, v_i]``:
+Vehicle `i` (0 = leader, 1..N = followers), state `x_i = [p_i, v_i]`:
 
-.. math::
+```text
+dx_i/dt = A_i x_i + b_i (u_i + f_i(x_i)),    A_i = [[0, 1], [a1_i, a2_i]],    b_i = [0, b1_i]
+```
 
-    \\dot x_i = A_i x_i + b_i (u_i + f_i(x_i)), \\qquad
-    A_i = \\begin{bmatrix} 0 & 1 \\\\ a_{1i} & a_{2i} \\end{bmatrix}, \\quad
-    b_i = \\begin{bmatrix} 0 \\\\ b_{1i} \\end{bmatrix},
-
-and the leader is the reference model :math:`\\dot x_0 = A_0 x_0 + b_0 r(t)` (``f_0 = 0``,
-``u_0 = r``). Arrays carry the leader at index 0 along the vehicle axis, so that ``a1[..., i]`` is
-vehicle ``i`` of the paper's Table I, and any number of leading batch axes.
+and the leader is the reference model `dx_0/dt = A_0 x_0 + b_0 r(t)` (`f_0 = 0`,
+`u_0 = r`). Arrays carry the leader at index 0 along the vehicle axis, so that `a1[..., i]` is
+vehicle `i` of the paper's Table I, and any number of leading batch axes.
 """
 
 from __future__ import annotations
@@ -39,15 +37,15 @@ class PlantParameters:
     Attributes
     ----------
     a1, a2 : ndarray, shape (..., N+1)
-        Second row of ``A_i`` [1/s^2, 1/s]; index 0 is the leader.
+        Second row of `A_i` [1/s^2, 1/s]; index 0 is the leader.
     b1 : ndarray, shape (..., N+1)
-        Input gain [m/s^2 per unit input]; ``> 0`` for every vehicle (``sgn k*_ri = +1``).
+        Input gain [m/s^2 per unit input]; `> 0` for every vehicle (`sgn k*_ri = +1`).
     x0 : ndarray, shape (..., N+1, 2)
-        Initial states ``[p, v]``.
+        Initial states `[p, v]`.
     family : UncertaintyFamily
-        Shape of ``f_i`` (see :mod:`platoon_env.uncertainty`).
+        Shape of `f_i` (see [`platoon_env.uncertainty`][platoon_env.uncertainty]).
     coefficients : ndarray, shape (..., N+1, 2)
-        ``(c1, c2)`` of ``f_i`` per vehicle; row 0 (the leader) is zero.
+        `(c1, c2)` of `f_i` per vehicle; row 0 (the leader) is zero.
     """
 
     a1: np.ndarray
@@ -95,12 +93,12 @@ class PlantParameters:
         return b
 
     def uncertainty(self, x: np.ndarray) -> np.ndarray:
-        """``f_i(x_i)`` for states ``x`` of shape (..., N+1, 2); returns shape (..., N+1)."""
+        """`f_i(x_i)` for states `x` of shape (..., N+1, 2); returns shape (..., N+1)."""
         x = np.asarray(x, dtype=float)
         return self.family(x[..., 0], x[..., 1], self.coefficients)
 
     def derivative(self, x: np.ndarray, u: np.ndarray, r: np.ndarray | float) -> np.ndarray:
-        """``dx/dt`` of every vehicle, in a form ``scipy.integrate.solve_ivp`` can use.
+        """`dx/dt` of every vehicle, in a form `scipy.integrate.solve_ivp` can use.
 
         Parameters
         ----------
@@ -142,7 +140,7 @@ class PlantParameters:
         )
 
     def followers(self, n: int) -> PlantParameters:
-        """The leader and the first ``n`` followers (drops the padding of a smaller platoon)."""
+        """The leader and the first `n` followers (drops the padding of a smaller platoon)."""
         return PlantParameters(
             self.a1[..., : n + 1],
             self.a2[..., : n + 1],
@@ -172,19 +170,19 @@ class KnownParameters:
     Attributes
     ----------
     b1 : ndarray, shape (..., N)
-        Followers' input gains ``b_i = [0, b1_i]`` (known, hence ``sgn k*_ri = +1``).
+        Followers' input gains `b_i = [0, b1_i]` (known, hence `sgn k*_ri = +1`).
     leader_a1, leader_a2, leader_b1 : ndarray, shape (...)
-        The reference model ``A_0 = [[0, 1], [a1_0, a2_0]]``, ``b_0 = [0, b1_0]`` (a design
+        The reference model `A_0 = [[0, 1], [a1_0, a2_0]]`, `b_0 = [0, b1_0]` (a design
         choice, known to every follower).
     control_period : float
         Sampling period [s] of the controller.
     u_max : float
-        Input bound (an action ``a`` is the input ``u_max * a``).
+        Input bound (an action `a` is the input `u_max * a`).
     layout : ObservationLayout
         Where each quantity sits in the observation.
     active : ndarray of bool, shape (..., N), or None
         Which followers exist in the episode (a batch of platoons of drawn sizes pads the
-        smaller ones; their observations are zero and their actions ignored). ``None``: all.
+        smaller ones; their observations are zero and their actions ignored). `None`: all.
     """
 
     b1: np.ndarray
@@ -202,7 +200,7 @@ class KnownParameters:
 
     @property
     def active_followers(self) -> np.ndarray:
-        """:attr:`active`, with ``None`` spelled out (all True), shape of :attr:`b1`."""
+        """`active`, with `None` spelled out (all True), shape of `b1`."""
         if self.active is None:
             return np.ones(np.shape(self.b1), dtype=bool)
         return np.asarray(self.active)
@@ -217,7 +215,7 @@ class KnownParameters:
         return self._map(lambda x: x[index])
 
     def followers(self, n: int) -> KnownParameters:
-        """The first ``n`` followers of every platoon (drops the padding of a smaller one)."""
+        """The first `n` followers of every platoon (drops the padding of a smaller one)."""
         return KnownParameters(
             self.b1[..., :n],
             self.leader_a1,

@@ -1,23 +1,25 @@
 """Record rollouts of a policy as arrays, for metrics and plots.
 
-A policy here is anything with the interface of ``baselines.policy.PlatoonPolicy``: ``reset(env,
-seed)`` or ``reset_platoons(known, plant=None, index=None, seed=None)``, and batched ``act(obs
-(B, N, obs_dim)) -> (B, N, 1)`` in [-1, 1]. This module does not import ``baselines``.
+A policy here is anything with the interface of `baselines.policy.PlatoonPolicy`: `reset(env,
+seed)` or `reset_platoons(known, plant=None, index=None, seed=None)`, and batched `act(obs
+(B, N, obs_dim)) -> (B, N, 1)` in [-1, 1]. This module does not import `baselines`.
 
 Two recorders:
 
-* :func:`record_episode` drives a :class:`~platoon_env.env.PlatoonParallelEnv` (one platoon,
-  the PettingZoo API, the episode ends where the env ends it);
-* :func:`record_batch` drives a :class:`~platoon_env.vector_env.PlatoonVectorEnv` of ``B``
-  platoons at once (for many seeds); a platoon that diverges is marked and its samples after
-  that are NaN, the others go on.
+* [`record_episode`][platoon_env.recording.record_episode] drives a
+  [`PlatoonParallelEnv`][platoon_env.env.PlatoonParallelEnv] (one platoon, the PettingZoo API, the
+  episode ends where the env ends it);
+* [`record_batch`][platoon_env.recording.record_batch] drives a
+  [`PlatoonVectorEnv`][platoon_env.vector_env.PlatoonVectorEnv] of `B` platoons at once (for many
+  seeds); a platoon that diverges is marked and its samples after that are NaN, the others go on.
 
-Both give a :class:`Trajectory` with a leading batch axis (``B = 1`` for an episode), sampled
-once per env step: at the control period ``dt`` for an env with ``action_repeat = 1`` (how the
-benchmark records every policy: a learned agent then holds its own decisions, see
-:mod:`platoon_env.decision`), at the decision period ``action_repeat dt`` otherwise. Time
-alignment: ``states`` and ``sync_error`` are sampled at ``time[k] = k dt``, ``k = 0..T``;
-``inputs[k]`` is the input held over ``[time[k], time[k+1])`` (zero-order hold).
+Both give a [`Trajectory`][platoon_env.recording.Trajectory] with a leading batch axis (`B = 1` for
+an episode), sampled once per env step: at the control period `dt` for an env with
+`action_repeat = 1` (how the benchmark records every policy: a learned agent then holds its own
+decisions, see [`platoon_env.decision`][platoon_env.decision]), at the decision period
+`action_repeat dt` otherwise. Time alignment: `states` and `sync_error` are sampled at
+`time[k] = k dt`, `k = 0..T`; `inputs[k]` is the input held over `[time[k], time[k+1])` (zero-order
+hold).
 """
 
 from __future__ import annotations
@@ -34,35 +36,35 @@ from platoon_env.vector_env import PlatoonVectorEnv
 
 @dataclass
 class Trajectory:
-    """A recorded rollout of ``B`` platoons over ``T`` control periods.
+    """A recorded rollout of `B` platoons over `T` control periods.
 
     Attributes
     ----------
     time : ndarray, shape (T+1,)
         Sample times [s].
     states : ndarray, shape (B, T+1, N+1, 2)
-        ``[p, v]`` of every vehicle, leader at index 0 (NaN after a platoon's end).
+        `[p, v]` of every vehicle, leader at index 0 (NaN after a platoon's end).
     sync_error : ndarray, shape (B, T+1, N, 2)
-        Local synchronization errors ``e_i = sum_j a_ij (x_i - x_j)`` (leader included).
+        Local synchronization errors `e_i = sum_j a_ij (x_i - x_j)` (leader included).
     inputs : ndarray, shape (B, T, N)
         Applied (clipped) inputs [physical units], held over each period.
     commanded : ndarray or None, shape (B, T, N)
-        The policy's unclipped inputs, when it reports them (``policy.input()``).
+        The policy's unclipped inputs, when it reports them (`policy.input()`).
     rewards : ndarray, shape (B, T, N)
         Per-agent rewards.
     end_step : ndarray of int, shape (B,)
         Periods simulated before the platoon ended (samples after it are NaN in a batch).
     horizon_steps : int
-        Periods the rollout was meant to last: a platoon with ``end_step < horizon_steps``
-        diverged (a state left ``divergence_bound`` or stopped being finite).
+        Periods the rollout was meant to last: a platoon with `end_step < horizon_steps`
+        diverged (a state left `divergence_bound` or stopped being finite).
     graphs : list of CommunicationGraph
         The graph of each platoon.
     control_period : float
-        ``dt`` [s], the sample period (the env's decision period: its control period when
-        ``action_repeat = 1``).
+        `dt` [s], the sample period (the env's decision period: its control period when
+        `action_repeat = 1`).
     active : ndarray of bool, shape (B, N), or None
         Which followers exist in each platoon (platoons of drawn size are padded to the
-        largest, ``random-size``); None: all of them.
+        largest, `random-size`); None: all of them.
     labels : dict
         Free-form description (scenario, policy, seed).
     """
@@ -82,7 +84,7 @@ class Trajectory:
 
     @property
     def tracking_error(self) -> np.ndarray:
-        """``x_i - x_0`` of every follower, shape (B, T+1, N, 2)."""
+        """`x_i - x_0` of every follower, shape (B, T+1, N, 2)."""
         return self.states[..., 1:, :] - self.states[..., :1, :]
 
     @property
@@ -97,9 +99,9 @@ class Trajectory:
 
 
 def sync_errors(states: np.ndarray, adjacency: np.ndarray) -> np.ndarray:
-    """``e_i = sum_j a_ij (x_i - x_j)`` from states (..., N+1, 2) and ``adjacency`` (N+1, N+1).
+    """`e_i = sum_j a_ij (x_i - x_j)` from states (..., N+1, 2) and `adjacency` (N+1, N+1).
 
-    Returns shape (..., N, 2); ``adjacency`` may carry the leading axes too (..., N+1, N+1).
+    Returns shape (..., N, 2); `adjacency` may carry the leading axes too (..., N+1, N+1).
     """
     a = np.asarray(adjacency, dtype=float)[..., 1:, :]
     degree = a.sum(axis=-1)
@@ -113,25 +115,25 @@ def record_batch(
     steps: int | None = None,
     policy_seed: int | list[int] | None = 0,
 ) -> Trajectory:
-    """Run ``policy`` on a batch of platoons for ``steps`` env steps.
+    """Run `policy` on a batch of platoons for `steps` env steps.
 
     Parameters
     ----------
     env : PlatoonVectorEnv
-        ``len(seeds)`` platoons (one sample per env step: per control period with
-        ``action_repeat = 1``) and
-        ``autoreset_mode = NEXT_STEP`` (a platoon's episode ends where it diverges; what the env
+        `len(seeds)` platoons (one sample per env step: per control period with
+        `action_repeat = 1`) and
+        `autoreset_mode = NEXT_STEP` (a platoon's episode ends where it diverges; what the env
         does with it afterwards is not recorded).
     policy : PlatoonPolicy-like
-        Reset with ``env.reset_policy(policy, seed=policy_seed)``.
+        Reset with `env.reset_policy(policy, seed=policy_seed)`.
     seeds : list of int
-        Platoon ``k`` is reset with ``seeds[k]``: the platoon and episode a ParallelEnv
-        ``reset(seed=seeds[k])`` gives.
+        Platoon `k` is reset with `seeds[k]`: the platoon and episode a ParallelEnv
+        `reset(seed=seeds[k])` gives.
     steps : int or None
-        Control periods (default: the env's ``max_cycles``).
+        Control periods (default: the env's `max_cycles`).
     policy_seed : int, list of int, or None
-        Passed to the policy's reset; a list gives each platoon its own seed (platoon ``k`` then
-        starts as it would in a single-platoon run with ``policy_seed[k]``).
+        Passed to the policy's reset; a list gives each platoon its own seed (platoon `k` then
+        starts as it would in a single-platoon run with `policy_seed[k]`).
     """
     if env.autoreset_mode.name != "NEXT_STEP":
         raise ValueError("record_batch needs an env with autoreset_mode='NextStep'")
@@ -198,8 +200,9 @@ def record_seeds(
     steps: int | None = None,
     **env_kwargs: Any,
 ) -> Trajectory:
-    """:func:`record_batch` of a new batched env: one platoon per seed of ``scenario``
-    (``env_kwargs``: ``EnvConfig`` fields and scenario overrides, as the env takes them)."""
+    """[`record_batch`][platoon_env.recording.record_batch] of a new batched env: one platoon per
+    seed of `scenario` (`env_kwargs`: `EnvConfig` fields and scenario overrides, as the env takes
+    them)."""
     env = PlatoonVectorEnv(len(seeds), scenario=scenario, autoreset_mode="NextStep", **env_kwargs)
     return record_batch(env, policy, seeds, steps=steps, policy_seed=policy_seed)
 
@@ -207,10 +210,10 @@ def record_seeds(
 def record_episode(
     env: PlatoonParallelEnv, policy: Any, seed: int | None = 0, policy_seed: int | None = None
 ) -> Trajectory:
-    """Run one episode of a ParallelEnv with a policy (``act`` on the stacked observations).
+    """Run one episode of a ParallelEnv with a policy (`act` on the stacked observations).
 
-    ``env.reset(seed=seed)`` then ``policy.reset(env, policy_seed)`` (default: ``seed``). The
-    trajectory has ``B = 1`` and ends where the env ended the episode.
+    `env.reset(seed=seed)` then `policy.reset(env, policy_seed)` (default: `seed`). The
+    trajectory has `B = 1` and ends where the env ended the episode.
     """
     config = env.config
     observations, _ = env.reset(seed=seed)

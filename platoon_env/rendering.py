@@ -163,8 +163,10 @@ class PlatoonRenderer:
     render_mode : str
         `"rgb_array"` (frames as arrays) or `"human"` (a window when the matplotlib backend is
         interactive; off-screen otherwise).
-    width, height : int
-        Frame size in pixels.
+    width : int
+        Frame width in pixels.
+    height : int
+        Frame height in pixels.
     """
 
     def __init__(self, render_mode: str, width: int = 640, height: int = 480):

@@ -2,26 +2,24 @@
 
 Each vehicle's uncertainty enters through its input channel ([the plant](../model.md#the-plant)):
 
-.. math::
+```text
+dx_i/dt = A_i x_i + b_i (u_i + f_i(x_i)),
+```
 
-    \\dot x_i = A_i x_i + b_i \\,(u_i + f_i(x_i)),
-
-so :math:`f_i` is a scalar function of the vehicle's own state :math:`x_i = [p_i, v_i]`.
-The paper only asks :math:`f_i` to be bounded and Lipschitz. Every family here is a linear
+so `f_i` is a scalar function of the vehicle's own state `x_i = [p_i, v_i]`.
+The paper only asks `f_i` to be bounded and Lipschitz. Every family here is a linear
 combination of two fixed, bounded, Lipschitz basis functions with two per-vehicle coefficients
-``(c1, c2)``:
+`(c1, c2)`:
 
-============== ================================================== ============= ===============
-name           :math:`f(p, v)`                                    bound         Lipschitz const
-============== ================================================== ============= ===============
-``none``       0                                                  0             0
-``sin_tanh``   :math:`c_1 \\sin p + c_2 \\tanh v` (default)         |c1|+|c2|     |c1|+|c2|
-``saturation`` :math:`c_1\\,\\mathrm{sat}(p) + c_2\\,\\mathrm{sat}(v)` |c1|+|c2|     |c1|+|c2|
-``gaussian``   :math:`c_1 e^{-p^2/2} + c_2 e^{-v^2/2}`              |c1|+|c2|     0.61(|c1|+|c2|)
-``friction``   :math:`c_1 \\tanh(5 v) + c_2 \\sin(p) \\cos(v)`        |c1|+|c2|     5|c1|+|c2|
-============== ================================================== ============= ===============
+| name | `f(p, v)` | bound | Lipschitz const |
+|---|---|---|---|
+| `none` | `0` | `0` | `0` |
+| `sin_tanh` | `c1 sin(p) + c2 tanh(v)` (default) | `|c1| + |c2|` | `|c1| + |c2|` |
+| `saturation` | `c1 sat(p) + c2 sat(v)` | `|c1| + |c2|` | `|c1| + |c2|` |
+| `gaussian` | `c1 exp(-p^2/2) + c2 exp(-v^2/2)` | `|c1| + |c2|` | `0.61 (|c1| + |c2|)` |
+| `friction` | `c1 tanh(5 v) + c2 sin(p) cos(v)` | `|c1| + |c2|` | `5 |c1| + |c2|` |
 
-``sat`` clips to ``[-1, 1]``. The default family and its use with per-vehicle coefficients is an
+`sat` clips to `[-1, 1]`. The default family and its use with per-vehicle coefficients is an
 assumption ([the model](../model.md#assumptions-where-the-paper-is-silent): the paper gives no f_i).
 """
 
@@ -35,16 +33,16 @@ import numpy as np
 
 @dataclass(frozen=True)
 class UncertaintyFamily:
-    """A named family ``f(p, v) = c1 * g1(p, v) + c2 * g2(p, v)``.
+    """A named family `f(p, v) = c1 * g1(p, v) + c2 * g2(p, v)`.
 
     Attributes
     ----------
     name : str
         Registry name.
     basis : callable or None
-        ``basis(p, v) -> (g1, g2)``, vectorized over any array shape. ``None`` for the zero family.
+        `basis(p, v) -> (g1, g2)`, vectorized over any array shape. `None` for the zero family.
     lipschitz_factor : tuple of float
-        Lipschitz constants of ``g1`` and ``g2`` (with respect to the Euclidean norm of x).
+        Lipschitz constants of `g1` and `g2` (with respect to the Euclidean norm of x).
     description : str
         The formula, for documentation and error messages.
     """
@@ -55,14 +53,14 @@ class UncertaintyFamily:
     description: str
 
     def __call__(self, p: np.ndarray, v: np.ndarray, coefficients: np.ndarray) -> np.ndarray:
-        """Evaluate ``f`` element-wise.
+        """Evaluate `f` element-wise.
 
         Parameters
         ----------
         p, v : ndarray
-            Positions [m] and velocities [m/s], any common shape ``S``.
-        coefficients : ndarray, shape ``S + (2,)``
-            Per-vehicle ``(c1, c2)``.
+            Positions [m] and velocities [m/s], any common shape `S`.
+        coefficients : ndarray, shape `S + (2,)`
+            Per-vehicle `(c1, c2)`.
         """
         p = np.asarray(p, dtype=float)
         if self.basis is None:
@@ -72,13 +70,13 @@ class UncertaintyFamily:
         return coefficients[..., 0] * g1 + coefficients[..., 1] * g2
 
     def bound(self, coefficients: np.ndarray) -> np.ndarray:
-        """Supremum of ``|f|`` over the state space, per vehicle (each basis function is <= 1)."""
+        """Supremum of `|f|` over the state space, per vehicle (each basis function is <= 1)."""
         if self.basis is None:
             return np.zeros(np.shape(coefficients)[:-1])
         return np.abs(np.asarray(coefficients, dtype=float)).sum(axis=-1)
 
     def lipschitz(self, coefficients: np.ndarray) -> np.ndarray:
-        """A Lipschitz constant of ``f`` per vehicle."""
+        """A Lipschitz constant of `f` per vehicle."""
         c = np.abs(np.asarray(coefficients, dtype=float))
         return c[..., 0] * self.lipschitz_factor[0] + c[..., 1] * self.lipschitz_factor[1]
 
@@ -124,7 +122,7 @@ UNCERTAINTY_FAMILIES: dict[str, UncertaintyFamily] = {
 
 
 def get_uncertainty_family(name: str) -> UncertaintyFamily:
-    """Look up a family by name; an unknown name is a ``ValueError`` listing the valid ones."""
+    """Look up a family by name; an unknown name is a `ValueError` listing the valid ones."""
     try:
         return UNCERTAINTY_FAMILIES[name]
     except (KeyError, TypeError):
@@ -134,11 +132,11 @@ def get_uncertainty_family(name: str) -> UncertaintyFamily:
 
 
 class Forcing:
-    """``(p, v) -> b1 * f(p, v)``, precomputed for the integrator's hot path (picklable).
+    """`(p, v) -> b1 * f(p, v)`, precomputed for the integrator's hot path (picklable).
 
-    ``gain`` is ``b1`` per vehicle, so the result is the uncertainty's contribution to the
-    acceleration. Use :func:`make_forcing`, which returns ``None`` for an identically zero
-    forcing so that the integrator can skip it.
+    `gain` is `b1` per vehicle, so the result is the uncertainty's contribution to the
+    acceleration. Use [`make_forcing`][platoon_env.uncertainty.make_forcing], which returns `None`
+    for an identically zero forcing so that the integrator can skip it.
     """
 
     def __init__(self, family: UncertaintyFamily, gain: np.ndarray, coefficients: np.ndarray):
@@ -158,7 +156,7 @@ class Forcing:
 def make_forcing(
     family: UncertaintyFamily, gain: np.ndarray, coefficients: np.ndarray
 ) -> Forcing | None:
-    """The uncertainty's acceleration ``b1 * f``, or ``None`` when it is identically zero."""
+    """The uncertainty's acceleration `b1 * f`, or `None` when it is identically zero."""
     forcing = Forcing(family, gain, coefficients)
     if family.basis is None or (not forcing.k1.any() and not forcing.k2.any()):
         return None

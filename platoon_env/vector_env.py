@@ -1,71 +1,73 @@
-"""``B`` platoons stepped together: the batched environment, for RL and large evaluations.
+"""`B` platoons stepped together: the batched environment, for RL and large evaluations.
 
-:class:`PlatoonVectorEnv` steps ``num_envs`` platoons in one set of numpy calls (the engine,
-:class:`~platoon_env.engine.PlatoonEngine`) and puts the episodes around them: seeding, action
-validation, the horizon, terminal rewards, auto-reset. Each platoon has its own vehicles,
-uncertainty coefficients, graph, communication losses and random generator. The PettingZoo
-:class:`~platoon_env.env.PlatoonParallelEnv` is a dict face over this env with one platoon, so
-platoon ``b`` follows exactly the trajectory of a ParallelEnv seeded with ``seed + b`` and given
-the same actions, across auto-resets too, by construction::
+[`PlatoonVectorEnv`][platoon_env.vector_env.PlatoonVectorEnv] steps `num_envs` platoons in one set
+of numpy calls (the engine, [`PlatoonEngine`][platoon_env.engine.PlatoonEngine]) and puts the
+episodes around them: seeding, action validation, the horizon, terminal rewards, auto-reset. Each
+platoon has its own vehicles, uncertainty coefficients, graph, communication losses and random
+generator. The PettingZoo [`PlatoonParallelEnv`][platoon_env.env.PlatoonParallelEnv] is a dict face
+over this env with one platoon, so platoon `b` follows exactly the trajectory of a ParallelEnv
+seeded with `seed + b` and given the same actions, across auto-resets too, by construction:
 
-    from platoon_env.vector_env import PlatoonVectorEnv
+```python
+from platoon_env.vector_env import PlatoonVectorEnv
 
-    env = PlatoonVectorEnv(4096, scenario="random")
-    obs, infos = env.reset(seed=0)                  # obs (B, N, obs_dim) float32
-    actions = np.zeros((env.num_envs, env.n_agents, 1), dtype=np.float32)
-    obs, rewards, terminations, truncations, infos = env.step(actions)
-    # rewards (B, N); terminations, truncations (B,); infos["reset_mask"] (B,)
+env = PlatoonVectorEnv(4096, scenario="random")
+obs, infos = env.reset(seed=0)                  # obs (B, N, obs_dim) float32
+actions = np.zeros((env.num_envs, env.n_agents, 1), dtype=np.float32)
+obs, rewards, terminations, truncations, infos = env.step(actions)
+# rewards (B, N); terminations, truncations (B,); infos["reset_mask"] (B,)
+```
 
 API: Gymnasium's vector conventions, for a multi-agent platoon
 ---------------------------------------------------------------
-It follows :class:`gymnasium.vector.VectorEnv`: ``num_envs``, ``single_observation_space``
-(one platoon: ``Box`` of shape ``(N, obs_dim)``), ``observation_space`` (``(B, N, obs_dim)``),
-``single_action_space`` (``(N, 1)``), ``action_space`` (``(B, N, 1)``),
-``reset(seed=..., options=...) -> (obs, infos)``, ``step(actions) -> (obs, rewards,
-terminations, truncations, infos)``, ``metadata["autoreset_mode"]``, ``reset(options={
-"reset_mask": mask})``, ``close()``. It is *not* a subclass: a sub-environment here is a
-platoon of ``N`` agents with a reward per agent, so rewards have shape ``(B, N)``, which
-Gymnasium's vector wrappers (rewards of shape ``(num_envs,)``) would mis-handle. Terminations
+It follows `gymnasium.vector.VectorEnv`: `num_envs`, `single_observation_space`
+(one platoon: `Box` of shape `(N, obs_dim)`), `observation_space` (`(B, N, obs_dim)`),
+`single_action_space` (`(N, 1)`), `action_space` (`(B, N, 1)`),
+`reset(seed=..., options=...) -> (obs, infos)`, `step(actions) -> (obs, rewards,
+terminations, truncations, infos)`, `metadata["autoreset_mode"]`, `reset(options={
+"reset_mask": mask})`, `close()`. It is *not* a subclass: a sub-environment here is a
+platoon of `N` agents with a reward per agent, so rewards have shape `(B, N)`, which
+Gymnasium's vector wrappers (rewards of shape `(num_envs,)`) would mis-handle. Terminations
 and truncations are per platoon (every agent of a platoon ends together, as in the
-ParallelEnv). Per-agent views (``single_agent_observation_space``, ...) are given for
-parameter-sharing adapters that flatten ``B N`` agents.
+ParallelEnv). Per-agent views (`single_agent_observation_space`, ...) are given for
+parameter-sharing adapters that flatten `B N` agents.
 
-Platoons of drawn sizes (``random-size``) share one batch: every platoon has ``N`` = the
+Platoons of drawn sizes (`random-size`) share one batch: every platoon has `N` = the
 scenario's largest size agent entries, and those beyond its own size are padding:
-``infos["active"]`` (B, N) marks the followers of each episode; padding has zero observations,
+`infos["active"]` (B, N) marks the followers of each episode; padding has zero observations,
 rewards and tracking errors, and its actions are ignored.
 
 Autoreset
 ---------
-``autoreset_mode`` is one of Gymnasium 1.x's :class:`~gymnasium.vector.AutoresetMode`:
+`autoreset_mode` is one of Gymnasium 1.x's `AutoresetMode`:
 
-* ``SAME_STEP`` (default): a platoon that terminates (divergence) or truncates (horizon) in
-  ``step`` is reset in the same call. The returned observation of that platoon is the first
-  of its new episode; the last one of the ended episode is in ``infos["final_obs"]`` (an
-  array ``(B, N, obs_dim)``, valid where ``infos["_final_obs"]``), and its tracking error in
-  ``infos["final_info"]["tracking_error"]``. Its reward, termination and truncation are the
+* `SAME_STEP` (default): a platoon that terminates (divergence) or truncates (horizon) in
+  `step` is reset in the same call. The returned observation of that platoon is the first
+  of its new episode; the last one of the ended episode is in `infos["final_obs"]` (an
+  array `(B, N, obs_dim)`, valid where `infos["_final_obs"]`), and its tracking error in
+  `infos["final_info"]["tracking_error"]`. Its reward, termination and truncation are the
   ended episode's.
-* ``NEXT_STEP``: the platoon is reset at the next ``step``, whose action for it is ignored; that
+* `NEXT_STEP`: the platoon is reset at the next `step`, whose action for it is ignored; that
   step returns its first observation, reward 0 and no termination or truncation.
-* ``DISABLED``: no auto-reset; reset ended platoons with ``reset(options={"reset_mask": m})``
+* `DISABLED`: no auto-reset; reset ended platoons with `reset(options={"reset_mask": m})`
   (stepping an ended platoon is an error).
 
-``infos["reset_mask"]`` (B,) tells which platoons started a new episode in the call (in
-``reset``, those reset): stateful policies must reset those, e.g. with
-:meth:`PlatoonVectorEnv.reset_policy`.
+`infos["reset_mask"]` (B,) tells which platoons started a new episode in the call (in
+`reset`, those reset): stateful policies must reset those, e.g. with
+[`PlatoonVectorEnv.reset_policy`][platoon_env.vector_env.PlatoonVectorEnv.reset_policy].
 
 Seeding
 -------
-As Gymnasium's vector envs: ``reset(seed=s)`` gives platoon ``b`` its own generator
-``seeding.np_random(s + b)`` (``seed`` may also be a list of ``B`` ints or ``None``), from
+As Gymnasium's vector envs: `reset(seed=s)` gives platoon `b` its own generator
+`seeding.np_random(s + b)` (`seed` may also be a list of `B` ints or `None`), from
 which it draws, like a ParallelEnv, its communication-loss key and, in randomized scenarios,
 its vehicles and graph (domain randomization per platoon). Later resets without a seed,
 auto-resets included, continue each platoon's generator, as a ParallelEnv reset again without
-a seed does. ``reset()`` without any seed before draws fresh entropy per platoon.
+a seed does. `reset()` without any seed before draws fresh entropy per platoon.
 
 Precision
 ---------
-``dtype=np.float64`` (default) is the reference. ``dtype=np.float32`` integrates, rewards and
+`dtype=np.float64` (default) is the reference. `dtype=np.float32` integrates, rewards and
 reports tracking errors in float32 (1.5 to 3 times faster at large B). Measured against float64
 on 16 platoons over 40 s episodes of a stable closed loop (a local PD on the synchronization
 error), the largest difference was 3e-5 in the states (which reach 4.6), 1.8e-4 in the
@@ -75,8 +77,8 @@ the two precisions part ways, as two float64 runs with a 1-ulp difference would.
 
 Speed
 -----
-``scripts/bench.py`` measures it (the figures are in the README). Random actions are slower per
-step than a stable closed loop: their large states make float64 ``sin`` (glibc, scalar) slower
+`scripts/bench.py` measures it (the figures are in the README). Random actions are slower per
+step than a stable closed loop: their large states make float64 `sin` (glibc, scalar) slower
 and make platoons diverge and reset.
 """
 
@@ -115,11 +117,12 @@ def split_env_kwargs(
     config: EnvConfig | dict[str, Any] | None,
     kwargs: dict[str, Any],
 ) -> tuple[ScenarioConfig, EnvConfig]:
-    """Resolve ``scenario``, ``config`` and keyword overrides of either into typed configs.
+    """Resolve `scenario`, `config` and keyword overrides of either into typed configs.
 
-    Keywords that name an :class:`EnvConfig` field go to the config, every other keyword is a
-    scenario override (:func:`platoon_env.scenarios.make_scenario`); an unknown keyword is a
-    ``ValueError`` that lists the valid ones.
+    Keywords that name an [`EnvConfig`][platoon_env.config.EnvConfig] field go to the config, every
+    other keyword is a scenario override
+    ([`platoon_env.scenarios.make_scenario`][platoon_env.scenarios.make_scenario]); an unknown
+    keyword is a `ValueError` that lists the valid ones.
     """
     env_changes = {k: v for k, v in kwargs.items() if k in _ENV_KEYS}
     scenario_changes = {k: v for k, v in kwargs.items() if k not in _ENV_KEYS}
@@ -141,7 +144,7 @@ def split_env_kwargs(
 
 
 def initial_state_bound(scenario: ScenarioConfig) -> float:
-    """Largest ``|p|`` or ``|v|`` an episode of ``scenario`` can start from (leader included)."""
+    """Largest `|p|` or `|v|` an episode of `scenario` can start from (leader included)."""
     if scenario.vehicles is not None:
         return max(abs(c) for x in scenario.vehicles.x0 for c in x)
     cfg = scenario.randomization
@@ -160,14 +163,14 @@ def check_max_cycles(max_cycles: Any) -> None:
 
 
 def _loss_key(rng: np.random.Generator) -> np.uint64:
-    """``rng.integers(0, 2**63, dtype=np.uint64, size=1)[0]``: an episode's loss key."""
+    """`rng.integers(0, 2**63, dtype=np.uint64, size=1)[0]`: an episode's loss key."""
     return rng.integers(0, 2**63, dtype=np.uint64, size=1)[0]
 
 
 def _loss_key_raw(rng: np.random.Generator) -> np.uint64:
     """The same draw, 20 times cheaper: numpy's bounded uint64 sampler (Lemire's method) maps
-    one raw 64-bit output ``x`` to ``x >> 1`` for the range ``[0, 2**63)``, with no rejection.
-    Used only if :func:`_raw_keys_match` confirms it on this numpy."""
+    one raw 64-bit output `x` to `x >> 1` for the range `[0, 2**63)`, with no rejection.
+    Used only if `_raw_keys_match` confirms it on this numpy."""
     return np.uint64(rng.bit_generator.random_raw() >> 1)
 
 
@@ -184,24 +187,24 @@ def _raw_keys_match() -> bool:
 
 
 class PlatoonVectorEnv:
-    """``num_envs`` platoons as one batched environment.
+    """`num_envs` platoons as one batched environment.
 
     Parameters
     ----------
     num_envs : int
-        Number of platoons ``B``.
+        Number of platoons `B`.
     scenario : str, ScenarioConfig or dict
-        As :class:`~platoon_env.env.PlatoonParallelEnv`.
+        As [`PlatoonParallelEnv`][platoon_env.env.PlatoonParallelEnv].
     config : EnvConfig, dict or None
         As the ParallelEnv.
     max_cycles : int or None
-        Steps per episode (default ``config.max_cycles``).
+        Steps per episode (default `config.max_cycles`).
     dtype : float64 or float32
         Precision of the simulation, rewards and tracking errors (observations are float32).
     autoreset_mode : AutoresetMode or str
-        ``SAME_STEP`` (default), ``NEXT_STEP`` or ``DISABLED`` (see the module docs).
+        `SAME_STEP` (default), `NEXT_STEP` or `DISABLED` (see the module docs).
     **kwargs
-        Fields of ``EnvConfig`` or scenario overrides, as the ParallelEnv.
+        Fields of `EnvConfig` or scenario overrides, as the ParallelEnv.
     """
 
     def __init__(
@@ -310,7 +313,7 @@ class PlatoonVectorEnv:
 
     @cached_property
     def observation_space(self) -> spaces.Box:
-        """``Box`` of shape (B, N, obs_dim) (made on first use: its bounds take 8 obs_dim N B
+        """`Box` of shape (B, N, obs_dim) (made on first use: its bounds take 8 obs_dim N B
         bytes)."""
         low = self.single_observation_space.low
         high = self.single_observation_space.high
@@ -321,7 +324,7 @@ class PlatoonVectorEnv:
 
     @cached_property
     def action_space(self) -> spaces.Box:
-        """``Box(-1, 1)`` of shape (B, N, 1)."""
+        """`Box(-1, 1)` of shape (B, N, 1)."""
         return spaces.Box(-1.0, 1.0, (self.num_envs, self.n_agents, 1), dtype=np.float32)
 
     # -- episode ---------------------------------------------------------------------------------
@@ -331,22 +334,22 @@ class PlatoonVectorEnv:
         seed: int | Sequence[int | None] | None = None,
         options: dict[str, Any] | None = None,
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Reset every platoon (or those of ``options["reset_mask"]``).
+        """Reset every platoon (or those of `options["reset_mask"]`).
 
         Parameters
         ----------
         seed : int, list of B ints (or None entries), or None
-            ``s`` seeds platoon ``b`` with ``s + b``; ``None`` continues each platoon's
+            `s` seeds platoon `b` with `s + b`; `None` continues each platoon's
             generator (fresh entropy on the first reset).
         options : dict or None
-            ``{"reset_mask": bool array (B,)}`` resets only those platoons (the others keep
+            `{"reset_mask": bool array (B,)}` resets only those platoons (the others keep
             their state; their observation is returned unchanged).
 
         Returns
         -------
         obs : float32 ndarray, shape (B, N, obs_dim)
         infos : dict
-            ``tracking_error`` (B, N, 2), ``reset_mask`` (B,) (and ``active`` (B, N) when
+            `tracking_error` (B, N, 2), `reset_mask` (B,) (and `active` (B, N) when
             platoon sizes are drawn).
         """
         b = self.num_envs
@@ -406,7 +409,7 @@ class PlatoonVectorEnv:
         return [None if s is None else int(s) for s in seeds]
 
     def platoon_rng(self, b: int) -> np.random.Generator:
-        """Platoon ``b``'s generator (made from fresh entropy if it was never seeded)."""
+        """Platoon `b`'s generator (made from fresh entropy if it was never seeded)."""
         if self._rngs[b] is None:
             self._rngs[b], self.np_random_seeds[b] = seeding.np_random()
         return self._rngs[b]  # type: ignore[return-value]
@@ -418,12 +421,14 @@ class PlatoonVectorEnv:
         self._rngs[b] = rng
 
     def rng_states(self) -> list[dict | None]:
-        """The state of every platoon's generator (JSON-able; ``None`` if never made): with
-        :meth:`set_rng_states`, a later process continues the episodes' draws."""
+        """The state of every platoon's generator (JSON-able; `None` if never made): with
+        [`set_rng_states`][platoon_env.vector_env.PlatoonVectorEnv.set_rng_states], a later
+        process continues the episodes' draws."""
         return [None if r is None else r.bit_generator.state for r in self._rngs]
 
     def set_rng_states(self, states: Sequence[dict | None]) -> None:
-        """Put every platoon's generator in a state of :meth:`rng_states`."""
+        """Put every platoon's generator in a state of
+        [`rng_states`][platoon_env.vector_env.PlatoonVectorEnv.rng_states]."""
         if len(states) != self.num_envs:
             raise ValueError(f"got {len(states)} generator states for {self.num_envs} platoons")
         for k, state in enumerate(states):
@@ -436,12 +441,14 @@ class PlatoonVectorEnv:
     def state_dict(self) -> dict[str, Any]:
         """The state of every episode, to continue it later (a copy).
 
-        Returns ``{"arrays": {name: ndarray}, "meta": {...}}``: numeric numpy arrays (the
+        Returns `{"arrays": {name: ndarray}, "meta": {...}}`: numeric numpy arrays (the
         platoons' plants, graphs, plant states, step counters, loss keys, realism states; all
         storable with safetensors) and JSON-able metadata (the env's identity, the generators'
-        states, the graph names). :meth:`load_state_dict` on an env made with the same
-        arguments continues every episode bitwise, auto-resets included (tested). Nothing in it
-        is code: a stored state can be loaded from an untrusted file (it is validated).
+        states, the graph names).
+        [`load_state_dict`][platoon_env.vector_env.PlatoonVectorEnv.load_state_dict] on an env made
+        with the same arguments continues every episode bitwise, auto-resets included (tested).
+        Nothing in it is code: a stored state can be loaded from an untrusted file (it is
+        validated).
         """
         engine = self._engine
         arrays = engine.state_dict()
@@ -458,8 +465,9 @@ class PlatoonVectorEnv:
         return {"arrays": arrays, "meta": meta}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Continue the episodes of a :meth:`state_dict` (of an env made with the same
-        arguments: a ``ValueError`` names what differs)."""
+        """Continue the episodes of a
+        [`state_dict`][platoon_env.vector_env.PlatoonVectorEnv.state_dict] (of an env made with
+        the same arguments: a `ValueError` names what differs)."""
         if not isinstance(state, dict) or set(state) != {"arrays", "meta"}:
             raise ValueError("state must be a dict {'arrays': ..., 'meta': ...} of state_dict()")
         arrays, meta = dict(state["arrays"]), state["meta"]
@@ -508,7 +516,7 @@ class PlatoonVectorEnv:
         }
 
     def _reset_platoons(self, index: np.ndarray) -> None:
-        """New episodes for platoons ``index``, drawn from their own generators: the loss key,
+        """New episodes for platoons `index`, drawn from their own generators: the loss key,
         then (randomized scenarios) the platoon."""
         if index.size == 0:
             return
@@ -539,9 +547,9 @@ class PlatoonVectorEnv:
         self._any_ended = bool(self._ended.any())
 
     def _checked_inputs(self, a: np.ndarray) -> np.ndarray:
-        """Inputs (B, N) [physical units] from actions ``a`` (B, N) in [-1, 1]: the one place
+        """Inputs (B, N) [physical units] from actions `a` (B, N) in [-1, 1]: the one place
         actions are checked. Finite values out of range are clipped; NaN or inf is a
-        ``ValueError`` naming the platoon and agent; actions of the padding of a smaller
+        `ValueError` naming the platoon and agent; actions of the padding of a smaller
         platoon are ignored."""
         engine = self._engine
         if self.variable_size and not engine.active.all():
@@ -581,14 +589,14 @@ class PlatoonVectorEnv:
     def transition(
         self, u: np.ndarray, pending: np.ndarray | None = None, held: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """One decision period of every platoon with inputs ``u`` (B, N) (of
+        """One decision period of every platoon with inputs `u` (B, N) (of
         [`inputs`][platoon_env.vector_env.PlatoonVectorEnv.inputs]): the MDP's transition, the
         primitive [`step`][platoon_env.vector_env.PlatoonVectorEnv.step] and the dict faces
         build on (no auto-reset, no infos: a face that calls it owns the episodes' ends).
 
-        ``pending`` (NEXT_STEP): platoons that ended at the previous step, reset here; ``held``
-        (DISABLED): ended platoons that wait (their outputs are zero). Returns ``obs`` (B, N,
-        obs_dim), ``reward`` (B, N), ``terminated`` and ``truncated`` (B,): a terminal step's
+        `pending` (NEXT_STEP): platoons that ended at the previous step, reset here; `held`
+        (DISABLED): ended platoons that wait (their outputs are zero). Returns `obs` (B, N,
+        obs_dim), `reward` (B, N), `terminated` and `truncated` (B,): a terminal step's
         reward is finite (floored) and its observation within bounds.
         """
         engine = self._engine
@@ -628,9 +636,9 @@ class PlatoonVectorEnv:
         return obs, reward, terminated, truncated
 
     def _terminal_reward(self, rows: np.ndarray, reward: np.ndarray) -> np.ndarray:
-        """Rewards (k, N) of the terminal step of platoons ``rows`` (:attr:`EnvConfig.
-        termination_penalty`): the remaining horizon at the largest running cost the bound
-        allows, or the step's own reward (floored) minus a fixed penalty."""
+        """Rewards (k, N) of the terminal step of platoons `rows` (`EnvConfig.termination_penalty`):
+        the remaining horizon at the largest running cost the bound allows, or the step's own
+        reward (floored) minus a fixed penalty."""
         config = self.config
         if config.termination_penalty == "horizon":
             start = (self._cycles[rows] - 1) * config.decision_period
@@ -659,14 +667,14 @@ class PlatoonVectorEnv:
         Returns
         -------
         obs : float32 ndarray, shape (B, N, obs_dim)
-        rewards : ndarray, shape (B, N), ``dtype``
+        rewards : ndarray, shape (B, N), `dtype`
         terminations, truncations : bool ndarray, shape (B,)
         infos : dict
-            ``applied_input`` (B, N): the clipped, scaled inputs; ``tracking_error``
-            (B, N, 2): ``x_i - x_0`` of the returned observation's state; ``reset_mask`` (B,);
-            with ``SAME_STEP``, when a platoon ended: ``final_obs``, ``_final_obs`` and
-            ``final_info`` (``tracking_error``, ``_tracking_error``) (see the module docs);
-            ``active`` (B, N) when platoon sizes are drawn.
+            `applied_input` (B, N): the clipped, scaled inputs; `tracking_error`
+            (B, N, 2): `x_i - x_0` of the returned observation's state; `reset_mask` (B,);
+            with `SAME_STEP`, when a platoon ended: `final_obs`, `_final_obs` and
+            `final_info` (`tracking_error`, `_tracking_error`) (see the module docs);
+            `active` (B, N) when platoon sizes are drawn.
         """
         if self._needs_reset:
             raise ResetNeeded("step() called before reset(); call reset() first")
@@ -739,11 +747,11 @@ class PlatoonVectorEnv:
         return hold.copy()
 
     def _final_buffer(self, name: str, shape: tuple, dtype: Any, index: np.ndarray) -> np.ndarray:
-        """A zero array for ``infos["final_obs"]`` / ``final_info``, rows ``index`` to be filled.
+        """A zero array for `infos["final_obs"]` / `final_info`, rows `index` to be filled.
 
         Reuses one returned before if nobody holds it any more (CPython reference count: the
         pool's and the call's; a view or any other reference keeps it alive), zeroing the rows
-        written then; a loop that keeps the last ``infos`` frees the one of two steps ago, so
+        written then; a loop that keeps the last `infos` frees the one of two steps ago, so
         the pool holds up to three. Two fresh arrays of about 0.5 kB per platoon at every step
         with an auto-reset made glibc return and re-map the memory each time: some 600 page
         faults per step at B = 4096.
@@ -766,13 +774,15 @@ class PlatoonVectorEnv:
         mask: np.ndarray | None = None,
         seed: int | Sequence[int] | None = None,
     ) -> None:
-        """Reset a :class:`~baselines.policy.PlatoonPolicy` for platoons ``mask`` (all: None).
+        """Reset a [`PlatoonPolicy`][baselines.policy.PlatoonPolicy] for platoons `mask` (all:
+        None).
 
-        Calls ``policy.reset_platoons(known, plant, index=..., seed=...)`` with this env's
-        :attr:`known_parameters` (and :attr:`plant` for a privileged policy). Pass
-        ``infos["reset_mask"]`` after every ``step`` so that a stateful policy starts afresh
-        in the platoons that auto-reset. ``seed`` may be a list with one seed per reset
-        platoon: each is then reset on its own with its seed (as B single-env runs would be).
+        Calls `policy.reset_platoons(known, plant, index=..., seed=...)` with this env's
+        [`known_parameters`][platoon_env.vector_env.PlatoonVectorEnv.known_parameters] (and
+        [`plant`][platoon_env.vector_env.PlatoonVectorEnv.plant] for a privileged policy). Pass
+        `infos["reset_mask"]` after every `step` so that a stateful policy starts afresh in the
+        platoons that auto-reset. `seed` may be a list with one seed per reset platoon: each is then
+        reset on its own with its seed (as B single-env runs would be).
         """
         known = self.known_parameters
         plant = self.plant if getattr(policy, "privileged", False) else None
@@ -816,8 +826,8 @@ class PlatoonVectorEnv:
     # -- read-outs -------------------------------------------------------------------------------
     @property
     def known_parameters(self) -> KnownParameters:
-        """What a controller may know, batched: ``b1`` (B, N), reference model (B,), which
-        followers exist (``active``)."""
+        """What a controller may know, batched: `b1` (B, N), reference model (B,), which
+        followers exist (`active`)."""
         return self._engine.known_parameters()
 
     @property
@@ -837,7 +847,7 @@ class PlatoonVectorEnv:
         return list(self._engine.graphs)
 
     def tracking_error(self) -> np.ndarray:
-        """``x_i - x_0`` of every follower now, shape (B, N, 2), ``dtype`` (new; zero for the
+        """`x_i - x_0` of every follower now, shape (B, N, 2), `dtype` (new; zero for the
         padding of smaller platoons)."""
         return self._engine.tracking_error()
 
@@ -866,7 +876,8 @@ class PlatoonVectorEnv:
         return self._engine.state
 
     def split_observation(self, obs: np.ndarray) -> dict[str, np.ndarray]:
-        """Named parts of observations (see :mod:`platoon_env.observations`)."""
+        """Named parts of observations (see
+        [`platoon_env.observations`][platoon_env.observations])."""
         return self.layout.split(obs)
 
     @property
