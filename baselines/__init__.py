@@ -1,14 +1,23 @@
 """The baselines of platoon-env: the paper's MRAC and comparison controllers (this package's
-top level) and the adapters to RL libraries (:mod:`baselines.rl`).
+top level) and the adapters to RL libraries ([`baselines.rl`][baselines.rl]).
 
-Every policy, controller or learned agent, is made by name::
+Every policy, controller or learned agent, is made by name:
 
-    from baselines import make_policy
+```python
+from baselines import make_policy
 
-    policy = make_policy("mrac", seed=0)       # or "oracle", "ppo-1", "sb3:runs/<run>", ...
+policy = make_policy("mrac", seed=0)       # or "oracle", "ppo-1", "sb3:runs/<run>", ...
+```
 
-Importing the package registers the controllers (:mod:`baselines.controllers`) and the learned
-agents (:mod:`baselines.rl.agents`, without importing any RL library).
+The package re-exports the policy interface [`PlatoonPolicy`][baselines.policy.PlatoonPolicy] and
+the registry's [`make_policy`][baselines.registry.make_policy],
+[`available_policies`][baselines.registry.available_policies],
+[`register_policy`][baselines.registry.register_policy],
+[`register_policy_prefix`][baselines.registry.register_policy_prefix] and
+[`resolve_policy`][baselines.registry.resolve_policy] (documented in their modules). Importing
+the package registers the controllers ([`baselines.controllers`][baselines.controllers])
+and the learned agents ([`baselines.rl.agents`][baselines.rl.agents], without importing any RL
+library).
 """
 
 from baselines import controllers as _controllers  # noqa: F401 (registers the controllers)

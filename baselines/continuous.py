@@ -1,30 +1,32 @@
 """The continuous-time closed loop of the MRAC baseline: plant and every adaptive state as one ODE.
 
-This is the reference the sampled-data policy (:mod:`baselines.mrac`) converges to as the
-control period goes to zero, and the model the paper's simulations integrate. The state is
+This is the reference the sampled-data policy ([`baselines.mrac`][baselines.mrac]) converges to as
+the control period goes to zero, and the model the paper's simulations integrate. The state is
 
-    ``y = [x_0, ..., x_N | K_1..K_N | theta_1..theta_N | W_1..W_N]``
+    `y = [x_0, ..., x_N | K_1..K_N | theta_1..theta_N | W_1..W_N]`
 
-(``K_i = [k_mij (2S), k_rij (S), uhat_ji (S), k_mi (2)]`` in the slot layout of
-:func:`baselines.mrac.slot_table`), and the right-hand side is the law of :mod:`baselines.mrac`
-in continuous time: every input ``u_i(t)`` at the same instant. With inputs communicated over an
-acyclic graph, ``u = c + M u`` with ``M`` strictly triangular in a topological order; it is
-solved exactly (one batched linear solve), so any graph and any per-link mix of communicated and
-estimated inputs works. Random communication losses are a sampled-data notion and are not
-modelled here: a link either carries its input or not (``graph.communicated``).
+(`K_i = [k_mij (2S), k_rij (S), uhat_ji (S), k_mi (2)]` in the slot layout of
+[`baselines.mrac.slot_table`][baselines.mrac.slot_table]), and the right-hand side is the law of
+[`baselines.mrac`][baselines.mrac] in continuous time: every input `u_i(t)` at the same instant.
+With inputs communicated over an acyclic graph, `u = c + M u` with `M` strictly triangular in a
+topological order; it is solved exactly (one batched linear solve), so any graph and any per-link
+mix of communicated and estimated inputs works. Random communication losses are a sampled-data
+notion and are not modelled here: a link either carries its input or not (`graph.communicated`).
 
-The right-hand side is vectorized (``y`` of shape (n, k)), so :meth:`ContinuousMRAC.jacobian`
-gets the whole finite-difference Jacobian in one call and hands it to the implicit solvers.
-Gains that can never change or matter (empty slots, the estimator of a communicated link, the
-NN when it is off) are left out of the ODE state, so that the Jacobian has no zero columns.
+The right-hand side is vectorized (`y` of shape (n, k)), so
+[`ContinuousMRAC.jacobian`][baselines.continuous.ContinuousMRAC.jacobian] gets the whole
+finite-difference Jacobian in one call and hands it to the implicit solvers. Gains that can never
+change or matter (empty slots, the estimator of a communicated link, the NN when it is off) are left
+out of the ODE state, so that the Jacobian has no zero columns.
 
 Solvers (measured on the paper's scenarios, 40 s): with the paper's gains the loop is stiff
 (explicit steps are held near 2e-3 s by stability long after the transient: DOP853 needs ~340k
-evaluations for Fig. 3), so the default is ``LSODA`` with :meth:`~ContinuousMRAC.jacobian`
-(about 10k evaluations, 1-5 s); ``BDF``/``Radau`` work too. The normalised default gains are
-mild and ``DOP853`` is the fastest there. With the paper's literal laws and communicated inputs
-on the chain no solver gets past ~2 ms: the inputs grow to 1e6-1e8 and oscillate on ever shorter
-time scales (``solve(..., input_bound=...)`` stops there and reports the time).
+evaluations for Fig. 3), so the default is `LSODA` with
+[`jacobian`][baselines.continuous.ContinuousMRAC.jacobian] (about 10k evaluations, 1-5 s);
+`BDF`/`Radau` work too. The normalised default gains are mild and `DOP853` is the fastest there.
+With the paper's literal laws and communicated inputs on the chain no solver gets past ~2 ms: the
+inputs grow to 1e6-1e8 and oscillate on ever shorter time scales (`solve(..., input_bound=...)`
+stops there and reports the time).
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ from platoon_env.uncertainty import make_forcing
 
 @dataclass
 class ContinuousSolution:
-    """The closed loop sampled at ``time``.
+    """The closed loop sampled at `time`.
 
     Attributes
     ----------
@@ -55,11 +57,12 @@ class ContinuousSolution:
     states : ndarray, shape (T, N+1, 2)
         Leader at index 0.
     inputs : ndarray, shape (T, N)
-        ``u_i(t)`` (no saturation: the continuous loop is the paper's, unbounded inputs).
+        `u_i(t)` (no saturation: the continuous loop is the paper's, unbounded inputs).
     sync_error : ndarray, shape (T, N, 2)
     gains : dict of ndarray
-        ``k_m`` (T, N, S, 2), ``k_r``, ``uhat`` (T, N, S), ``k_e`` (T, N, 2), ``theta``
-        (T, N, m+1), ``W`` (T, N, 3, m) (names as :meth:`baselines.mrac.MRACPolicy.gains`).
+        `k_m` (T, N, S, 2), `k_r`, `uhat` (T, N, S), `k_e` (T, N, 2), `theta`
+        (T, N, m+1), `W` (T, N, 3, m) (names as
+        [`baselines.mrac.MRACPolicy.gains`][baselines.mrac.MRACPolicy.gains]).
     success : bool
         The solver reached the final time.
     message : str
@@ -82,7 +85,7 @@ class ContinuousSolution:
 
     @property
     def tracking_error(self) -> np.ndarray:
-        """``x_i - x_0``, shape (T, N, 2)."""
+        """`x_i - x_0`, shape (T, N, 2)."""
         return self.states[:, 1:] - self.states[:, :1]
 
 
@@ -94,18 +97,20 @@ class ContinuousMRAC:
     plant : PlantParameters
         One platoon (arrays of shape (N+1,)).
     graph : CommunicationGraph
-        Communication graph; ``graph.communicated`` says which links carry ``u_j``.
+        Communication graph; `graph.communicated` says which links carry `u_j`.
     reference : Reference
-        ``r(t)``.
+        `r(t)`.
     config : MRACConfig
         Gains and options (as the sampled policy's).
     slots : int or None
-        Follower slots of the layout (default ``graph.max_in_degree``; pass the scenario's
-        ``neighbor_slots`` to compare gains with the in-env policy).
+        Follower slots of the layout (default `graph.max_in_degree`; pass the scenario's
+        `neighbor_slots` to compare gains with the in-env policy).
     seed : int or None
-        Seeds :func:`baselines.mrac.draw_nn_weights` (same draw as ``MRACPolicy(seed=seed)``).
+        Seeds [`baselines.mrac.draw_nn_weights`][baselines.mrac.draw_nn_weights] (same draw as
+        `MRACPolicy(seed=seed)`).
     initial_gains : "zero" or "ideal"
-        Matching gains at ``t = 0``: zero (the paper) or :func:`baselines.mrac.ideal_gains`.
+        Matching gains at `t = 0`: zero (the paper) or
+        [`baselines.mrac.ideal_gains`][baselines.mrac.ideal_gains].
     """
 
     def __init__(
@@ -198,7 +203,7 @@ class ContinuousMRAC:
         return full
 
     def _prepare_fast(self) -> None:
-        """Constants of :meth:`_rhs1`, the lean right-hand side of a single state."""
+        """Constants of `_rhs1`, the lean right-hand side of a single state."""
         n, s = self.n_followers, self.n_slots
         # Flat indices into x (N+1, 2).ravel() of every state regressor, weights per entry.
         self._f_state_idx = (2 * self._node[..., None] + np.arange(2)).reshape(n, 2 * s)
@@ -240,7 +245,7 @@ class ContinuousMRAC:
         initial_gains: str = "zero",
         **overrides,
     ) -> ContinuousMRAC:
-        """The platoon ``PlatoonParallelEnv(scenario).reset(seed=env_seed)`` draws, its graph,
+        """The platoon `PlatoonParallelEnv(scenario).reset(seed=env_seed)` draws, its graph,
         reference and observation slots (so gains line up with the in-env policy's)."""
         sc = make_scenario(scenario, **overrides)
         env = PlatoonParallelEnv(scenario=sc)
@@ -251,7 +256,7 @@ class ContinuousMRAC:
 
     # -- the right-hand side ---------------------------------------------------------------------
     def _unpack(self, y: np.ndarray):
-        """Views of a state batch ``y`` (k, size)."""
+        """Views of a state batch `y` (k, size)."""
         k = y.shape[0]
         n, m = self.n_followers, self.hidden
         x = y[:, : self._nx].reshape(k, n + 1, 2)
@@ -261,7 +266,7 @@ class ContinuousMRAC:
         return x, gains, theta, w
 
     def _loop(self, r: np.ndarray, y: np.ndarray) -> dict[str, np.ndarray]:
-        """Inputs, regressors and errors of a state batch ``y`` (k, size) at references ``r``
+        """Inputs, regressors and errors of a state batch `y` (k, size) at references `r`
         (k,)."""
         cfg = self.config
         n, s = self.n_followers, self.n_slots
@@ -321,7 +326,8 @@ class ContinuousMRAC:
         }
 
     def _rhs1(self, t: float, y: np.ndarray) -> np.ndarray:
-        """:meth:`rhs` for one state ``y`` (size,): the same law with fewer numpy calls."""
+        """[`rhs`][baselines.continuous.ContinuousMRAC.rhs] for one state `y` (size,): the same
+        law with fewer numpy calls."""
         cfg = self.config
         n, s, m = self.n_followers, self.n_slots, self.hidden
         r = self._r_const if self._r_const is not None else float(self.reference(np.asarray(t)))
@@ -388,7 +394,7 @@ class ContinuousMRAC:
         return dy
 
     def rhs(self, t: float, y: np.ndarray) -> np.ndarray:
-        """``dy/dt`` of the ODE state ``y`` (n_active,) or (n_active, k) (vectorized)."""
+        """`dy/dt` of the ODE state `y` (n_active,) or (n_active, k) (vectorized)."""
         if y.ndim == 1:
             full = self.y_full0.copy()
             full[self.active] = y
@@ -398,7 +404,7 @@ class ContinuousMRAC:
         return self._rhs_batch(t, full)[self.active]
 
     def _rhs_batch(self, t: float, y: np.ndarray) -> np.ndarray:
-        """``dy/dt`` for a batch ``y`` (size, k), written for clarity (the reference form)."""
+        """`dy/dt` for a batch `y` (size, k), written for clarity (the reference form)."""
         cfg = self.config
         flat = y.ndim == 1
         yk = y[None, :] if flat else y.T
@@ -434,13 +440,13 @@ class ContinuousMRAC:
 
     # -- solving ---------------------------------------------------------------------------------
     def jacobian(self, t: float, y: np.ndarray) -> np.ndarray:
-        """``d(dy/dt)/dy`` (n_active, n_active) by forward differences in one vectorized call."""
+        """`d(dy/dt)/dy` (n_active, n_active) by forward differences in one vectorized call."""
         f0 = self.rhs(t, y)
         h = _SQRT_EPS * np.maximum(np.abs(y), 1.0)
         return (self.rhs(t, y[:, None] + np.diag(h)) - f0[:, None]) / h
 
     def inputs(self, t: float, y: np.ndarray) -> np.ndarray:
-        """``u_i`` (N,) of the ODE state ``y`` (n_active,) at time ``t``."""
+        """`u_i` (N,) of the ODE state `y` (n_active,) at time `t`."""
         r = np.asarray(self.reference(np.asarray([t])), dtype=float)
         return self._loop(r, self.expand(y)[None])["u"][0]
 
@@ -455,32 +461,35 @@ class ContinuousMRAC:
         input_bound: float | None = None,
         **kwargs,
     ) -> ContinuousSolution:
-        """Integrate from 0 to ``t_end`` with ``scipy.integrate.solve_ivp``.
+        """Integrate from 0 to `t_end` with `scipy.integrate.solve_ivp`.
 
         Parameters
         ----------
         t_end : float
             Final time [s].
         t_eval : ndarray, "steps" or None
-            Output times (default every 0.01 s); ``"steps"``: every step the solver took.
+            Output times (default every 0.01 s); `"steps"`: every step the solver took.
         method : str
-            A ``solve_ivp`` method. ``LSODA`` (default; switches between Adams and BDF by
-            itself), ``BDF`` and ``Radau`` get :meth:`jacobian`; ``DOP853``/``RK45`` are
-            explicit (fine for the normalised laws, slow on the paper's stiff gains).
-        rtol, atol : float
-            Tolerances (``atol`` applies to every state, gains included).
+            A `solve_ivp` method. `LSODA` (default; switches between Adams and BDF by
+            itself), `BDF` and `Radau` get
+            [`jacobian`][baselines.continuous.ContinuousMRAC.jacobian]; `DOP853`/`RK45` are explicit
+            (fine for the normalised laws, slow on the paper's stiff gains).
+        rtol : float
+            Relative tolerance of the solver.
+        atol : float
+            Absolute tolerance, for every state (gains included).
         state_bound : float
-            Stop (``success=False``) when any state (gains included) exceeds this in magnitude.
+            Stop (`success=False`) when any state (gains included) exceeds this in magnitude.
         input_bound : float or None
-            Also stop when any ``|u_i|`` exceeds this (costs one more input evaluation per step).
+            Also stop when any `|u_i|` exceeds this (costs one more input evaluation per step).
         **kwargs
-            More ``solve_ivp`` options (``max_step``, ...).
+            More `solve_ivp` options (`max_step`, ...).
 
         Notes
         -----
         Dense linear algebra of the implicit solvers runs in BLAS; on a loaded machine a
         multi-threaded OpenBLAS makes it many times slower. The scripts set
-        ``OPENBLAS_NUM_THREADS=1``; with ``threadpoolctl`` installed this method limits BLAS to
+        `OPENBLAS_NUM_THREADS=1`; with `threadpoolctl` installed this method limits BLAS to
         one thread itself.
         """
         if t_eval is None:
@@ -552,7 +561,7 @@ _SQRT_EPS = float(np.sqrt(np.finfo(float).eps))
 
 
 def _one_blas_thread():
-    """A context that limits BLAS to one thread, if ``threadpoolctl`` is installed."""
+    """A context that limits BLAS to one thread, if `threadpoolctl` is installed."""
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:

@@ -1,29 +1,30 @@
-"""The comparison controllers and the MRAC baseline, registered by name (``make_policy``).
+"""The comparison controllers and the MRAC baseline, registered by name (`make_policy`).
 
-============== ================================================================================
-name           policy
-============== ================================================================================
-``zero``       ``u = 0`` (open loop; every follower is open-loop unstable)
-``nominal``    fixed matching gains of one nominal vehicle (default: the middle of
-               :class:`~platoon_env.scenarios.RandomizationConfig`'s ranges): no adaptation, no
-               knowledge of the heterogeneity, no uncertainty cancellation
-``oracle``     privileged: the true ``A_i, b_i, f_i`` of the agent, exact matching and
-               cancellation (feedback linearisation onto the reference model)
-``mrac``       the paper's distributed MRAC with the documented in-env default gains
-               (:class:`~baselines.mrac.MRACConfig`)
-``mrac-paper`` the same with the paper's literal gains (gamma = 10, Q = diag(100, 1),
-               unnormalised laws): unstable at the env's control period (docs/model.md)
-``mrac-no-nn`` the default MRAC without the neural network
-============== ================================================================================
+| name | policy |
+|---|---|
+| `zero` | `u = 0`, open loop (every follower is open-loop unstable) |
+| `nominal` | fixed gains of one nominal vehicle: no adaptation, heterogeneity or cancellation |
+| `oracle` | privileged: exact matching and cancellation with the agent's true `A_i, b_i, f_i` |
+| `mrac` | the paper's distributed MRAC with the documented in-env default gains |
+| `mrac-paper` | the same with the paper's literal gains: unstable at the env's control period |
+| `mrac-no-nn` | the default MRAC without the neural network |
+
+`nominal` is [`NominalPolicy`][baselines.controllers.NominalPolicy] (its vehicle: the middle of
+[`RandomizationConfig`][platoon_env.scenarios.RandomizationConfig]'s ranges), `oracle`
+[`OraclePolicy`][baselines.controllers.OraclePolicy] (feedback linearisation onto the reference
+model), the `mrac` family [`MRACPolicy`][baselines.mrac.MRACPolicy] with an
+[`MRACConfig`][baselines.mrac.MRACConfig] (`mrac-paper`: gamma = 10, Q = diag(100, 1) and the
+unnormalised laws, see docs/model.md).
 
 The robust variants (`mrac-sigma`, `mrac-emod`, `mrac-projection`, `mrac-deadzone`,
 `mrac-robust`: [`baselines.robust`][baselines.robust]) and the lag-aware MRAC (`mrac-lag`, and
 `mrac-lag-robust` on `mrac-robust`'s laws: [`baselines.lag_aware`][baselines.lag_aware]) are
 registered here too.
 
-Each registers into :mod:`baselines.registry` on import; learned agents (the shipped ones,
-``sb3:<path>``, ``rllib:<checkpoint>``) are registered by :mod:`baselines.rl.agents`. Scripts
-look policies up with ``baselines.make_policy`` only.
+Each registers into [`baselines.registry`][baselines.registry] on import; learned agents (the
+shipped ones, `sb3:<path>`, `rllib:<checkpoint>`) are registered by
+[`baselines.rl.agents`][baselines.rl.agents]. Scripts look policies up with `baselines.make_policy`
+only.
 """
 
 from __future__ import annotations
@@ -54,16 +55,23 @@ NOMINAL_VEHICLE = {
 class NominalPolicy(MRACPolicy):
     """Fixed matching gains computed for one nominal vehicle, for every follower.
 
-    The law of :mod:`baselines.mrac` with the adaptation and the NN off and the gains at the
-    ideal values *of the nominal vehicle* ``A_n = [[0, 1], [a1, a2]]``, ``b_n = [0, b1]``:
-    ``k_m = (A_0 - A_n)[1, :] / b1`` (leader slot and ``e_i`` term), ``k_r = b1_0 / b1`` for
-    the leader's ``r``, and for follower neighbours ``k_mij = 0``, ``k_rij = 1`` (a homogeneous
+    The law of [`baselines.mrac`][baselines.mrac] with the adaptation and the NN off and the gains
+    at the ideal values *of the nominal vehicle* `A_n = [[0, 1], [a1, a2]]`, `b_n = [0, b1]`:
+    `k_m = (A_0 - A_n)[1, :] / b1` (leader slot and `e_i` term), `k_r = b1_0 / b1` for
+    the leader's `r`, and for follower neighbours `k_mij = 0`, `k_rij = 1` (a homogeneous
     platoon). A link whose input is not received gets no feed-forward (the estimator stays 0).
 
     Parameters
     ----------
-    a1, a2, b1 : float
-        The nominal vehicle (default :data:`NOMINAL_VEHICLE`).
+    a1 : float
+        The nominal vehicle's `a1` [1/s^2] (default: that of
+        [`NOMINAL_VEHICLE`][baselines.controllers.NOMINAL_VEHICLE]).
+    a2 : float
+        Its `a2` [1/s] (default: that of `NOMINAL_VEHICLE`).
+    b1 : float
+        Its input gain `b1`, `> 0` (default: that of `NOMINAL_VEHICLE`).
+    seed : int or None
+        Seed of the (unused) NN initialisation of the MRAC it runs on.
     """
 
     def __init__(
@@ -105,19 +113,18 @@ class NominalPolicy(MRACPolicy):
 class OraclePolicy(PlatoonPolicy):
     """Exact matching with the agent's true parameters (privileged), local observations only.
 
-    Follower ``i`` knows its true ``A_i, b_i, f_i`` and makes its local error follow the
-    reference model, ``d e_i / dt = A_0 e_i``, which requires
+    Follower `i` knows its true `A_i, b_i, f_i` and makes its local error follow the
+    reference model, `d e_i / dt = A_0 e_i`, which requires
 
-    .. math::
-
-        u_i = \\frac{1}{b_{1i}} \\Big[\\frac{1}{d_i}\\Big((A_0 e_i)_2
-              + \\sum_{j \\in N_i} a_{ij} \\dot v_j\\Big) - a_{1i} p_i - a_{2i} v_i\\Big]
-              - f_i(x_i),
+    ```text
+    u_i = (1 / b1_i) [ ((A_0 e_i)_2 + sum_{j in N_i} a_ij dv_j/dt) / d_i - a1_i p_i - a2_i v_i ]
+          - f_i(x_i),
+    ```
 
     i.e. Proposition 1's ideal gains with exact cancellation for a leader-connected agent,
-    ``k*`` of Theorem 1 for the others. The neighbours' accelerations: the leader's is exact
-    (``(A_0 x_0 + b_0 r)_2``, both known to its neighbours); a follower neighbour's is taken from
-    its sampled velocity, ``(v_j(t_k) - v_j(t_{k-1})) / dt`` (0 at the first step): the oracle
+    `k*` of Theorem 1 for the others. The neighbours' accelerations: the leader's is exact
+    (`(A_0 x_0 + b_0 r)_2`, both known to its neighbours); a follower neighbour's is taken from
+    its sampled velocity, `(v_j(t_k) - v_j(t_{k-1})) / dt` (0 at the first step): the oracle
     uses no other agent's parameters or internals. Sampling makes it slightly worse than the
     continuous-time ideal (one period of lag per hop).
     """
@@ -196,7 +203,7 @@ class OraclePolicy(PlatoonPolicy):
         return np.clip(u * self._inv_umax, -1.0, 1.0)[..., None].astype(np.float32)
 
     def input(self) -> np.ndarray:
-        """The unclipped inputs of the last :meth:`act`, shape (B, N)."""
+        """The unclipped inputs of the last `act`, shape (B, N)."""
         return self._u.copy()
 
 

@@ -1,26 +1,26 @@
 """Evaluation of any policies on any scenarios: policies x scenarios x seeds -> a metrics table
-(Markdown and CSV) and plots; ``scripts/evaluate.py`` is its command line. (The benchmark
+(Markdown and CSV) and plots; `scripts/evaluate.py` is its command line. (The benchmark
 protocol, fixed tasks and normalized scores with confidence intervals, is
-``baselines.benchmark``.)
+`baselines.benchmark`.)
 
-Every policy, learned or not, runs in the env at its control period (``action_repeat = 1``) over
+Every policy, learned or not, runs in the env at its control period (`action_repeat = 1`) over
 the same physical horizon (40 s by default) with the same seeds, and every metric is computed at
-that control period from the recorded trajectory (``platoon_env.metrics``). A learned agent
-decides every ``decision_period`` control periods (its own, from its ``agent.json``) and holds its
-action in between (``baselines.rl.sb3_policy.SB3Policy``). The default seeds (20000 +) are
-never used in training (``scripts/train.py`` seeds platoon ``b`` with ``seed + b`` for small
+that control period from the recorded trajectory (`platoon_env.metrics`). A learned agent
+decides every `decision_period` control periods (its own, from its `agent.json`) and holds its
+action in between (`baselines.rl.sb3_policy.SB3Policy`). The default seeds (20000 +) are
+never used in training (`scripts/train.py` seeds platoon `b` with `seed + b` for small
 seeds and evaluates on 10000 +).
 
-Policies are registry names (``baselines.make_policy``): the comparison controllers (``zero``,
-``nominal``, ``mrac``, ``oracle``, ...), the shipped agents (``ppo-1``, ``residual-ppo-2``,
-``recurrent-ppo-3``, ``sac-4``, ...) and ``sb3:<run directory>``. A learned agent trained with
-more neighbour slots than a scenario has (``random``: two; the chain: one) sees it through empty
+Policies are registry names (`baselines.make_policy`): the comparison controllers (`zero`,
+`nominal`, `mrac`, `oracle`, ...), the shipped agents (`ppo-1`, `residual-ppo-2`,
+`recurrent-ppo-3`, `sac-4`, ...) and `sb3:<run directory>`. A learned agent trained with
+more neighbour slots than a scenario has (`random`: two; the chain: one) sees it through empty
 slots, as its training graphs; one trained with fewer slots than a scenario's graph needs is
 reported as not applicable.
 
-Output of [`run_evaluation`][baselines.evaluation.run_evaluation]: ``table.md``, ``table.csv``
-(mean and std over seeds per policy and scenario), ``runs.csv`` (one row per episode),
-``tracking_iae.png`` and one ``trajectories_<scenario>.png`` per scenario.
+Output of [`run_evaluation`][baselines.evaluation.run_evaluation]: `table.md`, `table.csv`
+(mean and std over seeds per policy and scenario), `runs.csv` (one row per episode),
+`tracking_iae.png` and one `trajectories_<scenario>.png` per scenario.
 """
 
 from __future__ import annotations
@@ -78,13 +78,13 @@ class Cell:
 
 
 def episode_metrics(trajectory: Trajectory) -> dict[str, float]:
-    """The table's metrics of one recorded episode (``B = 1``), one number each.
+    """The table's metrics of one recorded episode (`B = 1`), one number each.
 
     From [`compute_metrics`][platoon_env.metrics.compute_metrics] per follower, summarized as
     the benchmark does ([`follower_summary`][platoon_env.scoring.follower_summary]: IAE, ISE
     and energy averaged over the followers; settling time, overshoot and the string-stability
     ratio the worst follower's), but the tracking IAE not completed past a divergence.
-    ``return`` is the sum over followers and periods of the env rewards. A diverged episode ends
+    `return` is the sum over followers and periods of the env rewards. A diverged episode ends
     at its divergence (its integrals cover the time until then).
     """
     from platoon_env.metrics import compute_metrics
@@ -110,7 +110,7 @@ def episode_metrics(trajectory: Trajectory) -> dict[str, float]:
 def run_cell(
     name: str, scenario: str, seeds: list[int], options: EnvOptions, trust: bool = False
 ) -> Cell:
-    """Run policy ``name`` on ``scenario`` for every seed."""
+    """Run policy `name` on `scenario` for every seed."""
     from baselines import make_policy
 
     cell = Cell(name, scenario)
@@ -156,9 +156,9 @@ def run_cell(
 def summarize(cell: Cell) -> dict[str, Any]:
     """Mean and std over seeds of each metric, the fraction of diverged runs and when.
 
-    Metrics are averaged over the runs that did not diverge (``n_finished``): a diverged run has
-    no value over the horizon (its error integrals would be infinite); the ``diverged`` column
-    and ``divergence_time`` (mean time [s] of the divergence of those that did) report them.
+    Metrics are averaged over the runs that did not diverge (`n_finished`): a diverged run has
+    no value over the horizon (its error integrals would be infinite); the `diverged` column
+    and `divergence_time` (mean time [s] of the divergence of those that did) report them.
     """
     out: dict[str, Any] = {"policy": cell.policy, "scenario": cell.scenario}
     if cell.skipped:
@@ -299,7 +299,7 @@ def plot(
 def write_agent_rows(
     cells: list[Cell], options: EnvOptions, seeds: Sequence[int], command: str
 ) -> None:
-    """``agents/<name>/eval.json``: the episodes of each shipped agent in this evaluation."""
+    """`agents/<name>/eval.json`: the episodes of each shipped agent in this evaluation."""
     from baselines.rl.cards import AGENTS_DIR, shipped_agents
 
     for name in shipped_agents():

@@ -1,47 +1,49 @@
 """The paper's distributed MRAC with NN uncertainty cancellation and input estimation
 ([the model](../model.md#the-controller)).
 
-One controller per follower ``i``, computed from that follower's observation and its own adaptive
-state only. What it knows (:class:`platoon_env.parameters.KnownParameters`): its ``b_i`` (hence
-``sgn k*_ri = +1``), the reference model ``A_0, b_0`` and the control period. It never reads
-``A_i``, ``f_i`` or another agent's internals.
+One controller per follower `i`, computed from that follower's observation and its own adaptive
+state only. What it knows
+([`platoon_env.parameters.KnownParameters`][platoon_env.parameters.KnownParameters]): its `b_i`
+(hence `sgn k*_ri = +1`), the reference model `A_0, b_0` and the control period. It never reads
+`A_i`, `f_i` or another agent's internals.
 
 The law
 -------
-Let ``N_i`` be the in-neighbours of ``i`` with weights ``a_ij`` (the leader, ``j = 0``, is one
-when ``a_i0 > 0``: its "input" is ``r``, always known to it), ``d_i = sum_j a_ij`` and
-``e_i = sum_j a_ij (x_i - x_j)``. With ``rho_ij = 1`` when ``u_j`` is known this period (the
-leader's ``r`` always; a follower's input when the link carries it and it arrived):
+Let `N_i` be the in-neighbours of `i` with weights `a_ij` (the leader, `j = 0`, is one
+when `a_i0 > 0`: its "input" is `r`, always known to it), `d_i = sum_j a_ij` and
+`e_i = sum_j a_ij (x_i - x_j)`. With `rho_ij = 1` when `u_j` is known this period (the
+leader's `r` always; a follower's input when the link carries it and it arrived):
 
-.. math::
+```text
+u_i = (1 / d_i) [ sum_{j in N_i} a_ij (k_mij^T x_j + rho_ij k_rij u_j + (1 - rho_ij) uhat_ji)
+                  + k_mi^T e_i ] - theta_i^T phi_i
+```
 
-    u_i = \\frac{1}{d_i}\\Big[\\sum_{j\\in N_i} a_{ij}\\big(k_{mij}^\\top x_j
-          + \\rho_{ij} k_{rij} u_j + (1-\\rho_{ij}) \\hat u_{ji}\\big) + k_{mi}^\\top e_i\\Big]
-          - \\theta_i^\\top \\phi_i .
-
-This is Theorem 1 (all ``rho = 1``), Theorem 2 (all ``rho = 0``), or a mix per link, and a lost
+This is Theorem 1 (all `rho = 1`), Theorem 2 (all `rho = 0`), or a mix per link, and a lost
 input falls back to that link's estimator. An agent whose only in-neighbour is the leader uses
-Proposition 1 instead: ``u_i = k_mi0^T x_i + k_ri0 r - theta_i^T phi_i`` (its state regressor
-is its own ``x_i``, no ``k_mi^T e_i`` term). Collect the regressors of agent ``i`` as
+Proposition 1 instead: `u_i = k_mi0^T x_i + k_ri0 r - theta_i^T phi_i` (its state regressor
+is its own `x_i`, no `k_mi^T e_i` term). Collect the regressors of agent `i` as
 
-    ``omega_i = [a_ij x_j (every slot), a_ij rho_ij u_j, a_ij (1 - rho_ij), e_i]``
+```text
+omega_i = [a_ij x_j (every slot), a_ij rho_ij u_j, a_ij (1 - rho_ij), e_i]
+```
 
-(Proposition 1: ``a_i0 x_i`` in the leader slot, no ``e_i``) with parameters
-``K_i = [k_mij, k_rij, uhat_ji, k_mi]``, and let ``beta_i = b_0^T P e_i`` with ``P`` from
-``P A_0 + A_0^T P = -Q``, ``n_i = 1 + |omega_i|^2 + |phi_i|^2`` (normalised laws) or
-``n_i = 1`` (the paper's laws). The adaptive laws ([the model](../model.md#the-controller),
+(Proposition 1: `a_i0 x_i` in the leader slot, no `e_i`) with parameters
+`K_i = [k_mij, k_rij, uhat_ji, k_mi]`, and let `beta_i = b_0^T P e_i` with `P` from
+`P A_0 + A_0^T P = -Q`, `n_i = 1 + |omega_i|^2 + |phi_i|^2` (normalised laws) or
+`n_i = 1` (the paper's laws). The adaptive laws ([the model](../model.md#the-controller),
 with [the paper's errata](../model.md#errata-of-the-paper-and-how-they-are-corrected)
 corrected) are
 
-.. math::
+```text
+dK_i/dt     = -gamma beta_i omega_i / n_i
+dtheta_i/dt = +gamma (b1_i / b1_0) beta_i phi_i / n_i
+dW_i/dt     = +gamma (b1_i / b1_0) beta_i xbar_i (v_i * sigma'(s_i))^T / n_i
+```
 
-    \\dot K_i = -\\gamma \\beta_i \\omega_i / n_i, \\qquad
-    \\dot\\theta_i = +\\gamma \\tfrac{b_{1i}}{b_{10}} \\beta_i \\phi_i / n_i, \\qquad
-    \\dot W_i = +\\gamma \\tfrac{b_{1i}}{b_{10}} \\beta_i \\bar x_i
-                (v_i \\odot \\sigma'(s_i))^\\top / n_i,
-
-(``e_i^T P b_i = (b1_i / b1_0) beta_i``), with the NN ``s_i = W_i^T [1, x_i]``,
-``phi_i = [1, sigma(s_i)]``, ``sigma(s) = 1 / (1 + exp(-a s))``, ``v_i = theta_i[1:]``.
+(`e_i^T P b_i = (b1_i / b1_0) beta_i`; `*` elementwise), with the NN `xbar_i = [1, x_i]`,
+`s_i = W_i^T xbar_i`, `phi_i = [1, sigma(s_i)]`, `sigma(s) = 1 / (1 + exp(-a s))`,
+`v_i = theta_i[1:]`.
 
 Robust modifications (`MRACConfig`'s `sigma_mod`, `e_mod`, `dead_zone` and `gain_bounds`, all
 off by default, when every law above runs as written): a leakage of every gain, a dead zone on
@@ -50,41 +52,41 @@ off by default, when every law above runs as written): a leakage of every gain, 
 
 Sampled data and discretization
 -------------------------------
-The controller acts once per control period ``dt`` on the sampled observation: states at
-``t_k`` and the neighbours' inputs of the previous period. At each call the laws take one
-explicit Euler step of length ``dt`` with the regressors and error sampled at ``t_k``
-("update, then act"), then ``u_i(t_k)`` is computed with the updated gains and held by the env.
-The first call after a reset only acts (gains at their initial values at ``t = 0``). With the
+The controller acts once per control period `dt` on the sampled observation: states at
+`t_k` and the neighbours' inputs of the previous period. At each call the laws take one
+explicit Euler step of length `dt` with the regressors and error sampled at `t_k`
+("update, then act"), then `u_i(t_k)` is computed with the updated gains and held by the env.
+The first call after a reset only acts (gains at their initial values at `t = 0`). With the
 normalised laws this is the discrete-time normalised gradient algorithm; its per-step gain
-``gamma dt |b_0^T P|`` is what has to stay small
+`gamma dt |b_0^T P|` is what has to stay small
 ([measured](../model.md#measured-facts-that-shaped-the-baseline)).
 While a communicated input arrives, the link's estimator is kept equal to the term it replaces
-(``uhat_ji = k_rij u_j``), so that a lost packet switches to the estimator without a jump.
+(`uhat_ji = k_rij u_j`), so that a lost packet switches to the estimator without a jump.
 
-Default gains (measured, ``scripts/baseline_checks.py``; README)
+Default gains (measured, `scripts/baseline_checks.py`; README)
 -----------------------------------------------------------------
-``gamma = 0.5``, ``Q = diag(100, 1)`` (the paper's), normalised laws, ``m = 5``, ``a = 1``, and
-``gamma`` capped at ``0.005 / dt`` for control periods above 0.01 s. At ``dt = 0.01 s`` the
-normalised laws synchronize ``paper`` and ``paper-estimation`` to below 1e-4 for
-``gamma`` in [0.3, 1] (``gamma dt <= 0.01``) and fail at ``gamma = 3``; at ``dt = 0.05 s`` they
-need ``gamma dt <= 0.005``. The paper's literal gains (:data:`PAPER_GAINS`, unnormalised
-``gamma = 10``) diverge at ``dt = 0.01 s`` with communicated inputs and do not synchronize with
+`gamma = 0.5`, `Q = diag(100, 1)` (the paper's), normalised laws, `m = 5`, `a = 1`, and
+`gamma` capped at `0.005 / dt` for control periods above 0.01 s. At `dt = 0.01 s` the
+normalised laws synchronize `paper` and `paper-estimation` to below 1e-4 for
+`gamma` in [0.3, 1] (`gamma dt <= 0.01`) and fail at `gamma = 3`; at `dt = 0.05 s` they
+need `gamma dt <= 0.005`. The paper's literal gains (`PAPER_GAINS`, unnormalised
+`gamma = 10`) diverge at `dt = 0.01 s` with communicated inputs and do not synchronize with
 estimated ones.
 
 Implementation
 --------------
-No Python loop over platoons or agents in :meth:`MRACPolicy.act`: the arrays are feature-major,
-one row per quantity and one column per agent, so every numpy call runs over contiguous runs of
-agents. The columns are cut into blocks of about :attr:`MRACPolicy.block_agents` agents (one
-block up to 2048 agents, 12 at B = 4096 platoons of 6), stepped one after the other so that the
-per-step scratch rows, shared by the blocks, stay in cache. Every operation is per agent (sums
-over rows run row by row: ``np.add.reduce`` along the row axis, in the same order for any number
+No Python loop over platoons or agents in [`MRACPolicy.act`][baselines.mrac.MRACPolicy.act]: the
+arrays are feature-major, one row per quantity and one column per agent, so every numpy call runs
+over contiguous runs of agents. The columns are cut into blocks of about `MRACPolicy.block_agents`
+agents (one block up to 2048 agents, 12 at B = 4096 platoons of 6), stepped one after the other so
+that the per-step scratch rows, shared by the blocks, stay in cache. Every operation is per agent
+(sums over rows run row by row: `np.add.reduce` along the row axis, in the same order for any number
 >= 2 of columns), so a platoon's result does not depend on B or on the blocking, bitwise. The
 graph structure is read from the first observation after a (partial) reset, so each platoon of a
 batch may have its own graph. Per step the observation is cast into a float64 buffer (a row per
-entry) and the regressors ``Omega_i`` are those rows times the link weights, in the order of the
-observation entries they come from; the gains of agent ``i`` are one vector ``Theta_i`` with an
-entry per regressor, and ``u_i = (1 / d_i) Theta_lin,i . omega_i - theta_i^T phi_i``.
+entry) and the regressors `Omega_i` are those rows times the link weights, in the order of the
+observation entries they come from; the gains of agent `i` are one vector `Theta_i` with an
+entry per regressor, and `u_i = (1 / d_i) Theta_lin,i . omega_i - theta_i^T phi_i`.
 """
 
 from __future__ import annotations
@@ -220,27 +222,27 @@ class MRACConfig:
     Attributes
     ----------
     gamma : float
-        Adaptation gain ``gamma > 0`` (the paper: 10).
+        Adaptation gain `gamma > 0` (the paper: 10).
     max_gamma_dt : float or None
-        Cap on the per-period gain: the laws use ``min(gamma, max_gamma_dt / dt)`` at control
-        period ``dt`` (``None``: no cap). The normalised laws stay stable for
-        ``gamma * dt <= ~0.01`` (measured; README), so the default 0.005 keeps
-        ``gamma = 0.5`` for ``dt <= 0.01 s`` and lowers it for longer periods.
+        Cap on the per-period gain: the laws use `min(gamma, max_gamma_dt / dt)` at control
+        period `dt` (`None`: no cap). The normalised laws stay stable for
+        `gamma * dt <= ~0.01` (measured; README), so the default 0.005 keeps
+        `gamma = 0.5` for `dt <= 0.01 s` and lowers it for longer periods.
     q : (float, float)
-        ``Q = diag(q)`` of the Lyapunov equation ``P A_0 + A_0^T P = -Q`` (the paper: (100, 1)).
+        `Q = diag(q)` of the Lyapunov equation `P A_0 + A_0^T P = -Q` (the paper: (100, 1)).
     normalized : bool
-        Divide every law by ``n_i = 1 + |omega_i|^2 + |phi_i|^2`` (the paper: no).
+        Divide every law by `n_i = 1 + |omega_i|^2 + |phi_i|^2` (the paper: no).
     hidden : int
-        Hidden units ``m`` of the NN (an assumption: 5).
+        Hidden units `m` of the NN (an assumption: 5).
     slope : float
-        Sigmoid slope ``a`` (an assumption: 1).
+        Sigmoid slope `a` (an assumption: 1).
     init_scale : float
-        NN weights ``theta_i`` and ``W_i`` start uniform in ``[-init_scale, init_scale]``.
+        NN weights `theta_i` and `W_i` start uniform in `[-init_scale, init_scale]`.
     neural_network : bool
-        Use the NN term ``-theta^T phi`` (off: ``theta = 0``, no NN laws).
+        Use the NN term `-theta^T phi` (off: `theta = 0`, no NN laws).
     adapt : bool
-        Run the adaptive laws (off: gains stay at their initial or :meth:`~MRACPolicy.set_gains`
-        values).
+        Run the adaptive laws (off: gains stay at their initial or
+        [`set_gains`][baselines.mrac.MRACPolicy.set_gains] values).
     sigma_mod : float
         sigma-modification, the leakage rate `sigma` [1/s] (0: off): every adaptive gain `g`
         (matching gains, estimators, both NN layers) obeys `dg/dt = (its law) - sigma g`, so
@@ -333,13 +335,13 @@ class MRACConfig:
         return factor
 
     def effective_gamma(self, dt: float) -> float:
-        """The gain used at control period ``dt``: ``min(gamma, max_gamma_dt / dt)``."""
+        """The gain used at control period `dt`: `min(gamma, max_gamma_dt / dt)`."""
         if self.max_gamma_dt is None:
             return float(self.gamma)
         return float(min(self.gamma, self.max_gamma_dt / dt))
 
     def replace(self, **changes: Any) -> MRACConfig:
-        """A copy with some fields changed (unknown keys are a ``ValueError``)."""
+        """A copy with some fields changed (unknown keys are a `ValueError`)."""
         return from_dict(MRACConfig, {**dataclasses.asdict(self), **changes})
 
 
@@ -350,9 +352,9 @@ PAPER_GAINS = MRACConfig(gamma=10.0, max_gamma_dt=None, q=(100.0, 1.0), normaliz
 
 
 def lyapunov_matrix(q: tuple[float, float], leader_a1: float, leader_a2: float) -> np.ndarray:
-    """``P`` solving ``P A_0 + A_0^T P = -diag(q)`` for ``A_0 = [[0, 1], [a1_0, a2_0]]``.
+    """`P` solving `P A_0 + A_0^T P = -diag(q)` for `A_0 = [[0, 1], [a1_0, a2_0]]`.
 
-    Raises ``ValueError`` unless ``A_0`` is Hurwitz (then no ``P > 0`` exists).
+    Raises `ValueError` unless `A_0` is Hurwitz (then no `P > 0` exists).
     """
     a0 = np.array([[0.0, 1.0], [float(leader_a1), float(leader_a2)]])
     if not (np.linalg.eigvals(a0).real < 0).all():
@@ -367,10 +369,11 @@ def lyapunov_matrix(q: tuple[float, float], leader_a1: float, leader_a2: float) 
 def draw_nn_weights(
     rng: np.random.Generator, batch: int, n_followers: int, hidden: int, scale: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Initial NN weights: ``theta`` (batch, N, m+1) then ``W`` (batch, N, 3, m), uniform.
+    """Initial NN weights: `theta` (batch, N, m+1) then `W` (batch, N, 3, m), uniform.
 
-    The one place both implementations (this policy and :mod:`baselines.continuous`) draw them,
-    so that the same seed gives the same network.
+    The one place both implementations (this policy and
+    [`baselines.continuous`][baselines.continuous]) draw them, so that the same seed gives the same
+    network.
     """
     theta = rng.uniform(-scale, scale, size=(batch, n_followers, hidden + 1))
     w = rng.uniform(-scale, scale, size=(batch, n_followers, 3, hidden))
@@ -378,12 +381,12 @@ def draw_nn_weights(
 
 
 def slot_table(graph: CommunicationGraph, slots: int) -> dict[str, np.ndarray]:
-    """The controller's neighbour slots of one graph: ``slots`` follower slots, then the leader.
+    """The controller's neighbour slots of one graph: `slots` follower slots, then the leader.
 
-    Returns ``node`` (N, S) node index per slot (the own index ``i`` in the leader slot of a
-    Proposition-1 agent, whose state regressor is ``x_i``), ``weight`` (N, S) ``a_ij``,
-    ``communicated`` (N, S) whether ``u_j`` is sent (the leader's ``r`` always), ``prop1`` (N,)
-    and ``degree`` (N,) ``d_i``.
+    Returns `node` (N, S) node index per slot (the own index `i` in the leader slot of a
+    Proposition-1 agent, whose state regressor is `x_i`), `weight` (N, S) `a_ij`,
+    `communicated` (N, S) whether `u_j` is sent (the leader's `r` always), `prop1` (N,)
+    and `degree` (N,) `d_i`.
     """
     nbr, weight, comm = graph.neighbor_table(slots)
     n = graph.n_followers
@@ -405,11 +408,11 @@ def ideal_gains(plant: PlantParameters, graph: CommunicationGraph, slots: int) -
     """Matching gains of one platoon in this controller's slot layout
     ([the model](../model.md#the-controller)).
 
-    ``k_m`` (N, S, 2): ``k*_mij = (A_j - A_i)[1, :] / b1_i`` in follower slots,
-    ``k*_mi0 = (A_0 - A_i)[1, :] / b1_i`` in the leader slot (also Proposition 1's ``k*_m1``);
-    ``k_r`` (N, S): ``k*_rij = b1_j / b1_i``; ``k_e`` (N, 2): ``k*_mi = (A_0 - A_i)[1, :] / b1_i``
-    (0 for Proposition-1 agents, which have no ``e_i`` term); ``uhat`` (N, S): zeros (the ideal
-    estimate ``k*_rij u_j`` is a signal, not a constant). Empty slots are 0.
+    `k_m` (N, S, 2): `k*_mij = (A_j - A_i)[1, :] / b1_i` in follower slots,
+    `k*_mi0 = (A_0 - A_i)[1, :] / b1_i` in the leader slot (also Proposition 1's `k*_m1`);
+    `k_r` (N, S): `k*_rij = b1_j / b1_i`; `k_e` (N, 2): `k*_mi = (A_0 - A_i)[1, :] / b1_i`
+    (0 for Proposition-1 agents, which have no `e_i` term); `uhat` (N, S): zeros (the ideal
+    estimate `k*_rij u_j` is a signal, not a constant). Empty slots are 0.
     """
     table = slot_table(graph, slots)
     a1 = np.asarray(plant.a1, dtype=float)
@@ -430,8 +433,9 @@ def ideal_gains(plant: PlantParameters, graph: CommunicationGraph, slots: int) -
 
 
 class _BlockViews:
-    """Views of one column block's rows (see :meth:`MRACPolicy._make_views`); slotted, since
-    :meth:`MRACPolicy.act` reads about 60 of them per block and per step."""
+    """Views of one column block's rows (see `MRACPolicy._make_views`); slotted, since
+    [`MRACPolicy.act`][baselines.mrac.MRACPolicy.act] reads about 60 of them per block and per
+    step."""
 
     __slots__ = (
         "add",
@@ -501,17 +505,19 @@ class _BlockViews:
 
 
 class MRACPolicy(PlatoonPolicy):
-    """The distributed MRAC baseline as a batched :class:`~baselines.policy.PlatoonPolicy`.
+    """The distributed MRAC baseline as a batched [`PlatoonPolicy`][baselines.policy.PlatoonPolicy].
 
     Parameters
     ----------
     config : MRACConfig, dict or None
-        Gains and options (default :class:`MRACConfig`: the documented in-env default).
+        Gains and options (default [`MRACConfig`][baselines.mrac.MRACConfig]: the documented in-env
+        default).
     seed : int or None
-        Seeds the generator of the initial NN weights; :meth:`reset_platoons` with a ``seed``
-        re-seeds it. ``reset(env, seed)`` with the same seed gives the same weights.
+        Seeds the generator of the initial NN weights;
+        [`reset_platoons`][baselines.mrac.MRACPolicy.reset_platoons] with a `seed` re-seeds it.
+        `reset(env, seed)` with the same seed gives the same weights.
     **overrides
-        Fields of :class:`MRACConfig`, e.g. ``MRACPolicy(gamma=2.0)``.
+        Fields of [`MRACConfig`][baselines.mrac.MRACConfig], e.g. `MRACPolicy(gamma=2.0)`.
     """
 
     def __init__(
@@ -655,19 +661,19 @@ class MRACPolicy(PlatoonPolicy):
         self._make_views()
 
     def _columns(self, platoons: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(block, column) of every agent of ``platoons``, shape (len(platoons), N) each."""
+        """(block, column) of every agent of `platoons`, shape (len(platoons), N) each."""
         n = self._shape[1]
         agent = np.asarray(platoons)[:, None] * n + np.arange(n)
         w = self._blocks[1]
         return agent // w, agent % w
 
     def _get(self, x: np.ndarray, platoons: np.ndarray) -> np.ndarray:
-        """Entries of ``x`` (block, rows..., column) for ``platoons``: (len, N, rows...), a copy."""
+        """Entries of `x` (block, rows..., column) for `platoons`: (len, N, rows...), a copy."""
         blk, col = self._columns(platoons)
         return np.moveaxis(x, -1, 1)[blk, col]
 
     def _put(self, x: np.ndarray, platoons: np.ndarray, value: Any) -> None:
-        """Write ``value`` (broadcast to (len, N, rows...)) into ``x`` for ``platoons``."""
+        """Write `value` (broadcast to (len, N, rows...)) into `x` for `platoons`."""
         blk, col = self._columns(platoons)
         np.moveaxis(x, -1, 1)[blk, col] = value
 
@@ -775,10 +781,10 @@ class MRACPolicy(PlatoonPolicy):
         index: np.ndarray | None = None,
         seed: int | None = None,
     ) -> None:
-        """Zero the gains of platoons ``index`` (all when ``None``) and draw their NN weights.
+        """Zero the gains of platoons `index` (all when `None`) and draw their NN weights.
 
         The graph of each reset platoon is read from its next observation (the first of its new
-        episode). ``seed`` re-seeds the weight generator first.
+        episode). `seed` re-seeds the weight generator first.
         """
         if not known.is_batched:
             known = known.batched()
@@ -901,7 +907,8 @@ class MRACPolicy(PlatoonPolicy):
         return self._act.copy()
 
     def _act_block(self, v: _BlockViews, obs: np.ndarray, first: bool) -> None:
-        """:meth:`act` for the agents of one column block (every operation is per agent)."""
+        """[`act`][baselines.mrac.MRACPolicy.act] for the agents of one column block (every
+        operation is per agent)."""
         np.copyto(v.ob_in, obs)  # float32 -> float64, one row per entry
         np.copyto(v.lead_state, v.own_state, where=v.p1)  # Proposition 1: x_i in x_0's place
         np.multiply(v.ob_lead, v.mul_lead, out=v.z_lead)
@@ -975,15 +982,16 @@ class MRACPolicy(PlatoonPolicy):
 
     # -- read-outs -------------------------------------------------------------------------------
     def input(self) -> np.ndarray:
-        """The unclipped inputs ``u_i`` [physical units] of the last :meth:`act`, shape (B, N)."""
+        """The unclipped inputs `u_i` [physical units] of the last
+        [`act`][baselines.mrac.MRACPolicy.act], shape (B, N)."""
         return self._v_u.reshape(self._shape[:2]).copy()
 
     def gains(self) -> dict[str, np.ndarray]:
         """Copies of the adaptive state, named as in [the model](../model.md#the-controller).
 
-        ``k_m`` (B, N, S, 2), ``k_r`` (B, N, S), ``uhat`` (B, N, S) per slot (the ``D``
-        follower slots, then the leader slot: Proposition 1's ``k_m1, k_r1`` sit there),
-        ``k_e`` (B, N, 2) (``k_mi``), ``theta`` (B, N, m+1), ``W`` (B, N, 3, m).
+        `k_m` (B, N, S, 2), `k_r` (B, N, S), `uhat` (B, N, S) per slot (the `D`
+        follower slots, then the leader slot: Proposition 1's `k_m1, k_r1` sit there),
+        `k_e` (B, N, 2) (`k_mi`), `theta` (B, N, m+1), `W` (B, N, 3, m).
         """
         if self._shape is None:
             raise ValueError("no gains before reset: call policy.reset(env)")
@@ -994,10 +1002,11 @@ class MRACPolicy(PlatoonPolicy):
         return out
 
     def set_gains(self, index: np.ndarray | None = None, **gains: np.ndarray) -> None:
-        """Overwrite some of the adaptive state (names as :meth:`gains`), e.g. ideal gains.
+        """Overwrite some of the adaptive state (names as
+        [`gains`][baselines.mrac.MRACPolicy.gains]), e.g. ideal gains.
 
-        Each value broadcasts to the shape :meth:`gains` reports for the platoons ``index``
-        (all when ``None``).
+        Each value broadcasts to the shape [`gains`][baselines.mrac.MRACPolicy.gains] reports for
+        the platoons `index` (all when `None`).
         """
         if self._shape is None:
             raise ValueError("set_gains needs a reset policy: call policy.reset(env) first")

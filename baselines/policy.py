@@ -1,8 +1,8 @@
 """The interface every controller of the project implements (baselines and learned agents).
 
 A policy acts on a batch of platoons at once: observations of shape (B, N, obs_dim) in, actions
-of shape (B, N, 1) in [-1, 1] out (the env scales them by ``u_max``). One platoon is B = 1, and
-:meth:`PlatoonPolicy.__call__` gives the PettingZoo dict form for a ``ParallelEnv``:
+of shape (B, N, 1) in [-1, 1] out (the env scales them by `u_max`). One platoon is B = 1, and
+`PlatoonPolicy.__call__` gives the PettingZoo dict form for a `ParallelEnv`:
 
     env = platoon_v0.parallel_env(scenario="paper")
     policy = make_policy("mrac")
@@ -12,9 +12,10 @@ of shape (B, N, 1) in [-1, 1] out (the env scales them by ``u_max``). One platoo
         obs, rewards, terminations, truncations, infos = env.step(policy(obs))
 
 A stateful policy (the MRAC baseline) keeps its adaptive state between calls and must be reset
-with the env. What it may read at reset is :class:`platoon_env.parameters.KnownParameters`
-(``b_i``, the reference model, the control period); only the ``oracle`` comparison controller
-also reads the true plant.
+with the env. What it may read at reset is
+[`platoon_env.parameters.KnownParameters`][platoon_env.parameters.KnownParameters] (`b_i`, the
+reference model, the control period); only the `oracle` comparison controller also reads the true
+plant.
 """
 
 from __future__ import annotations
@@ -27,18 +28,19 @@ from platoon_env.parameters import KnownParameters, PlantParameters, stack_plant
 
 
 class PlatoonPolicy:
-    """Base class: batched ``act``, dict ``__call__``, and reset hooks.
+    """Base class: batched `act`, dict `__call__`, and reset hooks.
 
-    Subclasses implement :meth:`act` and, when stateful, :meth:`reset_platoons`.
+    Subclasses implement [`act`][baselines.policy.PlatoonPolicy.act] and, when stateful,
+    [`reset_platoons`][baselines.policy.PlatoonPolicy.reset_platoons].
     """
 
     #: True for policies that read the true plant (only the oracle).
     privileged: bool = False
 
     def reset(self, env: Any, seed: int | None = None) -> None:
-        """Reset for a new episode of ``env`` (a ParallelEnv or a batched env).
+        """Reset for a new episode of `env` (a ParallelEnv or a batched env).
 
-        Reads ``env.known_parameters`` (and ``env.plant`` if :attr:`privileged`), then resets
+        Reads `env.known_parameters` (and `env.plant` if `privileged`), then resets
         every platoon's internal state.
         """
         known = env.known_parameters.batched()
@@ -56,10 +58,10 @@ class PlatoonPolicy:
         index: np.ndarray | None = None,
         seed: int | None = None,
     ) -> None:
-        """(Re)initialise the state of platoons ``index`` (all when ``None``).
+        """(Re)initialise the state of platoons `index` (all when `None`).
 
-        ``known`` (and ``plant``) hold every platoon's parameters, always with a batch axis:
-        shapes (B, N) and (B,) (``plant``: (B, N+1)). The default does nothing (stateless).
+        `known` (and `plant`) hold every platoon's parameters, always with a batch axis:
+        shapes (B, N) and (B,) (`plant`: (B, N+1)). The default does nothing (stateless).
         """
 
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -67,7 +69,7 @@ class PlatoonPolicy:
         raise NotImplementedError
 
     def __call__(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """The PettingZoo form for one platoon: ``{agent: obs}`` -> ``{agent: action}``."""
+        """The PettingZoo form for one platoon: `{agent: obs}` -> `{agent: action}`."""
         agents = list(observations)
         obs = np.stack([observations[a] for a in agents])[None]
         actions = self.act(obs)[0]
@@ -75,7 +77,7 @@ class PlatoonPolicy:
 
 
 class ZeroPolicy(PlatoonPolicy):
-    """``u = 0``: the open-loop plant (every follower is open-loop unstable)."""
+    """`u = 0`: the open-loop plant (every follower is open-loop unstable)."""
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         return np.zeros((*obs.shape[:-1], 1), dtype=np.float32)

@@ -1,12 +1,16 @@
-"""The policy registry: every controller and learned agent by name (``make_policy``).
+"""The policy registry: every controller and learned agent by name (`make_policy`).
 
-Controllers (:mod:`baselines.controllers`) and learned-agent loaders (:mod:`baselines.rl.agents`)
-register into it; it imports none of them, so nothing imports back. Scripts and users look
-policies up with :func:`make_policy` only::
+Controllers ([`baselines.controllers`][baselines.controllers]) and learned-agent loaders
+([`baselines.rl.agents`][baselines.rl.agents]) register into it; it imports none of them, so nothing
+imports back. Scripts and users look policies up with
+[`make_policy`][baselines.registry.make_policy] only:
 
-    from baselines import make_policy
+```python
+from baselines import make_policy
 
-    policy = make_policy("mrac", seed=0)
+policy = make_policy("mrac", seed=0)
+```
+
 """
 
 from __future__ import annotations
@@ -23,9 +27,9 @@ _PREFIXES: dict[str, Callable[..., PlatoonPolicy]] = {}
 def register_policy(
     name: str, factory: Callable[..., PlatoonPolicy], overwrite: bool = False
 ) -> None:
-    """Make ``make_policy(name, **kwargs)`` return ``factory(**kwargs)``.
+    """Make `make_policy(name, **kwargs)` return `factory(**kwargs)`.
 
-    Raises ``ValueError`` if the name is taken (unless ``overwrite``) or not a non-empty string.
+    Raises `ValueError` if the name is taken (unless `overwrite`) or not a non-empty string.
     """
     if not isinstance(name, str) or not name:
         raise ValueError(f"policy name must be a non-empty string, got {name!r}")
@@ -39,10 +43,10 @@ def register_policy(
 def register_policy_prefix(
     prefix: str, factory: Callable[..., PlatoonPolicy], overwrite: bool = False
 ) -> None:
-    """Make ``make_policy(prefix + rest, **kwargs)`` return ``factory(rest, **kwargs)``.
+    """Make `make_policy(prefix + rest, **kwargs)` return `factory(rest, **kwargs)`.
 
-    For families of policies named by a path or an id, e.g. ``"sb3:runs/ppo"``. Exact names
-    registered with :func:`register_policy` win over prefixes.
+    For families of policies named by a path or an id, e.g. `"sb3:runs/ppo"`. Exact names
+    registered with [`register_policy`][baselines.registry.register_policy] win over prefixes.
     """
     if not isinstance(prefix, str) or not prefix:
         raise ValueError(f"policy prefix must be a non-empty string, got {prefix!r}")
@@ -54,15 +58,16 @@ def register_policy_prefix(
 
 
 def available_policies() -> list[str]:
-    """Registered policy names (prefixes end in ``...``)."""
+    """Registered policy names (prefixes end in `...`)."""
     return sorted(_REGISTRY) + sorted(f"{p}..." for p in _PREFIXES)
 
 
 def make_policy(name: str, **kwargs: Any) -> PlatoonPolicy:
-    """A new policy by name (see :mod:`baselines.controllers` and :func:`register_policy`).
+    """A new policy by name (see [`baselines.controllers`][baselines.controllers] and
+    [`register_policy`][baselines.registry.register_policy]).
 
-    ``kwargs`` go to the factory: for the MRAC names any :class:`~baselines.mrac.MRACConfig`
-    field and ``seed``; for ``nominal`` ``a1, a2, b1, seed``.
+    `kwargs` go to the factory: for the MRAC names any [`MRACConfig`][baselines.mrac.MRACConfig]
+    field and `seed`; for `nominal` `a1, a2, b1, seed`.
     """
     if not isinstance(name, str):
         raise TypeError(f"policy name must be a string, got {type(name).__name__}")
@@ -81,7 +86,8 @@ def make_policy(name: str, **kwargs: Any) -> PlatoonPolicy:
 
 
 def resolve_policy(policy: str | PlatoonPolicy) -> PlatoonPolicy:
-    """A :class:`PlatoonPolicy` from a registry name or an instance (returned as is)."""
+    """A [`PlatoonPolicy`][baselines.policy.PlatoonPolicy] from a registry name or an instance
+    (returned as is)."""
     if isinstance(policy, PlatoonPolicy):
         return policy
     if not isinstance(policy, str):
