@@ -1,17 +1,17 @@
-"""Learned agents in the policy registry: the shipped agents by name, ``sb3:<run>``,
-``torchrl:<run>`` and ``rllib:<checkpoint>``.
+"""Learned agents in the policy registry: the shipped agents by name, `sb3:<run>`,
+`torchrl:<run>` and `rllib:<checkpoint>`.
 
-The shipped agents are those listed in ``agents/manifest.json`` with their files' SHA-256
-(checked when one is made): a folder dropped into ``agents/`` registers nothing. ``sb3:<run>``
-and ``torchrl:<run>`` load a run directory in the safe format; an SB3-native one
-(``model.zip``) and every RLlib checkpoint hold pickles, so they load only with
-``trust_checkpoint=True``, the one trust switch (``--trust-checkpoint`` in the scripts).
+The shipped agents are those listed in `agents/manifest.json` with their files' SHA-256
+(checked when one is made): a folder dropped into `agents/` registers nothing. `sb3:<run>`
+and `torchrl:<run>` load a run directory in the safe format; an SB3-native one
+(`model.zip`) and every RLlib checkpoint hold pickles, so they load only with
+`trust_checkpoint=True`, the one trust switch (`--trust-checkpoint` in the scripts).
 
 A missing optional dependency is one line naming the install command
 ([`baselines.extras`][baselines.extras]).
 
 Registering imports no RL library: the factories load an agent (and import stable-baselines3,
-torch or Ray) only when :func:`baselines.make_policy` asks for one.
+torch or Ray) only when [`baselines.make_policy`][baselines.registry.make_policy] asks for one.
 """
 
 from __future__ import annotations
@@ -73,8 +73,8 @@ def _rllib_checkpoint(
 
 
 def register_learned_agents() -> None:
-    """Register every shipped agent of the manifest and the ``sb3:`` / ``torchrl:`` /
-    ``rllib:`` prefixes."""
+    """Register every shipped agent of the manifest and the `sb3:` / `torchrl:` /
+    `rllib:` prefixes."""
     for name in shipped_agents():
         register_policy(name, _shipped(name), overwrite=True)
     register_policy_prefix("sb3:", _sb3_run, overwrite=True)

@@ -1,25 +1,25 @@
 """Agent cards: how a learned agent was made, as plain data (JSON), and the shipped agents'
 manifest. No RL library is imported here.
 
-An agent directory (``agents/<name>/`` for the shipped ones, ``runs/<run>/`` for a training run)
+An agent directory (`agents/<name>/` for the shipped ones, `runs/<run>/` for a training run)
 in the safe format ([`FORMAT`][baselines.rl.cards.FORMAT]) holds
 
-* ``agent.json``: the [`AgentCard`][baselines.rl.cards.AgentCard]: algorithm, policy
+* `agent.json`: the [`AgentCard`][baselines.rl.cards.AgentCard]: algorithm, policy
   architecture, observation normalization settings, the env options of training (scenario,
   decision period, reward), residual settings, seed, budget, command line, wall time,
   throughput, whether the run was interrupted, and the SHA-256 of the weights file;
-* ``weights.safetensors``: the policy's tensors, the observation normalization statistics and
+* `weights.safetensors`: the policy's tensors, the observation normalization statistics and
   the observation bounds ([`baselines.rl.checkpoint`][baselines.rl.checkpoint]);
-* ``agent.md``: the card for people.
+* `agent.md`: the card for people.
 
 Nothing in it is code: the policy is rebuilt from the card's architecture and the tensors are
-loaded with ``safetensors`` (no ``pickle``). The shipped agents are those of
-``agents/manifest.json``, which lists each one's files with their SHA-256, checked at load: a
-folder dropped into ``agents/`` registers nothing.
+loaded with `safetensors` (no `pickle`). The shipped agents are those of
+`agents/manifest.json`, which lists each one's files with their SHA-256, checked at load: a
+folder dropped into `agents/` registers nothing.
 
 Every field of a card is type- and range-checked when the card is made or read
 ([`AgentCard`][baselines.rl.cards.AgentCard]), and the architecture is bounded
-([`check_policy_kwargs`][baselines.rl.cards.check_policy_kwargs], the ``MAX_*`` limits) before
+([`check_policy_kwargs`][baselines.rl.cards.check_policy_kwargs], the `MAX_*` limits) before
 anything is built. A card is read once and its files are verified against their SHA-256 from
 the same bytes that are then deserialized ([`read_agent`][baselines.rl.cards.read_agent]).
 """
@@ -54,13 +54,13 @@ CARD_FILE = "agent.json"
 WEIGHTS_FILE = "weights.safetensors"
 README_FILE = "agent.md"
 AGENTS_DIR = Path(__file__).resolve().parents[2] / "agents"
-"""Where the shipped agents live (``agents/<name>/``)."""
+"""Where the shipped agents live (`agents/<name>/`)."""
 MANIFEST = AGENTS_DIR / "manifest.json"
 
 SB3_ALGORITHMS = ("ppo", "sac", "td3", "recurrent-ppo")
 """SB3's PPO, SAC and TD3 and sb3-contrib's RecurrentPPO."""
 TORCHRL_ALGORITHMS = ("torchrl-ippo",)
-"""TorchRL's IPPO (``scripts/train_torchrl.py``: a shared actor on each follower's
+"""TorchRL's IPPO (`scripts/train_torchrl.py`: a shared actor on each follower's
 observation)."""
 ALGORITHMS = SB3_ALGORITHMS + TORCHRL_ALGORITHMS
 """The algorithms a card may name."""
@@ -70,22 +70,22 @@ MAX_CARD_BYTES = 1 << 20
 MAX_WEIGHTS_BYTES = 256 << 20
 """Largest weights file a load reads (256 MiB; the limits below allow about 70 MB of weights)."""
 MAX_HIDDEN_LAYERS = 8
-"""Most hidden layers of one network of a card's ``net_arch``."""
+"""Most hidden layers of one network of a card's `net_arch`."""
 MAX_UNITS = 1024
 """Most units of a hidden layer."""
 MAX_CRITICS = 4
-"""Most Q-networks of SAC and TD3 (``n_critics``)."""
+"""Most Q-networks of SAC and TD3 (`n_critics`)."""
 MAX_LSTM_LAYERS = 4
-"""Most LSTM layers of a recurrent policy (``n_lstm_layers``)."""
+"""Most LSTM layers of a recurrent policy (`n_lstm_layers`)."""
 MAX_LSTM_UNITS = 1024
-"""Most units of an LSTM layer (``lstm_hidden_size``)."""
+"""Most units of an LSTM layer (`lstm_hidden_size`)."""
 MAX_PARAMETERS = 1 << 24
 """Most parameters of a card's policy, counted from its architecture before it is built."""
 MAX_OBS_DIM = 4096
 """Most observation values per follower."""
 
 ACTIVATIONS = ("Tanh", "ReLU", "ELU", "LeakyReLU", "GELU", "SiLU")
-"""The activation functions a card may name (``torch.nn`` classes of these names)."""
+"""The activation functions a card may name (`torch.nn` classes of these names)."""
 
 _NET_KEYS = {
     "ppo": ("pi", "vf"),
@@ -122,19 +122,19 @@ POLICY_KWARGS: dict[str, tuple[str, ...]] = {
 
 class UntrustedCheckpointError(ValueError):
     """A checkpoint with pickles inside (SB3-native, RLlib) asked for without
-    ``trust_checkpoint``."""
+    `trust_checkpoint`."""
 
 
 class TrustedCheckpointWarning(UserWarning):
-    """A checkpoint is being loaded with ``trust_checkpoint=True``: its pickles can run code."""
+    """A checkpoint is being loaded with `trust_checkpoint=True`: its pickles can run code."""
 
 
 def require_trust(what: str, why: str, trust_checkpoint: bool) -> None:
     """Raise [`UntrustedCheckpointError`][baselines.rl.cards.UntrustedCheckpointError] unless
-    ``trust_checkpoint`` is ``True``; warn if it is.
+    `trust_checkpoint` is `True`; warn if it is.
 
-    This is the one trust switch of the project: ``trust_checkpoint=True`` in Python,
-    ``--trust-checkpoint`` in the scripts."""
+    This is the one trust switch of the project: `trust_checkpoint=True` in Python,
+    `--trust-checkpoint` in the scripts."""
     if trust_checkpoint is not True:
         raise UntrustedCheckpointError(
             f"{what}: {why}. Load it only if you trust its source, with "
@@ -153,9 +153,9 @@ never makes the loader fetch another learned agent)."""
 
 
 def check_layers(name: str, value: Any) -> list[int]:
-    """The hidden layer sizes ``value`` (a list) if there are at most
+    """The hidden layer sizes `value` (a list) if there are at most
     [`MAX_HIDDEN_LAYERS`][baselines.rl.cards.MAX_HIDDEN_LAYERS] of them, each an integer in
-    ``[1, MAX_UNITS]``; else a ``ValueError``/``TypeError`` naming ``name``."""
+    `[1, MAX_UNITS]`; else a `ValueError`/`TypeError` naming `name`."""
     if not isinstance(value, list):
         raise TypeError(f"{name} must be a list of layer sizes, got {value!r}")
     if len(value) > MAX_HIDDEN_LAYERS:
@@ -164,8 +164,8 @@ def check_layers(name: str, value: Any) -> list[int]:
 
 
 def net_archcheck_layers(algo: str, net_arch: Any) -> dict[str, list[int]]:
-    """The hidden layers of each network of a card's ``net_arch`` (a list for all of them, or
-    a dict by network: ``pi``/``vf`` for PPO, ``pi``/``qf`` for SAC and TD3), checked against
+    """The hidden layers of each network of a card's `net_arch` (a list for all of them, or
+    a dict by network: `pi`/`vf` for PPO, `pi`/`qf` for SAC and TD3), checked against
     [`MAX_HIDDEN_LAYERS`][baselines.rl.cards.MAX_HIDDEN_LAYERS] and
     [`MAX_UNITS`][baselines.rl.cards.MAX_UNITS]."""
     if algo in TORCHRL_ALGORITHMS:
@@ -182,13 +182,13 @@ def net_archcheck_layers(algo: str, net_arch: Any) -> dict[str, list[int]]:
 
 
 def _mlp(n_in: int, layers: list[int], n_out: int) -> int:
-    """Parameters of fully connected layers ``n_in -> layers -> n_out`` (weights and biases)."""
+    """Parameters of fully connected layers `n_in -> layers -> n_out` (weights and biases)."""
     sizes = [n_in, *layers, n_out]
     return sum((a + 1) * b for a, b in itertools.pairwise(sizes))
 
 
 def _lstm(n_in: int, hidden: int, layers: int) -> int:
-    """Parameters of a ``torch.nn.LSTM`` (two bias vectors per layer)."""
+    """Parameters of a `torch.nn.LSTM` (two bias vectors per layer)."""
     return sum(4 * hidden * ((n_in if k == 0 else hidden) + hidden + 2) for k in range(layers))
 
 
@@ -220,9 +220,9 @@ def parameter_count(algo: str, policy_kwargs: dict[str, Any], obs_dim: int) -> i
 
 
 def check_policy_kwargs(algo: str, policy_kwargs: Any) -> dict[str, Any]:
-    """``policy_kwargs`` of a card of ``algo``, if every key is allowed for it
+    """`policy_kwargs` of a card of `algo`, if every key is allowed for it
     ([`POLICY_KWARGS`][baselines.rl.cards.POLICY_KWARGS]) and every value has its type and
-    range; else a ``ValueError`` or ``TypeError`` naming the key. Nothing is built."""
+    range; else a `ValueError` or `TypeError` naming the key. Nothing is built."""
     if not isinstance(policy_kwargs, dict):
         raise TypeError(f"policy_kwargs must be a dict, got {type(policy_kwargs).__name__}")
     allowed = POLICY_KWARGS[algo]
@@ -304,7 +304,7 @@ def _files(value: Any) -> dict[str, str]:
 
 @dataclass(frozen=True)
 class AgentCard:
-    """How an agent was trained; ``agent.json``. Every field is checked when a card is made.
+    """How an agent was trained; `agent.json`. Every field is checked when a card is made.
 
     Attributes
     ----------
@@ -312,11 +312,11 @@ class AgentCard:
         One of [`ALGORITHMS`][baselines.rl.cards.ALGORITHMS].
     env : dict
         The [`EnvOptions`][baselines.rl.env_options.EnvOptions] of training (validated).
-        ``env["action_repeat"]`` is the decision period in control periods (also for residual
-        agents, whose env ran at ``action_repeat = 1`` inside the residual wrapper).
+        `env["action_repeat"]` is the decision period in control periods (also for residual
+        agents, whose env ran at `action_repeat = 1` inside the residual wrapper).
     policy_kwargs : dict
-        The policy architecture, as JSON (``net_arch``, ``activation_fn`` by name,
-        ``log_std_init``, LSTM sizes for recurrent policies, ...):
+        The policy architecture, as JSON (`net_arch`, `activation_fn` by name,
+        `log_std_init`, LSTM sizes for recurrent policies, ...):
         [`check_policy_kwargs`][baselines.rl.cards.check_policy_kwargs].
     residual : dict or None
         [`ResidualOptions`][baselines.rl.residual.ResidualOptions] of a residual agent (its base
@@ -324,8 +324,8 @@ class AgentCard:
     normalize_observations : bool
         Observations were normalized by running statistics (stored with the weights).
     clip_obs, epsilon : float
-        ``clip((obs - mean) / sqrt(var + epsilon), -clip_obs, clip_obs)``; ``clip_obs`` in
-        ``(0, 1e6]``, ``epsilon`` in ``(0, 1]``.
+        `clip((obs - mean) / sqrt(var + epsilon), -clip_obs, clip_obs)`; `clip_obs` in
+        `(0, 1e6]`, `epsilon` in `(0, 1]`.
     seed : int
         Training seed (>= 0).
     total_timesteps : int
@@ -343,7 +343,7 @@ class AgentCard:
     wall_time_s : float
         Training wall time [s].
     files : dict
-        ``{"weights.safetensors": SHA-256}``: the weights the card loads, with their hash (every
+        `{"weights.safetensors": SHA-256}`: the weights the card loads, with their hash (every
         load checks it).
     extra : dict
         Anything else (versions, throughput, final evaluation).
@@ -411,20 +411,20 @@ class AgentCard:
         return self.env_options.action_repeat
 
     def to_json(self) -> bytes:
-        """The card as ``agent.json`` holds it."""
+        """The card as `agent.json` holds it."""
         data = dataclasses.asdict(self)
         options = self.env_options
         data["decision_period_s"] = options.action_repeat * options.control_period
         return (json.dumps(data, indent=2) + "\n").encode()
 
     def save(self, directory: str | Path) -> str:
-        """Write ``agent.json`` atomically (a reader sees the old card or the new one); return
+        """Write `agent.json` atomically (a reader sees the old card or the new one); return
         its SHA-256."""
         return write_atomic(Path(directory) / CARD_FILE, self.to_json())
 
     @classmethod
     def from_bytes(cls, data: bytes, source: str = CARD_FILE) -> AgentCard:
-        """A card from the bytes of an ``agent.json`` (``source`` names it in errors); a card
+        """A card from the bytes of an `agent.json` (`source` names it in errors); a card
         read must list its weights with their SHA-256."""
         try:
             values = json.loads(data)
@@ -472,7 +472,7 @@ def missing_agent_error(directory: Path) -> ValueError:
 
 def read_agent(directory: str | Path, expected: dict[str, str] | None = None) -> AgentFiles:
     """Read an agent directory once: the card, then the weights, verified against the card's
-    SHA-256 (and, with ``expected``, both files against these SHA-256, as the manifest gives
+    SHA-256 (and, with `expected`, both files against these SHA-256, as the manifest gives
     them). What is returned are the verified bytes: nothing is read again.
 
     A directory a save left half-written (weights without a card, weights that do not match the
@@ -494,7 +494,7 @@ def read_agent(directory: str | Path, expected: dict[str, str] | None = None) ->
 
 
 def is_safe_agent(directory: str | Path) -> bool:
-    """Whether ``directory`` holds an agent in the safe format (a card of
+    """Whether `directory` holds an agent in the safe format (a card of
     [`FORMAT`][baselines.rl.cards.FORMAT])."""
     path = Path(directory) / CARD_FILE
     if not path.is_file():
@@ -512,7 +512,7 @@ def sha256(path: str | Path) -> str:
 
 
 def manifest() -> dict[str, dict[str, str]]:
-    """``{agent name: {file name: SHA-256}}`` of the shipped agents (``agents/manifest.json``),
+    """`{agent name: {file name: SHA-256}}` of the shipped agents (`agents/manifest.json`),
     each with its card and weights."""
     if not MANIFEST.is_file():
         return {}
@@ -537,8 +537,8 @@ def shipped_agents() -> list[str]:
 
 
 def read_shipped(name: str) -> AgentFiles:
-    """Shipped agent ``name``, its card and weights read once and checked against
-    ``agents/manifest.json`` (a ``ValueError`` naming the file that differs)."""
+    """Shipped agent `name`, its card and weights read once and checked against
+    `agents/manifest.json` (a `ValueError` naming the file that differs)."""
     entries = manifest()
     if name not in entries:
         raise ValueError(f"no shipped agent {name!r}; shipped agents are {sorted(entries)}")
@@ -552,14 +552,14 @@ def read_shipped(name: str) -> AgentFiles:
 
 
 def verify_shipped(name: str) -> Path:
-    """The directory of shipped agent ``name``, after checking its files against the manifest
-    (``ValueError`` naming the file that differs). A loader uses
+    """The directory of shipped agent `name`, after checking its files against the manifest
+    (`ValueError` naming the file that differs). A loader uses
     [`read_shipped`][baselines.rl.cards.read_shipped], which keeps the bytes it checked."""
     return read_shipped(name).directory
 
 
 def write_manifest(names: list[str]) -> None:
-    """Write ``agents/manifest.json`` for the agents ``names`` (their card and weights)."""
+    """Write `agents/manifest.json` for the agents `names` (their card and weights)."""
     agents = {}
     for name in sorted(names):
         directory = AGENTS_DIR / name

@@ -1,16 +1,16 @@
 """Learned agents as weights and plain data: save them, and load them without running any code.
 
 [`save_agent`][baselines.rl.checkpoint.save_agent] writes an agent directory in the safe format
-([`baselines.rl.cards`][baselines.rl.cards]): in ``weights.safetensors`` the policy's state
+([`baselines.rl.cards`][baselines.rl.cards]): in `weights.safetensors` the policy's state
 dict, the observation normalization statistics and the observation bounds, then the card
 (atomically, the card last: [`baselines.rl.storage`][baselines.rl.storage]).
-[`load_agent_policy`][baselines.rl.checkpoint.load_agent_policy] reads them back (``json`` and
-``safetensors`` only: no ``pickle``, no ``cloudpickle``): the card is checked and bounded first,
+[`load_agent_policy`][baselines.rl.checkpoint.load_agent_policy] reads them back (`json` and
+`safetensors` only: no `pickle`, no `cloudpickle`): the card is checked and bounded first,
 the policy is rebuilt from its architecture (an allowlist of policy classes, keyword arguments
 and activation functions), the header of the weights is compared with the rebuilt policy's
-tensors before any tensor is made, and the tensors, finite, are loaded with ``strict=True``.
+tensors before any tensor is made, and the tensors, finite, are loaded with `strict=True`.
 
-The training state of a run (for ``--resume-from``) is [`baselines.rl.resume`][baselines.rl.resume].
+The training state of a run (for `--resume-from`) is [`baselines.rl.resume`][baselines.rl.resume].
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ ACTIVATIONS: dict[str, type[nn.Module]] = {name: getattr(nn, name) for name in c
 """Activation functions a card may name ([`cards.ACTIVATIONS`][baselines.rl.cards.ACTIVATIONS])."""
 
 POLICY_KWARGS = tuple(dict.fromkeys(k for a in SB3_ALGORITHMS for k in cards.POLICY_KWARGS[a]))
-"""Policy keyword arguments an SB3 agent's card may hold (JSON values; ``activation_fn`` by
+"""Policy keyword arguments an SB3 agent's card may hold (JSON values; `activation_fn` by
 name); which of them each algorithm takes:
 [`cards.POLICY_KWARGS`][baselines.rl.cards.POLICY_KWARGS]."""
 
@@ -110,7 +110,7 @@ def _constant_schedule(_: float) -> float:
 
 class _NoOptimizer:
     """Stands in for the optimizer of a policy that is loaded to act, never trained (a torch
-    optimizer's first construction imports ``torch._dynamo``: seconds)."""
+    optimizer's first construction imports `torch._dynamo`: seconds)."""
 
     def __init__(self, params: Any, **_: Any):
         pass
@@ -119,7 +119,7 @@ class _NoOptimizer:
 def build_policy(
     card: AgentCard, observation_space: spaces.Box, initialize: bool = True
 ) -> BasePolicy:
-    """An SB3 policy of the card's algorithm and architecture, on the CPU (``initialize``:
+    """An SB3 policy of the card's algorithm and architecture, on the CPU (`initialize`:
     with SB3's orthogonal initialization and its optimizer, which a policy about to be loaded
     to act skips)."""
     if card.algo not in SB3_ALGORITHMS:
@@ -137,7 +137,7 @@ def build_policy(
 @dataclasses.dataclass
 class LoadedAgent:
     """What [`load_agent_policy`][baselines.rl.checkpoint.load_agent_policy] reads: the card,
-    the rebuilt policy and the observation normalization statistics (``None`` when the agent
+    the rebuilt policy and the observation normalization statistics (`None` when the agent
     saw raw observations)."""
 
     card: AgentCard
@@ -153,7 +153,7 @@ def save_agent(
     obs_mean: np.ndarray | None = None,
     obs_var: np.ndarray | None = None,
 ) -> AgentCard:
-    """Write ``weights.safetensors`` and then ``agent.json`` into ``directory``, each
+    """Write `weights.safetensors` and then `agent.json` into `directory`, each
     atomically; return the card (with the SHA-256 of the weights)."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -180,7 +180,7 @@ def load_agent_policy(agent: str | Path | AgentFiles) -> LoadedAgent:
 
     The weights must match the card's SHA-256 and, tensor by tensor, the dtypes and shapes of
     the policy the card describes (checked on the file's header, before any tensor is made);
-    they must be finite, the variances >= 0; they are loaded with ``strict=True``.
+    they must be finite, the variances >= 0; they are loaded with `strict=True`.
     """
     files = agent if isinstance(agent, AgentFiles) else read_agent(agent)
     card, source = files.card, str(files.directory / WEIGHTS_FILE)

@@ -64,14 +64,15 @@ class EnvOptions(EnvConfig):
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> EnvOptions:
-        """From a plain dict (RLlib ``env_config``, JSON); an unknown key is a ``ValueError``."""
+        """From a plain dict (RLlib `env_config`, JSON); an unknown key is a `ValueError`."""
         return from_dict(cls, values)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     def env_kwargs(self, **changes: Any) -> dict[str, Any]:
-        """Keyword arguments of :class:`~platoon_env.env.PlatoonParallelEnv` (and batched env)."""
+        """Keyword arguments of [`PlatoonParallelEnv`][platoon_env.env.PlatoonParallelEnv] (and
+        batched env)."""
         options = dataclasses.replace(self, **changes) if changes else self
         # None means "the scenario's default" for these two, and is passed on for the others.
         return {
@@ -81,7 +82,7 @@ class EnvOptions(EnvConfig):
         }
 
     def require_plant_settings(self, u_max: float, control_period: float) -> None:
-        """Raise a ``ValueError`` unless an env's ``u_max`` and control period are these (an agent
+        """Raise a `ValueError` unless an env's `u_max` and control period are these (an agent
         trained with these options acts in physical units at this period)."""
         if not np.isclose(u_max, self.u_max) or not np.isclose(control_period, self.control_period):
             raise ValueError(
@@ -91,22 +92,24 @@ class EnvOptions(EnvConfig):
             )
 
     def parallel_env(self, **changes: Any) -> PlatoonParallelEnv:
-        """A ParallelEnv with these options (``changes`` override fields, e.g. ``horizon=5``)."""
+        """A ParallelEnv with these options (`changes` override fields, e.g. `horizon=5`)."""
         extra = {k: changes.pop(k) for k in ("render_mode", "max_cycles") if k in changes}
         return PlatoonParallelEnv(**self.env_kwargs(**changes), **extra)
 
     def vector_env(self, num_envs: int, **changes: Any) -> PlatoonVectorEnv:
-        """A batched env of ``num_envs`` platoons with these options (``changes`` override
-        fields, or are other env keywords, as :func:`env_kwargs`)."""
+        """A batched env of `num_envs` platoons with these options (`changes` override
+        fields, or are other env keywords, as
+        [`env_kwargs`][baselines.rl.env_options.env_kwargs])."""
         own = ("max_cycles", "dtype", "autoreset_mode")
         extra = {k: changes.pop(k) for k in own if k in changes}
         return PlatoonVectorEnv(num_envs, **env_kwargs(self, **changes), **extra)
 
 
 def env_kwargs(options: EnvOptions, **changes: Any) -> dict[str, Any]:
-    """Env keyword arguments of ``options`` with ``changes``: fields of :class:`EnvOptions`
-    replace the option, any other keyword (an ``EnvConfig`` field such as
-    ``divergence_bound``, a scenario override) is passed to the env as is."""
+    """Env keyword arguments of `options` with `changes`: fields of
+    [`EnvOptions`][baselines.rl.env_options.EnvOptions] replace the option, any other keyword (an
+    `EnvConfig` field such as `divergence_bound`, a scenario override) is passed to the env as
+    is."""
     fields = set(options.to_dict())
     own = {k: v for k, v in changes.items() if k in fields}
     other = {k: v for k, v in changes.items() if k not in fields}

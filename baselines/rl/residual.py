@@ -41,10 +41,11 @@ class ResidualOptions:
     Attributes
     ----------
     base : str
-        Name of the base controller in the policy registry (:func:`baselines.make_policy`).
+        Name of the base controller in the policy registry
+        ([`baselines.make_policy`][baselines.registry.make_policy]).
     u_max : float
-        Authority of the residual [input units]: ``a = +-1`` adds ``+-u_max`` to the base input.
-        The sum is clipped to the env's ``u_max``.
+        Authority of the residual [input units]: `a = +-1` adds `+-u_max` to the base input.
+        The sum is clipped to the env's `u_max`.
     """
 
     base: str = "mrac"
@@ -60,8 +61,8 @@ class ResidualOptions:
 def base_seed(seed: int | None, episode: int) -> int | None:
     """Seed of the base controller (e.g. the MRAC's initial NN weights) for an episode.
 
-    The platoon's own seed for its first episode after seeding (as ``policy.reset(env, seed)``
-    everywhere else), a distinct one derived from it for later episodes (auto-resets), ``None``
+    The platoon's own seed for its first episode after seeding (as `policy.reset(env, seed)`
+    everywhere else), a distinct one derived from it for later episodes (auto-resets), `None`
     when the env was never seeded. Both front ends use it, so they agree episode by episode.
     """
     if seed is None:

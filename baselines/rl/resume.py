@@ -1,15 +1,15 @@
-"""The training state of a run, for ``scripts/train.py --resume-from``: saved at a rollout
+"""The training state of a run, for `scripts/train.py --resume-from`: saved at a rollout
 boundary so that a resumed run continues as if it had never stopped, read back without running
 code and checked before any of it is used.
 
-[`save_training_state`][baselines.rl.resume.save_training_state] writes, in ``<run>/resume/``:
+[`save_training_state`][baselines.rl.resume.save_training_state] writes, in `<run>/resume/`:
 the model's tensors, the optimizers' state (tensors in safetensors, the rest in JSON), the torch
-generator (``state.safetensors``), the running normalization statistics
-(``normalization.safetensors``), where the next rollout starts (the last observations and
-episode starts, LSTM states, the ``VecMonitor``'s episode sums: ``rollout.safetensors``), every
-platoon's episode (``PlatoonVectorEnv.state_dict``: ``env.safetensors``), the replay buffer of
-off-policy algorithms (``numpy.savez``, read back with ``allow_pickle=False``), and last the
-index ``state.json``: step counters, Python's, numpy's and the action space's generators, the
+generator (`state.safetensors`), the running normalization statistics
+(`normalization.safetensors`), where the next rollout starts (the last observations and
+episode starts, LSTM states, the `VecMonitor`'s episode sums: `rollout.safetensors`), every
+platoon's episode (`PlatoonVectorEnv.state_dict`: `env.safetensors`), the replay buffer of
+off-policy algorithms (`numpy.savez`, read back with `allow_pickle=False`), and last the
+index `state.json`: step counters, Python's, numpy's and the action space's generators, the
 env's metadata, and every file's SHA-256. The agent's card (written after it) records the
 index's SHA-256.
 
@@ -76,8 +76,8 @@ def _split_optimizer(name: str, state: dict) -> tuple[dict[str, torch.Tensor], d
 
 
 def _like(template: Any, value: Any, where: str) -> Any:
-    """``value`` if it has the structure and types of ``template`` (floats finite), else a
-    ``ValueError`` naming ``where``."""
+    """`value` if it has the structure and types of `template` (floats finite), else a
+    `ValueError` naming `where`."""
     if template is None:
         if value is not None:
             raise ValueError(f"{where} must be null, got {value!r}")
@@ -111,7 +111,7 @@ def _like(template: Any, value: Any, where: str) -> Any:
 def _optimizer_state(
     name: str, optimizer: torch.optim.Optimizer, plain: Any
 ) -> tuple[dict, dict[str, TensorSpec]]:
-    """The state dict of ``optimizer`` from a resume index, checked against the fresh
+    """The state dict of `optimizer` from a resume index, checked against the fresh
     optimizer's parameter groups and parameters (its tensors still to be filled in), and the
     specs of those tensors."""
     fresh = optimizer.state_dict()
@@ -186,7 +186,7 @@ def _monitor(model: Any) -> Any:
 
 def _rollout_arrays(model: Any) -> dict[str, np.ndarray]:
     """Where the next rollout starts: the last observations and episode starts of the model,
-    and the episode sums of its ``VecMonitor``."""
+    and the episode sums of its `VecMonitor`."""
     arrays = {
         "last_obs": np.asarray(model._last_obs),
         "last_episode_starts": np.asarray(model._last_episode_starts),
@@ -201,7 +201,7 @@ def _rollout_arrays(model: Any) -> dict[str, np.ndarray]:
 
 
 def _rollout_template(model: Any) -> dict[str, np.ndarray]:
-    """Arrays of the dtypes and shapes ``_rollout_arrays`` gives for ``model``'s env."""
+    """Arrays of the dtypes and shapes `_rollout_arrays` gives for `model`'s env."""
     n, shape = model.env.num_envs, model.env.observation_space.shape
     arrays = {
         "last_obs": np.zeros((n, *shape), np.float32),
@@ -242,12 +242,12 @@ def save_training_state(
     vec_env: Any,
     extra: dict | None = None,
 ) -> str:
-    """Everything ``--resume-from`` needs beyond the agent itself, in ``run_dir/resume/``, at a
+    """Everything `--resume-from` needs beyond the agent itself, in `run_dir/resume/`, at a
     rollout boundary: the model's tensors and optimizers, every generator, the normalization
     statistics, where the next rollout starts (the last observations, the episodes of every
-    platoon of ``vec_env``, a [`PlatoonVecEnv`][baselines.rl.sb3_adapter.PlatoonVecEnv]) and
+    platoon of `vec_env`, a [`PlatoonVecEnv`][baselines.rl.sb3_adapter.PlatoonVecEnv]) and
     the replay buffer. The data files go first, each atomically, then the index
-    ``state.json`` with their SHA-256. Returns the SHA-256 of the index (the card records it:
+    `state.json` with their SHA-256. Returns the SHA-256 of the index (the card records it:
     the card is written last)."""
     out = Path(run_dir) / RESUME_DIR
     out.mkdir(parents=True, exist_ok=True)
@@ -334,8 +334,8 @@ def _count(plain: dict, key: str) -> int:
 
 
 def read_resume_index(run_dir: str | Path, expected_sha256: str | None) -> dict[str, Any]:
-    """The index ``resume/state.json`` of a run, read once and checked against the SHA-256 its
-    card records (``expected_sha256``; ``None`` for a card of the first release, which
+    """The index `resume/state.json` of a run, read once and checked against the SHA-256 its
+    card records (`expected_sha256`; `None` for a card of the first release, which
     recorded none)."""
     path = Path(run_dir) / RESUME_DIR / RESUME_INDEX
     if not path.is_file():
@@ -366,7 +366,7 @@ def read_resume_index(run_dir: str | Path, expected_sha256: str | None) -> dict[
 
 
 def _generator_state(value: Any, what: str) -> dict:
-    """``value`` if it is the state of a numpy PCG64 generator (checked by setting it)."""
+    """`value` if it is the state of a numpy PCG64 generator (checked by setting it)."""
     try:
         np.random.Generator(np.random.PCG64()).bit_generator.state = value
     except (TypeError, ValueError, KeyError) as err:
@@ -388,8 +388,8 @@ def _ep_infos(value: Any) -> list[dict[str, float]]:
 def _env_states(
     blob: bytes | None, meta: Any, vec_env: Any, source: str
 ) -> list[dict[str, Any]] | None:
-    """The env states of a resume state (``None`` if it has none), their array names those of
-    ``vec_env``'s envs (the env checks the rest when it loads them)."""
+    """The env states of a resume state (`None` if it has none), their array names those of
+    `vec_env`'s envs (the env checks the rest when it loads them)."""
     fresh = vec_env.state_dicts()
     if blob is None or fresh is None:
         if (blob is None) != (meta is None) or (blob is not None and fresh is None):
@@ -417,14 +417,14 @@ def load_training_state(
     vec_env: Any,
     expected_sha256: str | None = None,
 ) -> dict[str, Any]:
-    """Put the training state of ``run_dir/resume/`` into a freshly built ``model`` (and its
-    ``VecNormalize`` and [`PlatoonVecEnv`][baselines.rl.sb3_adapter.PlatoonVecEnv]); return
-    the index (step counters, ``extra``).
+    """Put the training state of `run_dir/resume/` into a freshly built `model` (and its
+    `VecNormalize` and [`PlatoonVecEnv`][baselines.rl.sb3_adapter.PlatoonVecEnv]); return
+    the index (step counters, `extra`).
 
     Every file is read once and checked against the index's SHA-256 (the index against
-    ``expected_sha256``, which the card records), and every tensor and array against the
+    `expected_sha256`, which the card records), and every tensor and array against the
     shape of the fresh model's; nothing is put into the model before all of it is checked.
-    With the episodes of the env and the last observations, ``model.learn`` continues where
+    With the episodes of the env and the last observations, `model.learn` continues where
     the saved run stood, without a reset."""
     root = Path(run_dir) / RESUME_DIR
     plain = read_resume_index(run_dir, expected_sha256)
@@ -558,8 +558,8 @@ def load_training_state(
 def _checked_arrays(
     arrays: dict[str, np.ndarray], template: dict[str, np.ndarray], source: str
 ) -> dict[str, np.ndarray]:
-    """``arrays`` if they have exactly the names, dtypes and shapes of ``template`` and are
-    finite; else a ``ValueError`` naming the array."""
+    """`arrays` if they have exactly the names, dtypes and shapes of `template` and are
+    finite; else a `ValueError` naming the array."""
     if sorted(arrays) != sorted(template):
         raise ValueError(f"{source} holds {sorted(arrays)}, expected {sorted(template)}")
     for name, like in template.items():
@@ -575,7 +575,7 @@ def _checked_arrays(
 
 
 def resume_sha256(card: AgentCard) -> str | None:
-    """The SHA-256 of ``resume/state.json`` a run's card records (``None`` if it records none)."""
+    """The SHA-256 of `resume/state.json` a run's card records (`None` if it records none)."""
     value = card.extra.get("resume_state")
     if value is not None and not is_sha256(value):
         raise PartialSaveError(f"the card's extra.resume_state is not a SHA-256: {value!r}")

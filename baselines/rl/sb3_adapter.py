@@ -1,31 +1,32 @@
 """Parameter-shared multi-agent training with stable-baselines3: every follower is a VecEnv slot.
 
-:class:`PlatoonVecEnv` presents ``B`` platoons of ``N`` followers as an SB3
-:class:`~stable_baselines3.common.vec_env.VecEnv` of ``B * N`` slots, so a single-agent algorithm
-(PPO, SAC, TD3) trains one policy shared by all followers (parameter sharing). Slot ``k`` is
-follower ``k % N + 1`` of platoon ``k // N``: the ordering is fixed for the whole run
-(:attr:`PlatoonVecEnv.slot_agents`).
+[`PlatoonVecEnv`][baselines.rl.sb3_adapter.PlatoonVecEnv] presents `B` platoons of `N` followers as
+an SB3 `VecEnv` of `B * N` slots, so a single-agent algorithm
+(PPO, SAC, TD3) trains one policy shared by all followers (parameter sharing). Slot `k` is
+follower `k % N + 1` of platoon `k // N`: the ordering is fixed for the whole run
+(`PlatoonVecEnv.slot_agents`).
 
-Conventions (as SB3's own ``DummyVecEnv``):
+Conventions (as SB3's own `DummyVecEnv`):
 
-* **auto-reset**: a platoon whose episode ends (divergence: ``terminated``; horizon:
-  ``truncated``) is reset at once; its slots return the first observation of the new episode,
-  ``done = True``, and ``infos[k]["terminal_observation"]`` (the last observation of the old one)
-  and ``infos[k]["TimeLimit.truncated"]`` (truncated and not terminated, for bootstrapping).
+* **auto-reset**: a platoon whose episode ends (divergence: `terminated`; horizon:
+  `truncated`) is reset at once; its slots return the first observation of the new episode,
+  `done = True`, and `infos[k]["terminal_observation"]` (the last observation of the old one)
+  and `infos[k]["TimeLimit.truncated"]` (truncated and not terminated, for bootstrapping).
   A platoon ends all its followers' episodes at once.
-* **seeding**: ``seed(s)`` stores ``s + b`` for platoon ``b`` (one seed per platoon, as the
-  Gymnasium vector convention ``seed + i`` for sub-env ``i``); the next :meth:`reset` uses them,
+* **seeding**: `seed(s)` stores `s + b` for platoon `b` (one seed per platoon, as the
+  Gymnasium vector convention `seed + i` for sub-env `i`); the next `reset` uses them,
   later resets continue each platoon's generator. Same seed, same actions: identical rollouts.
-* **infos**: every slot's info carries its follower's ``tracking_error`` (``x_i - x_0``) and
-  ``applied_input`` (and ``base_action`` in residual mode); :attr:`reset_infos` after a reset.
+* **infos**: every slot's info carries its follower's `tracking_error` (`x_i - x_0`) and
+  `applied_input` (and `base_action` in residual mode); `reset_infos` after a reset.
 
-The platoons are one batched env (:class:`platoon_env.vector_env.PlatoonVectorEnv`, or a
-:class:`~baselines.rl.residual.ResidualVectorEnv` around one), stepped as arrays; its auto-reset
-is the one this adapter passes on, and its rewards (the env's MDP: termination penalty, reward
-scale) go to the learner as they are.
+The platoons are one batched env
+([`platoon_env.vector_env.PlatoonVectorEnv`][platoon_env.vector_env.PlatoonVectorEnv], or a
+[`ResidualVectorEnv`][baselines.rl.residual.ResidualVectorEnv] around one), stepped as arrays; its
+auto-reset is the one this adapter passes on, and its rewards (the env's MDP: termination penalty,
+reward scale) go to the learner as they are.
 
-The platoon size must be fixed (``random-size`` changes N per episode: its padded followers
-would be slots with no agent): that is a ``ValueError``.
+The platoon size must be fixed (`random-size` changes N per episode: its padded followers
+would be slots with no agent): that is a `ValueError`.
 """
 
 from __future__ import annotations
@@ -55,7 +56,8 @@ from platoon_env.vector_env import PlatoonVectorEnv
 
 
 class _BatchedBackend:
-    """One batched env of ``B`` platoons: the :class:`PlatoonVectorEnv` API."""
+    """One batched env of `B` platoons: the
+    [`PlatoonVectorEnv`][platoon_env.vector_env.PlatoonVectorEnv] API."""
 
     kind = "batched"
 
@@ -219,7 +221,7 @@ def make_batched_env(
     decision_period: int | None = None,
     **env_changes: Any,
 ) -> Any:
-    """The batched env of ``n_platoons`` platoons (residual-wrapped when ``residual``)."""
+    """The batched env of `n_platoons` platoons (residual-wrapped when `residual`)."""
     kwargs = env_kwargs(options, **env_changes)
     if residual is None:
         return PlatoonVectorEnv(n_platoons, **kwargs)
@@ -239,7 +241,7 @@ class PlatoonVecEnv(VecEnv):
     Parameters
     ----------
     platoons : PlatoonVectorEnv, ResidualVectorEnv, or a list of them
-        ``B`` platoons as one batched env (``autoreset_mode = SAME_STEP``), or several (a
+        `B` platoons as one batched env (`autoreset_mode = SAME_STEP`), or several (a
         mixture of scenarios, e.g. a training distribution): their platoons one after the
         other.
     """
@@ -279,11 +281,11 @@ class PlatoonVecEnv(VecEnv):
 
     # -- VecEnv API ------------------------------------------------------------------------------
     def seed(self, seed: int | None = None) -> list[int | None]:
-        """Seed the platoons of training run ``seed`` at the next :meth:`reset`: platoon ``b``
-        gets ``platoon_env.suite.training_seeds(seed, B)[b]`` (disjoint blocks per run, below
+        """Seed the platoons of training run `seed` at the next `reset`: platoon `b`
+        gets `platoon_env.suite.training_seeds(seed, B)[b]` (disjoint blocks per run, below
         every evaluation seed).
 
-        Returns the seed of every slot (its platoon's). ``None`` draws a run seed, as SB3 does,
+        Returns the seed of every slot (its platoon's). `None` draws a run seed, as SB3 does,
         from the training runs' range.
         """
         if seed is None:
@@ -346,20 +348,22 @@ class PlatoonVecEnv(VecEnv):
         return self.backend.rng_states()
 
     def set_rng_states(self, states: list) -> None:
-        """Continue the platoons' generators from :meth:`rng_states` at the next reset (no
-        reseeding: the seeds given by :meth:`seed` are dropped)."""
+        """Continue the platoons' generators from
+        [`rng_states`][baselines.rl.sb3_adapter.PlatoonVecEnv.rng_states] at the next reset (no
+        reseeding: the seeds given by [`seed`][baselines.rl.sb3_adapter.PlatoonVecEnv.seed] are
+        dropped)."""
         self.backend.set_rng_states(states)
         self._seeds = [None] * self.num_envs
 
     def state_dicts(self) -> list[dict[str, Any]] | None:
         """The episodes of every batched env (one per part of a mixture) as
         [`PlatoonVectorEnv.state_dict`][platoon_env.vector_env.PlatoonVectorEnv.state_dict]
-        gives them, or ``None`` when an env cannot save them (a residual env: its base
+        gives them, or `None` when an env cannot save them (a residual env: its base
         controller's adaptive state is not part of it)."""
         return self.backend.state_dicts()
 
     def load_state_dicts(self, states: list[dict[str, Any]]) -> None:
-        """Continue the episodes of ``state_dicts()`` (an env made with the same settings);
+        """Continue the episodes of `state_dicts()` (an env made with the same settings);
         no reset is pending any more."""
         self.backend.load_state_dicts(states)
         self._seeds = [None] * self.num_envs
@@ -409,24 +413,25 @@ def make_vec_env(
     mixture: Sequence[dict[str, Any]] | None = None,
     **env_changes: Any,
 ) -> PlatoonVecEnv:
-    """A :class:`PlatoonVecEnv` of ``n_platoons`` platoons with the given env options.
+    """A [`PlatoonVecEnv`][baselines.rl.sb3_adapter.PlatoonVecEnv] of `n_platoons` platoons with the
+    given env options.
 
     Parameters
     ----------
     options : EnvOptions
-        Scenario, decision period (``action_repeat``), reward weights...
+        Scenario, decision period (`action_repeat`), reward weights...
     n_platoons : int
-        Platoons ``B``; the VecEnv has ``B * N`` slots.
+        Platoons `B`; the VecEnv has `B * N` slots.
     residual : ResidualOptions or None
-        Residual RL on the base controller: the env then runs at ``action_repeat = 1`` and the
-        wrapper holds the agent's action for ``options.action_repeat`` control periods.
+        Residual RL on the base controller: the env then runs at `action_repeat = 1` and the
+        wrapper holds the agent's action for `options.action_repeat` control periods.
     mixture : list of dict or None
-        Env overrides of each part of a mixture (e.g. a training distribution: ``[{},
-        {"inputs_communicated": False}, {"comm_loss_prob": 0.3}]``): the platoons are split
+        Env overrides of each part of a mixture (e.g. a training distribution: `[{},
+        {"inputs_communicated": False}, {"comm_loss_prob": 0.3}]`): the platoons are split
         between the parts in equal shares (the first ones take the remainder).
     env_changes
-        Overrides of ``options`` fields (e.g. ``horizon=5.0``) or other env keywords
-        (:func:`~baselines.rl.env_options.env_kwargs`).
+        Overrides of `options` fields (e.g. `horizon=5.0`) or other env keywords
+        ([`env_kwargs`][baselines.rl.env_options.env_kwargs]).
     """
     if isinstance(n_platoons, bool) or not isinstance(n_platoons, int) or n_platoons < 1:
         raise ValueError(f"n_platoons must be an integer >= 1, got {n_platoons!r}")

@@ -1,21 +1,22 @@
-"""A :class:`~baselines.policy.PlatoonPolicy` backed by a trained stable-baselines3 policy.
+"""A [`PlatoonPolicy`][baselines.policy.PlatoonPolicy] backed by a trained stable-baselines3 policy.
 
-A learned agent is a directory in the safe format of :mod:`baselines.rl.cards` (``agent.json``
-and ``weights.safetensors``): :meth:`SB3Policy.load` rebuilds the policy from the card and loads
-the tensors (:mod:`baselines.rl.checkpoint`), without running any code from the files.
+A learned agent is a directory in the safe format of [`baselines.rl.cards`][baselines.rl.cards]
+(`agent.json` and `weights.safetensors`): [`SB3Policy.load`][baselines.rl.sb3_policy.SB3Policy.load]
+rebuilds the policy from the card and loads the tensors
+([`baselines.rl.checkpoint`][baselines.rl.checkpoint]), without running any code from the files.
 
-A directory written by SB3 itself (``model.zip``, ``vecnormalize.pkl``) is another matter: SB3's
-loader ``cloudpickle``-loads parts of ``model.zip`` and ``vecnormalize.pkl`` is a ``pickle``,
+A directory written by SB3 itself (`model.zip`, `vecnormalize.pkl`) is another matter: SB3's
+loader `cloudpickle`-loads parts of `model.zip` and `vecnormalize.pkl` is a `pickle`,
 so opening such a file runs whatever code it was made to run. It loads only with
-``trust_checkpoint=True`` (``--trust-checkpoint`` in the scripts), after a warning that says so;
-``python scripts/convert_agent.py`` turns a trusted one into the safe format once.
+`trust_checkpoint=True` (`--trust-checkpoint` in the scripts), after a warning that says so;
+`python scripts/convert_agent.py` turns a trusted one into the safe format once.
 
-:class:`SB3Policy` runs the agent at the env's control period (``action_repeat = 1``, like every
-other policy of the project): it decides every ``decision_period`` control periods, starting at
-reset, and holds its action in between, which reproduces the training env's action repeat
-step for step. A residual agent adds its held action to its base controller's input (the MRAC
-baseline, acting every period). A recurrent agent (RecurrentPPO) keeps its LSTM state per
-follower, cleared at every reset.
+[`SB3Policy`][baselines.rl.sb3_policy.SB3Policy] runs the agent at the env's control period
+(`action_repeat = 1`, like every other policy of the project): it decides every `decision_period`
+control periods, starting at reset, and holds its action in between, which reproduces the training
+env's action repeat step for step. A residual agent adds its held action to its base controller's
+input (the MRAC baseline, acting every period). A recurrent agent (RecurrentPPO) keeps its LSTM
+state per follower, cleared at every reset.
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ class SB3Policy(PlatoonPolicy):
     card : AgentCard
         Decision period, residual settings and the env options of training.
     obs_mean, obs_var : ndarray or None
-        Observation statistics of training (``None``: no normalization).
+        Observation statistics of training (`None`: no normalization).
     deterministic : bool
         Use the mean action (default) rather than a sample.
     """
@@ -102,8 +103,8 @@ class SB3Policy(PlatoonPolicy):
     def load(
         cls, path: str | Path, deterministic: bool = True, trust_checkpoint: bool = False
     ) -> SB3Policy:
-        """Load an agent directory: the safe format, or (only with ``trust_checkpoint``) a
-        directory or ``model.zip`` written by SB3."""
+        """Load an agent directory: the safe format, or (only with `trust_checkpoint`) a
+        directory or `model.zip` written by SB3."""
         path = Path(path)
         directory = path.parent if path.suffix == ".zip" else path
         if path.suffix != ".zip" and is_safe_agent(directory):
@@ -158,7 +159,7 @@ class SB3Policy(PlatoonPolicy):
 
     def decide(self, obs: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         """The policy's actions (M, 1) for follower observations (M, obs_dim), no holding
-        (``rows``: which of the policy's B N followers they are, for a recurrent state)."""
+        (`rows`: which of the policy's B N followers they are, for a recurrent state)."""
         x = self.normalize(obs)
         if not self.recurrent:
             actions, _ = self.policy.predict(x, deterministic=self.deterministic)
@@ -200,8 +201,8 @@ class SB3Policy(PlatoonPolicy):
 def load_native(
     directory: Path, model_path: Path, trust_checkpoint: bool
 ) -> tuple[Any, AgentCard, np.ndarray | None, np.ndarray | None]:
-    """An SB3-native agent (``model.zip``, ``vecnormalize.pkl`` and a card of the first
-    release's ``agent.json``): only with ``trust_checkpoint``, since loading runs its pickles."""
+    """An SB3-native agent (`model.zip`, `vecnormalize.pkl` and a card of the first
+    release's `agent.json`): only with `trust_checkpoint`, since loading runs its pickles."""
     require_trust(
         f"{model_path} (an SB3-native checkpoint)",
         "loading it unpickles code from the file (SB3's loader cloudpickles parts of model.zip; "
@@ -250,7 +251,7 @@ def load_native(
 def load_agent(
     name_or_path: str | Path, deterministic: bool = True, trust_checkpoint: bool = False
 ) -> SB3Policy:
-    """A shipped agent by name (checked against ``agents/manifest.json``), ``sb3:<path>``, or
+    """A shipped agent by name (checked against `agents/manifest.json`), `sb3:<path>`, or
     a path."""
     text = str(name_or_path)
     if text.startswith("sb3:"):

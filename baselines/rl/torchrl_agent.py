@@ -1,16 +1,16 @@
-"""TorchRL agents (``scripts/train_torchrl.py``'s IPPO) in the safe format, and as a policy.
+"""TorchRL agents (`scripts/train_torchrl.py`'s IPPO) in the safe format, and as a policy.
 
-The actor is TorchRL's: an ``MLP`` on each follower's observation giving the mean of a Normal
+The actor is TorchRL's: an `MLP` on each follower's observation giving the mean of a Normal
 with a state-independent scale (CleanRL's continuous PPO, TorchRL's multi-agent PPO tutorial),
 shared by every follower.
 [`save_torchrl_agent`][baselines.rl.torchrl_agent.save_torchrl_agent] writes it as every
 learned agent of the project is written ([`baselines.rl.cards`][baselines.rl.cards]):
-``weights.safetensors`` (the actor's tensors and the observation statistics, ``obs_norm.loc``
-and ``obs_norm.scale``) and then the card, atomically.
+`weights.safetensors` (the actor's tensors and the observation statistics, `obs_norm.loc`
+and `obs_norm.scale`) and then the card, atomically.
 [`load_torchrl_agent`][baselines.rl.torchrl_agent.load_torchrl_agent] rebuilds the actor from
 the card (its hidden layers and activation from the allowlist), checks the weights' header
-against it before any tensor is made, and loads the finite tensors: no ``torch.load``, no
-pickle. ``make_policy("torchrl:<dir>")`` loads one.
+against it before any tensor is made, and loads the finite tensors: no `torch.load`, no
+pickle. `make_policy("torchrl:<dir>")` loads one.
 """
 
 from __future__ import annotations
@@ -133,8 +133,8 @@ def save_torchrl_agent(
     loc: torch.Tensor | None = None,
     scale: torch.Tensor | None = None,
 ) -> AgentCard:
-    """Write the actor and the observation statistics (``weights.safetensors``) and then the
-    card into ``directory``, each atomically; return the card with the weights' SHA-256."""
+    """Write the actor and the observation statistics (`weights.safetensors`) and then the
+    card into `directory`, each atomically; return the card with the weights' SHA-256."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     tensors = {f"actor.{k}": v.detach().cpu().contiguous() for k, v in actor.state_dict().items()}

@@ -1,12 +1,12 @@
 """Training of parameter-shared agents with stable-baselines3 (PPO, SAC, TD3 and sb3-contrib's
-RecurrentPPO): what ``scripts/train.py`` runs.
+RecurrentPPO): what `scripts/train.py` runs.
 
-CleanRL style: every setting is a field of [`Args`][baselines.rl.training.Args] (``tyro`` turns
-them into flags), one seeding block, a run name, TensorBoard logs under ``runs/<run_name>/``, a
-progress bar. Every follower of ``n_platoons`` platoons is one slot of the VecEnv
+CleanRL style: every setting is a field of [`Args`][baselines.rl.training.Args] (`tyro` turns
+them into flags), one seeding block, a run name, TensorBoard logs under `runs/<run_name>/`, a
+progress bar. Every follower of `n_platoons` platoons is one slot of the VecEnv
 ([`baselines.rl.sb3_adapter`][baselines.rl.sb3_adapter]): one policy, shared by all followers,
 trained on all their transitions, on the env's own reward. Observations (and by default
-rewards) are normalized by SB3's ``VecNormalize``. ``--suite PlatoonSuite-v0`` trains on a
+rewards) are normalized by SB3's `VecNormalize`. `--suite PlatoonSuite-v0` trains on a
 suite's training distribution with training seeds that never meet its evaluation seeds.
 Periodically the agent and the MRAC baseline run on fixed evaluation seeds and both scores are
 logged.
@@ -15,14 +15,14 @@ Every setting is type- and range-checked before anything is built or written
 ([`check_args`][baselines.rl.training.check_args]), the same way for flags and for the
 settings a resumed run reads back from its card
 ([`args_from_json`][baselines.rl.training.args_from_json]), where no setting may name a path:
-a resumed run writes into the directory given to ``--resume-from`` (and ``--save-to``, if given
+a resumed run writes into the directory given to `--resume-from` (and `--save-to`, if given
 on the command line) only.
 
 Ctrl-C or SIGTERM stops the run at the next rollout boundary (after the update on the rollout
 in progress; a second Ctrl-C stops at once, unsaved) and saves all of it
 ([`save_training_state`][baselines.rl.resume.save_training_state]): the model, the
 optimizers, every generator, the normalization statistics, the last observations and the
-episodes of every platoon (``PlatoonVectorEnv.state_dict``). ``--resume-from`` continues from
+episodes of every platoon (`PlatoonVectorEnv.state_dict`). `--resume-from` continues from
 there without a reset, so that a cut and resumed run ends with the tensors of an uncut one,
 bit for bit (tested for PPO, RecurrentPPO, SAC and TD3; a residual agent's base controller
 keeps adaptive state that is not saved, so a resumed residual run restarts its episodes).
@@ -205,7 +205,7 @@ def _flag(name: str) -> str:
 
 
 def _check_type(name: str, value: Any, kind: Any) -> None:
-    """``TypeError`` unless ``value`` has the annotated type ``kind`` (no coercion)."""
+    """`TypeError` unless `value` has the annotated type `kind` (no coercion)."""
     origin, params = typing.get_origin(kind), typing.get_args(kind)
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in params:
@@ -242,7 +242,7 @@ def _run_name(name: str) -> None:
 
 
 def check_args(args: Args) -> None:
-    """``ValueError``/``TypeError`` naming the flag of every setting of the wrong type or out
+    """`ValueError`/`TypeError` naming the flag of every setting of the wrong type or out
     of range, and of bad combinations (before anything is built or written)."""
     for item in dataclasses.fields(Args):
         _check_type(item.name, getattr(args, item.name), _HINTS[item.name])
@@ -303,7 +303,7 @@ def default_run_name(args: Args) -> str:
 
 
 def training_options(args: Args) -> tuple[EnvOptions, list[dict[str, Any]] | None]:
-    """The env options of training and, with ``--suite``, the mixture of its training tasks."""
+    """The env options of training and, with `--suite`, the mixture of its training tasks."""
     if args.suite is None:
         return args.env, None
     suite = get_suite(args.suite)
@@ -319,7 +319,7 @@ def training_options(args: Args) -> tuple[EnvOptions, list[dict[str, Any]] | Non
 def run_episodes(
     policy: Any, options: EnvOptions, seeds: list[int], **changes: Any
 ) -> list[Trajectory]:
-    """Episodes of ``policy`` at the control period (``action_repeat = 1``), one per seed."""
+    """Episodes of `policy` at the control period (`action_repeat = 1`), one per seed."""
     env = PlatoonParallelEnv(**env_kwargs(options, **{**changes, "action_repeat": 1}))
     return [record_episode(env, policy, seed=int(seed)) for seed in seeds]
 
@@ -337,7 +337,7 @@ def score(episodes: list[Trajectory]) -> dict[str, float]:
 
 @dataclass(frozen=True)
 class LinearSchedule:
-    """``initial * progress_remaining`` (SB3 calls it with progress going from 1 to 0)."""
+    """`initial * progress_remaining` (SB3 calls it with progress going from 1 to 0)."""
 
     initial: float
 
@@ -408,7 +408,7 @@ class Run:
     """One training run: its env, model, card and files, and how they are saved."""
 
     def __init__(self, args: Args, run_dir: Path, command: str, previous: AgentCard | None):
-        """``previous``: the card of the run to continue (``None`` for a new run)."""
+        """`previous`: the card of the run to continue (`None` for a new run)."""
         self.args, self.run_dir, self.command = args, run_dir, command
         self.options, mixture = training_options(args)
         residual = (
@@ -482,7 +482,7 @@ class Run:
         return SB3Policy(self.model.policy, self.card, mean, var)
 
     def save(self, directory: Path, wall: float, interrupted: bool, extra: dict) -> AgentCard:
-        """The agent into ``directory``: the weights, then the card, then ``agent.md``."""
+        """The agent into `directory`: the weights, then the card, then `agent.md`."""
         rms = self.env.obs_rms
         card = dataclasses.replace(
             self.card,
@@ -510,7 +510,7 @@ def args_from_json(data: Any, run_dir: Path, save_to: str | None = None) -> Args
     """The settings a run's card records, checked like command-line flags
     ([`check_args`][baselines.rl.training.check_args]); the settings that name a path
     ([`PATH_SETTINGS`][baselines.rl.training.PATH_SETTINGS]) are not read from the card: the
-    run writes into ``run_dir`` (and ``save_to``, given on the command line) only."""
+    run writes into `run_dir` (and `save_to`, given on the command line) only."""
     if not isinstance(data, dict):
         raise ValueError(f"{run_dir / CARD_FILE}: hyperparameters.args must be a JSON object")
     data = {k: v for k, v in data.items() if k not in PATH_SETTINGS}
@@ -572,7 +572,7 @@ class StopOnSignal(BaseCallback):
 
 
 class StatusCallback(BaseCallback):
-    """``status.json`` (agent-steps, wall time, throughput) and TensorBoard ``perf/*`` after
+    """`status.json` (agent-steps, wall time, throughput) and TensorBoard `perf/*` after
     every rollout (every 1000 steps off-policy)."""
 
     def __init__(self, run: Run):
@@ -599,8 +599,8 @@ class StatusCallback(BaseCallback):
 
 
 class CheckpointCallback(BaseCallback):
-    """Every ``checkpoint_freq`` agent-steps, the agent into ``checkpoints/step_<n>/`` (safe
-    format, loadable with ``sb3:``)."""
+    """Every `checkpoint_freq` agent-steps, the agent into `checkpoints/step_<n>/` (safe
+    format, loadable with `sb3:`)."""
 
     def __init__(self, run: Run):
         super().__init__()
@@ -619,9 +619,9 @@ class CheckpointCallback(BaseCallback):
 
 
 class EvalAgainstBaselineCallback(BaseCallback):
-    """Every ``eval_freq`` agent-steps, run the agent and the baseline on the eval seeds.
+    """Every `eval_freq` agent-steps, run the agent and the baseline on the eval seeds.
 
-    Logs ``eval/agent_*`` and ``eval/baseline_*`` (return, tracking-error IAE, divergence
+    Logs `eval/agent_*` and `eval/baseline_*` (return, tracking-error IAE, divergence
     fraction). The baseline is deterministic, so its score is computed once.
     """
 
@@ -659,7 +659,7 @@ class EvalAgainstBaselineCallback(BaseCallback):
 
 
 def write_agent_md(path: Path, name: str, card: AgentCard) -> None:
-    """``agent.md``: a human-readable summary of the card."""
+    """`agent.md`: a human-readable summary of the card."""
     env = card.env_options
     extra = card.extra
     status = (
@@ -703,9 +703,9 @@ def write_agent_md(path: Path, name: str, card: AgentCard) -> None:
 
 
 def main(args: Args, callbacks: Sequence[BaseCallback] = ()) -> Path:
-    """Train (or, with ``--resume-from``, continue) a run; return its directory.
+    """Train (or, with `--resume-from`, continue) a run; return its directory.
 
-    ``callbacks``: more SB3 callbacks, called after the run's own."""
+    `callbacks`: more SB3 callbacks, called after the run's own."""
     command = "python scripts/train.py " + shlex.join(sys.argv[1:])
     resumed = args.resume_from is not None
     if resumed:
