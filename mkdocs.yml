@@ -52,6 +52,9 @@ nav:
       - Baselines: api/baselines.md
       - RL adapters: api/rl.md
 
+extra_css:
+  - stylesheets/extra.css
+
 plugins:
   - search
   - mkdocstrings:
@@ -68,7 +71,10 @@ plugins:
             heading_level: 2
             members_order: source
             merge_init_into_class: true
+            # signatures on their own lines, formatted (ruff) to 60 columns; the CSS wraps any
+            # longer line at the column's edge
             separate_signature: true
+            line_length: 60
             show_signature_annotations: true
             signature_crossrefs: false
             show_if_no_docstring: false
