@@ -1,26 +1,26 @@
 """Measurements behind the MRAC baseline's documented choices (README, baseline section).
 
-Each check prints its numbers and all go to ``<output-dir>/baseline_checks.json``:
+Each check prints its numbers and all go to `<output-dir>/baseline_checks.json`:
 
-* ``random``: fraction of ``--seeds`` seeds of the ``random`` scenario on which the in-env
-  baseline synchronizes (max ``|x_i - x_0|`` over the last 5 s below ``--sync-tol``) and the
+* `random`: fraction of `--seeds` seeds of the `random` scenario on which the in-env
+  baseline synchronizes (max `|x_i - x_0|` over the last 5 s below `--sync-tol`) and the
   fraction that diverged; communicated inputs, estimated inputs, and communicated with 30 %
-  losses. The seeds' platoons are the env's (``env.reset(seed=s)``), run as one batch.
-* ``paper``: the in-env baseline on ``paper``, ``paper-estimation``, ``paper-comm-loss`` and
-  ``paper-dag`` (final error, peak commanded input, share of saturated periods).
-* ``gains``: the same over a grid of adaptation gains (``--gammas``) and control periods
-  (``--periods``): where the normalised laws stop synchronizing.
-* ``consistency``: the sampled-data policy at control periods ``--consistency-periods`` (same
-  gains, no input bound) against the continuous-time reference (:mod:`baselines.continuous`):
-  max state and input difference over ``--consistency-horizon`` seconds.
-* ``ranking``: tracking-error IAE (sum over followers) of ``oracle``, ``mrac``, ``nominal``,
-  ``zero`` on ``paper``; a diverged run ranks after every run that did not, by how long it
+  losses. The seeds' platoons are the env's (`env.reset(seed=s)`), run as one batch.
+* `paper`: the in-env baseline on `paper`, `paper-estimation`, `paper-comm-loss` and
+  `paper-dag` (final error, peak commanded input, share of saturated periods).
+* `gains`: the same over a grid of adaptation gains (`--gammas`) and control periods
+  (`--periods`): where the normalised laws stop synchronizing.
+* `consistency`: the sampled-data policy at control periods `--consistency-periods` (same
+  gains, no input bound) against the continuous-time reference (`baselines.continuous`):
+  max state and input difference over `--consistency-horizon` seconds.
+* `ranking`: tracking-error IAE (sum over followers) of `oracle`, `mrac`, `nominal`,
+  `zero` on `paper`; a diverged run ranks after every run that did not, by how long it
   lasted.
-* ``ideal``: ideal-gain check of the leader-connected vehicle (continuous time, no
-  uncertainty, NN off, multi-sine ``r``): the distance of ``(k_m1, k_r1)`` to
-  ``(k*_m1, k*_r1)`` over time, for the paper's Q and for Q = I.
-* ``timing``: per step, in the same closed loop, ``policy.act`` (B = 1, 6 followers) and
-  ``env.step`` of the ParallelEnv.
+* `ideal`: ideal-gain check of the leader-connected vehicle (continuous time, no
+  uncertainty, NN off, multi-sine `r`): the distance of `(k_m1, k_r1)` to
+  `(k*_m1, k*_r1)` over time, for the paper's Q and for Q = I.
+* `timing`: per step, in the same closed loop, `policy.act` (B = 1, 6 followers) and
+  `env.step` of the ParallelEnv.
 
     python scripts/baseline_checks.py                         # everything (a few minutes)
     python scripts/baseline_checks.py --checks random --seeds 20
@@ -312,7 +312,7 @@ def check_timing(args: Args) -> dict[str, Any]:
 
 
 def check_args(args: Args) -> None:
-    """``ValueError``/``TypeError`` naming the flag of a setting out of range."""
+    """`ValueError`/`TypeError` naming the flag of a setting out of range."""
     unknown = sorted(set(args.checks) - set(CHECKS))
     if unknown:
         raise ValueError(f"unknown checks {unknown}; choose from {list(CHECKS)}")

@@ -1,47 +1,49 @@
 """Throughput of the platoon envs against peer simulators, measured in one process and run.
 
-Usage::
+Usage:
 
-    python scripts/bench.py                      # everything (several minutes)
-    python scripts/bench.py --quick              # a few seconds (CI smoke test)
-    python scripts/bench.py --parts batched vmas --batch-sizes 4096
-    python scripts/bench.py --json runs/bench.json
+```bash
+python scripts/bench.py                      # everything (several minutes)
+python scripts/bench.py --quick              # a few seconds (CI smoke test)
+python scripts/bench.py --parts batched vmas --batch-sizes 4096
+python scripts/bench.py --json runs/bench.json
+```
 
-What it measures, single-threaded (``OMP_NUM_THREADS`` / BLAS threads / torch threads = 1; numpy's
+What it measures, single-threaded (`OMP_NUM_THREADS` / BLAS threads / torch threads = 1; numpy's
 element-wise ufuncs are single-threaded anyway):
 
-* ``parallel``: the PettingZoo ParallelEnv (paper scenario, 6 followers): 64 pre-drawn random
+* `parallel`: the PettingZoo ParallelEnv (paper scenario, 6 followers): 64 pre-drawn random
   action dicts, reset when the episode ends; steps/s over a fixed number of steps.
-* ``batched``: :class:`platoon_env.vector_env.PlatoonVectorEnv` at each batch size, scenario and
+* `batched`: `platoon_env.vector_env.PlatoonVectorEnv` at each batch size, scenario and
   dtype: 16 pre-drawn random action arrays (B, N, 1), auto-resets included (open-loop, random
   actions make platoons diverge and reset every few hundred steps), timed after a warm-up into
-  that steady state. Also ``batched, PD loop``: the same env under a stabilizing local PD
-  (bounded states, no resets), only ``env.step`` timed.
-* ``mrac``: the batched closed loop with the MRAC baseline (``make_policy("mrac")``:
-  ``policy.act`` + ``env.step`` + per-platoon policy resets), when ``baselines`` is importable;
-  then the same loop with each robust and lag-aware variant (``MRAC_FAMILY``), and its rate
+  that steady state. Also `batched, PD loop`: the same env under a stabilizing local PD
+  (bounded states, no resets), only `env.step` timed.
+* `mrac`: the batched closed loop with the MRAC baseline (`make_policy("mrac")`:
+  `policy.act` + `env.step` + per-platoon policy resets), when `baselines` is importable;
+  then the same loop with each robust and lag-aware variant (`MRAC_FAMILY`), and its rate
   as a share of the MRAC's (target: >= 50 %).
-* ``realism``: the cost of the realism effects (docs/model.md, realism models): the batched env
-  (``--realism-batch-sizes``) and the ParallelEnv, both on ``--realism-scenario`` under the
-  stabilizing PD (only ``env.step`` timed), without effects and with all three at the values of
-  the ``realistic`` scenario (``comm_delay`` (2, 5) periods, ``measurement_noise`` 0.02,
-  ``actuator_lag`` (0.05, 0.2) s; its 10 % losses are left out), and with each effect alone.
-  Variants are timed in turns, ``--repeats`` rounds, in the same run; printed: steps/s with
+* `realism`: the cost of the realism effects (docs/model.md, realism models): the batched env
+  (`--realism-batch-sizes`) and the ParallelEnv, both on `--realism-scenario` under the
+  stabilizing PD (only `env.step` timed), without effects and with all three at the values of
+  the `realistic` scenario (`comm_delay` (2, 5) periods, `measurement_noise` 0.02,
+  `actuator_lag` (0.05, 0.2) s; its 10 % losses are left out), and with each effect alone.
+  Variants are timed in turns, `--repeats` rounds, in the same run; printed: steps/s with
   effects over steps/s without (targets: >= 70 % batched, >= 80 % ParallelEnv).
-* ``mpe2``: ``simple_spread_v4`` (and ``simple_spread_v3`` where the installed ``mpe2`` still
+* `mpe2`: `simple_spread_v4` (and `simple_spread_v3` where the installed `mpe2` still
   has it) parallel env, N = 6, continuous actions, 64 pre-drawn random action dicts, reset when
-  done (the same loop as ``parallel``).
-* ``vmas``: VMAS ``navigation``, 6 agents, device cpu, ``num_envs`` from ``--vmas-envs``,
+  done (the same loop as `parallel`).
+* `vmas`: VMAS `navigation`, 6 agents, device cpu, `num_envs` from `--vmas-envs`,
   8 pre-drawn random action lists.
-* ``memory``: peak traced memory (``tracemalloc``: numpy buffers and Python objects) of making,
+* `memory`: peak traced memory (`tracemalloc`: numpy buffers and Python objects) of making,
   resetting and stepping the batched env, per platoon.
-* ``horizon``: cost per ``env.step`` over the first and the last 10 % of one long episode
-  (closed loop with a local PD so that no platoon diverges; only ``env.step`` is timed).
-* ``size``: cost per ``env.step`` and per agent-step for N followers on a chain graph (same PD,
+* `horizon`: cost per `env.step` over the first and the last 10 % of one long episode
+  (closed loop with a local PD so that no platoon diverges; only `env.step` is timed).
+* `size`: cost per `env.step` and per agent-step for N followers on a chain graph (same PD,
   timed over the steps before any platoon could diverge).
 
-Each rate is the median (and best) of ``--repeats`` timed runs of ``--duration`` seconds.
-Peers are optional (``pip install -e .[bench]``); a missing one is a row of the table that says
+Each rate is the median (and best) of `--repeats` timed runs of `--duration` seconds.
+Peers are optional (`pip install -e .[bench]`); a missing one is a row of the table that says
 "not installed" (and a line of the log).
 The numbers depend on the machine and its load: the header prints both.
 """
@@ -86,16 +88,16 @@ PARTS = (
     "size",
 )
 AGENTS = ("ppo-1", "residual-ppo-1", "recurrent-ppo-1", "sac-1")
-"""One shipped agent of each kind, timed by the ``agents`` part."""
+"""One shipped agent of each kind, timed by the `agents` part."""
 REALISM = ("comm_delay", "measurement_noise", "actuator_lag")
-"""The realism effects (docs/model.md), timed at the values of the ``realistic`` scenario."""
+"""The realism effects (docs/model.md), timed at the values of the `realistic` scenario."""
 MPE2_VERSIONS = ("simple_spread_v4", "simple_spread_v3")
-"""mpe2's simple_spread, newest first (the ``x mpe2`` column: the first one measured)."""
+"""mpe2's simple_spread, newest first (the `x mpe2` column: the first one measured)."""
 
 
 @dataclass
 class Args:
-    """Benchmark options (``--quick`` shrinks every size and duration)."""
+    """Benchmark options (`--quick` shrinks every size and duration)."""
 
     parts: tuple[str, ...] = PARTS
     """Which measurements to run (any of: parallel batched mrac realism mpe2 vmas memory horizon
@@ -112,20 +114,20 @@ class Args:
     """Timed runs of the ParallelEnv and mpe2 loops."""
     batch_sizes: tuple[int, ...] = (1, 64, 1024, 4096, 16384)
     warmup_steps: int = 1000
-    """Batched env: steps run before timing (capped by ``warmup_seconds``), so that the timed
+    """Batched env: steps run before timing (capped by `warmup_seconds`), so that the timed
     runs see the steady state of random actions, auto-resets included (platoons diverge after
     a few hundred steps)."""
     warmup_seconds: float = 8.0
     closed_loop_batch_sizes: tuple[int, ...] = (1024, 4096)
     """Batched env also timed under a stabilizing PD (states stay bounded, no resets; only
-    ``env.step`` is timed): float64 ``sin`` costs about twice as much on the large states that
+    `env.step` is timed): float64 `sin` costs about twice as much on the large states that
     random actions produce before divergence."""
     closed_loop_steps: int = 300
     scenarios: tuple[str, ...] = ("paper", "random")
     dtypes: tuple[str, ...] = ("float64", "float32")
     mrac_batch_sizes: tuple[int, ...] = (1024, 4096)
     realism_scenario: str = "random"
-    """Base scenario of the realism comparison (the ``realistic`` scenario is ``random`` with the
+    """Base scenario of the realism comparison (the `realistic` scenario is `random` with the
     effects)."""
     realism_batch_sizes: tuple[int, ...] = (1024,)
     realism_steps: int = 300
@@ -143,13 +145,13 @@ class Args:
     """The second size series keeps B N at this (B = size_agents / N)."""
     seed: int = 0
     clock: str = "wall"
-    """``wall`` (time.perf_counter) or ``cpu`` (time.process_time: this process's CPU time, for a
+    """`wall` (time.perf_counter) or `cpu` (time.process_time: this process's CPU time, for a
     machine shared with other jobs)."""
     json: str | None = None
     """Also write every result to this JSON file."""
 
     def check(self) -> None:
-        """``ValueError``/``TypeError`` naming the flag of a size or duration out of range."""
+        """`ValueError`/`TypeError` naming the flag of a size or duration out of range."""
         real("--duration", self.duration, 0.0, 3600.0, low_open=True)
         real("--warmup-seconds", self.warmup_seconds, 0.0, 3600.0)
         for name in ("repeats", "parallel_repeats"):
@@ -245,7 +247,7 @@ class Report:
 
 # -- timing ------------------------------------------------------------------------------------
 def timed_rate(step: Callable[[], None], duration: float, repeats: int) -> tuple[float, float]:
-    """Median and best calls/s of ``step`` over ``repeats`` runs of ``duration`` seconds."""
+    """Median and best calls/s of `step` over `repeats` runs of `duration` seconds."""
     step()  # warm-up (first-call costs, caches)
     rates = []
     for _ in range(repeats):
@@ -262,7 +264,7 @@ def timed_rate(step: Callable[[], None], duration: float, repeats: int) -> tuple
 
 
 def counted_rate(loop: Callable[[int], None], steps: int, repeats: int) -> tuple[float, float]:
-    """Median and best steps/s of ``loop(steps)`` over ``repeats`` runs."""
+    """Median and best steps/s of `loop(steps)` over `repeats` runs."""
     loop(min(steps, 100))
     rates = []
     for _ in range(repeats):
@@ -446,7 +448,7 @@ def bench_agents(args: Args, report: Report) -> None:
 
 def realism_variants() -> dict[str, dict[str, Any]]:
     """Scenario overrides of the realism comparison: none, all three effects at the values of
-    the ``realistic`` scenario, and each alone."""
+    the `realistic` scenario, and each alone."""
     realistic = make_scenario("realistic")
     effects = {name: realistic.effect_keywords()[name] for name in REALISM}
     variants: dict[str, dict[str, Any]] = {"none": {}, "all three": effects}
@@ -455,7 +457,7 @@ def realism_variants() -> dict[str, dict[str, Any]]:
 
 
 def _timed_parallel_loop(env: Any, steps: int) -> tuple[np.ndarray, int]:
-    """Per-step time of the ParallelEnv's ``step`` under the PD (actions made outside the
+    """Per-step time of the ParallelEnv's `step` under the PD (actions made outside the
     timer; an ended episode is reset outside it too), and how many episodes ended."""
     obs, _ = env.reset(seed=0)
     times = np.empty(steps)
@@ -640,7 +642,7 @@ def bench_memory(args: Args, report: Report) -> None:
 
 
 def _timed_closed_loop(env: PlatoonVectorEnv, steps: int) -> tuple[np.ndarray, int]:
-    """Per-step wall time of ``env.step`` under the PD; also how many platoons terminated."""
+    """Per-step wall time of `env.step` under the PD; also how many platoons terminated."""
     obs = env.reset(seed=0)[0]
     times = np.empty(steps)
     terminated = 0

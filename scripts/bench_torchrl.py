@@ -1,26 +1,28 @@
-"""Overhead of TorchRL's ``PettingZooWrapper`` over the bare ParallelEnv, in microseconds per step.
+"""Overhead of TorchRL's `PettingZooWrapper` over the bare ParallelEnv, in microseconds per step.
 
-Usage::
+Usage:
 
-    python scripts/bench_torchrl.py                     # paper, action_repeat 1, ~1 min
-    python scripts/bench_torchrl.py --action-repeat 10 --steps 2000
-    python scripts/bench_torchrl.py --json runs/bench_torchrl.json
+```bash
+python scripts/bench_torchrl.py                     # paper, action_repeat 1, ~1 min
+python scripts/bench_torchrl.py --action-repeat 10 --steps 2000
+python scripts/bench_torchrl.py --json runs/bench_torchrl.json
+```
 
-or from Python: ``measure_overhead(scenario="paper", steps=2000)`` returns the same numbers as a
+or from Python: `measure_overhead(scenario="paper", steps=2000)` returns the same numbers as a
 dict. Three loops over the same pre-drawn random actions (64 of them, cycled), each resetting
-when the episode ends, single-threaded (``OMP_NUM_THREADS`` = 1, ``torch.set_num_threads(1)``):
+when the episode ends, single-threaded (`OMP_NUM_THREADS` = 1, `torch.set_num_threads(1)`):
 
-* ``bare``: ``env.step(actions)`` of ``platoon_v0.parallel_env`` (action dicts built beforehand);
-* ``torchrl_step``: ``env.step_and_maybe_reset(td)`` of the TorchRL env
-  (:func:`baselines.rl.torchrl_env.make_torchrl_env`), the loop TorchRL's collectors run, the
+* `bare`: `env.step(actions)` of `platoon_v0.parallel_env` (action dicts built beforehand);
+* `torchrl_step`: `env.step_and_maybe_reset(td)` of the TorchRL env
+  (`baselines.rl.torchrl_env.make_torchrl_env`), the loop TorchRL's collectors run, the
   action tensor set into the tensordict at each step;
-* ``torchrl_rollout``: ``env.rollout(steps, policy)`` with a policy that sets the same actions,
-  the tensordicts of every step stacked at the end as ``rollout`` does.
+* `torchrl_rollout`: `env.rollout(steps, policy)` with a policy that sets the same actions,
+  the tensordicts of every step stacked at the end as `rollout` does.
 
 Before timing, the first steps of the bare env and of the TorchRL env are checked to give the
-same float32 rewards for the same actions. Each figure is the median (and best) of ``--repeats``
-timed runs; the overhead is ``torchrl - bare`` per step. Needs torchrl (see
-``.ci/constraints.txt``).
+same float32 rewards for the same actions. Each figure is the median (and best) of `--repeats`
+timed runs; the overhead is `torchrl - bare` per step. Needs torchrl (see
+`.ci/constraints.txt`).
 """
 
 from __future__ import annotations
@@ -90,7 +92,7 @@ def measure_overhead(
     seed: int = 0,
 ) -> dict[str, Any]:
     """Microseconds per step of the bare ParallelEnv and of the TorchRL env (two loops) on the
-    same actions, and the overhead of each TorchRL loop; medians (and bests) of ``repeats``."""
+    same actions, and the overhead of each TorchRL loop; medians (and bests) of `repeats`."""
     torch.set_num_threads(1)
     kwargs = {"scenario": scenario, "action_repeat": action_repeat}
     bare = platoon_v0.parallel_env(**kwargs)
@@ -222,7 +224,7 @@ def run(args: Args) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    """The command line (``argv``: the flags, default ``sys.argv[1:]``)."""
+    """The command line (`argv`: the flags, default `sys.argv[1:]`)."""
     return cli.run(run, Args, argv)
 
 

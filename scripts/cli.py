@@ -1,12 +1,12 @@
-"""How every script of ``scripts/`` starts: ``tyro`` arguments, and user errors in one line.
+"""How every script of `scripts/` starts: `tyro` arguments, and user errors in one line.
 
 A known user error (a bad name or value, a file that is not an agent, a missing optional
-dependency, a flag tyro cannot parse) prints one line, ``error: ...``, to stderr and exits with
-status 2. What counts as one: a ``ValueError`` or ``TypeError`` raised by this project's own
+dependency, a flag tyro cannot parse) prints one line, `error: ...`, to stderr and exits with
+status 2. What counts as one: a `ValueError` or `TypeError` raised by this project's own
 code (the validation of configs, names, flags and files: every such message names the field and
-what is valid), a ``FileNotFoundError``, and a ``ModuleNotFoundError`` of an optional dependency
-(the message gives the install command, :mod:`baselines.extras`). Anything else is a bug and
-keeps its traceback; ``--debug`` (or ``PLATOON_DEBUG=1``) shows the traceback of user errors
+what is valid), a `FileNotFoundError`, and a `ModuleNotFoundError` of an optional dependency
+(the message gives the install command, `baselines.extras`). Anything else is a bug and
+keeps its traceback; `--debug` (or `PLATOON_DEBUG=1`) shows the traceback of user errors
 too.
 """
 
@@ -39,7 +39,7 @@ T = TypeVar("T")
 
 
 def user_error(err: BaseException) -> str | None:
-    """The one-line message of a known user error, or ``None`` for a bug."""
+    """The one-line message of a known user error, or `None` for a bug."""
     if isinstance(err, MissingExtraError):
         return str(err)
     if isinstance(err, ModuleNotFoundError):
@@ -54,11 +54,11 @@ def user_error(err: BaseException) -> str | None:
 
 
 def trust(policy: str, args: Any) -> dict[str, bool]:
-    """The keyword that lets a learned-agent name (``sb3:``, ``rllib:``) load a checkpoint with
-    pickles, when the script was given ``--trust-checkpoint`` (controllers take none).
+    """The keyword that lets a learned-agent name (`sb3:`, `rllib:`) load a checkpoint with
+    pickles, when the script was given `--trust-checkpoint` (controllers take none).
 
-    ``--trust-checkpoint`` is the only switch: a ``trust_checkpoint`` given among a script's
-    ``--policy-kwargs`` is a ``ValueError``."""
+    `--trust-checkpoint` is the only switch: a `trust_checkpoint` given among a script's
+    `--policy-kwargs` is a `ValueError`."""
     for item in getattr(args, "policy_kwargs", ()) or ():
         if str(item).partition("=")[0].strip() == "trust_checkpoint":
             raise ValueError(
@@ -72,7 +72,7 @@ def trust(policy: str, args: Any) -> dict[str, bool]:
 
 def missing_dependency(err: ModuleNotFoundError, extra: str | None = None) -> None:
     """For a script's optional imports: one line and exit 2 if the module is an optional
-    dependency (naming the install command of ``extra``, the script's extra, or else of the
+    dependency (naming the install command of `extra`, the script's extra, or else of the
     module's own), else the error as it is."""
     message = missing_extra_message(err, extra=extra) if extra else user_error(err)
     if message is None:
@@ -98,7 +98,7 @@ def _parse_error(text: str) -> str:
 
 
 def parse(args_type: type[T], argv: list[str]) -> T:
-    """``tyro.cli`` with its errors on one line (``error: ...``, exit 2); ``--help`` as tyro
+    """`tyro.cli` with its errors on one line (`error: ...`, exit 2); `--help` as tyro
     prints it."""
     captured = io.StringIO()
     try:
@@ -113,7 +113,7 @@ def parse(args_type: type[T], argv: list[str]) -> T:
 
 
 def guard(main: Callable[..., Any], *args: Any, debug: bool = False) -> Any:
-    """``main(*args)``, a user error printed in one line with exit status 2 (``debug``: the
+    """`main(*args)`, a user error printed in one line with exit status 2 (`debug`: the
     traceback instead)."""
     try:
         return main(*args)
@@ -126,13 +126,13 @@ def guard(main: Callable[..., Any], *args: Any, debug: bool = False) -> Any:
 
 
 def debug_requested(argv: list[str]) -> tuple[bool, list[str]]:
-    """Whether ``--debug`` (or ``PLATOON_DEBUG=1``) was given, and ``argv`` without it."""
+    """Whether `--debug` (or `PLATOON_DEBUG=1`) was given, and `argv` without it."""
     debug = "--debug" in argv or os.environ.get("PLATOON_DEBUG") == "1"
     return debug, [a for a in argv if a != "--debug"]
 
 
 def run(main: Callable[[T], Any], args_type: type[T], argv: list[str] | None = None) -> Any:
-    """Parse ``args_type`` with tyro (plus ``--debug``) and run ``main``; exit 2 with one line
+    """Parse `args_type` with tyro (plus `--debug`) and run `main`; exit 2 with one line
     on a user error (a flag tyro rejects, or a check of the arguments that fails while they
     are built, included)."""
     debug, argv = debug_requested(list(sys.argv[1:] if argv is None else argv))

@@ -1,10 +1,13 @@
-"""Convert an SB3-native agent (``model.zip``, ``vecnormalize.pkl``) into the safe format.
+"""Convert an SB3-native agent (`model.zip`, `vecnormalize.pkl`) into the safe format.
 
 Loading the SB3-native files unpickles code from them, so the conversion runs only with
-``--trust-checkpoint`` (once, for files whose source you trust); the result (``agent.json``,
-``weights.safetensors``, ``agent.md``) loads anywhere without running code::
+`--trust-checkpoint` (once, for files whose source you trust); the result (`agent.json`,
+`weights.safetensors`, `agent.md`) loads anywhere without running code:
 
-    python scripts/convert_agent.py runs/<old run> runs/<old run>-safe --trust-checkpoint
+```bash
+python scripts/convert_agent.py runs/<old run> runs/<old run>-safe --trust-checkpoint
+```
+
 """
 
 from __future__ import annotations

@@ -1,22 +1,25 @@
 """Learning curves of training runs on one plot, with the MRAC's return as a reference line.
 
-Reads ``curve.csv`` files of ``scripts/train_torchrl.py`` and ``progress.jsonl`` files of
-``scripts/train_rllib.py`` (run with ``--eval-every``), or the CSVs this script writes
-(``--save-csv``): columns ``agent_steps``, ``train_agent_return`` (the mean return per follower
+Reads `curve.csv` files of `scripts/train_torchrl.py` and `progress.jsonl` files of
+`scripts/train_rllib.py` (run with `--eval-every`), or the CSVs this script writes
+(`--save-csv`): columns `agent_steps`, `train_agent_return` (the mean return per follower
 of the training episodes of an iteration, stochastic actions) and, where evaluated,
-``eval_agent_return``, ``eval_tracking_iae``, ``eval_diverged`` (the deterministic policy on
-the full episode, :func:`baselines.rl.curves.evaluate_episode`).
+`eval_agent_return`, `eval_tracking_iae`, `eval_diverged` (the deterministic policy on
+the full episode, `baselines.rl.curves.evaluate_episode`).
 
 Two panels over agent-steps: the training return and the deterministic evaluation return (a
 cross where the evaluation episode diverged), on a symmetric-log axis (a diverging episode
 returns about -2e3, the termination penalty; the MRAC about -5). The MRAC's return on the
 same episode is computed here and drawn as a horizontal line.
 
-Example::
+Example:
 
-    python scripts/plot_learning_curves.py docs/data/torchrl_ippo_paper.csv \
-        docs/data/rllib_ppo_paper.csv --labels "TorchRL IPPO" "RLlib PPO" \
-        --out docs/img/learning_curves.png
+```text
+python scripts/plot_learning_curves.py docs/data/torchrl_ippo_paper.csv \
+    docs/data/rllib_ppo_paper.csv --labels "TorchRL IPPO" "RLlib PPO" \
+    --out docs/img/learning_curves.png
+```
+
 """
 
 from __future__ import annotations
@@ -65,8 +68,8 @@ def _number(value: object) -> float:
 
 
 def load_curve(path: str | Path) -> dict[str, np.ndarray]:
-    """The :data:`COLUMNS` of a curve file as float arrays (NaN where missing); a
-    ``ValueError`` for a file that is not a curve (no row with an agent-step count)."""
+    """The `COLUMNS` of a curve file as float arrays (NaN where missing); a
+    `ValueError` for a file that is not a curve (no row with an agent-step count)."""
     path = Path(path)
     if path.suffix == ".jsonl":
         try:

@@ -1,54 +1,55 @@
 """How the controllers degrade under the realism effects (docs/model.md), one effect at a time.
 
 For each effect and level, and level 0 (no effect, the env as in the paper), every controller
-(``--controllers``, registry names of :func:`baselines.make_policy`) runs the full horizon on
+(`--controllers`, registry names of `baselines.make_policy`) runs the full horizon on
 
-* ``paper`` (Table I): one episode (env seed 0, policy seed 0): without noise the scenario draws
+* `paper` (Table I): one episode (env seed 0, policy seed 0): without noise the scenario draws
   nothing, so every seed gives the same episode. With measurement noise the seed draws the noise:
-  then ``--n-seeds`` episodes (env seeds ``0..n-1``, all with the same controller, policy
+  then `--n-seeds` episodes (env seeds `0..n-1`, all with the same controller, policy
   seed 0);
-* ``random``: ``--n-seeds`` drawn platoons (env seeds ``0..n-1``, policy seed = env seed, as
-  ``scripts/benchmark.py``), all in one batch of the vectorized env.
+* `random`: `--n-seeds` drawn platoons (env seeds `0..n-1`, policy seed = env seed, as
+  `scripts/benchmark.py`), all in one batch of the vectorized env.
 
 Effects and levels (env options, passed as the scenario overrides of that name; one number for
 the noise sets both standard deviations, position [m] and velocity [m/s]):
 
-=================== ===================== =================================================
-effect              env option            levels
-=================== ===================== =================================================
-delay               ``comm_delay``        1, 2, 5, 10 control periods (of 0.01 s)
-noise               ``measurement_noise`` std 0.01, 0.05, 0.1
-lag                 ``actuator_lag``      tau 0.05, 0.1, 0.2, 0.3 s
-=================== ===================== =================================================
+| effect | env option | levels |
+|---|---|---|
+| delay | `comm_delay` | 1, 2, 5, 10 control periods (of 0.01 s) |
+| noise | `measurement_noise` | std 0.01, 0.05, 0.1 |
+| lag | `actuator_lag` | tau 0.05, 0.1, 0.2, 0.3 s |
 
-Per episode (the true states; metrics of :mod:`platoon_env.metrics` and
-:mod:`platoon_env.scoring`):
+Per episode (the true states; metrics of `platoon_env.metrics` and
+`platoon_env.scoring`):
 
-* ``diverged``: the env ended the episode before the horizon (a state left the divergence
+* `diverged`: the env ended the episode before the horizon (a state left the divergence
   bound, 50);
-* ``final_error``: ``max |x_i - x_0|`` over the last 5 s, worst follower (state norm, m and m/s;
-  :func:`~platoon_env.metrics.final_error`), ``inf`` for a diverged episode;
-* ``synchronized``: not diverged and ``final_error < --sync-tol`` (2e-2, the definition of
-  ``scripts/baseline_checks.py``); ``within_loose``: the same below ``--loose-tol`` (0.1), a
+* `final_error`: `max |x_i - x_0|` over the last 5 s, worst follower (state norm, m and m/s;
+  `final_error`), `inf` for a diverged episode;
+* `synchronized`: not diverged and `final_error < --sync-tol` (2e-2, the definition of
+  `scripts/baseline_checks.py`); `within_loose`: the same below `--loose-tol` (0.1), a
   looser tolerance reported beside it (measurement noise leaves errors above 2e-2);
-* ``string_ratio``: the largest L2 string-stability ratio over the paths, worst follower
-  (:func:`~platoon_env.scoring.episode_metrics`; up to the end of a diverged episode);
-* ``peak_input``: ``max |u|`` of the controller's command, unclipped, over followers and time
-  (what it asks for; the plant gets it clipped to ``u_max = 50``); ``saturated``: share of
-  (period, follower) with ``|u| > u_max``;
-* ``gain_drift`` (MRAC-family only, the robust and lag-aware variants included):
-  ``|K - K_0| / |K_0|`` of the final adaptive state (every
-  gain of :meth:`baselines.mrac.MRACPolicy.gains`) against the same episode at level 0 (same
+* `string_ratio`: the largest L2 string-stability ratio over the paths, worst follower
+  (`episode_metrics`; up to the end of a diverged episode);
+* `peak_input`: `max |u|` of the controller's command, unclipped, over followers and time
+  (what it asks for; the plant gets it clipped to `u_max = 50`); `saturated`: share of
+  (period, follower) with `|u| > u_max`;
+* `gain_drift` (MRAC-family only, the robust and lag-aware variants included):
+  `|K - K_0| / |K_0|` of the final adaptive state (every
+  gain of `baselines.mrac.MRACPolicy.gains`) against the same episode at level 0 (same
   platoon, same NN initialisation); NaN where either diverged.
 
-Outputs (``--output-dir``): ``table.md`` and ``table.csv`` (per effect, level, controller and
+Outputs (`--output-dir`): `table.md` and `table.csv` (per effect, level, controller and
 scenario: episodes, synchronized and diverged fractions, median and worst final error, medians
-of the rest), ``runs.csv`` (one row per episode) and ``realism.png`` (one column per effect:
+of the rest), `runs.csv` (one row per episode) and `realism.png` (one column per effect:
 the median final error, diverged episodes counted at the divergence bound, and the synchronized
-fraction against the level). Examples::
+fraction against the level). Examples:
 
-    python scripts/realism_study.py                       # 100 seeds, every level (a few min)
-    python scripts/realism_study.py --n-seeds 10 --controllers mrac
+```bash
+python scripts/realism_study.py                       # 100 seeds, every level (a few min)
+python scripts/realism_study.py --n-seeds 10 --controllers mrac
+```
+
 """
 
 from __future__ import annotations
@@ -84,7 +85,7 @@ class Args:
     """Realism study settings."""
 
     n_seeds: int = 100
-    """episodes of ``random`` (seeds 0..n-1), and of ``paper`` with noise"""
+    """episodes of `random` (seeds 0..n-1), and of `paper` with noise"""
     controllers: tuple[str, ...] = (
         "mrac", "oracle", "nominal", "mrac-sigma", "mrac-emod", "mrac-projection",
         "mrac-deadzone", "mrac-robust", "mrac-lag", "mrac-lag-robust",
@@ -113,7 +114,7 @@ class Args:
 
 
 def levels(args: Args) -> list[tuple[str, float]]:
-    """``(effect, level)`` of every run: level 0 first (effect ``none``), then each effect."""
+    """`(effect, level)` of every run: level 0 first (effect `none`), then each effect."""
     out: list[tuple[str, float]] = [("none", 0)]
     out += [("delay", int(d)) for d in args.delays]
     out += [("noise", float(s)) for s in args.noises]
@@ -150,7 +151,7 @@ def run_batch(
 
 
 def final_errors(trajectory: Trajectory) -> np.ndarray:
-    """``max |x_i - x_0|`` over the last :data:`WINDOW` s, worst follower, per platoon (inf for
+    """`max |x_i - x_0|` over the last `WINDOW` s, worst follower, per platoon (inf for
     a diverged one), shape (B,)."""
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -200,7 +201,7 @@ def episode_rows(
 
 
 def run_study(args: Args) -> tuple[list[dict[str, Any]], float]:
-    """Every episode of every (effect, level, controller, scenario): rows of ``runs.csv``."""
+    """Every episode of every (effect, level, controller, scenario): rows of `runs.csv`."""
     integer("--n-seeds", args.n_seeds, 1, 10**6)
     if not args.controllers:
         raise ValueError("--controllers: give at least one controller")
@@ -264,7 +265,7 @@ def _median(values: list[float]) -> float:
 
 
 def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Rows of ``table.csv``: one per (effect, level, controller, scenario), in run order."""
+    """Rows of `table.csv`: one per (effect, level, controller, scenario), in run order."""
     groups: dict[tuple, list[dict[str, Any]]] = {}
     for row in rows:
         key = (row["effect"], row["level"], row["option"], row["controller"], row["scenario"])

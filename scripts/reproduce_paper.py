@@ -2,17 +2,17 @@
 
 Both simulations of the paper (Table I vehicles, predecessor chain, r = 1, gamma = 10,
 Q = diag(100, 1), NN with m = 5, gains from 0, NN weights uniform in [-0.3, 0.3]) integrated as
-one ODE of plant and adaptive states (:mod:`baselines.continuous`):
+one ODE of plant and adaptive states (`baselines.continuous`):
 
 * **Fig. 3** (input estimation, Theorem 2): the paper's literal laws.
 * **Fig. 2** (communicated inputs, Theorem 1): with the literal laws the inputs explode within
-  a millisecond (``u_j`` is the regressor of ``k_rij``, so inputs multiply down the chain); that
-  run is shown as a result (``fig2_literal_blowup.png``, the time ``|u|`` crosses
-  ``--blowup-input``). Fig. 2 proper is the nearest configuration that synchronizes: the same
-  gains and Q with normalised laws (every law divided by ``1 + |omega_i|^2 + |phi_i|^2``).
+  a millisecond (`u_j` is the regressor of `k_rij`, so inputs multiply down the chain); that
+  run is shown as a result (`fig2_literal_blowup.png`, the time `|u|` crosses
+  `--blowup-input`). Fig. 2 proper is the nearest configuration that synchronizes: the same
+  gains and Q with normalised laws (every law divided by `1 + |omega_i|^2 + |phi_i|^2`).
 
-Outputs in ``--output-dir``: ``fig2.png``, ``fig3.png``, ``fig2_literal_blowup.png`` and
-``reproduction.json`` (the tables, timings and settings); the tables are printed too.
+Outputs in `--output-dir`: `fig2.png`, `fig3.png`, `fig2_literal_blowup.png` and
+`reproduction.json` (the tables, timings and settings); the tables are printed too.
 
     python scripts/reproduce_paper.py                  # 40 s, as the paper
     python scripts/reproduce_paper.py --horizon 5      # a short run (CI)
@@ -50,13 +50,13 @@ class Args:
     """Options of the reproduction."""
 
     output_dir: Path = Path("outputs")
-    """Directory for the figures and ``reproduction.json``."""
+    """Directory for the figures and `reproduction.json`."""
     horizon: float = 40.0
     """Simulated time [s] of Figs. 2 and 3 (the paper: 40 s; smaller for CI)."""
     seed: int = 0
     """Seed of the initial NN weights."""
     method: str = "LSODA"
-    """``solve_ivp`` method for Figs. 2 and 3 (stiff-capable; see baselines.continuous)."""
+    """`solve_ivp` method for Figs. 2 and 3 (stiff-capable; see baselines.continuous)."""
     rtol: float = 1e-8
     """Relative tolerance."""
     atol: float = 1e-10
@@ -176,11 +176,11 @@ def synchronizing_run(
 
 
 METHODS = ("LSODA", "BDF", "Radau", "RK45", "RK23", "DOP853")
-"""The ``solve_ivp`` methods."""
+"""The `solve_ivp` methods."""
 
 
 def check_args(args: Args) -> None:
-    """``ValueError``/``TypeError`` naming the flag of a setting out of range (a NaN tolerance
+    """`ValueError`/`TypeError` naming the flag of a setting out of range (a NaN tolerance
     included: the solver would never finish)."""
     real("--horizon", args.horizon, 0.0, 1e5, low_open=True)
     integer("--seed", args.seed, 0, 2**32 - 1)

@@ -1,21 +1,23 @@
 """Train a parameter-shared RL agent on the platoon with stable-baselines3 (PPO, SAC, TD3, and
-sb3-contrib's RecurrentPPO): the command line of :mod:`baselines.rl.training`.
+sb3-contrib's RecurrentPPO): the command line of `baselines.rl.training`.
 
-Examples::
+Examples:
 
-    python scripts/train.py --algo ppo --suite PlatoonSuite-v0 --seed 1
-    python scripts/train.py --algo sac --env.scenario random --total-timesteps 500000
-    python scripts/train.py --algo ppo --residual --env.scenario paper
-    python scripts/train.py --resume-from runs/<run>      # after Ctrl-C: continue it
-    tensorboard --logdir runs
+```text
+python scripts/train.py --algo ppo --suite PlatoonSuite-v0 --seed 1
+python scripts/train.py --algo sac --env.scenario random --total-timesteps 500000
+python scripts/train.py --algo ppo --residual --env.scenario paper
+python scripts/train.py --resume-from runs/<run>      # after Ctrl-C: continue it
+tensorboard --logdir runs
+```
 
-Output (``runs/<run_name>/``): the agent in the safe format (``agent.json``,
-``weights.safetensors``, ``agent.md``: :mod:`baselines.rl.cards`), ``resume/`` (optimizer,
+Output (`runs/<run_name>/`): the agent in the safe format (`agent.json`,
+`weights.safetensors`, `agent.md`: `baselines.rl.cards`), `resume/` (optimizer,
 normalization statistics, step counter, random generators, the env's episodes, replay buffer),
-``status.json`` (progress), ``checkpoints/step_<n>/`` (agents, loadable with ``sb3:``),
-``eval.jsonl`` and the TensorBoard events. Ctrl-C or SIGTERM stops the run at the next rollout
+`status.json` (progress), `checkpoints/step_<n>/` (agents, loadable with `sb3:`),
+`eval.jsonl` and the TensorBoard events. Ctrl-C or SIGTERM stops the run at the next rollout
 boundary and saves all of it, the card saying it was interrupted and at which step;
-``--resume-from`` continues it as if it had never stopped. ``--save-to agents/<name>`` also
+`--resume-from` continues it as if it had never stopped. `--save-to agents/<name>` also
 copies the final agent there.
 """
 

@@ -2,26 +2,26 @@
 (docs/mrac.md, "Robust modifications" and "Lag-aware MRAC").
 
 Every run is on *training-range* seeds, disjoint from the benchmark's evaluation seeds
-(``>= 2**31``) and from the realism study's seeds (0..99): ``random`` platoons with env seeds
-``first_seed .. first_seed + n_seeds - 1`` (policy seed = env seed) and, with measurement noise,
-``paper`` with the same env seeds drawing the noise (policy seed 0); ``paper`` without noise is
-one episode (env seed ``first_seed``, policy seed 0). 40 s episodes.
+(`>= 2**31`) and from the realism study's seeds (0..99): `random` platoons with env seeds
+`first_seed .. first_seed + n_seeds - 1` (policy seed = env seed) and, with measurement noise,
+`paper` with the same env seeds drawing the noise (policy seed 0); `paper` without noise is
+one episode (env seed `first_seed`, policy seed 0). 40 s episodes.
 
-Parts (``--parts``):
+Parts (`--parts`):
 
-* ``envelope``: the largest ``|gain|`` per group of the unmodified ``mrac`` along every episode
+* `envelope`: the largest `|gain|` per group of the unmodified `mrac` along every episode
   without effects, and the largest ideal gain of any plant the default randomization ranges
   can draw: what the projection's box must hold.
-* ``sigma``, ``emod``, ``deadzone``, ``projection``, ``combined``: each setting of a
+* `sigma`, `emod`, `deadzone`, `projection`, `combined`: each setting of a
   modification, without effects (final error, synchronized share) and at measurement noise
-  ``--noise`` (diverged share, gain drift against the noise-free run of the same platoon and
+  `--noise` (diverged share, gain drift against the noise-free run of the same platoon and
   setting, largest final gain).
-* ``lag``: the lag-aware MRAC over its feedback gain ``k_a`` (and without its neighbour model)
-  at each lag of ``--lags``, and the lag-aware robust variant.
+* `lag`: the lag-aware MRAC over its feedback gain `k_a` (and without its neighbour model)
+  at each lag of `--lags`, and the lag-aware robust variant.
 
 The selection rule of every parameter (docs/mrac.md): the strongest setting of the grid that
-keeps the noise-free synchronization (final error below 2e-2) on ``paper`` and on every
-training platoon. Output: ``<output-dir>/tuning.md`` and ``tuning.json``.
+keeps the noise-free synchronization (final error below 2e-2) on `paper` and on every
+training platoon. Output: `<output-dir>/tuning.md` and `tuning.json`.
 
     python scripts/tune_robust_mrac.py                          # every part (about 6 min)
     python scripts/tune_robust_mrac.py --parts lag --n-seeds 20
@@ -60,7 +60,7 @@ class Args:
     parts: tuple[str, ...] = PARTS
     """which parts to run"""
     n_seeds: int = 50
-    """training platoons of ``random`` (and noise episodes of ``paper``)"""
+    """training platoons of `random` (and noise episodes of `paper`)"""
     first_seed: int = 1000
     """the first env seed (training range, not the realism study's 0..99)"""
     noise: float = 0.1
