@@ -194,8 +194,10 @@ class TorchRLPolicy(CallablePolicy):
     ----------
     module
         The policy module.
-    observation_key, action_key
-        Where it reads the observation and writes the action.
+    observation_key
+        Where it reads the observation.
+    action_key
+        Where it writes the action.
     deterministic
         Mean actions (TorchRL's `ExplorationType.DETERMINISTIC`) rather than samples.
     decision_period
