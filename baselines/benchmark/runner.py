@@ -221,8 +221,10 @@ def run_benchmark(
     overwrite
         Replace an existing benchmark in `output_dir` (without it, and without `resume`, an
         existing `runs.csv` is a `ValueError`).
-    reps, bootstrap_seed
-        Bootstrap resamples of the confidence intervals and their seed.
+    reps
+        Bootstrap resamples of the confidence intervals.
+    bootstrap_seed
+        Seed of the bootstrap.
     plots
         Write `aggregate.png` and `performance_profile.png` (with `output_dir`).
     progress
