@@ -1,33 +1,37 @@
 """The platoon as an RLlib multi-agent environment (Ray RLlib's default, "new" API stack).
 
-RLlib's new stack samples :class:`ray.rllib.env.multi_agent_env.MultiAgentEnv` instances that
-declare ``possible_agents`` and *exhaustive* ``observation_spaces`` / ``action_spaces`` dicts
-and keep ``agents`` equal to the live agents. RLlib's own PettingZoo wrapper
-(``ray.rllib.env.wrappers.pettingzoo_env.ParallelPettingZooEnv``, Ray 2.60) builds its spaces
-from the agents of one reset and never updates ``agents``, which breaks scenarios whose platoon
-size is drawn per episode (``random-size``: an episode has 4-8 of 8 possible followers). So
-:class:`PlatoonMultiAgentEnv` wraps :class:`platoon_env.env.PlatoonParallelEnv` directly, with
-the same semantics otherwise (``"__all__"`` flags added to ``terminateds`` / ``truncateds``).
+RLlib's new stack samples `ray.rllib.env.multi_agent_env.MultiAgentEnv` instances that
+declare `possible_agents` and *exhaustive* `observation_spaces` / `action_spaces` dicts
+and keep `agents` equal to the live agents. RLlib's own PettingZoo wrapper
+(`ray.rllib.env.wrappers.pettingzoo_env.ParallelPettingZooEnv`, Ray 2.60) builds its spaces
+from the agents of one reset and never updates `agents`, which breaks scenarios whose platoon
+size is drawn per episode (`random-size`: an episode has 4-8 of 8 possible followers). So
+[`PlatoonMultiAgentEnv`][baselines.rl.rllib_env.PlatoonMultiAgentEnv] wraps
+[`platoon_env.env.PlatoonParallelEnv`][platoon_env.env.PlatoonParallelEnv] directly, with the same
+semantics otherwise (`"__all__"` flags added to `terminateds` / `truncateds`).
 
-RLlib passes the env's configuration as ``env_config``, a plain dict (an ``EnvContext``); it is
-parsed by :meth:`baselines.rl.env_options.EnvOptions.from_dict`, so an unknown key is a
-``ValueError`` on the env runner, never silently ignored::
+RLlib passes the env's configuration as `env_config`, a plain dict (an `EnvContext`); it is
+parsed by
+[`baselines.rl.env_options.EnvOptions.from_dict`][baselines.rl.env_options.EnvOptions.from_dict], so
+an unknown key is a `ValueError` on the env runner, never silently ignored:
 
-    from ray.rllib.algorithms.ppo import PPOConfig
-    from baselines.rl.rllib_env import ENV_NAME, multi_agent_setup, register
+```python
+from ray.rllib.algorithms.ppo import PPOConfig
+from baselines.rl.rllib_env import ENV_NAME, multi_agent_setup, register
 
-    register()
-    policies, mapping = multi_agent_setup(EnvOptions(scenario="paper"), "shared")
-    config = (
-        PPOConfig()
-        .environment(ENV_NAME, env_config=EnvOptions(scenario="paper").to_dict())
-        .multi_agent(policies=policies, policy_mapping_fn=mapping)
-    )
+register()
+policies, mapping = multi_agent_setup(EnvOptions(scenario="paper"), "shared")
+config = (
+    PPOConfig()
+    .environment(ENV_NAME, env_config=EnvOptions(scenario="paper").to_dict())
+    .multi_agent(policies=policies, policy_mapping_fn=mapping)
+)
+```
 
-Policies: ``"shared"`` maps every follower to one RLModule (:data:`SHARED_POLICY`, parameter
-sharing: every agent has the same observation and action spaces by design, see the env's
-observations in docs/environment.md);
-``"per-vehicle"`` gives each possible follower its own RLModule, named after the agent.
+Policies: `"shared"` maps every follower to one RLModule
+([`SHARED_POLICY`][baselines.rl.rllib_env.SHARED_POLICY], parameter sharing: every agent has the
+same observation and action spaces by design, see the env's observations in docs/environment.md);
+`"per-vehicle"` gives each possible follower its own RLModule, named after the agent.
 """
 
 from __future__ import annotations
@@ -47,10 +51,11 @@ from ray.tune.registry import register_env
 from baselines.rl.env_options import EnvOptions
 
 ENV_NAME = "platoon_v0"
-"""Name under which :func:`register` registers the env with ``ray.tune``."""
+"""Name under which [`register`][baselines.rl.rllib_env.register] registers the env with
+`ray.tune`."""
 
 SHARED_POLICY = "shared_follower"
-"""Module id of the policy shared by all followers (``policy_mode="shared"``)."""
+"""Module id of the policy shared by all followers (`policy_mode="shared"`)."""
 
 PolicyMode = Literal["shared", "per-vehicle"]
 POLICY_MODES: tuple[str, ...] = ("shared", "per-vehicle")
@@ -70,18 +75,18 @@ def _options(env_config: EnvOptions | dict[str, Any] | None) -> EnvOptions:
 
 
 class PlatoonMultiAgentEnv(MultiAgentEnv):
-    """:class:`~platoon_env.env.PlatoonParallelEnv` as an RLlib ``MultiAgentEnv``.
+    """[`PlatoonParallelEnv`][platoon_env.env.PlatoonParallelEnv] as an RLlib `MultiAgentEnv`.
 
     Parameters
     ----------
     env_config : dict, EnvOptions or None
-        Fields of :class:`~baselines.rl.env_options.EnvOptions` (RLlib's ``env_config``); unknown
-        keys raise ``ValueError``.
+        Fields of [`EnvOptions`][baselines.rl.env_options.EnvOptions] (RLlib's `env_config`);
+        unknown keys raise `ValueError`.
 
     Attributes
     ----------
     par_env : PlatoonParallelEnv
-        The wrapped env (read its ``plant``, ``graph``, ``known_parameters``, ...).
+        The wrapped env (read its `plant`, `graph`, `known_parameters`, ...).
     options : EnvOptions
         The parsed options.
     """
@@ -127,33 +132,35 @@ class PlatoonMultiAgentEnv(MultiAgentEnv):
 
 
 def env_creator(env_config: EnvOptions | dict[str, Any] | None = None) -> PlatoonMultiAgentEnv:
-    """The env creator registered with ``ray.tune``: ``env_config`` -> env."""
+    """The env creator registered with `ray.tune`: `env_config` -> env."""
     return PlatoonMultiAgentEnv(env_config)
 
 
 def register(name: str = ENV_NAME) -> str:
-    """Register :func:`env_creator` under ``name`` (``ray.tune.registry.register_env``)."""
+    """Register [`env_creator`][baselines.rl.rllib_env.env_creator] under `name`
+    (`ray.tune.registry.register_env`)."""
     register_env(name, env_creator)
     return name
 
 
 def shared_policy_mapping(agent_id: str, episode: Any = None, **kwargs: Any) -> str:
-    """Every follower acts with :data:`SHARED_POLICY` (parameter sharing)."""
+    """Every follower acts with [`SHARED_POLICY`][baselines.rl.rllib_env.SHARED_POLICY]
+    (parameter sharing)."""
     return SHARED_POLICY
 
 
 def per_vehicle_mapping(agent_id: str, episode: Any = None, **kwargs: Any) -> str:
-    """Each follower has its own policy, named after the agent (``follower_i``)."""
+    """Each follower has its own policy, named after the agent (`follower_i`)."""
     return agent_id
 
 
 def multi_agent_setup(options: EnvOptions, policy_mode: PolicyMode = "shared"):
-    """``(policies, policy_mapping_fn)`` for ``AlgorithmConfig.multi_agent``.
+    """`(policies, policy_mapping_fn)` for `AlgorithmConfig.multi_agent`.
 
     Parameters
     ----------
     options : EnvOptions
-        The env options (``per-vehicle`` needs the scenario's ``possible_agents``).
+        The env options (`per-vehicle` needs the scenario's `possible_agents`).
     policy_mode : {"shared", "per-vehicle"}
         One policy for all followers, or one per possible follower.
     """
@@ -168,8 +175,8 @@ def multi_agent_setup(options: EnvOptions, policy_mode: PolicyMode = "shared"):
 
 
 def observation_filter_connector(env: Any = None, spaces: Any = None, device: Any = None):
-    """``env_to_module_connector`` of ``AlgorithmConfig.env_runners``: a per-agent running
-    mean/std observation filter (RLlib's ``MeanStdFilter``, clipped to +-10), whose statistics
+    """`env_to_module_connector` of `AlgorithmConfig.env_runners`: a per-agent running
+    mean/std observation filter (RLlib's `MeanStdFilter`, clipped to +-10), whose statistics
     RLlib merges across env runners and saves with checkpoints."""
     from ray.rllib.connectors.env_to_module import MeanStdFilter
 
@@ -206,11 +213,11 @@ def _no_warnings() -> Iterator[None]:
 
 
 def check_rllib_env(env: MultiAgentEnv | None = None, **env_config: Any) -> None:
-    """Run RLlib's env pre-check (``check_multiagent_environments``) with no warning allowed.
+    """Run RLlib's env pre-check (`check_multiagent_environments`) with no warning allowed.
 
-    This is the check RLlib's ``MultiAgentEnvRunner`` runs on every env it creates (unless
-    ``disable_env_checking``); here any Python warning is an error and any warning that the
-    ``ray`` loggers emit makes it raise ``ValueError``. Additionally every observation of a
+    This is the check RLlib's `MultiAgentEnvRunner` runs on every env it creates (unless
+    `disable_env_checking`); here any Python warning is an error and any warning that the
+    `ray` loggers emit makes it raise `ValueError`. Additionally every observation of a
     short rollout with sampled actions must lie in its agent's observation space.
     """
     if env is None:
