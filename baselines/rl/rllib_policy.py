@@ -1,25 +1,28 @@
-"""An RLlib checkpoint as a :class:`~baselines.policy.PlatoonPolicy` (greedy actions).
+"""An RLlib checkpoint as a [`PlatoonPolicy`][baselines.policy.PlatoonPolicy] (greedy actions).
 
-``scripts/train_rllib.py`` saves RLlib algorithm checkpoints (new API stack). This module loads
-the trained RLModules of such a checkpoint (``learner_group/learner/rl_module``) and, when the
-run normalized observations, the running mean/std of RLlib's ``MeanStdFilter`` connector
-(``env_runner/env_to_module_connector/MeanStdFilter``), so that an RLlib agent is evaluated with
-the same tools as every other controller::
+`scripts/train_rllib.py` saves RLlib algorithm checkpoints (new API stack). This module loads
+the trained RLModules of such a checkpoint (`learner_group/learner/rl_module`) and, when the
+run normalized observations, the running mean/std of RLlib's `MeanStdFilter` connector
+(`env_runner/env_to_module_connector/MeanStdFilter`), so that an RLlib agent is evaluated with
+the same tools as every other controller:
 
-    policy = load_rllib_policy("runs/<run>/checkpoint", trust_checkpoint=True)  # or the run
-    env = policy.evaluation_options.parallel_env()              # action_repeat = 1
-    obs, infos = env.reset(seed=0)
-    policy.reset(env, seed=0)
-    while env.agents:
-        obs, rewards, terminations, truncations, infos = env.step(policy(obs))
+```python
+policy = load_rllib_policy("runs/<run>/checkpoint", trust_checkpoint=True)  # or the run
+env = policy.evaluation_options.parallel_env()              # action_repeat = 1
+obs, infos = env.reset(seed=0)
+policy.reset(env, seed=0)
+while env.agents:
+    obs, rewards, terminations, truncations, infos = env.step(policy(obs))
+```
 
-As every learned agent of the project (:class:`~baselines.rl.sb3_policy.SB3Policy`), the policy is
-run at the control period (``action_repeat = 1``, :attr:`RLlibPolicy.evaluation_options`) and
-holds each decision over its training decision period (``action_repeat`` control periods);
-in an env that already repeats actions it holds each decision over
-``training action_repeat / env action_repeat`` env steps (one, in its training env).
+As every learned agent of the project ([`SB3Policy`][baselines.rl.sb3_policy.SB3Policy]), the policy
+is run at the control period (`action_repeat = 1`,
+[`RLlibPolicy.evaluation_options`][baselines.rl.rllib_policy.RLlibPolicy.evaluation_options]) and
+holds each decision over its training decision period (`action_repeat` control periods); in an env
+that already repeats actions it holds each decision over
+`training action_repeat / env action_repeat` env steps (one, in its training env).
 
-Actions are the deterministic ones RLlib's env runners take with ``explore=False``: the mode of
+Actions are the deterministic ones RLlib's env runners take with `explore=False`: the mode of
 the module's action distribution (the mean of its diagonal Gaussian), clipped to [-1, 1] (RLlib
 unsquashes normalized actions to the action space's bounds, which are [-1, 1] here). No Ray
 instance is needed to load or run the policy.
@@ -42,7 +45,7 @@ from platoon_env.decision import DecisionLoop
 from platoon_env.parameters import KnownParameters, PlantParameters
 
 METADATA_FILE = "platoon_rllib.json"
-"""The run record that ``scripts/train_rllib.py`` writes into every checkpoint."""
+"""The run record that `scripts/train_rllib.py` writes into every checkpoint."""
 
 
 _MODULE_DIR = Path("learner_group", "learner", "rl_module")
@@ -51,9 +54,9 @@ _FILTER_DIR = _CONNECTOR_DIR / "MeanStdFilter"
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
-    """The algorithm checkpoint directory of ``path`` (a checkpoint, or a run directory).
+    """The algorithm checkpoint directory of `path` (a checkpoint, or a run directory).
 
-    A run directory of ``scripts/train_rllib.py`` resolves to its final ``checkpoint/``.
+    A run directory of `scripts/train_rllib.py` resolves to its final `checkpoint/`.
     """
     path = Path(path).expanduser()
     for candidate in (path, path / "checkpoint"):
@@ -68,10 +71,10 @@ def resolve_checkpoint(path: str | Path) -> Path:
 
 
 class _ObservationFilter:
-    """The frozen running mean/std of RLlib's ``MeanStdFilter``, vectorized over agents.
+    """The frozen running mean/std of RLlib's `MeanStdFilter`, vectorized over agents.
 
-    ``(x - mean) / (std + SMALL_NUMBER)`` clipped to ``[-clip, clip]``, per agent, as
-    ``ray.rllib.utils.filter.MeanStdFilter`` with ``update=False``.
+    `(x - mean) / (std + SMALL_NUMBER)` clipped to `[-clip, clip]`, per agent, as
+    `ray.rllib.utils.filter.MeanStdFilter` with `update=False`.
     """
 
     def __init__(self, state: dict[str, dict[str, Any]], agents: list[str]):
@@ -120,7 +123,7 @@ class RLlibPolicy(PlatoonPolicy):
     Parameters
     ----------
     checkpoint : str or Path
-        An algorithm checkpoint of ``scripts/train_rllib.py`` (or its run directory).
+        An algorithm checkpoint of `scripts/train_rllib.py` (or its run directory).
     trust_checkpoint : bool
         Required: RLlib checkpoints hold pickles, which run code when loaded.
 
@@ -130,11 +133,11 @@ class RLlibPolicy(PlatoonPolicy):
         The resolved checkpoint directory.
     record : dict
         The run record (arguments, env options, decision period); empty for checkpoints not
-        written by ``scripts/train_rllib.py``.
+        written by `scripts/train_rllib.py`.
     module_ids : list of str
-        The RLModules: ``[SHARED_POLICY]`` for a shared policy, else one per follower.
+        The RLModules: `[SHARED_POLICY]` for a shared policy, else one per follower.
     decision_period : int
-        Control periods per decision in training (``action_repeat``; 1 without a record).
+        Control periods per decision in training (`action_repeat`; 1 without a record).
     """
 
     def __init__(self, checkpoint: str | Path, trust_checkpoint: bool = False):
@@ -204,19 +207,19 @@ class RLlibPolicy(PlatoonPolicy):
 
     @property
     def evaluation_options(self) -> EnvOptions:
-        """The training env options at the control period (``action_repeat = 1``)."""
+        """The training env options at the control period (`action_repeat = 1`)."""
         return EnvOptions.from_dict({**self.env_options.to_dict(), "action_repeat": 1})
 
     @property
     def decision_period_s(self) -> float:
-        """Seconds between two decisions in training (``action_repeat * control_period``)."""
+        """Seconds between two decisions in training (`action_repeat * control_period`)."""
         if "decision_period_s" not in self.record:
             raise ValueError(f"{str(self.checkpoint)!r} has no {METADATA_FILE}")
         return float(self.record["decision_period_s"])
 
     # -- PlatoonPolicy ---------------------------------------------------------------------------
     def reset(self, env: Any, seed: int | None = None) -> None:
-        """Reset for ``env``; the hold is ``decision_period / env action_repeat`` env steps."""
+        """Reset for `env`; the hold is `decision_period / env action_repeat` env steps."""
         config = getattr(env, "config", None)
         repeat = int(getattr(config, "action_repeat", 1))
         if self.decision_period % repeat != 0:
@@ -318,6 +321,6 @@ def _agent_index(agent: str) -> tuple[int, str]:
 
 
 def load_rllib_policy(path: str | Path, trust_checkpoint: bool = False) -> RLlibPolicy:
-    """Load a checkpoint (or run directory) of ``scripts/train_rllib.py`` as a policy (RLlib
-    checkpoints hold pickles: ``trust_checkpoint=True`` is required)."""
+    """Load a checkpoint (or run directory) of `scripts/train_rllib.py` as a policy (RLlib
+    checkpoints hold pickles: `trust_checkpoint=True` is required)."""
     return RLlibPolicy(path, trust_checkpoint=trust_checkpoint)
