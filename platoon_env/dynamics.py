@@ -1,24 +1,24 @@
 """Fixed-step RK4 of the platoon plant ([the plant](../model.md#the-plant)) under zero-order-hold
 inputs.
 
-The plant and its right-hand side are :class:`platoon_env.parameters.PlantParameters` (its
-``derivative`` is the form ``scipy.integrate.solve_ivp`` can use, so anyone can integrate the
-plant independently; the tests do). Here is the integrator the engine steps, for any number
-``B`` of platoons at once.
+The plant and its right-hand side are
+[`platoon_env.parameters.PlantParameters`][platoon_env.parameters.PlantParameters] (its `derivative`
+is the form `scipy.integrate.solve_ivp` can use, so anyone can integrate the plant independently;
+the tests do). Here is the integrator the engine steps, for any number `B` of platoons at once.
 
 Inputs of the followers are held constant over a control period (zero-order hold); the reference
-``r(t)`` is evaluated at the RK4 stage times, the first and the last a hair (:data:`_INSIDE` of a
-substep) inside the substep: a jump of ``r`` at a substep boundary (a step at ``t = 5`` s, a square
-wave) then acts on the substep it starts, as in the exact solution, whatever the rounding of ``t``
-(evaluated exactly at the end, it would leak ``h/6`` of the jump into the substep before). Jumps
+`r(t)` is evaluated at the RK4 stage times, the first and the last a hair (`_INSIDE` of a
+substep) inside the substep: a jump of `r` at a substep boundary (a step at `t = 5` s, a square
+wave) then acts on the substep it starts, as in the exact solution, whatever the rounding of `t`
+(evaluated exactly at the end, it would leak `h/6` of the jump into the substep before). Jumps
 strictly inside a substep cost accuracy (O(h) there), as for any fixed-step method.
 
 One RK4, two kernels of the same arithmetic (every element goes through the same operations in
 the same order, so the choice never changes a bit; tested):
 
-* ``chunked``: in place, chunk by chunk so that the working set stays in cache, any uncertainty
+* `chunked`: in place, chunk by chunk so that the working set stays in cache, any uncertainty
   family; the kernel of large batches.
-* ``stacked``: the four stages stacked in one buffer so that one numpy call covers several rows
+* `stacked`: the four stages stacked in one buffer so that one numpy call covers several rows
   (40 calls per step instead of about 60); for the default family in small batches (the
   ParallelEnv), whose step costs numpy's per-call overhead, not arithmetic.
 """
@@ -40,7 +40,7 @@ KERNELS = ("auto", "stacked", "chunked")
 
 
 def _rk4_update(x, d1, d2, d3, d4, h6, tmp, out=None, two=2.0) -> None:
-    """``out = x + h6 (d1 + 2 (d2 + d3) + d4)`` through ``tmp`` (``out`` defaults to ``x``): the
+    """`out = x + h6 (d1 + 2 (d2 + d3) + d4)` through `tmp` (`out` defaults to `x`): the
     RK4 update of every kernel, summed in this one order (the kernels stay bitwise equal)."""
     add = np.add
     add(d2, d3, out=tmp)
@@ -54,9 +54,9 @@ def _rk4_update(x, d1, d2, d3, d4, h6, tmp, out=None, two=2.0) -> None:
 class RK4Integrator:
     """Fixed-step RK4 of a batch of platoons under zero-order-hold inputs.
 
-    The state is component-major and flat: ``pv[0]`` the positions, ``pv[1]`` the velocities of
-    every vehicle, followers first, platoon by platoon (entry ``b N + k - 1`` is follower ``k``
-    of platoon ``b``), then the ``B`` leaders (entry ``B N + b``), so that the followers form one
+    The state is component-major and flat: `pv[0]` the positions, `pv[1]` the velocities of
+    every vehicle, followers first, platoon by platoon (entry `b N + k - 1` is follower `k`
+    of platoon `b`), then the `B` leaders (entry `B N + b`), so that the followers form one
     contiguous (B, N) block. Every operation of a step is one numpy call over all of them, and
     the arithmetic of a vehicle does not depend on the batch it is in.
 
@@ -65,7 +65,7 @@ class RK4Integrator:
     plant : PlantParameters
         With one batch axis: arrays of shape (B, N+1).
     reference : Reference
-        ``r(t)``, evaluated at the stage times (a constant is evaluated once).
+        `r(t)`, evaluated at the stage times (a constant is evaluated once).
     control_period : float
         Duration [s] an input is held.
     substeps : int
@@ -73,8 +73,8 @@ class RK4Integrator:
     dtype : numpy dtype
         float64 (default) or float32.
     kernel : {"auto", "stacked", "chunked"}
-        ``auto``: ``stacked`` for the default family up to :attr:`STACKED_MAX` vehicles, else
-        ``chunked``. Results do not depend on it.
+        `auto`: `stacked` for the default family up to `STACKED_MAX` vehicles, else
+        `chunked`. Results do not depend on it.
     """
 
     #: Vehicles up to which ``auto`` takes the stacked kernel. Measured (B (N+1) vehicles, default
@@ -181,9 +181,9 @@ class RK4Integrator:
         x0: np.ndarray,
         coefficients: np.ndarray,
     ) -> None:
-        """Replace the parameters of platoons ``index`` (arrays (k, N+1) and (k, N+1, 2)), in
-        place: cost proportional to ``len(index)``. Unchecked: they must be valid plant
-        parameters (as :class:`PlantParameters` checks them)."""
+        """Replace the parameters of platoons `index` (arrays (k, N+1) and (k, N+1, 2)), in
+        place: cost proportional to `len(index)`. Unchecked: they must be valid plant
+        parameters (as [`PlantParameters`][platoon_env.parameters.PlantParameters] checks them)."""
         index = np.asarray(index)
         mine = self.plant
         a1, a2, b1, x0, coefficients = (
@@ -244,7 +244,7 @@ class RK4Integrator:
         self._lag_stack = None  # the lagged stacked kernel's, made on first use
 
     def reset(self, index: np.ndarray | None = None) -> None:
-        """Put platoons (all, or those in ``index``) at their initial states and time 0."""
+        """Put platoons (all, or those in `index`) at their initial states and time 0."""
         sel = slice(None) if index is None else index
         x0 = self.plant.x0
         for k, x in enumerate((self._p, self._v)):
@@ -267,17 +267,17 @@ class RK4Integrator:
 
     @property
     def t(self) -> np.ndarray:
-        """Time since reset [s] of every platoon, ``steps * control_period`` (float64)."""
+        """Time since reset [s] of every platoon, `steps * control_period` (float64)."""
         return self.steps * self.control_period
 
     @property
     def state(self) -> np.ndarray:
-        """States ``[p, v]`` of every vehicle, shape (B, N+1, 2) (a copy)."""
+        """States `[p, v]` of every vehicle, shape (B, N+1, 2) (a copy)."""
         return np.stack([self.p, self.v], axis=-1)
 
     # -- step ------------------------------------------------------------------------------------
     def _drive(self, b1u: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """``b1 * input`` at times ``t`` (B,), the leader's entries set to ``b1_0 r(t)``."""
+        """`b1 * input` at times `t` (B,), the leader's entries set to `b1_0 r(t)`."""
         drive = b1u.copy()
         self._leaders(drive)[...] = self._b1_leader * self.reference(t)
         return drive
@@ -311,11 +311,11 @@ class RK4Integrator:
 
     @property
     def applied(self) -> np.ndarray:
-        """Inputs the actuators apply, ``u_a`` (B, N) (a view; with no lag, not defined)."""
+        """Inputs the actuators apply, `u_a` (B, N) (a view; with no lag, not defined)."""
         return self._ua
 
     def step(self, u: np.ndarray) -> None:
-        """Advance every platoon by one control period with followers' inputs ``u`` (B, N) held."""
+        """Advance every platoon by one control period with followers' inputs `u` (B, N) held."""
         if self._lag is not None:
             if self._stacked:
                 self._step_stacked_lagged(u)
@@ -331,8 +331,8 @@ class RK4Integrator:
         np.add(self.steps, self._one_step, out=self.steps)
 
     def _stage_drives(self, t: np.ndarray, h: float, b1u: np.ndarray | None = None) -> tuple:
-        """The drive at the first, middle and last stage times of a substep starting at ``t``
-        (followers' entries from ``b1u``, default the held drive)."""
+        """The drive at the first, middle and last stage times of a substep starting at `t`
+        (followers' entries from `b1u`, default the held drive)."""
         b1u = self._drive_held if b1u is None else b1u
         return (
             self._drive(b1u, t + _INSIDE * h),
@@ -547,10 +547,10 @@ class RK4Integrator:
                 _rk4_update(v, k1, k2, k3, k4, h6, q)
 
     def _step_lagged(self, u: np.ndarray) -> None:
-        """RK4 of the plant with first-order actuators (:meth:`set_lag`): the state is
-        ``(p, v)`` of every vehicle and ``u_a`` of every follower; the followers' drive at a
-        stage is ``b1 u_a`` of that stage, the leaders' ``b1_0 r``. Accelerations are summed as
-        in the other kernels, ``(((a1 p + a2 v) + d) + c1 sin p) + c2 tanh v``."""
+        """RK4 of the plant with first-order actuators (`set_lag`): the state is
+        `(p, v)` of every vehicle and `u_a` of every follower; the followers' drive at a
+        stage is `b1 u_a` of that stage, the leaders' `b1_0 r`. Accelerations are summed as
+        in the other kernels, `(((a1 p + a2 v) + d) + c1 sin p) + c2 tanh v`."""
         h = self.control_period / self.substeps
         hh, h6 = 0.5 * h, h / 6.0
         mul, add, sub = np.multiply, np.add, np.subtract
@@ -596,7 +596,7 @@ class RK4Integrator:
             _rk4_update(ua, w1, w2, w3, w4, h6, acc)
 
     def _accel(self, p, v, d, out, a1, a2, c1, c2, sl, s) -> None:
-        """``out = a1 p + a2 v + d + b1 f(p, v)`` (``s``: scratch)."""
+        """`out = a1 p + a2 v + d + b1 f(p, v)` (`s`: scratch)."""
         mul, add = np.multiply, np.add
         mul(a1, p, out=out)
         mul(a2, v, out=s)
@@ -654,13 +654,14 @@ class RK4Integrator:
 
 
 class LeaderTrajectory:
-    """The leader's states after ``k`` control periods, ``k = 0, 1, ...``, computed once.
+    """The leader's states after `k` control periods, `k = 0, 1, ...`, computed once.
 
-    The leader (the reference model) is driven by ``r(t)`` alone, so in a batch whose platoons
+    The leader (the reference model) is driven by `r(t)` alone, so in a batch whose platoons
     share the leader's parameters and initial state its state depends only on the time since
-    the platoon's reset. This integrates one leader with :class:`RK4Integrator` (the arithmetic
-    a leader entry of any batch goes through, the zero uncertainty terms included when the
-    batch has them) and keeps every state, extending the table on demand.
+    the platoon's reset. This integrates one leader with
+    [`RK4Integrator`][platoon_env.dynamics.RK4Integrator] (the arithmetic a leader entry of any
+    batch goes through, the zero uncertainty terms included when the batch has them) and keeps every
+    state, extending the table on demand.
     """
 
     def __init__(
@@ -704,7 +705,7 @@ class LeaderTrajectory:
         return (plant.a1[b, 0], plant.a2[b, 0], plant.b1[b, 0], *plant.x0[b, 0])
 
     def ensure(self, k: int) -> None:
-        """Extend the table to hold the state after ``k`` periods (at least doubling it, so that
+        """Extend the table to hold the state after `k` periods (at least doubling it, so that
         a long episode pays for its leader in a few bursts, not at every step)."""
         if k < self.size:
             return
@@ -737,7 +738,8 @@ class Plant:
     control_period : float
     substeps : int
     dtype : numpy dtype
-    kernel : {"stacked", "chunked"}
+    kernel : str
+        The integrator's kernel, `"stacked"` or `"chunked"` (the engine chooses it).
     signals : ndarray, shape (3, B (N+1) + 1)
         The caller's `(p, v, u)` of every vehicle (followers platoon by platoon, then the `B`
         leaders, then one trailing zero): the plant keeps `p, v` in its first two rows (every
