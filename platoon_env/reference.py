@@ -1,8 +1,8 @@
 """Reference signals r(t) that drive the leader (the reference model, paper eq. 2).
 
-Every signal is a frozen dataclass, vectorized over time: ``signal(t)`` takes an array of times
-[s] and returns ``r`` of the same shape. ``bound`` is ``sup |r|`` (used for observation bounds).
-The paper uses a constant ``r`` (Theorem 2 needs it); the others are for studies and for
+Every signal is a frozen dataclass, vectorized over time: `signal(t)` takes an array of times
+[s] and returns `r` of the same shape. `bound` is `sup |r|` (used for observation bounds).
+The paper uses a constant `r` (Theorem 2 needs it); the others are for studies and for
 persistent excitation in the ideal-gain checks.
 """
 
@@ -22,13 +22,13 @@ MAX_REFERENCE = 1e6
 
 
 def _finite(name: str, value: Any) -> float:
-    """A real number within ``+-MAX_REFERENCE`` (``TypeError``/``ValueError`` naming it)."""
+    """A real number within `+-MAX_REFERENCE` (`TypeError`/`ValueError` naming it)."""
     return real(name, value, -MAX_REFERENCE, MAX_REFERENCE)
 
 
 @dataclass(frozen=True)
 class Constant:
-    """``r(t) = value``."""
+    """`r(t) = value`."""
 
     kind: ClassVar[str] = "constant"
     value: float = 1.0
@@ -48,7 +48,7 @@ class Constant:
 
 @dataclass(frozen=True)
 class Step:
-    """``r(t) = before`` for ``t < time``, ``after`` from then on."""
+    """`r(t) = before` for `t < time`, `after` from then on."""
 
     kind: ClassVar[str] = "step"
     is_constant: ClassVar[bool] = False
@@ -70,7 +70,7 @@ class Step:
 
 @dataclass(frozen=True)
 class SquareWave:
-    """``offset + amplitude`` on the first half of each period, ``offset - amplitude`` after."""
+    """`offset + amplitude` on the first half of each period, `offset - amplitude` after."""
 
     kind: ClassVar[str] = "square"
     is_constant: ClassVar[bool] = False
@@ -98,7 +98,7 @@ class SquareWave:
 
 @dataclass(frozen=True)
 class Sine:
-    """``offset + amplitude * sin(2 pi frequency t + phase)``; frequency in Hz, phase in rad."""
+    """`offset + amplitude * sin(2 pi frequency t + phase)`; frequency in Hz, phase in rad."""
 
     kind: ClassVar[str] = "sine"
     is_constant: ClassVar[bool] = False
@@ -125,7 +125,7 @@ class Sine:
 
 @dataclass(frozen=True)
 class MultiSine:
-    """``offset + sum_k amplitude_k sin(2 pi f_k t)``: persistently exciting for adaptation."""
+    """`offset + sum_k amplitude_k sin(2 pi f_k t)`: persistently exciting for adaptation."""
 
     kind: ClassVar[str] = "multisine"
     is_constant: ClassVar[bool] = False
@@ -160,7 +160,7 @@ class MultiSine:
 
 @dataclass(frozen=True)
 class PiecewiseLinear:
-    """Linear interpolation through ``(times[k], values[k])``, constant outside (speed profile)."""
+    """Linear interpolation through `(times[k], values[k])`, constant outside (speed profile)."""
 
     kind: ClassVar[str] = "piecewise_linear"
     is_constant: ClassVar[bool] = False
@@ -198,8 +198,8 @@ REFERENCES: dict[str, type] = {
 def make_reference(spec: Reference | str | float | dict[str, Any]) -> Reference:
     """A reference from a signal object, a number (constant), a kind name, or a dict.
 
-    ``{"kind": "sine", "amplitude": 2.0}`` gives ``Sine(amplitude=2.0)``. An unknown kind or key
-    is a ``ValueError`` listing the valid ones.
+    `{"kind": "sine", "amplitude": 2.0}` gives `Sine(amplitude=2.0)`. An unknown kind or key
+    is a `ValueError` listing the valid ones.
     """
     if isinstance(spec, tuple(REFERENCES.values())):
         return spec
