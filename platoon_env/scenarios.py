@@ -1,36 +1,39 @@
 """Scenarios: which platoon is simulated (vehicles, uncertainty, graph, reference).
 
-A scenario is a frozen :class:`ScenarioConfig`. It either fixes the vehicles (``vehicles``, a
-:class:`VehicleTable`) or draws them at every reset from documented ranges
-(``randomization``, a :class:`RandomizationConfig`) through the env's seeded generator.
+A scenario is a frozen [`ScenarioConfig`][platoon_env.scenarios.ScenarioConfig]. It either fixes the
+vehicles (`vehicles`, a [`VehicleTable`][platoon_env.scenarios.VehicleTable]) or draws them at every
+reset from documented ranges (`randomization`, a
+[`RandomizationConfig`][platoon_env.scenarios.RandomizationConfig]) through the env's seeded
+generator.
 
-Named scenarios (:func:`make_scenario`):
+Named scenarios ([`make_scenario`][platoon_env.scenarios.make_scenario]):
 
-==================== ==========================================================================
-``paper``            Table I of the paper, predecessor chain, ``r = 1``, inputs communicated
-                     (Theorem 1).
-``paper-estimation`` The same with no inputs communicated (Theorem 2: input estimation).
-``paper-comm-loss``  ``paper`` where each communicated input is lost with probability 0.3 per
-                     link and control period (the baseline falls back to its estimator).
-``paper-dag``        Table I on the DAG of the assumptions (vehicle 4 has two in-neighbours).
-``random``           Domain randomization (:class:`RandomizationConfig`): a1, a2, b1, initial
-                     states, uncertainty coefficients and topology drawn per episode, N = 6.
-``random-size``      ``random`` with the platoon size drawn too, N in [4, 8]
-                     (``possible_agents`` has 8; an episode has N of them).
-``paper-delay``      ``paper`` with every link 5 control periods (50 ms) late.
-``random-delay``     ``random`` with each link's delay drawn per episode in 0..10 periods.
-``paper-noise``      ``paper`` with measurement noise of std 0.05 m and 0.05 m/s.
-``paper-lag``        ``paper`` with a first-order actuator lag of 0.1 s (Ploeg et al. 2011).
-``paper-quantized``  ``paper`` with received states rounded to 0.1 m and 0.05 m/s (a coarse
-                     link encoding).
-``realistic``        ``random`` with 10 % losses, delays of 2..5 periods, noise of std 0.02,
-                     and actuator lags drawn in [0.05, 0.2] s.
-==================== ==========================================================================
+| name | platoon |
+|---|---|
+| `paper` | Table I of the paper, predecessor chain, `r = 1`, inputs communicated (Theorem 1) |
+| `paper-estimation` | the same with no inputs communicated (Theorem 2: input estimation) |
+| `paper-comm-loss` | `paper` with each communicated input lost with probability 0.3 per period |
+| `paper-dag` | Table I on the DAG of the assumptions (vehicle 4 has two in-neighbours) |
+| `random` | domain randomization: vehicles, initial states, uncertainty, graph drawn; N = 6 |
+| `random-size` | `random` with the platoon size drawn too, N in [4, 8] |
+| `paper-delay` | `paper` with every link 5 control periods (50 ms) late |
+| `random-delay` | `random` with each link's delay drawn per episode in 0..10 periods |
+| `paper-noise` | `paper` with measurement noise of std 0.05 m and 0.05 m/s |
+| `paper-lag` | `paper` with a first-order actuator lag of 0.1 s (Ploeg et al. 2011) |
+| `paper-quantized` | `paper` with received states rounded to 0.1 m and 0.05 m/s |
+| `realistic` | `random` with 10 % losses, 2..5 periods of delay, noise std 0.02, lags 0.05-0.2 s |
+
+In `paper-comm-loss` the baseline falls back to its estimator for a lost input. `random` draws
+a1, a2, b1, the initial states, the uncertainty coefficients and the topology per episode
+([`RandomizationConfig`][platoon_env.scenarios.RandomizationConfig]); in `random-size`
+`possible_agents` has 8 and an episode N of them. `paper-quantized` stands for a coarse link
+encoding; `realistic` draws its lags in [0.05, 0.2] s.
 
 Assumptions where the paper is silent
 ([the model](../model.md#assumptions-where-the-paper-is-silent)): the uncertainty is
-``f_i = c1_i sin(p_i) + c2_i tanh(v_i)`` with the coefficients :data:`PAPER_COEFFICIENTS`, the
-graph is the predecessor chain, and ``r = 1``.
+`f_i = c1_i sin(p_i) + c2_i tanh(v_i)` with the coefficients
+[`PAPER_COEFFICIENTS`][platoon_env.scenarios.PAPER_COEFFICIENTS], the graph is the predecessor
+chain, and `r = 1`.
 """
 
 from __future__ import annotations
@@ -73,7 +76,7 @@ class VehicleTable:
     Attributes
     ----------
     a1, a2, b1 : tuple of float, length N+1
-        Second row of ``A_i`` and input gain of each vehicle.
+        Second row of `A_i` and input gain of each vehicle.
     x0 : tuple of (p, v), length N+1
         Initial states [m, m/s].
     """
@@ -142,14 +145,14 @@ PAPER_COEFFICIENTS: tuple[tuple[float, float], ...] = (
     (0.4, -0.3),
     (-0.3, 0.4),
 )
-"""Assumed ``(c1, c2)`` of the followers' uncertainty for the paper scenarios
+"""Assumed `(c1, c2)` of the followers' uncertainty for the paper scenarios
 ([an assumption](../model.md#assumptions-where-the-paper-is-silent))."""
 
 LEADER = (PAPER_TABLE.a1[0], PAPER_TABLE.a2[0], PAPER_TABLE.b1[0], PAPER_TABLE.x0[0])
 
 
 def _check_range(name: str, value: Any, *, whole: bool = False) -> tuple:
-    """A ``(low, high)`` pair of real numbers (integers when ``whole``), ``low <= high``."""
+    """A `(low, high)` pair of real numbers (integers when `whole`), `low <= high`."""
     if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
         raise ValueError(f"{name} must be a (low, high) pair, got {value!r}")
     low, high = value
@@ -169,10 +172,10 @@ class RandomizationConfig:
     """Ranges of the domain randomization; every draw is uniform and independent.
 
     The leader is the paper's reference model. Followers are open-loop unstable like the paper's:
-    with ``A_i = [[0, 1], [a1, a2]]`` a vehicle is Hurwitz only when ``a1 < 0`` and ``a2 < 0``,
-    so ranges with ``a2 > 0`` make every draw unstable (checked when ``require_unstable``).
-    Matching conditions (Assumptions 1-2) hold for every draw: every ``A_i`` is in companion form
-    and every ``b1 > 0``.
+    with `A_i = [[0, 1], [a1, a2]]` a vehicle is Hurwitz only when `a1 < 0` and `a2 < 0`,
+    so ranges with `a2 > 0` make every draw unstable (checked when `require_unstable`).
+    Matching conditions (Assumptions 1-2) hold for every draw: every `A_i` is in companion form
+    and every `b1 > 0`.
 
     Attributes
     ----------
@@ -183,10 +186,10 @@ class RandomizationConfig:
     position, velocity : (float, float)
         Ranges of the initial states of the followers.
     coefficient : (float, float)
-        Range of each uncertainty coefficient ``c1, c2``.
+        Range of each uncertainty coefficient `c1, c2`.
     topologies : tuple of str
-        Graphs to draw from: names of :data:`platoon_env.graph.TOPOLOGIES` and ``"random"``
-        (:func:`platoon_env.graph.random_adjacency`).
+        Graphs to draw from: names of `platoon_env.graph.TOPOLOGIES` and `"random"`
+        ([`platoon_env.graph.random_adjacency`][platoon_env.graph.random_adjacency]).
     max_in_degree : int
         Largest number of follower in-neighbours (observation slots); draws with more are
         rejected.
@@ -242,7 +245,7 @@ class RandomizationConfig:
 
 @functools.lru_cache(maxsize=256)
 def _named_graph(name: str, n_followers: int, communicated: bool) -> CommunicationGraph:
-    """``CommunicationGraph.named``, built once per arguments (graphs are immutable): drawing a
+    """`CommunicationGraph.named`, built once per arguments (graphs are immutable): drawing a
     platoon then costs no graph validation for named topologies."""
     return CommunicationGraph.named(name, n_followers, communicated)
 
@@ -273,25 +276,27 @@ class ScenarioConfig:
     name : str
         Label.
     vehicles : VehicleTable or None
-        Fixed vehicles (row 0 the leader). ``None`` requires ``randomization``.
+        Fixed vehicles (row 0 the leader). `None` requires `randomization`.
     randomization : RandomizationConfig or None
         Ranges to draw the platoon from at every reset.
     graph : str or CommunicationGraph
-        A topology name, ``"random"`` (drawn from ``randomization.topologies``), or a graph.
+        A topology name, `"random"` (drawn from `randomization.topologies`), or a graph.
     inputs_communicated : bool or None
-        For named or drawn graphs: whether every follower-to-follower link carries ``u_j``
-        (default True). Must stay ``None`` for a :class:`CommunicationGraph`, which carries its
-        own per-link flags.
+        For named or drawn graphs: whether every follower-to-follower link carries `u_j`
+        (default True). Must stay `None` for a
+        [`CommunicationGraph`][platoon_env.graph.CommunicationGraph], which carries its own per-link
+        flags.
     uncertainty : str
-        Uncertainty family (:mod:`platoon_env.uncertainty`).
+        Uncertainty family ([`platoon_env.uncertainty`][platoon_env.uncertainty]).
     coefficients : tuple of (c1, c2) or None
-        Per-follower coefficients of a fixed scenario (default :data:`PAPER_COEFFICIENTS` for
-        six followers, zeros otherwise); drawn for randomized scenarios.
+        Per-follower coefficients of a fixed scenario (default
+        [`PAPER_COEFFICIENTS`][platoon_env.scenarios.PAPER_COEFFICIENTS] for six followers, zeros
+        otherwise); drawn for randomized scenarios.
     reference : Reference
         The leader's input r(t).
     observation_slots : int or None
         Observation slots for follower neighbours; default: the graph's largest follower
-        in-degree (or ``randomization.max_in_degree``).
+        in-degree (or `randomization.max_in_degree`).
     effects : tuple of EffectSpec
         Imperfections of the links and vehicles ([`platoon_env.effects`][platoon_env.effects]:
         losses, delay, actuator lag, measurement noise, quantization), at most one of each
@@ -440,7 +445,7 @@ class ScenarioConfig:
 
     @property
     def max_followers(self) -> int:
-        """The largest platoon this scenario can produce (``possible_agents``)."""
+        """The largest platoon this scenario can produce (`possible_agents`)."""
         return self.n_followers_range[1]
 
     def _graph_in_degree(self) -> int:
@@ -466,8 +471,9 @@ class ScenarioConfig:
     def sample(self, rng: np.random.Generator) -> PlatoonInstance:
         """The platoon of the next episode (fixed scenarios use no random numbers).
 
-        The draws of :class:`PlatoonDraws`, the path every env draws through, returned as a
-        validated :class:`PlantParameters` and :class:`CommunicationGraph`.
+        The draws of [`PlatoonDraws`][platoon_env.scenarios.PlatoonDraws], the path every env draws
+        through, returned as a validated [`PlantParameters`][platoon_env.parameters.PlantParameters]
+        and [`CommunicationGraph`][platoon_env.graph.CommunicationGraph].
         """
         draws = platoon_draws(self)
         arrays = draws.arrays(1)
@@ -478,10 +484,12 @@ class ScenarioConfig:
 
 
 class DrawnGraph:
-    """A drawn random graph as its matrix, made into a :class:`CommunicationGraph` on demand.
+    """A drawn random graph as its matrix, made into a
+    [`CommunicationGraph`][platoon_env.graph.CommunicationGraph] on demand.
 
-    Drawn graphs are valid by construction (:func:`platoon_env.graph.random_adjacency`), so an
-    env that only needs the matrix skips the validation; calling the object builds the graph.
+    Drawn graphs are valid by construction
+    ([`platoon_env.graph.random_adjacency`][platoon_env.graph.random_adjacency]), so an env that
+    only needs the matrix skips the validation; calling the object builds the graph.
     """
 
     __slots__ = ("adjacency", "communicated", "key")
@@ -498,13 +506,13 @@ class DrawnGraph:
 class PlatoonDraws:
     """Draws platoons of a scenario into batch arrays: the one random-draw path of the package.
 
-    :meth:`draw` writes one platoon into a row of arrays shaped for the scenario's largest
-    platoon (``N_max`` followers; a smaller platoon's trailing followers are padding: ``a1 =
-    a2 = 0``, ``b1 = 1``, zero state and coefficients, so that they stay at rest and take part in
-    nothing) and returns its size and its graph. Every env draws through it, and
-    :meth:`ScenarioConfig.sample` too, so the same generator state gives the same platoon
-    everywhere. Nothing is validated per draw: the ranges were, when the scenario was made.
-    Fixed scenarios use no random numbers.
+    [`draw`][platoon_env.scenarios.PlatoonDraws.draw] writes one platoon into a row of arrays shaped
+    for the scenario's largest platoon (`N_max` followers; a smaller platoon's trailing followers
+    are padding: `a1 = a2 = 0`, `b1 = 1`, zero state and coefficients, so that they stay at rest and
+    take part in nothing) and returns its size and its graph. Every env draws through it, and
+    [`ScenarioConfig.sample`][platoon_env.scenarios.ScenarioConfig.sample] too, so the same
+    generator state gives the same platoon everywhere. Nothing is validated per draw: the ranges
+    were, when the scenario was made. Fixed scenarios use no random numbers.
     """
 
     def __init__(self, scenario: ScenarioConfig):
@@ -531,7 +539,7 @@ class PlatoonDraws:
             )
 
     def arrays(self, k: int) -> tuple[np.ndarray, ...]:
-        """Buffers ``(a1, a2, b1, x0, coefficients)`` for ``k`` platoons, shapes (k, N_max+1)
+        """Buffers `(a1, a2, b1, x0, coefficients)` for `k` platoons, shapes (k, N_max+1)
         and (k, N_max+1, 2): the leader's entries filled in, followers as padding."""
         nv = self.n_max + 1
         la1, la2, lb1, lx0 = LEADER
@@ -542,7 +550,7 @@ class PlatoonDraws:
         return a1, a2, b1, x0, coefficients
 
     def usable_topologies(self, n: int) -> list[str]:
-        """The topologies of the randomization that fit ``n`` followers in its slots."""
+        """The topologies of the randomization that fit `n` followers in its slots."""
         usable = self._usable.get(n)
         if usable is None:
             cfg = self.scenario.randomization
@@ -557,7 +565,7 @@ class PlatoonDraws:
     def draw(
         self, rng: np.random.Generator, row: int, arrays: tuple[np.ndarray, ...]
     ) -> tuple[int, CommunicationGraph | DrawnGraph]:
-        """Draw one platoon into row ``row`` of ``arrays``; return ``(N, graph)``."""
+        """Draw one platoon into row `row` of `arrays`; return `(N, graph)`."""
         a1, a2, b1, x0, coefficients = arrays
         if self._fixed is not None:
             values, graph = self._fixed
@@ -586,7 +594,8 @@ class PlatoonDraws:
 
 
 def platoon_draws(scenario: ScenarioConfig) -> PlatoonDraws:
-    """The :class:`PlatoonDraws` of a scenario (made once per scenario)."""
+    """The [`PlatoonDraws`][platoon_env.scenarios.PlatoonDraws] of a scenario (made once per
+    scenario)."""
     try:
         return _cached_draws(scenario)
     except TypeError:  # a scenario with an unhashable field
@@ -644,11 +653,11 @@ SCENARIOS: dict[str, ScenarioConfig] = {
 def make_scenario(
     spec: str | ScenarioConfig | dict[str, Any] = "paper", **overrides: Any
 ) -> ScenarioConfig:
-    """A scenario by name (:data:`SCENARIOS`), dict, or object, with field overrides.
+    """A scenario by name (`SCENARIOS`), dict, or object, with field overrides.
 
-    Overrides that belong to the randomization (for example ``n_followers=6`` or
-    ``topologies=("chain",)``) are applied to ``randomization``. Unknown names or keys are a
-    ``ValueError`` that lists the valid ones.
+    Overrides that belong to the randomization (for example `n_followers=6` or
+    `topologies=("chain",)`) are applied to `randomization`. Unknown names or keys are a
+    `ValueError` that lists the valid ones.
     """
     effect_changes = {k: overrides.pop(k) for k in list(overrides) if k in EFFECTS}
     if isinstance(spec, ScenarioConfig):
