@@ -3,26 +3,25 @@
 
 Per task and evaluation seed, a policy's **normalized score** is
 
-.. math::
+```text
+score     = IAE_track(MRAC) / IAE_track(policy),
+IAE_track = (1/N) sum_{i=1..N} int_0^T |x_i(t) - x_0(t)| dt,
+```
 
-    \\text{score} = \\frac{\\mathrm{IAE}_\\text{track}(\\text{MRAC})}
-                         {\\mathrm{IAE}_\\text{track}(\\text{policy})},
-    \\qquad \\mathrm{IAE}_\\text{track} = \\frac{1}{N} \\sum_{i=1}^N
-    \\int_0^T |x_i(t) - x_0(t)| \\, dt,
-
-on the same task, seed and physical horizon ``T`` (higher is better), **0 for a run that
-diverges**, and at most the suite's ``score_cap`` (10 in ``PlatoonSuite-v0``). The MRAC is the
+on the same task, seed and physical horizon `T` (higher is better), **0 for a run that
+diverges**, and at most the suite's `score_cap` (10 in `PlatoonSuite-v0`). The MRAC is the
 unit: it scores 1 on every task and seed by definition. It diverges on some tasks itself
 (actuator lag, some long-path platoons of 24): its IAE there, the normalizer, is *completed* to
 the horizon as if each follower's tracking error stayed at the divergence bound after the end
-(:func:`completed_tracking_iae`), so that it is finite and grows with how early the MRAC fails.
-A policy that keeps such a platoon together then has a ratio of order 100, which says more
-about the normalizer than about the policy: the cap keeps these few cells from deciding the
-mean (a surviving policy scores the cap there).
+([`completed_tracking_iae`][platoon_env.scoring.completed_tracking_iae]), so that it is finite and
+grows with how early the MRAC fails. A policy that keeps such a platoon together then has a ratio of
+order 100, which says more about the normalizer than about the policy: the cap keeps these few cells
+from deciding the mean (a surviving policy scores the cap there).
 
-:func:`episode_metrics` gives every raw metric of a recorded episode that the benchmark tables
-keep beside the score, and :func:`seed_scores` the score of a task's episodes. No RL dependency;
-aggregation over runs and tasks (``rliable``) lives in ``baselines.benchmark``.
+[`episode_metrics`][platoon_env.scoring.episode_metrics] gives every raw metric of a recorded
+episode that the benchmark tables keep beside the score, and
+[`seed_scores`][platoon_env.scoring.seed_scores] the score of a task's episodes. No RL dependency;
+aggregation over runs and tasks (`rliable`) lives in `baselines.benchmark`.
 """
 
 from __future__ import annotations
@@ -52,13 +51,14 @@ METRICS = (
     "diverged",
     "end_time",
 )
-"""Keys of :func:`episode_metrics` (``tracking_iae`` completed to the horizon)."""
+"""Keys of [`episode_metrics`][platoon_env.scoring.episode_metrics] (`tracking_iae` completed to
+the horizon)."""
 
 
 def completed_tracking_iae(
     iae: np.ndarray, end_time: np.ndarray, horizon: float, bound: float
 ) -> np.ndarray:
-    """``iae + bound * (horizon - end_time)``: the follower-averaged tracking IAE up to the end
+    """`iae + bound * (horizon - end_time)`: the follower-averaged tracking IAE up to the end
     of a run, completed to the horizon at the divergence bound (units of the state norm times
     seconds). A run that reached the horizon is unchanged."""
     iae = np.asarray(iae, dtype=np.float64)
@@ -72,9 +72,9 @@ def normalized_score(
     diverged: np.ndarray,
     cap: float | None = None,
 ) -> np.ndarray:
-    """``min(reference_iae / policy_iae, cap)`` elementwise, 0 where the policy ``diverged``.
+    """`min(reference_iae / policy_iae, cap)` elementwise, 0 where the policy `diverged`.
 
-    ``reference_iae`` is the MRAC's (completed) tracking IAE on the same task and seed; the
+    `reference_iae` is the MRAC's (completed) tracking IAE on the same task and seed; the
     MRAC's own score is 1 by definition (not computed here: it may have diverged).
     """
     reference = np.asarray(reference_iae, dtype=np.float64)
@@ -88,13 +88,14 @@ def normalized_score(
 
 
 def episode_metrics(trajectory: Trajectory, index: int, bound: float) -> dict[str, float]:
-    """The raw metrics of platoon ``index`` of a recorded batch (keys :data:`METRICS`).
+    """The raw metrics of platoon `index` of a recorded batch (keys
+    [`METRICS`][platoon_env.scoring.METRICS]).
 
     IAE, ISE, energy and peak input are averaged over the platoon's followers; settling time,
     overshoot and the string-stability ratio are the worst follower's (a platoon has settled
-    when its last follower has). ``tracking_iae`` is completed to the horizon at ``bound`` (the
+    when its last follower has). `tracking_iae` is completed to the horizon at `bound` (the
     env's divergence bound) for a run that diverged; the other integrals cover the time until
-    its end. ``return`` sums the env's rewards over followers and periods.
+    its end. `return` sums the env's rewards over followers and periods.
     """
     end = int(trajectory.end_step[index])
     n = trajectory.states.shape[-2] - 1
