@@ -1,21 +1,25 @@
 """The benchmark as a protocol: versioned task suites with fixed evaluation seeds.
 
-A suite (:data:`SUITES`, e.g. ``PlatoonSuite-v0``) is a list of named tasks, each a scenario with
-env settings, a horizon and a fixed list of evaluation seeds, plus the training distribution that
-learned reference agents are trained on, and one observation layout: every task presents the
-same per-agent observation (``observation_slots`` neighbour slots, fixed by the suite, not by the
-graph), so every policy runs on every task.
+A suite ([`SUITES`][platoon_env.suite.SUITES], e.g. `PlatoonSuite-v0`) is a list of named tasks,
+each a scenario with env settings, a horizon and a fixed list of evaluation seeds, plus the training
+distribution that learned reference agents are trained on, and one observation layout: every task
+presents the same per-agent observation (`observation_slots` neighbour slots, fixed by the suite,
+not by the graph), so every policy runs on every task.
 
-Seeds: evaluation seeds are ``>= EVAL_SEED_BASE = 2**31``, training seeds (``seed + b`` for the
-platoons of a training run) are ``< 2**31`` (``scripts/train.py`` checks it), and auto-resets
+Seeds: evaluation seeds are `>= EVAL_SEED_BASE = 2**31`, training seeds (`seed + b` for the
+platoons of a training run) are `< 2**31` (`scripts/train.py` checks it), and auto-resets
 continue a platoon's generator without drawing a seed: no training code path can draw an
 evaluation seed. Changing a task means a new suite version; the old one stays as it was, and
-:meth:`Suite.content_hash` (tested) pins every version's definition.
+[`Suite.content_hash`][platoon_env.suite.Suite.content_hash] (tested) pins every version's
+definition.
 
-List and describe the suites::
+List and describe the suites:
 
-    python -m platoon_env.suite
-    python -m platoon_env.suite PlatoonSuite-v0 --json
+```bash
+python -m platoon_env.suite
+python -m platoon_env.suite PlatoonSuite-v0 --json
+```
+
 """
 
 from __future__ import annotations
@@ -56,8 +60,8 @@ def training_seeds(run_seed: int, n_platoons: int) -> list[int]:
 
 
 def check_training_seed(seed: int, n_platoons: int = 1) -> None:
-    """``ValueError`` unless the seeds ``seed .. seed + n_platoons - 1`` of a training run are
-    below :data:`EVAL_SEED_BASE` (and not negative)."""
+    """`ValueError` unless the seeds `seed .. seed + n_platoons - 1` of a training run are
+    below [`EVAL_SEED_BASE`][platoon_env.suite.EVAL_SEED_BASE] (and not negative)."""
     seed = integer("seed", seed)
     n_platoons = integer("n_platoons", n_platoons, 1, None)
     if seed < 0 or seed + n_platoons > EVAL_SEED_BASE:
@@ -76,14 +80,14 @@ class Task:
     name : str
         Task name (unique in its suite).
     scenario : str
-        A named scenario of :data:`platoon_env.scenarios.SCENARIOS`.
+        A named scenario of `platoon_env.scenarios.SCENARIOS`.
     overrides : dict
-        Scenario overrides and env settings (``make_scenario`` / ``EnvConfig`` keywords).
+        Scenario overrides and env settings (`make_scenario` / `EnvConfig` keywords).
     kind : str
-        ``in-distribution`` (its platoons are in the support of the training distribution),
-        ``generalization`` (outside it: other sizes) or ``robustness`` (one effect alone, at a
+        `in-distribution` (its platoons are in the support of the training distribution),
+        `generalization` (outside it: other sizes) or `robustness` (one effect alone, at a
         level or on a plant the training distribution does not have: it sees delay, noise and
-        lag only together, on drawn plants, in its ``realistic`` share).
+        lag only together, on drawn plants, in its `realistic` share).
     description : str
         One line.
     """
@@ -102,10 +106,10 @@ class Suite:
     Attributes
     ----------
     name : str
-        ``PlatoonSuite-v<k>``.
+        `PlatoonSuite-v<k>`.
     tasks : tuple of Task
     eval_seeds : tuple of int
-        The evaluation seeds of every task (all ``>= EVAL_SEED_BASE``).
+        The evaluation seeds of every task (all `>= EVAL_SEED_BASE`).
     horizon : float
         Episode length [s] of every evaluation.
     observation_slots : int
@@ -115,7 +119,7 @@ class Suite:
     divergence_bound : float
         The env's divergence bound in every task (a run beyond it scores 0).
     score_cap : float
-        The largest normalized score of an episode (:mod:`platoon_env.scoring`).
+        The largest normalized score of an episode ([`platoon_env.scoring`][platoon_env.scoring]).
     """
 
     name: str
@@ -148,7 +152,7 @@ class Suite:
 
     def env_kwargs(self, task: Task | str) -> dict[str, Any]:
         """The env keywords of a task: its scenario and overrides, the suite's horizon and
-        observation layout (``PlatoonVectorEnv(B, **suite.env_kwargs(task))``)."""
+        observation layout (`PlatoonVectorEnv(B, **suite.env_kwargs(task))`)."""
         task = self.task(task) if isinstance(task, str) else task
         return {
             "scenario": task.scenario,
@@ -284,7 +288,7 @@ SUITE_V0 = Suite(
 )
 
 SUITES: dict[str, Suite] = {SUITE_V0.name: SUITE_V0}
-"""Every suite version by name; the newest is :data:`DEFAULT_SUITE`."""
+"""Every suite version by name; the newest is `DEFAULT_SUITE`."""
 
 DEFAULT_SUITE = SUITE_V0.name
 
