@@ -1,20 +1,22 @@
 """Train the shipped reference agents: several independent runs of each algorithm on the suite's
-training distribution, each saved to ``agents/<algo>-<k>`` (safe format, with its card).
+training distribution, each saved to `agents/<algo>-<k>` (safe format, with its card).
 
-The commands are listed here once (:func:`commands`) and each run's exact command is on its
-card. Runs differ only in ``--seed`` (1..``runs``): independent training runs of one
-configuration, as the benchmark protocol asks (``scripts/benchmark.py`` groups
-``agents/<algo>-<k>`` under ``<algo>``). The hyperparameters were chosen before the final runs
+The commands are listed here once (`commands`) and each run's exact command is on its
+card. Runs differ only in `--seed` (1..`runs`): independent training runs of one
+configuration, as the benchmark protocol asks (`scripts/benchmark.py` groups
+`agents/<algo>-<k>` under `<algo>`). The hyperparameters were chosen before the final runs
 from pilot runs on the training distribution and the training-range evaluation seeds
 (10000 +), never on the suite's evaluation seeds.
 
-Examples::
+Examples:
 
-    python scripts/train_reference_agents.py --dry-run           # print the commands
-    python scripts/train_reference_agents.py --jobs 2            # all of them, two at a time
-    python scripts/train_reference_agents.py --algos ppo --runs 5
+```bash
+python scripts/train_reference_agents.py --dry-run           # print the commands
+python scripts/train_reference_agents.py --jobs 2            # all of them, two at a time
+python scripts/train_reference_agents.py --algos ppo --runs 5
+```
 
-Then ``python scripts/train_reference_agents.py --manifest`` writes ``agents/manifest.json``
+Then `python scripts/train_reference_agents.py --manifest` writes `agents/manifest.json`
 for every agent directory with a card.
 """
 
@@ -55,7 +57,7 @@ ALGORITHMS: dict[str, list[str]] = {
         "--total-timesteps", "400000",
     ],
 }  # fmt: skip
-"""Per algorithm, the settings beyond :data:`COMMON` (budgets in agent-steps, sized so that the
+"""Per algorithm, the settings beyond `COMMON` (budgets in agent-steps, sized so that the
 20 runs train in about an hour on two CPU cores, two at a time: a small budget, said so in the
 README)."""
 
@@ -79,7 +81,7 @@ class Args:
 
 
 def commands(args: Args) -> list[tuple[str, list[str]]]:
-    """``(agent name, command)`` of every requested run."""
+    """`(agent name, command)` of every requested run."""
     out = []
     for algo in args.algos:
         if algo not in ALGORITHMS:
