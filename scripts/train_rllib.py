@@ -1,32 +1,35 @@
 """Train followers with PPO on Ray RLlib (new API stack), locally or on a Ray cluster.
 
-CleanRL-style: a dataclass of arguments parsed by ``tyro`` (the env flags are the shared
-:class:`baselines.rl.env_options.EnvOptions`, ``--env.scenario``, ``--env.action-repeat``, ... as in
-``scripts/train.py``), a seeding block, a run name, TensorBoard scalars and a progress bar.
+CleanRL-style: a dataclass of arguments parsed by `tyro` (the env flags are the shared
+`baselines.rl.env_options.EnvOptions`, `--env.scenario`, `--env.action-repeat`, ... as in
+`scripts/train.py`), a seeding block, a run name, TensorBoard scalars and a progress bar.
 
-Outputs under ``<output-dir>/<run-name>/``:
+Outputs under `<output-dir>/<run-name>/`:
 
-* ``args.json``: the command, every argument, the env options, the decision period (in control
+* `args.json`: the command, every argument, the env options, the decision period (in control
   periods and in seconds), wall time and final metrics;
-* ``checkpoint/``: the final RLlib algorithm checkpoint (with ``platoon_rllib.json``, the same
-  record, inside it), ``checkpoints/iter_XXXXXX/``: periodic ones;
-* ``progress.jsonl``: one line of metrics per training iteration, ``summary.json``: the last;
+* `checkpoint/`: the final RLlib algorithm checkpoint (with `platoon_rllib.json`, the same
+  record, inside it), `checkpoints/iter_XXXXXX/`: periodic ones;
+* `progress.jsonl`: one line of metrics per training iteration, `summary.json`: the last;
 * TensorBoard event files.
 
-Evaluate a checkpoint with the project's tools: its policy name is ``rllib:<path>`` (a run
-directory or a checkpoint), e.g. ``python scripts/evaluate.py --policies mrac
-rllib:runs/<run-name>``; in code :func:`baselines.make_policy` or
-:func:`baselines.rl.rllib_policy.load_rllib_policy` (a :class:`~baselines.policy.PlatoonPolicy`).
+Evaluate a checkpoint with the project's tools: its policy name is `rllib:<path>` (a run
+directory or a checkpoint), e.g. `python scripts/evaluate.py --policies mrac
+rllib:runs/<run-name>`; in code `baselines.make_policy` or
+`baselines.rl.rllib_policy.load_rllib_policy` (a `PlatoonPolicy`).
 
-On a cluster every node needs this checkout installed (``pip install -e ".[rllib]"``): env
-runners import ``platoon_env`` and ``baselines``.
+On a cluster every node needs this checkout installed (`pip install -e ".[rllib]"`): env
+runners import `platoon_env` and `baselines`.
 
-Examples::
+Examples:
 
-    python scripts/train_rllib.py --env.scenario paper --env.action-repeat 10 \
-        --total-timesteps 200000 --num-env-runners 2
-    python scripts/train_rllib.py --address auto --num-env-runners 32 --seed 3   # on a cluster
-    python scripts/train_rllib.py --bench                                        # throughput
+```text
+python scripts/train_rllib.py --env.scenario paper --env.action-repeat 10 \
+    --total-timesteps 200000 --num-env-runners 2
+python scripts/train_rllib.py --address auto --num-env-runners 32 --seed 3   # on a cluster
+python scripts/train_rllib.py --bench                                        # throughput
+```
+
 """
 
 from __future__ import annotations
@@ -66,7 +69,7 @@ from platoon_env.suite import check_training_seed
 @dataclass
 class Args:
     """PPO on RLlib for the platoon followers. Budgets count agent-steps (one follower's decision),
-    as in ``scripts/train.py``."""
+    as in `scripts/train.py`."""
 
     env: EnvOptions = field(default_factory=lambda: EnvOptions(action_repeat=10))
     """scenario, decision period (action_repeat control periods), reward weights"""
@@ -93,7 +96,7 @@ class Args:
     so far in a sample call again each time one finishes: quadratic in the episodes per call,
     measured 2.2x slower per env step for 4000-step samples of short (diverging) episodes"""
     address: str | None = None
-    """Ray cluster to join (``auto`` or ``HOST:PORT``); default: start a local Ray instance"""
+    """Ray cluster to join (`auto` or `HOST:PORT`); default: start a local Ray instance"""
     num_cpus: int | None = None
     """CPUs of the local Ray instance (default max(1, num_env_runners)); not with --address"""
     resume_from: str | None = None
@@ -112,7 +115,7 @@ class Args:
     eval_every: int = 0
     """every this many iterations (and after the last) evaluate the deterministic policy on one
     episode of --eval-horizon s at the control period (a checkpoint is saved for it):
-    ``eval_*`` in progress.jsonl, ``final_eval`` in args.json (0: never)"""
+    `eval_*` in progress.jsonl, `final_eval` in args.json (0: never)"""
     eval_horizon: float = 40.0
     """length [s] of the evaluation episode"""
 
@@ -160,7 +163,7 @@ class Args:
 
 # -- configuration ---------------------------------------------------------------------------------
 def ppo_config(args: Args, num_env_runners: int | None = None):
-    """The :class:`~ray.rllib.algorithms.ppo.PPOConfig` of ``args`` (env registered)."""
+    """The `PPOConfig` of `args` (env registered)."""
     from ray.rllib.algorithms.ppo import PPOConfig
 
     register()
@@ -210,7 +213,7 @@ def ppo_config(args: Args, num_env_runners: int | None = None):
 
 
 def check_args(args: Args) -> None:
-    """Type and range checks (``ValueError``/``TypeError`` naming the flag) before Ray starts."""
+    """Type and range checks (`ValueError`/`TypeError` naming the flag) before Ray starts."""
     for name, value, low in (
         ("total_timesteps", args.total_timesteps, 1),
         ("train_batch_size", args.train_batch_size, 1),
@@ -257,8 +260,8 @@ def check_args(args: Args) -> None:
 def run_record(args: Args) -> dict[str, Any]:
     """Everything needed to rebuild the env and interpret a checkpoint (JSON-serialisable).
 
-    ``decision_period`` is in control periods (= ``env_options["action_repeat"]``), as in the
-    ``agent.json`` of ``scripts/train.py``; ``decision_period_s`` in seconds.
+    `decision_period` is in control periods (= `env_options["action_repeat"]`), as in the
+    `agent.json` of `scripts/train.py`; `decision_period_s` in seconds.
     """
     import ray
 
@@ -308,10 +311,10 @@ def _get(result: dict[str, Any], path: str, default: float = math.nan) -> Any:
 
 
 def iteration_metrics(result: dict[str, Any]) -> dict[str, float]:
-    """Scalars of one ``algo.train()`` result (NaN where RLlib did not report them).
+    """Scalars of one `algo.train()` result (NaN where RLlib did not report them).
 
-    ``episode_return_mean`` is RLlib's: the sum over followers of an episode's rewards (the
-    ``episode_return`` of :mod:`baselines.evaluation`); ``agent_return_mean`` the mean over
+    `episode_return_mean` is RLlib's: the sum over followers of an episode's rewards (the
+    `episode_return` of `baselines.evaluation`); `agent_return_mean` the mean over
     followers of their own returns.
     """
     agent_returns = _get(result, "env_runners/agent_episode_returns_mean", {})
@@ -342,7 +345,7 @@ def iteration_metrics(result: dict[str, Any]) -> dict[str, float]:
 
 
 def evaluate_checkpoint(path: Path, horizon: float = 40.0) -> dict[str, float]:
-    """``eval_*`` metrics of :func:`baselines.rl.curves.evaluate_episode` for a checkpoint."""
+    """`eval_*` metrics of `baselines.rl.curves.evaluate_episode` for a checkpoint."""
     import warnings
 
     from baselines.rl.cards import TrustedCheckpointWarning
@@ -384,7 +387,7 @@ def make_run_dir(args: Args) -> Path:
 
 
 def train(args: Args) -> dict[str, Any]:
-    """Train; returns ``{"run_dir", "checkpoint", "metrics", ...}`` (last iteration's metrics)."""
+    """Train; returns `{"run_dir", "checkpoint", "metrics", ...}` (last iteration's metrics)."""
     import ray
 
     check_args(args)
@@ -500,8 +503,8 @@ def _loop_rate(env: Any, actions: list[dict[str, np.ndarray]], seed: int) -> flo
 def wrapper_overhead(options: EnvOptions, n_steps: int, seed: int = 0, repeats: int = 5):
     """Steps/s of the bare ParallelEnv and of the RLlib wrappers on the same random actions.
 
-    Best of ``repeats`` interleaved runs each (a fixed platoon size: actions are drawn for
-    ``possible_agents``).
+    Best of `repeats` interleaved runs each (a fixed platoon size: actions are drawn for
+    `possible_agents`).
     """
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 
@@ -552,9 +555,9 @@ def wrapper_cost(
 ) -> dict[str, float]:
     """Microseconds per step that each RLlib wrapper adds to the env, measured in isolation.
 
-    The wrapped env is replaced by :class:`_ReplayEnv` (no physics), and the cost of stepping the
+    The wrapped env is replaced by `_ReplayEnv` (no physics), and the cost of stepping the
     replay env directly is subtracted: what remains is the wrapper's own work per step. Best of
-    ``repeats`` runs; robust to the load of a shared machine, unlike the difference of two
+    `repeats` runs; robust to the load of a shared machine, unlike the difference of two
     loops that each spend ~100x more time in the physics.
     """
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
@@ -586,17 +589,17 @@ def wrapper_cost(
 
 
 def _timed_sample(runner: Any, n_steps: int) -> tuple[int, float, float]:
-    """``(env steps, CPU s, wall s)`` of one ``sample`` call, measured inside the env runner."""
+    """`(env steps, CPU s, wall s)` of one `sample` call, measured inside the env runner."""
     cpu, wall = time.process_time(), time.perf_counter()
     steps = sum(e.env_steps() for e in runner.sample(num_timesteps=n_steps))
     return int(steps), time.process_time() - cpu, time.perf_counter() - wall
 
 
 def sampling_rate(args: Args, num_env_runners: int, n_steps: int) -> dict[str, float]:
-    """Env steps/s of RLlib sampling (policy inference included) with ``num_env_runners``.
+    """Env steps/s of RLlib sampling (policy inference included) with `num_env_runners`.
 
-    Builds the PPO algorithm, samples once to warm up, then times one ``sample`` call of
-    ``n_steps`` env steps on every env runner at once (in the driver for 0 runners). Reports
+    Builds the PPO algorithm, samples once to warm up, then times one `sample` call of
+    `n_steps` env steps on every env runner at once (in the driver for 0 runners). Reports
     the wall-clock rate seen by the driver and, from the CPU time of each runner process, the
     rate per busy core (what each runner reaches when it has a core to itself, robust to other
     load on the machine).
@@ -630,7 +633,7 @@ def sampling_rate(args: Args, num_env_runners: int, n_steps: int) -> dict[str, f
 
 
 def bench(args: Args) -> dict[str, Any]:
-    """Throughput figures (printed and written to ``<run dir>/bench.json``)."""
+    """Throughput figures (printed and written to `<run dir>/bench.json`)."""
     import ray
 
     check_args(args)
