@@ -1,31 +1,34 @@
 """IPPO on TorchRL for the platoon followers: PPO with one actor and one critic shared by all
 followers, each acting and valued on its own observation (TorchRL's multi-agent PPO tutorial,
-on the plain env through :func:`baselines.rl.torchrl_env.make_torchrl_env`).
+on the plain env through `baselines.rl.torchrl_env.make_torchrl_env`).
 
-CleanRL-style: a dataclass of arguments parsed by ``tyro`` (the env flags are the shared
-:class:`baselines.rl.env_options.EnvOptions`, ``--env.action-repeat``, ... as in the other
+CleanRL-style: a dataclass of arguments parsed by `tyro` (the env flags are the shared
+`baselines.rl.env_options.EnvOptions`, `--env.action-repeat`, ... as in the other
 training scripts), a seeding block, progress lines, and a learning curve. The env's reward is
-the MDP's; TorchRL transforms on the training env only: ``VecNorm`` and ``ClipTransform``
+the MDP's; TorchRL transforms on the training env only: `VecNorm` and `ClipTransform`
 (running mean/std of the observations per follower, clipped to +-10, as RLlib's
-``MeanStdFilter``), ``RewardSum`` (the episode returns that are logged, of the env's reward) and
-``RewardScaling`` (``--reward-scale``: the reward the loss sees is the env's times a constant,
+`MeanStdFilter`), `RewardSum` (the episode returns that are logged, of the env's reward) and
+`RewardScaling` (`--reward-scale`: the reward the loss sees is the env's times a constant,
 which leaves the optimal policy unchanged).
 
-Every ``--eval-every`` iterations (and after the last) the deterministic policy (the mean of
+Every `--eval-every` iterations (and after the last) the deterministic policy (the mean of
 its Normal, clipped to [-1, 1] as the env clips) is evaluated on the true episode
-(:func:`baselines.rl.curves.evaluate_episode`: the full horizon at the control period, each
+(`baselines.rl.curves.evaluate_episode`: the full horizon at the control period, each
 decision held over the decision period), with the observation statistics frozen.
 
-Outputs under ``<output-dir>/<run-name>/``: ``curve.csv`` (one row per iteration: agent-steps,
+Outputs under `<output-dir>/<run-name>/`: `curve.csv` (one row per iteration: agent-steps,
 env steps, wall time, mean training return per follower of the episodes ended in the batch and
-their length, losses, and the evaluation columns where evaluated), ``args.json``, and the agent in
-the safe format (``agent.json``, ``weights.safetensors``: the actor and the observation
-statistics, no pickle; :mod:`baselines.rl.torchrl_agent`), loadable as
-``make_policy("torchrl:<run dir>")``.
+their length, losses, and the evaluation columns where evaluated), `args.json`, and the agent in
+the safe format (`agent.json`, `weights.safetensors`: the actor and the observation
+statistics, no pickle; `baselines.rl.torchrl_agent`), loadable as
+`make_policy("torchrl:<run dir>")`.
 
-Example::
+Example:
 
-    python scripts/train_torchrl.py --env.action-repeat 5 --total-timesteps 1500000
+```bash
+python scripts/train_torchrl.py --env.action-repeat 5 --total-timesteps 1500000
+```
+
 """
 
 from __future__ import annotations
@@ -149,7 +152,7 @@ class Args:
 
 
 def check_args(args: Args) -> None:
-    """``ValueError``/``TypeError`` naming the flag of a setting out of range (before anything
+    """`ValueError`/`TypeError` naming the flag of a setting out of range (before anything
     is built or written)."""
     integer("--total-timesteps", args.total_timesteps, 1)
     integer("--frames-per-batch", args.frames_per_batch, 1, 10**7)
@@ -184,8 +187,8 @@ def obs_stats(env: TransformedEnv, args: Args) -> tuple[torch.Tensor | None, tor
 
 
 def load_policy(run_dir: str | Path) -> TorchRLPolicy:
-    """The deterministic policy saved in ``run_dir``
-    (:func:`baselines.rl.torchrl_agent.load_torchrl_agent`)."""
+    """The deterministic policy saved in `run_dir`
+    (`baselines.rl.torchrl_agent.load_torchrl_agent`)."""
     return load_torchrl_agent(run_dir)
 
 
