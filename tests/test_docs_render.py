@@ -3,10 +3,11 @@ reStructuredText as text.
 
 mkdocstrings renders the docstrings as Markdown, so a Sphinx role (`:class:` and kin), an RST
 directive (`.. math::`, `.. note::`), an RST table (rows of `=====`) or a literal block opened by
-a paragraph ending in `::` prints as written. The site is built once (about 10 s) and every page's
-text, outside code blocks, is searched for them. Each public object is documented once across the
-API pages (its re-exports are not rendered again), and every parameter's default in a docstring's
-table is the one of the signature.
+a paragraph ending in `::` prints as written, and so does a Markdown list with no blank line
+before it (or after a fenced block indented less than its item). The site is built once (about
+10 s) and every page's text, outside code blocks, is searched for them. Each public object is
+documented once across the API pages (its re-exports are not rendered again), and every
+parameter's default in a docstring's table is the one of the signature.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 ROLE = re.compile(r":(?:py:)?(?:class|func|meth|data|attr|mod|obj|exc|ref|const|math|doc|term):`")
 DIRECTIVE = re.compile(r"^\s*\.\. [A-Za-z][\w-]*::", re.M)
 TABLE_ROW = re.compile(r"^\s*(?:={3,}(?:\s+={3,})*|-{3,}(?:\s{2,}-{3,})+)\s*$", re.M)
+LIST_ITEM = re.compile(r"\n\s*[-*+] \S")  # a list Markdown did not parse (no blank line before it)
 BLOCKS = {"p", "li", "td", "th", "dd", "dt", "h1", "h2", "h3", "h4", "h5", "h6", "div", "summary"}
 HEADING = re.compile(r'<h[1-6] id="([^"]+)" class="doc doc-heading"')
 
@@ -89,11 +91,14 @@ def page_blocks(html: str) -> list[str]:
 
 def rst_hits(blocks: list[str]) -> dict[str, list[str]]:
     """What of reStructuredText each kind finds in a page's text blocks."""
-    hits: dict[str, list[str]] = {"role": [], "directive": [], "table row": [], "`::` block": []}
+    hits: dict[str, list[str]] = {
+        "role": [], "directive": [], "table row": [], "`::` block": [], "list in a paragraph": [],
+    }  # fmt: skip
     for text in blocks:
         hits["role"] += ROLE.findall(text)
         hits["directive"] += DIRECTIVE.findall(text)
         hits["table row"] += TABLE_ROW.findall(text)
+        hits["list in a paragraph"] += LIST_ITEM.findall(text)
         if text.endswith("::") and not DIRECTIVE.search(text):
             hits["`::` block"].append(text[-60:])
     return hits
@@ -124,7 +129,8 @@ def test_no_page_shows_restructuredtext(site):
     total = Counter()
     for counts in found.values():
         total.update(counts)
-    assert not found, f"RST in the HTML, {dict(total)} in all; first of each: {examples}; {found}"
+    summary = f"{dict(total)} in all; first of each: {examples}"
+    assert not found, f"markup left as text in the HTML, {summary}; {found}"
 
 
 def test_each_public_object_is_documented_once(site):
@@ -182,13 +188,14 @@ def test_the_patterns_catch_the_forms_they_name():
         "<p>see :class:<code>X</code> and :py:func:<code>f</code></p>"
         "<p>.. math::</p><pre>u = k x</pre><p>a\n=====  =====\nb  c\n---  ---\n</p>"
         "<div><p>Made by name::</p></div><p>.. note::\n   text</p>"
+        "<p>the first item ends here.\n- <strong>Second item.</strong> merged into it</p>"
     )
     assert {k: len(v) for k, v in rst_hits(rst).items()} == {
-        "role": 2, "directive": 2, "table row": 2, "`::` block": 1,
+        "role": 2, "directive": 2, "table row": 2, "`::` block": 1, "list in a paragraph": 1,
     }  # fmt: skip
     clean = page_blocks(
         "<p>see <code>X</code>, <a>PlatoonPolicy</a>: a ratio 1:2, <code>a::b</code></p>"
         "<pre>.. math::\n=====  =====\nname::\n</pre><table><tr><td>---</td></tr></table>"
-        "<p>a sentence: - and = signs</p>"
+        "<p>a sentence: - and = signs,\n-1 and -x at a line's start</p><ul><li>an item</li></ul>"
     )
     assert not any(rst_hits(clean).values()), rst_hits(clean)
