@@ -16,16 +16,18 @@ observation only:
   and `tau = -dt / ln(alpha)`. It is exact up to the float32 of the observation from the
   second step on; a `tau` below `dt / 10` counts as no lag. A fixed `time_constant` replaces
   the estimate.
+
 - **Lag inversion.** The command is
 
-  ```text
-  u_i = u_d + tau du_d/dt + k_a (u_d - u_a)
-  ```
+    ```text
+    u_i = u_d + tau du_d/dt + k_a (u_d - u_a)
+    ```
 
-  so that `tau d(u_a - u_d)/dt = -(1 + k_a) (u_a - u_d)`: the applied input converges to
-  `u_d` with the time constant `tau / (1 + k_a)`, and stays on it once there. In the sampled
-  controller `du_d/dt` is the backward difference `(u_d(t_k) - u_d(t_{k-1})) / dt` (0 at the
-  first step after a reset).
+    so that `tau d(u_a - u_d)/dt = -(1 + k_a) (u_a - u_d)`: the applied input converges to
+    `u_d` with the time constant `tau / (1 + k_a)`, and stays on it once there. In the sampled
+    controller `du_d/dt` is the backward difference `(u_d(t_k) - u_d(t_{k-1})) / dt` (0 at the
+    first step after a reset).
+
 - **Neighbour actuators.** The MRAC's feed-forward `k_rij u_j` needs the input that drives
   neighbour `j`'s plant, but the link carries `j`'s command. Each link runs a model of the
   neighbour's actuator, `u_aj(t_k) = alpha u_aj(t_{k-1}) + (1 - alpha) u_j(t_{k-1})` from the
