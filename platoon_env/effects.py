@@ -72,13 +72,17 @@ def splitmix64(z: np.ndarray, tmp: np.ndarray | None = None) -> np.ndarray:
     return z
 
 
-def lowbias32(x: np.ndarray) -> np.ndarray:
-    """A 32-bit integer hash (C. Wellons' lowbias32), in place: counter-based noise."""
-    x ^= x >> np.uint32(16)
-    x *= np.uint32(0x7FEB352D)
-    x ^= x >> np.uint32(15)
-    x *= np.uint32(0x846CA68B)
-    x ^= x >> np.uint32(16)
+def lowbias32(x: np.ndarray, tmp: np.ndarray | None = None) -> np.ndarray:
+    """A 32-bit integer hash (C. Wellons' lowbias32), in place: counter-based noise. `tmp`, a
+    uint32 scratch array of the same shape, saves the shifts' temporaries."""
+    rshift, xor, mul = np.right_shift, np.bitwise_xor, np.multiply
+    if tmp is None:
+        tmp = np.empty_like(x)
+    xor(x, rshift(x, np.uint32(16), out=tmp), out=x)
+    mul(x, np.uint32(0x7FEB352D), out=x)
+    xor(x, rshift(x, np.uint32(15), out=tmp), out=x)
+    mul(x, np.uint32(0x846CA68B), out=x)
+    xor(x, rshift(x, np.uint32(16), out=tmp), out=x)
     return x
 
 
@@ -677,23 +681,28 @@ class NoiseRuntime(Effect):
         """Standard-deviation-scaled normal pairs (2, *counters.shape) of uint32 counters
         `period * measurements + measurement` and their platoons' keys (broadcast to them):
         lowbias32 hashes of (key, counter), then Box-Muller on 24-bit uniforms. Element-wise:
-        a number depends on its counter and keys only."""
-        x = counters ^ key0
-        lowbias32(x)
-        y = x ^ key1
-        lowbias32(y)
-        radius = (x >> np.uint32(8)).astype(np.float32)
-        radius += np.float32(0.5)
-        radius *= np.float32(2.0**-24)
+        a number depends on its counter and keys only. `counters` (of the broadcast shape) is
+        overwritten."""
+        x = np.bitwise_xor(counters, key0, out=counters)  # the counters are consumed
+        tmp = np.empty_like(x)
+        lowbias32(x, tmp)
+        y = np.bitwise_xor(x, key1, out=np.empty_like(x))
+        lowbias32(y, tmp)
+        f32 = np.float32
+        radius = np.right_shift(x, np.uint32(8), out=x).astype(f32)
+        radius += f32(0.5)
+        radius *= f32(2.0**-24)
         np.log(radius, out=radius)
-        radius *= np.float32(-2.0)
+        radius *= f32(-2.0)
         np.sqrt(radius, out=radius)
-        angle = (y >> np.uint32(8)).astype(np.float32)
-        angle *= np.float32(2.0 * math.pi * 2.0**-24)
+        angle = np.right_shift(y, np.uint32(8), out=y).astype(f32)
+        angle *= f32(2.0 * math.pi * 2.0**-24)
         noise = np.empty((2, *angle.shape))  # float64
-        noise[0] = np.cos(angle)
-        noise[1] = np.sin(angle)
-        noise *= radius
+        # float32 cos and radius multiplied in float64: the product of two float32 is exact there
+        trig = np.cos(angle)
+        np.multiply(trig, radius, out=noise[0], dtype=np.float64)
+        np.sin(angle, out=trig)
+        np.multiply(trig, radius, out=noise[1], dtype=np.float64)
         noise *= self.std.reshape(2, *(1,) * angle.ndim)
         return noise
 
