@@ -993,6 +993,86 @@ class MRACPolicy(PlatoonPolicy):
         out["W"] = self._get(self._w, everyone)
         return out
 
+    def state_dict(self) -> dict[str, Any]:
+        """The policy's whole state after a reset, to continue it later (a copy).
+
+        Returns `{"arrays": {name: ndarray}, "meta": {...}}`: every array the policy holds
+        (adaptive gains, NN weights, estimator and filter states, the regressor tables read
+        from the graphs, scratch rows included) and JSON-able metadata (class, configuration,
+        batch shape, the weight generator's state, the scalar flags).
+        [`load_state_dict`][baselines.mrac.MRACPolicy.load_state_dict] on a policy of the same
+        class and configuration, reset on an env of the same shape, continues it bitwise
+        (tested through a resumed residual training run). Nothing in it is code.
+        """
+        if self._shape is None:
+            raise ValueError("no state before reset: call policy.reset(env)")
+        state = vars(self)
+        arrays = {k: np.array(v) for k, v in state.items() if isinstance(v, np.ndarray)}
+        scalars = {k: v for k, v in state.items() if isinstance(v, (bool, int, float))}
+        meta = {
+            "identity": self._identity(),
+            "rng": self._rng.bit_generator.state,
+            "scalars": scalars,
+        }
+        return {"arrays": arrays, "meta": meta}
+
+    def _identity(self) -> dict[str, Any]:
+        return {
+            "class": type(self).__name__,
+            "config": repr(self.config),
+            "observations": list(self._obs_shape),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Continue the policy of a [`state_dict`][baselines.mrac.MRACPolicy.state_dict]. The
+        policy must be reset on an env of the same shape first; a `ValueError` names what
+        differs (class, configuration, an array's name, shape or dtype, a NaN, a flag)."""
+        if self._shape is None:
+            raise ValueError("reset the policy on its env before loading a state into it")
+        if not isinstance(state, dict) or set(state) != {"arrays", "meta"}:
+            raise ValueError("state must be a dict {'arrays': ..., 'meta': ...} of state_dict()")
+        arrays, meta = state["arrays"], state["meta"]
+        if not isinstance(meta, dict) or set(meta) != {"identity", "rng", "scalars"}:
+            raise ValueError("state['meta'] must have the keys ['identity', 'rng', 'scalars']")
+        if meta["identity"] != self._identity():
+            raise ValueError(
+                f"the state is of another policy: {meta['identity']} (this: {self._identity()})"
+            )
+        mine = vars(self)
+        own_arrays = {k for k, v in mine.items() if isinstance(v, np.ndarray)}
+        if not isinstance(arrays, dict) or set(arrays) != own_arrays:
+            raise ValueError("the state's arrays are not those of this policy")
+        for name in sorted(own_arrays):
+            value, target = arrays[name], mine[name]
+            if not (
+                isinstance(value, np.ndarray)
+                and value.shape == target.shape
+                and value.dtype == target.dtype
+            ):
+                raise ValueError(
+                    f"state array {name!r} must be {target.dtype} of shape {target.shape}"
+                )
+            if value.dtype.kind == "f" and np.isnan(value).any():
+                raise ValueError(f"state array {name!r} holds NaN")
+        scalars = meta["scalars"]
+        own_scalars = {k: v for k, v in mine.items() if isinstance(v, (bool, int, float))}
+        if not isinstance(scalars, dict) or set(scalars) != set(own_scalars):
+            raise ValueError("the state's flags are not those of this policy")
+        for name, value in scalars.items():
+            if type(value) is not type(own_scalars[name]):
+                raise ValueError(f"state flag {name!r} must be a {type(own_scalars[name])}")
+        rng = np.random.default_rng()
+        try:
+            rng.bit_generator.state = meta["rng"]
+        except (TypeError, ValueError, KeyError) as err:
+            raise ValueError(f"state['meta']['rng'] is not a generator state: {err}") from None
+        # Everything checked: copy into the buffers in place (the column-block views stay valid).
+        for name in own_arrays:
+            np.copyto(mine[name], arrays[name])
+        for name, value in scalars.items():
+            setattr(self, name, value)
+        self._rng = rng
+
     def set_gains(self, index: np.ndarray | None = None, **gains: np.ndarray) -> None:
         """Overwrite some of the adaptive state (names as :meth:`gains`), e.g. ideal gains.
 

@@ -40,8 +40,16 @@ SETTINGS = {
         "--total-timesteps", "360", "--learning-starts", "100", "--buffer-size", "1000",
         "--off-policy-batch-size", "32",
     ],
+    # residual PPO on the MRAC: the base controller's adaptive state is part of the env's
+    "residual-ppo": [
+        "--residual", "--n-steps", "16",
+        "--total-timesteps", str(3 * ROLLOUT),
+    ],
 }  # fmt: skip
-CUTS = {"ppo": (1, 17, 31), "recurrent-ppo": (1, 20), "sac": (1, 6), "td3": (1, 8)}
+CUTS = {
+    "ppo": (1, 17, 31), "recurrent-ppo": (1, 20), "sac": (1, 6), "td3": (1, 8),
+    "residual-ppo": (1, 17, 31),
+}  # fmt: skip
 """Calls of the step callback at which the run gets SIGINT: the first step, within a rollout,
 at its end; off-policy before and after learning starts (100 agent-steps = 5 steps)."""
 
@@ -79,7 +87,8 @@ def _state(run: Path) -> dict[str, np.ndarray]:
 @pytest.mark.filterwarnings("ignore::UserWarning")
 @pytest.mark.parametrize("algo", list(SETTINGS))
 def test_a_resumed_run_equals_the_uncut_run_bitwise(tmp_path, algo):
-    common = [*SUITE, *QUIET, "--algo", algo, *SETTINGS[algo], "--output-dir", str(tmp_path)]
+    algo_flag = algo.removeprefix("residual-")
+    common = [*SUITE, *QUIET, "--algo", algo_flag, *SETTINGS[algo], "--output-dir", str(tmp_path)]
     uncut = _state(_train([*common, "--run-name", "uncut"]))
     assert len(uncut) > 40
     for k in CUTS[algo]:
@@ -88,7 +97,7 @@ def test_a_resumed_run_equals_the_uncut_run_bitwise(tmp_path, algo):
         assert card["interrupted"], k
         steps = card["agent_steps"]
         assert 0 < steps < card["total_timesteps"]
-        if algo in ("ppo", "recurrent-ppo"):
+        if algo in ("ppo", "recurrent-ppo", "residual-ppo"):
             assert steps % ROLLOUT == 0  # stopped at a rollout boundary
         make_policy(f"sb3:{run}")  # the interrupted agent loads as it is
         _train(["--resume-from", str(run)])

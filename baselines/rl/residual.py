@@ -275,6 +275,74 @@ class ResidualVectorEnv:
         self._obs = obs
         return obs, total, terminated, truncated, out_infos
 
+    def state_dict(self) -> dict[str, Any]:
+        """Every episode's state, the base controller's included, to continue it later (a copy):
+        `{"arrays": {name: ndarray}, "meta": {...}}` with the batched env's state (`env.`),
+        the base controller's (`base.`, [`MRACPolicy.state_dict`][
+        baselines.mrac.MRACPolicy.state_dict]) and the decisions' bookkeeping. An env that
+        was never reset is reset first (its base controller exists from then on). A `ValueError`
+        for a base controller that cannot save its state."""
+        save = getattr(self.base, "state_dict", None)
+        if save is None:
+            raise ValueError(f"the base controller {type(self.base).__name__} has no state_dict")
+        if self._obs is None:
+            self.reset()
+        env, base = self.env.state_dict(), save()
+        arrays = {f"env.{k}": v for k, v in env["arrays"].items()}
+        arrays.update({f"base.{k}": v for k, v in base["arrays"].items()})
+        arrays.update(obs=self._obs.copy(), ended=self._ended.copy())
+        arrays["episodes"] = self._episodes.copy()
+        meta = {"env": env["meta"], "base": base["meta"], "seeds": list(self._seeds)}
+        return {"arrays": arrays, "meta": meta}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Continue the episodes of a [`state_dict`][
+        baselines.rl.residual.ResidualVectorEnv.state_dict] (of a residual env made with the
+        same arguments; one never reset is reset first): a `ValueError` names what differs,
+        and the env keeps its state then."""
+        if not isinstance(state, dict) or set(state) != {"arrays", "meta"}:
+            raise ValueError("state must be a dict {'arrays': ..., 'meta': ...} of state_dict()")
+        arrays, meta = state["arrays"], state["meta"]
+        if not isinstance(meta, dict) or set(meta) != {"env", "base", "seeds"}:
+            raise ValueError("state['meta'] must have the keys ['base', 'env', 'seeds']")
+        if self._obs is None:
+            self.reset()
+        b = self.num_envs
+        seeds = meta["seeds"]
+        if not (
+            isinstance(seeds, list)
+            and len(seeds) == b
+            and all(s is None or (type(s) is int and s >= 0) for s in seeds)
+        ):
+            raise ValueError(f"state['meta']['seeds'] must be {b} seeds (int >= 0 or None)")
+        own = {
+            "obs": (self._obs.shape, self._obs.dtype),
+            "ended": ((b,), np.dtype(bool)),
+            "episodes": ((b,), np.dtype(np.int64)),
+        }
+        for name, (shape, dtype) in own.items():
+            value = arrays.get(name) if isinstance(arrays, dict) else None
+            if not isinstance(value, np.ndarray) or value.shape != shape or value.dtype != dtype:
+                raise ValueError(f"state array {name!r} must be {dtype} of shape {shape}")
+        parts = {"env": {}, "base": {}}
+        for key, value in arrays.items():
+            prefix, _, name = key.partition(".")
+            if key not in own:
+                if prefix not in parts or not name:
+                    raise ValueError(f"unknown state array {key!r}")
+                parts[prefix][name] = value
+        snapshot = self.env.state_dict()  # to restore if the base controller refuses its state
+        self.env.load_state_dict({"arrays": parts["env"], "meta": meta["env"]})
+        try:
+            self.base.load_state_dict({"arrays": parts["base"], "meta": meta["base"]})
+        except ValueError:
+            self.env.load_state_dict(snapshot)
+            raise
+        self._obs = arrays["obs"].copy()
+        self._ended = arrays["ended"].copy()
+        self._episodes = arrays["episodes"].copy()
+        self._seeds = list(seeds)
+
     def reset_policy(self, policy: Any, mask: Any = None, seed: Any = None) -> None:
         self.env.reset_policy(policy, mask, seed)
 

@@ -504,7 +504,7 @@ def load_training_state(
     # Everything is checked: put it into the model (the env checks its own state as it loads).
     if env_states is not None:
         vec_env.load_state_dicts(env_states)
-    else:  # a run of the first release, or a residual env: the episodes start afresh
+    else:  # a run of the first release: the episodes start afresh
         vec_env.set_rng_states(plain["env_rngs"])
     model.policy.load_state_dict(
         {k.removeprefix("policy."): v for k, v in tensors.items() if k.startswith("policy.")},

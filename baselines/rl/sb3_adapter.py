@@ -111,9 +111,7 @@ class _BatchedBackend:
         self.env.set_rng_states(states)
 
     def state_dicts(self) -> list[dict[str, Any]] | None:
-        if not isinstance(self.env, PlatoonVectorEnv):  # a residual env's base keeps state
-            return None
-        return [self.env.state_dict()]
+        return [self.env.state_dict()]  # a residual env's holds its base controller's
 
     def load_state_dicts(self, states: list[dict[str, Any]]) -> None:
         (state,) = states
@@ -354,8 +352,8 @@ class PlatoonVecEnv(VecEnv):
     def state_dicts(self) -> list[dict[str, Any]] | None:
         """The episodes of every batched env (one per part of a mixture) as
         [`PlatoonVectorEnv.state_dict`][platoon_env.vector_env.PlatoonVectorEnv.state_dict]
-        gives them, or ``None`` when an env cannot save them (a residual env: its base
-        controller's adaptive state is not part of it)."""
+        gives them (a residual env's with its base controller's state), or ``None`` when an env
+        cannot save them."""
         return self.backend.state_dicts()
 
     def load_state_dicts(self, states: list[dict[str, Any]]) -> None:

@@ -24,8 +24,8 @@ in progress; a second Ctrl-C stops at once, unsaved) and saves all of it
 optimizers, every generator, the normalization statistics, the last observations and the
 episodes of every platoon (``PlatoonVectorEnv.state_dict``). ``--resume-from`` continues from
 there without a reset, so that a cut and resumed run ends with the tensors of an uncut one,
-bit for bit (tested for PPO, RecurrentPPO, SAC and TD3; a residual agent's base controller
-keeps adaptive state that is not saved, so a resumed residual run restarts its episodes).
+bit for bit (tested for PPO, RecurrentPPO, SAC, TD3 and residual PPO on the MRAC, whose
+adaptive state is saved with the episodes: ``ResidualVectorEnv.state_dict``).
 
 Saves cannot tear (every file written to a temporary name and renamed; the resume state, then
 the weights, then the card, which records the resume index's SHA-256); a directory an
