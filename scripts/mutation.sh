@@ -1,12 +1,15 @@
 #!/usr/bin/env bash
-# Mutation testing (mutmut) of the agent loader, card, storage and resume modules: how many of
-# the bugs mutmut plants in them the fast tests catch. Not part of CI (tens of minutes on two
+# Mutation testing (mutmut) of the agent loader, card, storage and resume modules (and, with
+# MODULES, of any other: the MRAC, the engine): how many of the bugs mutmut plants in them the
+# fast tests catch. Not part of CI (tens of minutes on two
 # cores); the last score and the surviving mutants are in docs/security.md.
 #
 #   scripts/mutation.sh                 # every module below, 2 workers
 #   JOBS=1 scripts/mutation.sh          # one worker (a shared machine)
 #   MODULES="baselines/rl/storage.py" TESTS="tests/test_cards.py" scripts/mutation.sh
 #   MUTANTS='baselines.rl.resume.*__mutmut_*7' scripts/mutation.sh   # a sample: names ending in 7
+#   MODULES="baselines/mrac.py" TESTS="tests/test_mrac.py tests/test_robust_mrac.py" \
+#       MUTANTS='baselines.mrac.*__mutmut_*7' scripts/mutation.sh
 #
 # To add a module: append it to MODULES and the fast test files that exercise it to TESTS
 # (mutmut runs, for each mutant, the tests of TESTS that call the mutated function).
@@ -30,13 +33,18 @@ command -v mutmut >/dev/null || {
 mkdir -p "$WORK"
 (cd "$ROOT" && git ls-files -co --exclude-standard -z | xargs -0 cp --parents -t "$WORK")
 cd "$WORK"
+# mutmut copies the packages of the mutated modules as its sources, the others as they are
+SOURCES=$(for module in $MODULES; do echo "${module%%/*}"; done | sort -u)
 {
     echo "[mutmut]"
-    echo "source_paths = baselines"
+    echo "source_paths ="
+    for path in $SOURCES; do echo "    $path"; done
     echo "only_mutate ="
     for module in $MODULES; do echo "    $module"; done
     echo "also_copy ="
-    for path in platoon_env agents scripts; do echo "    $path"; done
+    for path in platoon_env baselines agents scripts; do
+        grep -qx "$path" <<<"$SOURCES" || echo "    $path"
+    done
     echo "pytest_add_cli_args_test_selection ="
     for test in $TESTS; do echo "    $test"; done
     echo "pytest_add_cli_args ="
