@@ -183,6 +183,19 @@ def _raw_keys_match() -> bool:
     return True
 
 
+def _unshared_refcount() -> int:
+    """`sys.getrefcount` of an array that only a pool's tuple holds, read as
+    `PlatoonVectorEnv._final_buffer` reads it (measured, not assumed: interpreters differ in
+    the references they borrow)."""
+    pool = [(np.zeros(1), None)]
+    for buf, _ in pool:
+        return sys.getrefcount(buf)
+    raise AssertionError("unreachable")
+
+
+_UNSHARED_REFCOUNT = _unshared_refcount()
+
+
 class PlatoonVectorEnv:
     """``num_envs`` platoons as one batched environment.
 
@@ -741,8 +754,9 @@ class PlatoonVectorEnv:
     def _final_buffer(self, name: str, shape: tuple, dtype: Any, index: np.ndarray) -> np.ndarray:
         """A zero array for ``infos["final_obs"]`` / ``final_info``, rows ``index`` to be filled.
 
-        Reuses one returned before if nobody holds it any more (CPython reference count: the
-        pool's and the call's; a view or any other reference keeps it alive), zeroing the rows
+        Reuses one returned before if nobody holds it any more (CPython reference count: that
+        of an array held by the pool alone, measured at import, `_UNSHARED_REFCOUNT`; a view or
+        any other reference keeps it alive), zeroing the rows
         written then; a loop that keeps the last ``infos`` frees the one of two steps ago, so
         the pool holds up to three. Two fresh arrays of about 0.5 kB per platoon at every step
         with an auto-reset made glibc return and re-map the memory each time: some 600 page
@@ -750,7 +764,7 @@ class PlatoonVectorEnv:
         """
         pool = self._finals.setdefault(name, [])
         for k, (buf, written) in enumerate(pool):
-            if sys.getrefcount(buf) == 3:  # the pool's tuple, ``buf``, the argument
+            if sys.getrefcount(buf) == _UNSHARED_REFCOUNT:
                 buf[written] = 0
                 pool[k] = (buf, index)
                 return buf
