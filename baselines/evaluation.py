@@ -53,7 +53,6 @@ DEFAULT_POLICIES = (
 )
 DEFAULT_SCENARIOS = ("paper", "paper-estimation", "random", "paper-comm-loss")
 
-#: Metric columns of the table: (key, header, format).
 COLUMNS = (
     ("tracking_iae", "tracking IAE", "{:.3g}"),
     ("tracking_ise", "tracking ISE", "{:.3g}"),
@@ -64,6 +63,7 @@ COLUMNS = (
     ("string_stability", "string ratio", "{:.3g}"),
     ("return", "return", "{:.4g}"),
 )
+"""Metric columns of the table: (key, header, format)."""
 
 
 @dataclass

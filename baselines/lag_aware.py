@@ -54,11 +54,11 @@ from platoon_env.config import from_dict
 from platoon_env.observations import ObservationLayout
 from platoon_env.parameters import KnownParameters, PlantParameters
 
-#: Time constants below this many control periods count as no lag (`alpha < e^-10`): float32
-#: rounding of the observed input alone gives estimates far below it.
 MIN_LAG_PERIODS = 0.1
-#: The longest time constant the estimate may return [s] (the env's largest `actuator_lag`).
+"""Time constants below this many control periods count as no lag (`alpha < e^-10`): float32
+rounding of the observed input alone gives estimates far below it."""
 MAX_LAG = 10.0
+"""The longest time constant the estimate may return [s] (the env's largest `actuator_lag`)."""
 
 
 @dataclass(frozen=True)

@@ -69,9 +69,9 @@ Default gains (measured, `scripts/baseline_checks.py`; README)
 `gamma` capped at `0.005 / dt` for control periods above 0.01 s. At `dt = 0.01 s` the
 normalised laws synchronize `paper` and `paper-estimation` to below 1e-4 for
 `gamma` in [0.3, 1] (`gamma dt <= 0.01`) and fail at `gamma = 3`; at `dt = 0.05 s` they
-need `gamma dt <= 0.005`. The paper's literal gains (`PAPER_GAINS`, unnormalised
-`gamma = 10`) diverge at `dt = 0.01 s` with communicated inputs and do not synchronize with
-estimated ones.
+need `gamma dt <= 0.005`. The paper's literal gains
+([`PAPER_GAINS`][baselines.mrac.PAPER_GAINS], unnormalised `gamma = 10`) diverge at
+`dt = 0.01 s` with communicated inputs and do not synchronize with estimated ones.
 
 Implementation
 --------------
@@ -104,13 +104,14 @@ from platoon_env.graph import CommunicationGraph
 from platoon_env.observations import ObservationLayout
 from platoon_env.parameters import KnownParameters, PlantParameters
 
-#: The observation fields the regressor reads per agent, as one run of the observation (from
-#: `sync_error` to `reference`) and per neighbour slot (from `neighbor_state` to
-#: `neighbor_input`), and the multiplier of each field's rows in the regressor: `e` for the
-#: error term (0 for a Proposition-1 agent), `w` for the link weight, `-w` for the estimator's
-#: `a_ij (1 - rho_ij) = -a_ij rho_ij + a_ij`, 0 for a row that is no regressor.
 LEADER_RUN = {"sync_error": "e", "leader_weight": "0", "leader_state": "w", "reference": "w"}
+"""The observation fields the regressor reads per agent, as one run of the observation (from
+`sync_error` to `reference`) and per neighbour slot (from `neighbor_state` to
+`neighbor_input`), and the multiplier of each field's rows in the regressor: `e` for the
+error term (0 for a Proposition-1 agent), `w` for the link weight, `-w` for the estimator's
+`a_ij (1 - rho_ij) = -a_ij rho_ij + a_ij`, 0 for a row that is no regressor."""
 SLOT_RUN = {"neighbor_state": "w", "input_received": "-w", "neighbor_input": "w"}
+"""The same for each neighbour slot (see [`LEADER_RUN`][baselines.mrac.LEADER_RUN])."""
 
 
 def regressor_layout(layout: ObservationLayout) -> dict[str, Any]:
@@ -345,10 +346,10 @@ class MRACConfig:
         return from_dict(MRACConfig, {**dataclasses.asdict(self), **changes})
 
 
-#: The paper's literal gains: gamma = 10, Q = diag(100, 1), unnormalised laws. Unstable as a
-#: sampled-data controller at the env's control period
-#: ([measured](../model.md#measured-facts-that-shaped-the-baseline)).
 PAPER_GAINS = MRACConfig(gamma=10.0, max_gamma_dt=None, q=(100.0, 1.0), normalized=False)
+"""The paper's literal gains: gamma = 10, Q = diag(100, 1), unnormalised laws. Unstable as a
+sampled-data controller at the env's control period
+([measured](../model.md#measured-facts-that-shaped-the-baseline))."""
 
 
 def lyapunov_matrix(q: tuple[float, float], leader_a1: float, leader_a2: float) -> np.ndarray:
@@ -536,12 +537,12 @@ class MRACPolicy(PlatoonPolicy):
         self._shape: tuple[int, int, int] | None = None
 
     # -- layout ----------------------------------------------------------------------------------
-    #: Agents per column block of the feature-major buffers: small enough that a block's scratch
-    #: rows stay in a core's cache, large enough that a numpy call's fixed cost is amortised.
-    #: Measured in the closed loop at B = 4096 platoons of 6: 1024 to 4096 alike (within the
-    #: noise of a shared machine), 256 about 1.5x and one block of 24576 about 1.2x slower.
-    #: It changes no result (every operation is per agent).
     block_agents: int = 2048
+    """Agents per column block of the feature-major buffers: small enough that a block's scratch
+    rows stay in a core's cache, large enough that a numpy call's fixed cost is amortised.
+    Measured in the closed loop at B = 4096 platoons of 6: 1024 to 4096 alike (within the
+    noise of a shared machine), 256 about 1.5x and one block of 24576 about 1.2x slower.
+    It changes no result (every operation is per agent)."""
 
     def _allocate(self, known: KnownParameters) -> None:
         b, n = np.shape(known.b1)

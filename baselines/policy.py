@@ -34,8 +34,8 @@ class PlatoonPolicy:
     [`reset_platoons`][baselines.policy.PlatoonPolicy.reset_platoons].
     """
 
-    #: True for policies that read the true plant (only the oracle).
     privileged: bool = False
+    """True for policies that read the true plant (only the oracle)."""
 
     def reset(self, env: Any, seed: int | None = None) -> None:
         """Reset for a new episode of `env` (a ParallelEnv or a batched env).

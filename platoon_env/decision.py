@@ -47,8 +47,8 @@ class DecisionLoop:
         self.scale = real("residual scale", scale, 0.0, 1e6, low_open=True)
         self._counter: np.ndarray | None = None
         self._held: np.ndarray | None = None
-        #: The base controller's last actions (B, N, 1), for infos and diagnostics.
         self.last_base: np.ndarray | None = None
+        """The base controller's last actions (B, N, 1), for infos and diagnostics."""
 
     @property
     def held(self) -> np.ndarray | None:

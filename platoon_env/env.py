@@ -118,7 +118,7 @@ class PlatoonParallelEnv(ParallelEnv):
 
     ## Arguments
 
-    * `scenario`: a name of `platoon_env.scenarios.SCENARIOS`, a
+    * `scenario`: a name of [`SCENARIOS`][platoon_env.scenarios.SCENARIOS], a
       [`ScenarioConfig`][platoon_env.scenarios.ScenarioConfig] or a dict.
     * `config`: an [`EnvConfig`][platoon_env.config.EnvConfig] or a dict.
     * `render_mode`: `None`, `"rgb_array"` or `"human"`.

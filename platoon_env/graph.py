@@ -38,6 +38,8 @@ MAX_WEIGHT = 1e6
 """Largest link weight: observations (float32) hold the errors it weighs."""
 
 TOPOLOGIES = ("chain", "dag", "two_predecessor", "star", "tree", "leader_broadcast")
+"""The named topologies of [`CommunicationGraph.named`][platoon_env.graph.CommunicationGraph.named]
+(their edges: the table above)."""
 
 
 def _named_edges(name: str, n_followers: int) -> list[tuple[int, int]]:
@@ -192,7 +194,7 @@ class CommunicationGraph:
     def named(
         cls, name: str, n_followers: int, communicated: bool | np.typing.ArrayLike = True
     ) -> CommunicationGraph:
-        """One of `TOPOLOGIES` for `n_followers` vehicles."""
+        """One of [`TOPOLOGIES`][platoon_env.graph.TOPOLOGIES] for `n_followers` vehicles."""
         n_followers = _check_n_followers(n_followers)
         edges = _named_edges(name, n_followers)
         graph = cls.from_edges(edges, n_followers, True, name=name)

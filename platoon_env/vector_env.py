@@ -103,9 +103,9 @@ from platoon_env.engine import PlatoonEngine, scenario_weight_bound
 from platoon_env.parameters import KnownParameters, PlantParameters
 from platoon_env.scenarios import LEADER, ScenarioConfig, make_scenario
 
-#: Lowest reward of a terminal step: the most negative float32, so that it stays finite in the
-#: float32 buffers of RL libraries.
 REWARD_FLOOR = float(-np.finfo(np.float32).max)
+"""Lowest reward of a terminal step: the most negative float32, so that it stays finite in the
+float32 buffers of RL libraries."""
 
 _ENV_KEYS = {f.name for f in dataclasses.fields(EnvConfig)}
 # without the Python wrappers of ndarray.max/min/any

@@ -34,7 +34,7 @@ class EnvOptions(EnvConfig):
     Attributes
     ----------
     scenario : str
-        A name of `platoon_env.scenarios.SCENARIOS`.
+        A name of [`platoon_env.scenarios.SCENARIOS`][platoon_env.scenarios.SCENARIOS].
     n_followers : int or None
         Platoon size of randomized scenarios (None: the scenario's default).
     observation_slots : int or None

@@ -256,15 +256,15 @@ class PlatoonVecEnv(VecEnv):
         self.num_platoons = be.num_platoons
         self.n_followers = be.n_followers
         self.agents: list[str] = list(be.agents)
-        #: ``(platoon, agent)`` of every slot, in slot order.
         self.slot_agents: list[tuple[int, str]] = [
             (b, a) for b in range(self.num_platoons) for a in self.agents
         ]
+        """`(platoon, agent)` of every slot, in slot order."""
         self._actions: np.ndarray | None = None
-        #: Seconds spent in :meth:`step_wait` (the environment's share of a training loop).
         self.step_time = 0.0
-        #: Calls of :meth:`step_wait`.
+        """Seconds spent in `step_wait` (the environment's share of a training loop)."""
         self.step_count = 0
+        """Calls of `step_wait`."""
         super().__init__(be.num_platoons * be.n_followers, be.observation_space, be.action_space)
 
     # -- helpers ---------------------------------------------------------------------------------

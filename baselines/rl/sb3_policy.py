@@ -93,8 +93,8 @@ class SB3Policy(PlatoonPolicy):
             base = resolve_policy(residual.base)
             self.privileged = base.privileged
             scale = residual.u_max / options.u_max
-        #: Holds the decisions over the training decision period (and the residual's base).
         self.loop = DecisionLoop(card.decision_period, base, scale)
+        """Holds the decisions over the training decision period (and the residual's base)."""
         self._lstm: tuple | None = None
         self._starts: np.ndarray | None = None
 
