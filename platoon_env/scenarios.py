@@ -188,7 +188,7 @@ class RandomizationConfig:
     coefficient : (float, float)
         Range of each uncertainty coefficient `c1, c2`.
     topologies : tuple of str
-        Graphs to draw from: names of `platoon_env.graph.TOPOLOGIES` and `"random"`
+        Graphs to draw from: names of [`TOPOLOGIES`][platoon_env.graph.TOPOLOGIES] and `"random"`
         ([`platoon_env.graph.random_adjacency`][platoon_env.graph.random_adjacency]).
     max_in_degree : int
         Largest number of follower in-neighbours (observation slots); draws with more are
@@ -648,12 +648,15 @@ SCENARIOS: dict[str, ScenarioConfig] = {
         ),
     ),
 }
+"""Every named scenario by name (the table of the module docstring), as
+[`make_scenario`][platoon_env.scenarios.make_scenario] looks them up."""
 
 
 def make_scenario(
     spec: str | ScenarioConfig | dict[str, Any] = "paper", **overrides: Any
 ) -> ScenarioConfig:
-    """A scenario by name (`SCENARIOS`), dict, or object, with field overrides.
+    """A scenario by name ([`SCENARIOS`][platoon_env.scenarios.SCENARIOS]), dict, or object, with
+    field overrides.
 
     Overrides that belong to the randomization (for example `n_followers=6` or
     `topologies=("chain",)`) are applied to `randomization`. Unknown names or keys are a
