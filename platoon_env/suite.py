@@ -80,7 +80,7 @@ class Task:
     name : str
         Task name (unique in its suite).
     scenario : str
-        A named scenario of `platoon_env.scenarios.SCENARIOS`.
+        A named scenario of [`SCENARIOS`][platoon_env.scenarios.SCENARIOS].
     overrides : dict
         Scenario overrides and env settings (`make_scenario` / `EnvConfig` keywords).
     kind : str
@@ -288,12 +288,16 @@ SUITE_V0 = Suite(
 )
 
 SUITES: dict[str, Suite] = {SUITE_V0.name: SUITE_V0}
-"""Every suite version by name; the newest is `DEFAULT_SUITE`."""
+"""Every suite version by name; the newest is [`DEFAULT_SUITE`][platoon_env.suite.DEFAULT_SUITE]."""
 
 DEFAULT_SUITE = SUITE_V0.name
+"""The name of the newest suite, the default of [`get_suite`][platoon_env.suite.get_suite] and of
+the scripts."""
 
 
 def get_suite(name: str = DEFAULT_SUITE) -> Suite:
+    """The suite `name` of [`SUITES`][platoon_env.suite.SUITES] (a `ValueError` naming the valid
+    ones for another name)."""
     if name not in SUITES:
         raise ValueError(f"unknown suite {name!r}; choose one of {sorted(SUITES)}")
     return SUITES[name]
