@@ -25,8 +25,9 @@ On a small shared CPU, `torch.set_num_threads(1)` first: a PPO update on two bus
 ~10x slower with torch's default of one thread per core.
 
 **Tasks.** `PlatoonTask` is a BenchMARL `Task` enum built from
-`platoon_env.scenarios.SCENARIOS`: `PAPER`, `PAPER_ESTIMATION`, `PAPER_COMM_LOSS`,
-`PAPER_DAG`, `RANDOM`, `RANDOM_SIZE` (the scenario name upper-cased, `-` as `_`;
+[`platoon_env.scenarios.SCENARIOS`][platoon_env.scenarios.SCENARIOS]: `PAPER`,
+`PAPER_ESTIMATION`, `PAPER_COMM_LOSS`, `PAPER_DAG`, `RANDOM`, `RANDOM_SIZE` (the scenario name
+upper-cased, `-` as `_`;
 [`scenario_of`][baselines.rl.benchmarl_task.scenario_of] maps back). Its
 [`PlatoonClass`][baselines.rl.benchmarl_task.PlatoonClass] follows BenchMARL's own `PettingZooClass`
 (`benchmarl/environments/pettingzoo/common.py`), which it extends: the env is TorchRL's
@@ -227,7 +228,8 @@ PlatoonTask = _PlatoonTaskBase(
     module=__name__,
     qualname="PlatoonTask",
 )
-"""BenchMARL task enum: one member per scenario of `platoon_env.scenarios.SCENARIOS`."""
+"""BenchMARL task enum: one member per scenario of
+[`platoon_env.scenarios.SCENARIOS`][platoon_env.scenarios.SCENARIOS]."""
 
 
 __all__ = [
