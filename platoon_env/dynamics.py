@@ -77,14 +77,14 @@ class RK4Integrator:
         `chunked`. Results do not depend on it.
     """
 
-    #: Vehicles up to which ``auto`` takes the stacked kernel. Measured (B (N+1) vehicles, default
-    #: family, float64): stacked 19 vs chunked 24 us at 7, about equal at 448, chunked ahead above.
     STACKED_MAX: ClassVar[int] = 256
+    """Vehicles up to which `auto` takes the stacked kernel. Measured (B (N+1) vehicles, default
+    family, float64): stacked 19 vs chunked 24 us at 7, about equal at 448, chunked ahead above."""
 
-    #: Elements per chunk of the chunked kernel, by item size. Measured at B = 4096, N = 6:
-    #: float64 is fastest at 4096 (its scalar ``sin`` dominates; the working set stays in L2),
-    #: float32 (SIMD ``sin``) at 16384 to 32768 (fewer calls).
     CHUNK: ClassVar[dict[int, int]] = {8: 4096, 4: 32768}
+    """Elements per chunk of the chunked kernel, by item size. Measured at B = 4096, N = 6:
+    float64 is fastest at 4096 (its scalar `sin` dominates; the working set stays in L2),
+    float32 (SIMD `sin`) at 16384 to 32768 (fewer calls)."""
 
     def __init__(
         self,
