@@ -194,8 +194,8 @@ class RLlibPolicy(PlatoonPolicy):
                 f"{str(self.checkpoint)!r}"
             )
         self.decision_period = int(self.record.get("decision_period", 1))
-        #: Holds the decisions over the training decision period (in env steps: reset sets it).
         self.loop = DecisionLoop(self.decision_period)
+        """Holds the decisions over the training decision period (in env steps: reset sets it)."""
 
     # -- what the policy was trained on ---------------------------------------------------------
     @property
