@@ -450,9 +450,9 @@ class Effect:
     end_period: Any = None
     end_step: Any = None
     measure: Any = None
-    #: What `measure` changes of the measurement: "own" (the follower's measured state) and
-    #: "neighbors" (what it receives); the channel copies only those from the truth.
     touches: frozenset[str] = frozenset()
+    """What `measure` changes of the measurement: "own" (the follower's measured state) and
+    "neighbors" (what it receives); the channel copies only those from the truth."""
 
     def observed(self) -> dict[str, np.ndarray]:
         """Observation fields read from another signal than the measurement (field name ->
