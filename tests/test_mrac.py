@@ -332,3 +332,79 @@ def test_block_size_must_be_a_positive_integer():
     policy.block_agents = 0
     with pytest.raises(ValueError, match="block_agents"):
         policy.reset(env)
+
+
+# -- cases a mutation run of baselines/mrac.py showed untested (docs/security.md) ---------------
+
+
+def test_nn_weights_have_their_shapes_and_differ_per_entry():
+    theta, w = draw_nn_weights(np.random.default_rng(0), 2, 3, 4, 0.3)
+    assert theta.shape == (2, 3, 5) and w.shape == (2, 3, 3, 4)
+    assert np.unique(theta).size == theta.size and np.unique(w).size == w.size
+
+
+def test_gain_bounds_and_hidden_size_limits():
+    from baselines.mrac import GainBounds
+
+    for field in ("k_m", "k_e"):
+        with pytest.raises(ValueError, match=f"GainBounds.{field} must be two finite numbers > 0"):
+            GainBounds(**{field: (0.0, 1.0)})
+    assert MRACConfig(hidden=1).hidden == 1  # one hidden neuron is a network
+    with pytest.raises(ValueError, match="hidden"):
+        MRACConfig(hidden=0)
+
+
+def test_the_first_action_uses_the_initial_gains():
+    """t = 0: the laws start adapting from the first sampled error on (for every variant)."""
+    for config in (MRACConfig(), MRACConfig(sigma_mod=0.5)):
+        env = PlatoonVectorEnv(2, scenario="paper")
+        obs, _ = env.reset(seed=0)
+        policy = MRACPolicy(config)
+        policy.reset(env, seed=0)
+        initial = policy.gains()
+        policy.act(obs)
+        after_first = policy.gains()
+        for name, value in initial.items():
+            np.testing.assert_array_equal(after_first[name], value, err_msg=name)
+        obs, *_ = env.step(policy.act(obs) * 0)
+        policy.act(obs)
+        assert not np.array_equal(policy.gains()["k_m"], initial["k_m"])
+
+
+def test_a_follower_without_in_neighbour_is_named():
+    env = PlatoonVectorEnv(2, scenario="paper")
+    obs, _ = env.reset(seed=0)
+    policy = MRACPolicy()
+    policy.reset(env)
+    layout = env.layout
+    cut = obs.copy()
+    cut[1, 2, layout.index("leader_weight")] = 0.0
+    for k in range(layout.slots):
+        cut[1, 2, layout.slot_index(k, "neighbor_weight")] = 0.0
+    with pytest.raises(ValueError, match="follower 3 of platoon 1 has no in-neighbour"):
+        policy.act(cut)
+
+
+def test_set_gains_and_state_loading_errors():
+    from baselines.lag_aware import LagAwareMRACPolicy
+
+    env = PlatoonVectorEnv(3, scenario="paper", actuator_lag=0.05)
+    obs, _ = env.reset(seed=0)
+    policy = MRACPolicy()
+    with pytest.raises(ValueError, match="set_gains needs a reset policy"):
+        policy.set_gains(k_e=1.0)
+    with pytest.raises(ValueError, match="reset the policy on its env before loading"):
+        policy.load_state_dict({"arrays": {}, "meta": {}})
+    policy.reset(env)
+    policy.set_gains(index=[1], k_e=2.0)
+    k_e = policy.gains()["k_e"]
+    assert (k_e[1] == 2.0).all() and not k_e[[0, 2]].any()
+    with pytest.raises(ValueError, match=r"unknown gain 'k_x'; choose from \[.*'W'\]"):
+        policy.set_gains(k_x=1.0)
+    with pytest.raises(ValueError, match="state must be a dict"):
+        policy.load_state_dict({"arrays": {}})
+    lag_aware = LagAwareMRACPolicy()
+    lag_aware.reset(env)
+    lag_aware.act(obs)
+    with pytest.raises(ValueError, match="another policy"):
+        policy.load_state_dict(lag_aware.state_dict())
