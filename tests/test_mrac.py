@@ -408,3 +408,41 @@ def test_set_gains_and_state_loading_errors():
     lag_aware.act(obs)
     with pytest.raises(ValueError, match="another policy"):
         policy.load_state_dict(lag_aware.state_dict())
+
+
+def test_a_partial_reset_leaves_the_other_platoons_bitwise_alone():
+    def run(reset_at: int | None) -> np.ndarray:
+        env = PlatoonVectorEnv(2, scenario="random")
+        obs, _ = env.reset(seed=[3, 4])
+        policy = MRACPolicy()
+        env.reset_policy(policy, seed=5)
+        actions = []
+        for step in range(60):
+            if step == reset_at:
+                mask = np.array([True, False])
+                obs, _ = env.reset(seed=[9, None], options={"reset_mask": mask})
+                env.reset_policy(policy, mask, seed=[6])
+            a = policy.act(obs)
+            actions.append(a[1])
+            obs = env.step(a)[0]
+        return np.stack(actions)
+
+    assert run(30).tobytes() == run(None).tobytes()
+
+
+def test_platoons_of_drawn_sizes_get_weights_for_their_followers():
+    env = PlatoonVectorEnv(3, scenario="random-size")
+    obs, _ = env.reset(seed=[0, 1, 2])
+    policy = MRACPolicy(seed=8)
+    policy.reset(env)
+    active = env.known_parameters.active_followers
+    assert not active.all()  # some platoon is smaller than the padding
+    rng = np.random.default_rng(8)
+    gains = policy.gains()
+    for b in range(3):
+        size = int(active[b].sum())
+        theta, w = draw_nn_weights(rng, 1, size, policy.config.hidden, policy.config.init_scale)
+        np.testing.assert_array_equal(gains["theta"][b, :size], theta[0])
+        np.testing.assert_array_equal(gains["W"][b, :size], w[0])
+        assert not gains["W"][b, size:].any()
+    assert np.isfinite(policy.act(obs)).all()
