@@ -1,10 +1,11 @@
 """BenchMARL: the platoon tasks (``baselines.rl.benchmarl_task``) and tiny experiments end to end.
 
-The experiments run on the CPU for a few hundred frames, with the CSV logger only, into
-``tmp_path`` (also the working directory), no evaluation, no checkpoints, no videos. What they
-collected is replayed on the bare ParallelEnv: the rewards BenchMARL trains on are the env's for
-the actions it sent, and the logged returns are those of the collected episodes. Torch runs on
-one thread in these tests.
+The task's env is the batched TorchRL env (one env of ``num_envs`` platoons). The experiments run
+on the CPU for a few hundred frames, with the CSV logger only, into ``tmp_path`` (also the
+working directory), no checkpoints, no videos. What they collected is replayed on the bare
+ParallelEnv: the rewards BenchMARL trains on are the env's for the actions it sent, and the
+logged returns are those of the collected episodes. The training and evaluation envs draw
+their own platoons of the run's training seeds. Torch runs on one thread in these tests.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import pytest
 pytest.importorskip("benchmarl", reason="benchmarl is not installed (see .ci/constraints.txt)")
 torch = pytest.importorskip("torch")
 
-from benchmarl.algorithms import IppoConfig, MappoConfig  # noqa: E402
+from benchmarl.algorithms import IddpgConfig, IppoConfig, MappoConfig, MasacConfig  # noqa: E402
 from benchmarl.experiment import Callback, Experiment, ExperimentConfig  # noqa: E402
 from benchmarl.models import MlpConfig  # noqa: E402
 
@@ -33,6 +34,8 @@ from baselines.rl.benchmarl_task import (  # noqa: E402
 from baselines.rl.torchrl_env import GROUP  # noqa: E402
 from platoon_env import platoon_v0  # noqa: E402
 from platoon_env.scenarios import SCENARIOS  # noqa: E402
+from platoon_env.suite import training_seeds  # noqa: E402
+from platoon_env.vector_env import PlatoonVectorEnv  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings(
     "ignore:PettingZoo in TorchRL is tested:UserWarning",
@@ -82,7 +85,11 @@ class Recorder(Callback):
     def __init__(self) -> None:
         super().__init__()
         self.batches: list = []
+        self.evaluations: list = []
         self.initial_params: list[torch.Tensor] = []
+
+    def on_evaluation_end(self, rollouts) -> None:
+        self.evaluations.append([r.detach().clone() for r in rollouts])
 
     def on_setup(self) -> None:
         self.initial_params = [p.detach().clone() for p in self.experiment.policy.parameters()]
@@ -120,11 +127,16 @@ def test_one_member_per_named_scenario() -> None:
         assert task.env_kwargs()["scenario"] == task.scenario
         bare = platoon_v0.parallel_env(scenario=task.scenario, action_repeat=10)
         assert task.max_steps(None) == bare.max_cycles == 400
-        env = task.get_env_fun(num_envs=1, continuous_actions=True, seed=0, device="cpu")()
+        env = task.get_env_fun(num_envs=3, continuous_actions=True, seed=0, device="cpu")()
+        assert env.batch_size == (3,)
         assert task.group_map(env) == {GROUP: bare.possible_agents}
         assert set(task.observation_spec(env)[GROUP].keys()) == {"observation"}
+        assert task.observation_spec(env)[GROUP, "observation"].shape == (
+            len(bare.possible_agents),
+            bare.observation_space("follower_1").shape[0],
+        )
         assert task.state_spec(env)["state"].shape == bare.state_space.shape
-        assert task.action_mask_spec(env) is None
+        assert task.action_mask_spec(env) is None and task.info_spec(env) is None
         assert task.action_spec(env)[GROUP, "action"].shape == (len(bare.possible_agents), 1)
 
 
@@ -132,8 +144,8 @@ def test_config_is_checked_and_read_from_yaml(tmp_path: Path) -> None:
     task = PlatoonTask.RANDOM_SIZE.get_task(config={"horizon": 1.0, "n_followers": 5})
     assert task.config == {**DEFAULT_CONFIG, "horizon": 1.0, "n_followers": 5}
     assert task.max_steps(None) == 10
-    env = task.get_env_fun(num_envs=1, continuous_actions=True, seed=0, device="cpu")()
-    assert env.reset()[GROUP, "mask"].sum().item() == 5
+    env = task.get_env_fun(num_envs=2, continuous_actions=True, seed=0, device="cpu")()
+    assert env.reset()[GROUP, "mask"].sum(-1).tolist() == [5, 5]
     with pytest.raises(ValueError, match="horizn"):
         PlatoonTask.PAPER.get_task(config={"horizn": 1.0})
     with pytest.raises(ValueError, match="scenario"):
@@ -145,23 +157,23 @@ def test_config_is_checked_and_read_from_yaml(tmp_path: Path) -> None:
     assert task.max_steps(None) == 20
 
 
-def test_env_fun_seeds_each_env_it_builds() -> None:
-    """BenchMARL builds its collection envs with one function: the k-th gets seed + k, so that
-    random platoons differ between them, and the same seed gives the same platoons again."""
+def test_env_functions_draw_disjoint_slices_of_the_run_seeds() -> None:
+    """Each env function a task builds steps the next platoons of the run's training seeds
+    (BenchMARL: the evaluation env first, then the training env); calling one function again
+    builds the same platoons."""
     task = PlatoonTask.RANDOM.get_task(config=TASK_CONFIG)
-
-    def first_observations(seed: int) -> list[torch.Tensor]:
-        make = task.get_env_fun(num_envs=3, continuous_actions=True, seed=seed, device="cpu")
-        return [make().reset()[GROUP, "observation"] for _ in range(3)]
-
-    first, again = first_observations(0), first_observations(0)
-    for a, b in zip(first, again):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
-    assert not torch.equal(first[0], first[1]) and not torch.equal(first[1], first[2])
-    bare = platoon_v0.parallel_env(scenario="random", **TASK_CONFIG)
-    bare.reset(seed=1)  # the second env of seed 0 (TorchRL resets it with its seed when built)
-    obs, _ = bare.reset()
-    np.testing.assert_array_equal(first[1].numpy(), np.stack(list(obs.values())))
+    make_eval = task.get_env_fun(num_envs=3, continuous_actions=True, seed=4, device="cpu")
+    make_train = task.get_env_fun(num_envs=2, continuous_actions=True, seed=4, device="cpu")
+    evaluation, training = make_eval().reset(), make_train().reset()
+    torch.testing.assert_close(make_train().reset(), training, rtol=0, atol=0)
+    bare = PlatoonVectorEnv(5, **task.env_kwargs())
+    obs, _ = bare.reset(seed=training_seeds(4, 5))
+    np.testing.assert_array_equal(evaluation[GROUP, "observation"].numpy(), obs[:3])
+    np.testing.assert_array_equal(training[GROUP, "observation"].numpy(), obs[3:])
+    firsts = [tuple(x.flatten().tolist()) for x in obs]
+    assert len(set(firsts)) == 5  # five different platoons
+    with pytest.raises(ValueError, match="run seed"):
+        task.get_env_fun(num_envs=2, continuous_actions=True, seed=2**11, device="cpu")
 
 
 def replay_paper(batch) -> list[float]:
@@ -266,3 +278,70 @@ def test_mappo_on_random_size_uses_state_and_logs_per_follower_returns(
     (own,) = read_scalar(tmp_path / "runs", "collection_reward_episode_reward_mean")
     sizes = [int(live[e, t]) for t in range(EPISODE - 1, 100, EPISODE) for e in range(2)]
     assert own == pytest.approx(np.mean([r * n / 8 for r, n in zip(expected, sizes)]), rel=1e-4)
+
+
+def test_training_and_evaluation_envs_draw_their_own_platoons(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """MAPPO on ``RANDOM`` with BenchMARL's evaluation: the 2 training platoons and the 3
+    evaluation platoons are five different ones, the run's training seeds 3..4 and 0..2.
+    ``parallel_collection`` is accepted and changes nothing: BenchMARL wraps only unbatched envs
+    in a ``SerialEnv``/``ParallelEnv``; the batched env's platoons are its workers."""
+    monkeypatch.chdir(tmp_path)
+    recorder = Recorder()
+    config = tiny_config(tmp_path / "runs", frames=200)
+    config.parallel_collection = True
+    config.evaluation = True
+    config.evaluation_interval = 200
+    config.evaluation_episodes = 3
+    task = PlatoonTask.RANDOM.get_task(config=TASK_CONFIG)
+    experiment = Experiment(
+        task=task,
+        algorithm_config=MappoConfig.get_from_yaml(),
+        model_config=small_models(),
+        critic_model_config=small_models(),
+        seed=1,
+        config=config,
+        callbacks=[recorder],
+    )
+    experiment.run()
+    (batch,) = recorder.batches
+    (evaluation,) = recorder.evaluations
+    assert len(evaluation) == 3 and evaluation[0].shape == (EPISODE,)
+    bare = PlatoonVectorEnv(5, **task.env_kwargs())
+    obs, _ = bare.reset(seed=training_seeds(1, 5))
+    first_eval = np.stack([rollout[0][GROUP, "observation"].numpy() for rollout in evaluation])
+    np.testing.assert_array_equal(first_eval, obs[:3])
+    np.testing.assert_array_equal(batch[:, 0][GROUP, "observation"].numpy(), obs[3:])
+    assert len({tuple(x.flatten().tolist()) for x in obs}) == 5
+
+
+@pytest.mark.parametrize("algorithm", [IppoConfig, MasacConfig, IddpgConfig])
+def test_one_iteration_of_other_algorithms(
+    algorithm, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """IPPO and two off-policy algorithms (MASAC, IDDPG) run an iteration on the batched task."""
+    monkeypatch.chdir(tmp_path)
+    recorder = Recorder()
+    config = tiny_config(tmp_path / "runs", frames=200)
+    config.off_policy_collected_frames_per_batch = 200
+    config.off_policy_n_envs_per_worker = 4
+    config.off_policy_n_optimizer_steps = 2
+    config.off_policy_train_batch_size = 64
+    config.off_policy_memory_size = 1000
+    experiment = Experiment(
+        task=PlatoonTask.RANDOM_SIZE.get_task(config=TASK_CONFIG),
+        algorithm_config=algorithm.get_from_yaml(),
+        model_config=small_models(),
+        critic_model_config=small_models(),
+        seed=0,
+        config=config,
+        callbacks=[recorder],
+    )
+    experiment.run()
+    assert experiment.n_iters_performed == 1 and experiment.total_frames == 200
+    (batch,) = recorder.batches
+    envs = 2 if algorithm is IppoConfig else 4
+    assert batch.batch_size == (envs, 200 // envs)
+    after = list(experiment.policy.parameters())
+    assert any(not torch.equal(a, b) for a, b in zip(recorder.initial_params, after))

@@ -25,41 +25,43 @@ On a small shared CPU, ``torch.set_num_threads(1)`` first: a PPO update on two b
 
 **Tasks.** ``PlatoonTask`` is a BenchMARL :class:`~benchmarl.environments.Task` enum built from
 :data:`platoon_env.scenarios.SCENARIOS`: ``PAPER``, ``PAPER_ESTIMATION``, ``PAPER_COMM_LOSS``,
-``PAPER_DAG``, ``RANDOM``, ``RANDOM_SIZE`` (the scenario name upper-cased, ``-`` as ``_``;
-:func:`scenario_of` maps back). Its :class:`PlatoonClass` follows BenchMARL's own
-``PettingZooClass`` (``benchmarl/environments/pettingzoo/common.py``), which it extends: the env is
-TorchRL's ``PettingZooWrapper`` around ``platoon_v0.parallel_env`` and the specs are read off it
-the same way.
+``PAPER_DAG``, ``RANDOM``, ``RANDOM_SIZE``, ... (the scenario name upper-cased, ``-`` as ``_``;
+:func:`scenario_of` maps back). The env is the batched TorchRL env
+[`PlatoonTorchRLEnv`][baselines.rl.torchrl_batched.PlatoonTorchRLEnv]: BenchMARL passes
+``num_envs`` to :meth:`PlatoonClass.get_env_fun`, which builds one env of ``num_envs``
+platoons stepped together (BenchMARL then runs it as it runs VMAS, with no ``SerialEnv`` or
+``ParallelEnv`` around it; ``parallel_collection`` does not apply to a batched env).
 
 **Config.** A task's config is the env options of :class:`baselines.rl.env_options.EnvOptions`
 without ``scenario`` (``action_repeat``, ``control_period``, ``horizon``, ``u_max``, the reward
-weights, ``n_followers``), the same flat options as the SB3 and RLlib training scripts; an
-unknown key is a ``ValueError``. :data:`DEFAULT_CONFIG` is what ``get_task()`` (and
+weights, ``n_followers``, ``observation_slots``), the same flat options as the other training
+scripts; an unknown key is a ``ValueError``. :data:`DEFAULT_CONFIG` is what ``get_task()`` (and
 ``get_from_yaml()`` without a path) uses, since BenchMARL looks for task yaml files in its own
 package: the env's defaults with ``action_repeat = 10`` (a 0.1 s decision period, 400 steps per
 40 s episode), as ``scripts/train.py``. ``get_from_yaml(path)`` reads a yaml file of such keys.
 
-**Settings of the env, and why** (:func:`baselines.rl.torchrl_env.make_torchrl_env`):
+**Seeds.** The seed BenchMARL passes is the run seed: the platoons are
+``platoon_env.suite.training_seeds(seed, ...)``, and every env function a task object builds
+gets its own slice of that run's block, the next ``num_envs`` platoons: BenchMARL's
+``Experiment`` builds its evaluation env first (platoons ``0 .. E - 1``, ``E`` =
+``evaluation_episodes``) and its training env second (``E .. E + B - 1``), so evaluation never
+replays a training platoon and no two platoons of a run share a seed. ``seed=None`` draws fresh
+entropy per platoon.
 
-* one group ``"follower"`` of every possible agent, so that BenchMARL shares one policy across
-  the followers (``share_policy_params``) and tensors keep the shape ``(max_followers, ...)``;
-* ``use_mask=True`` and ``done_on_any=False``: ``random-size`` episodes have fewer followers than
-  the possible 8; TorchRL marks the absent ones done at every step, so the episode's done flag
-  must be the *all* of the agents', or every such episode would end after one step. The reset is
-  padded for them (zeros) by :class:`~baselines.rl.torchrl_env.PlatoonPettingZooWrapper`, since
-  TorchRL's wrapper raises a ``KeyError`` there. BenchMARL has no agent masking in its losses: in
-  ``RANDOM_SIZE`` the absent followers are trained on as done agents with zero observations and
-  rewards (their actions are ignored by the env);
-* ``return_state=True``: ``env.state()`` (every vehicle's position and velocity) is the global
-  state of the centralized critics (MAPPO, MASAC, ...), as BenchMARL's MPE tasks give theirs;
-* :meth:`PlatoonClass.log_info` logs the mean episode return per follower of the episode
+**Settings of the env, and why:**
+
+* one group ``"follower"`` of every possible follower, so that BenchMARL shares one policy
+  across the followers (``share_policy_params``) and tensors keep the shape
+  ``(num_envs, max_followers, ...)``;
+* one done flag per platoon (and the single reset key ``"_reset"``); BenchMARL expands it to the
+  followers, and ``("follower", "mask")`` marks the live followers of ``random-size`` platoons.
+  BenchMARL has no agent masking in its losses: in ``RANDOM_SIZE`` the absent followers are
+  trained on as agents with zero observations and rewards (their actions are ignored);
+* ``"state"`` (every vehicle's position and velocity) is the global state of the centralized
+  critics (MAPPO, MASAC, ...), as BenchMARL's MPE tasks give theirs;
+* :meth:`PlatoonClass.log_info` logs the mean episode return per live follower
   (BenchMARL's ``episode_reward`` divides by the 8 possible followers in ``RANDOM_SIZE``);
-* continuous actions only (``Box(-1, 1, (1,))``); no rendering (``has_render`` is False: the env
-  would have to record every step for it);
-* seeds: BenchMARL builds all its ``n_envs_per_worker`` collection envs with one env function and
-  one seed; here the ``k``-th env a function builds is seeded ``seed + k``, so that the envs of
-  ``RANDOM``/``RANDOM_SIZE`` (and the link losses of ``PAPER_COMM_LOSS``) draw different platoons
-  instead of the same sequence.
+* continuous actions only (``Box(-1, 1, (1,))``); no rendering.
 
 BenchMARL's hydra entry point (``benchmarl/run.py task=...``) is not wired up: it reads task
 configs from BenchMARL's own package. Needs benchmarl 1.5.2 (torchrl 0.11.x); see
@@ -68,20 +70,22 @@ configs from BenchMARL's own package. Needs benchmarl 1.5.2 (torchrl 0.11.x); se
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
-from benchmarl.environments.common import Task
-from benchmarl.environments.pettingzoo.common import PettingZooClass
+from benchmarl.environments.common import Task, TaskClass
 from benchmarl.utils import DEVICE_TYPING, _read_yaml_config
 from tensordict import TensorDictBase
+from torchrl.data import Composite
 from torchrl.envs import EnvBase
 
 from baselines.rl.env_options import EnvOptions
-from baselines.rl.torchrl_env import GROUP, make_torchrl_env
-from platoon_env.config import EnvConfig
+from baselines.rl.torchrl_batched import PlatoonTorchRLEnv
+from baselines.rl.torchrl_env import GROUP
+from platoon_env.config import EnvConfig, integer
 from platoon_env.scenarios import SCENARIOS
+from platoon_env.suite import TRAINING_BLOCK, training_seeds
 
 ENV_NAME = "platoon"
 """The environment name BenchMARL reports (``experiment.environment_name``, loggers)."""
@@ -114,9 +118,13 @@ def _check_config(config: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in options.to_dict().items() if k != "scenario"}
 
 
-class PlatoonClass(PettingZooClass):
-    """A platoon task: :meth:`get_env_fun` builds the TorchRL env, the specs are
-    ``PettingZooClass``'s (observation, info and state read off the env)."""
+class PlatoonClass(TaskClass):
+    """A platoon task: :meth:`get_env_fun` builds the batched TorchRL env, the specs are read
+    off it as BenchMARL's VMAS tasks read theirs (unbatched)."""
+
+    def __init__(self, name: str, config: dict[str, Any]):
+        super().__init__(name=name, config=config)
+        self._platoons_handed_out = 0  # of the run's seed block, by the env functions built
 
     @property
     def scenario(self) -> str:
@@ -124,7 +132,7 @@ class PlatoonClass(PettingZooClass):
         return scenario_of(self.name)
 
     def env_kwargs(self) -> dict[str, Any]:
-        """Keyword arguments of ``platoon_v0.parallel_env`` for this task and config."""
+        """Keyword arguments of the batched env for this task and config."""
         options = EnvOptions.from_dict({**_check_config(self.config), "scenario": self.scenario})
         return options.env_kwargs()
 
@@ -135,19 +143,55 @@ class PlatoonClass(PettingZooClass):
         seed: int | None,
         device: DEVICE_TYPING,
     ) -> Callable[[], EnvBase]:
+        """A function that builds one [`PlatoonTorchRLEnv`][baselines.rl.torchrl_batched.
+        PlatoonTorchRLEnv] of `num_envs` platoons: the next `num_envs` platoons of run `seed`'s
+        training seeds (see the module docs), fixed now, so every call of the function builds
+        the same platoons."""
         kwargs = self.env_kwargs()  # validated now, not in a worker
-        built = itertools.count()
+        num_envs = integer("num_envs", num_envs, 1)
+        platoon_seeds = None
+        if seed is not None:
+            first = self._platoons_handed_out
+            if first + num_envs > TRAINING_BLOCK:
+                raise ValueError(
+                    f"this task's env functions have used {first} of run {seed}'s "
+                    f"{TRAINING_BLOCK} platoon seeds; {num_envs} more do not fit (make a new task)"
+                )
+            platoon_seeds = training_seeds(seed, first + num_envs)[first:]
+            self._platoons_handed_out = first + num_envs
+        return partial(
+            PlatoonTorchRLEnv,
+            num_envs,
+            seed=platoon_seeds,
+            device=device,
+            return_state=self.has_state(),
+            **kwargs,
+        )
 
-        def make_env() -> EnvBase:
-            k = next(built)
-            return make_torchrl_env(
-                seed=None if seed is None else seed + k,
-                device=device,
-                return_state=self.has_state(),
-                **kwargs,
-            )
+    def group_map(self, env: EnvBase) -> dict[str, list[str]]:
+        return env.group_map
 
-        return make_env
+    def observation_spec(self, env: EnvBase) -> Composite:
+        spec = env.full_observation_spec_unbatched.clone()
+        for key in list(spec[GROUP].keys()):
+            if key != "observation":
+                del spec[GROUP, key]
+        if "state" in spec.keys():
+            del spec["state"]
+        return spec
+
+    def info_spec(self, env: EnvBase) -> Composite | None:
+        return None
+
+    def state_spec(self, env: EnvBase) -> Composite | None:
+        spec = env.full_observation_spec_unbatched
+        return Composite({"state": spec["state"].clone()}) if "state" in spec.keys() else None
+
+    def action_spec(self, env: EnvBase) -> Composite:
+        return env.full_action_spec_unbatched
+
+    def action_mask_spec(self, env: EnvBase) -> Composite | None:
+        return None
 
     def supports_continuous_actions(self) -> bool:
         return True
@@ -184,7 +228,7 @@ class PlatoonClass(PettingZooClass):
         if episode_reward is None or not done.any():
             return {}
         returns = episode_reward.squeeze(-1)[done]  # (episodes, max_followers)
-        live = batch.get((GROUP, "mask"))[done]  # the followers that acted in the last step
+        live = batch.get(("next", GROUP, "mask"))[done]  # the followers of the ended episode
         per_follower = (returns * live).sum(-1) / live.sum(-1)
         return {"collection/platoon/follower_episode_reward_mean": per_follower.mean().item()}
 

@@ -193,6 +193,11 @@ class PlatoonTorchRLEnv(EnvBase):
         return self._env.n_agents
 
     @property
+    def group_map(self) -> dict[str, list[str]]:
+        """The one group, `"follower"`, of every possible follower (TorchRL's MARL grouping)."""
+        return {GROUP: list(self._env.possible_agents)}
+
+    @property
     def vector_env(self) -> PlatoonVectorEnv:
         """The batched env stepped here (read it; stepping or resetting it directly desynchronizes
         this env)."""
