@@ -1,6 +1,8 @@
 """IPPO on TorchRL for the platoon followers: PPO with one actor and one critic shared by all
-followers, each acting and valued on its own observation (TorchRL's multi-agent PPO tutorial,
-on the plain env through :func:`baselines.rl.torchrl_env.make_torchrl_env`).
+followers, each acting and valued on its own observation (TorchRL's multi-agent PPO tutorial),
+on `--num-envs` platoons stepped together by the batched TorchRL env
+(:class:`baselines.rl.torchrl_batched.PlatoonTorchRLEnv`), seeded with the run's training seeds
+(`platoon_env.suite.training_seeds(seed, num_envs)`).
 
 CleanRL-style: a dataclass of arguments parsed by ``tyro`` (the env flags are the shared
 :class:`baselines.rl.env_options.EnvOptions`, ``--env.action-repeat``, ... as in the other
@@ -10,6 +12,10 @@ the MDP's; TorchRL transforms on the training env only: ``VecNorm`` and ``ClipTr
 ``MeanStdFilter``), ``RewardSum`` (the episode returns that are logged, of the env's reward) and
 ``RewardScaling`` (``--reward-scale``: the reward the loss sees is the env's times a constant,
 which leaves the optimal policy unchanged).
+
+Live followers only: the budget and the curve's ``agent_steps`` count the followers of each
+platoon step (not the padding of smaller ``random-size`` platoons), the logged returns are per
+live follower of each episode, and the loss is computed on live followers' samples only.
 
 Every ``--eval-every`` iterations (and after the last) the deterministic policy (the mean of
 its Normal, clipped to [-1, 1] as the env clips) is evaluated on the true episode
@@ -49,8 +55,8 @@ import numpy as np
 
 try:
     import torch
+    from tensordict import TensorDict
     from torchrl.collectors import SyncDataCollector
-    from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement
     from torchrl.envs import (
         ClipTransform,
         Compose,
@@ -73,12 +79,19 @@ try:
         make_critic,
         save_torchrl_agent,
     )
-    from baselines.rl.torchrl_env import GROUP, make_torchrl_env
+    from baselines.rl.torchrl_batched import (
+        MASK,
+        REWARD,
+        PlatoonTorchRLEnv,
+        follower_episode_returns,
+        live_agent_steps,
+    )
+    from baselines.rl.torchrl_env import GROUP
 except ModuleNotFoundError as _err:
     cli.missing_dependency(_err, "torchrl")
 from baselines.rl.env_options import EnvOptions
 from platoon_env.config import integer, real
-from platoon_env.suite import check_training_seed
+from platoon_env.suite import check_training_seed, training_seeds
 
 __all__ = ["Args", "TorchRLPolicy", "load_policy", "main", "make_actor", "make_critic", "train"]
 
@@ -100,11 +113,14 @@ class Args:
     torch_threads: int = 1
     """torch.set_num_threads"""
     total_timesteps: int = 3_000_000
-    """training budget in agent-steps"""
+    """training budget in agent-steps (live followers' decisions)"""
+    num_envs: int = 20
+    """platoons stepped together (the batched env's B)"""
     frames_per_batch: int = 2000
-    """env steps collected per iteration (times the followers: agent-steps)"""
+    """platoon steps collected per iteration (a multiple of --num-envs)"""
     minibatch_size: int = 400
-    """env steps per SGD minibatch"""
+    """platoon steps per SGD minibatch (the batch's live followers' samples are split into
+    frames_per_batch / minibatch_size minibatches)"""
     num_epochs: int = 10
     """SGD passes over each batch"""
     learning_rate: float = 3e-4
@@ -152,7 +168,13 @@ def check_args(args: Args) -> None:
     """``ValueError``/``TypeError`` naming the flag of a setting out of range (before anything
     is built or written)."""
     integer("--total-timesteps", args.total_timesteps, 1)
+    integer("--num-envs", args.num_envs, 1, 2**16)
     integer("--frames-per-batch", args.frames_per_batch, 1, 10**7)
+    if args.frames_per_batch % args.num_envs:
+        raise ValueError(
+            f"--frames-per-batch ({args.frames_per_batch}) must be a multiple of --num-envs "
+            f"({args.num_envs})"
+        )
     integer("--minibatch-size", args.minibatch_size, 1, args.frames_per_batch)
     integer("--num-epochs", args.num_epochs, 1, 10**4)
     integer("--torch-threads", args.torch_threads, 1, 1024)
@@ -191,15 +213,17 @@ def load_policy(run_dir: str | Path) -> TorchRLPolicy:
 
 # -- training --------------------------------------------------------------------------------------
 def make_env(args: Args) -> TransformedEnv:
-    base = make_torchrl_env(seed=args.seed, **args.env.env_kwargs())
+    base = PlatoonTorchRLEnv(
+        args.num_envs, seed=training_seeds(args.seed, args.num_envs), **args.env.env_kwargs()
+    )
     transforms = [
-        RewardSum(in_keys=[base.reward_key], out_keys=[(GROUP, "episode_reward")]),
-        RewardScaling(loc=0.0, scale=args.reward_scale, in_keys=[base.reward_key]),
+        RewardSum(in_keys=[REWARD], out_keys=[(GROUP, "episode_reward")]),
+        RewardScaling(loc=0.0, scale=args.reward_scale, in_keys=[REWARD]),
         StepCounter(),
     ]
-    if args.norm_obs:
+    if args.norm_obs:  # statistics per follower, over the platoons
         transforms[:0] = [
-            VecNorm(in_keys=[OBS], new_api=True, decay=args.obs_norm_decay),
+            VecNorm(in_keys=[OBS], new_api=True, decay=args.obs_norm_decay, reduce_batch_dims=True),
             ClipTransform(in_keys=[OBS], low=-args.obs_clip, high=args.obs_clip),
         ]
     return TransformedEnv(base, Compose(*transforms))
@@ -228,20 +252,15 @@ def train(args: Args) -> dict[str, Any]:
     (run_dir / "args.json").write_text(json.dumps(record, indent=2, default=str))
 
     env = make_env(args)
-    n_agents = env.full_action_spec[GROUP, "action"].shape[0]
     obs_dim = env.observation_spec[OBS].shape[-1]
     actor = make_actor(obs_dim, args.net_arch, args.init_std)
     critic = make_critic(obs_dim, args.net_arch)
     with torch.no_grad():  # initialise lazy shapes
-        critic(actor(env.reset()))
-    total_frames = max(args.frames_per_batch, args.total_timesteps // n_agents)
+        critic(actor(env.fake_tensordict()))  # (a reset would draw an episode)
+    # The budget is in live agent-steps, which random-size platoons do not know ahead: the
+    # collector runs until it is spent.
     collector = SyncDataCollector(
-        env, actor, frames_per_batch=args.frames_per_batch, total_frames=total_frames
-    )
-    buffer = ReplayBuffer(
-        storage=LazyTensorStorage(args.frames_per_batch),
-        sampler=SamplerWithoutReplacement(),
-        batch_size=args.minibatch_size,
+        env, actor, frames_per_batch=args.frames_per_batch, total_frames=-1
     )
     loss = ClipPPOLoss(
         actor_network=actor,
@@ -252,16 +271,18 @@ def train(args: Args) -> dict[str, Any]:
         normalize_advantage=True,
     )
     loss.set_keys(
-        reward=env.reward_key,
+        reward=REWARD,
         action=(GROUP, "action"),
         sample_log_prob=(GROUP, "action_log_prob"),
         value=(GROUP, "state_value"),
+        advantage=(GROUP, "advantage"),
+        value_target=(GROUP, "value_target"),
         done=(GROUP, "done"),
         terminated=(GROUP, "terminated"),
     )
     loss.make_value_estimator(ValueEstimators.GAE, gamma=args.gamma, lmbda=args.gae_lambda)
     optimizer = torch.optim.Adam(loss.parameters(), lr=args.learning_rate)
-    n_iterations = math.ceil(total_frames / args.frames_per_batch)
+    n_minibatches = args.frames_per_batch // args.minibatch_size
 
     def evaluate() -> dict[str, float]:
         policy = TorchRLPolicy(actor, *obs_stats(env, args), args.env.action_repeat, args.obs_clip)
@@ -271,9 +292,10 @@ def train(args: Args) -> dict[str, Any]:
     start = time.perf_counter()
     csv_file = (run_dir / "curve.csv").open("w", newline="")
     writer: csv.DictWriter | None = None
+    agent_steps = 0
     for iteration, data in enumerate(collector, start=1):
+        returns = follower_episode_returns(data)
         done = data["next", "done"].squeeze(-1)
-        returns = data["next", GROUP, "episode_reward"][done]  # (episodes, N, 1)
         lengths = data["next", "step_count"][done]
         with torch.no_grad():
             loss.value_estimator(
@@ -281,14 +303,20 @@ def train(args: Args) -> dict[str, Any]:
                 params=loss.critic_network_params,
                 target_params=loss.target_critic_network_params,
             )
-        buffer.extend(data.reshape(-1))
+        # The loss sees the live followers' samples only (not the padding of smaller platoons).
+        followers = data.get(GROUP).reshape(-1)
+        followers = followers[followers.get(MASK[1:])]
+        samples = TensorDict({GROUP: followers}, batch_size=followers.batch_size)
         if args.anneal_lr:
             for group in optimizer.param_groups:
-                group["lr"] = args.learning_rate * (1.0 - (iteration - 1) / n_iterations)
+                group["lr"] = args.learning_rate * max(
+                    0.0, 1.0 - agent_steps / args.total_timesteps
+                )
+        agent_steps += live_agent_steps(data)
         losses: dict[str, list[float]] = {}
         for _ in range(args.num_epochs):
-            for _ in range(args.frames_per_batch // args.minibatch_size):
-                values = loss(buffer.sample())
+            for index in torch.randperm(len(samples)).chunk(n_minibatches):
+                values = loss(samples[index])
                 total = sum(v for k, v in values.items() if k.startswith("loss_"))
                 optimizer.zero_grad()
                 total.backward()
@@ -300,7 +328,7 @@ def train(args: Args) -> dict[str, Any]:
         collector.update_policy_weights_()
         row: dict[str, Any] = {
             "iteration": iteration,
-            "agent_steps": iteration * args.frames_per_batch * n_agents,
+            "agent_steps": agent_steps,
             "env_steps": iteration * args.frames_per_batch,
             "wall_s": round(time.perf_counter() - start, 2),
             "train_agent_return": float(returns.mean()) if len(returns) else math.nan,
@@ -309,7 +337,7 @@ def train(args: Args) -> dict[str, Any]:
             **{k: float(np.mean(v)) for k, v in losses.items()},
             **dict.fromkeys(("eval_" + f for f in EVAL_FIELDS), ""),
         }
-        last = iteration == n_iterations
+        last = agent_steps >= args.total_timesteps
         if last or (args.eval_every and iteration % args.eval_every == 0):
             row.update({f"eval_{k}": v for k, v in evaluate().items()})
         if writer is None:
@@ -323,11 +351,13 @@ def train(args: Args) -> dict[str, Any]:
                 f", eval {row['eval_agent_return']:.4g}" if row["eval_diverged"] != "" else ""
             )
             print(
-                f"it {iteration}/{n_iterations} agent-steps {row['agent_steps']} "
+                f"it {iteration} agent-steps {row['agent_steps']}/{args.total_timesteps} "
                 f"train return {row['train_agent_return']:.4g} len {row['train_episode_len']:.1f}"
                 f"{evaluated} ({row['wall_s']:.0f} s)",
                 flush=True,
             )
+        if last:
+            break
     csv_file.close()
     collector.shutdown()
     loc, scale = obs_stats(env, args)

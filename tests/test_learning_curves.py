@@ -44,6 +44,7 @@ def test_evaluate_episode_of_the_baselines():
 TINY_TORCHRL = [
     "--env.horizon", "1.0",
     "--total-timesteps", "1200",
+    "--num-envs", "5",
     "--frames-per-batch", "100",
     "--minibatch-size", "50",
     "--num-epochs", "1",
@@ -69,7 +70,7 @@ def test_train_torchrl_tiny_run(tmp_path):
         torch.set_num_threads(threads)
     run = tmp_path / "tiny"
     rows = list(csv.DictReader((run / "curve.csv").open()))
-    assert len(rows) == 2  # 1200 agent-steps = 200 env steps = 2 batches of 100
+    assert len(rows) == 2  # 1200 agent-steps = 200 platoon steps = 2 batches of 5 x 20
     assert [int(r["agent_steps"]) for r in rows] == [600, 1200]
     for row in rows:
         assert math.isfinite(float(row["train_agent_return"]))  # 1 s episodes end in a batch
@@ -91,6 +92,51 @@ def test_train_torchrl_tiny_run(tmp_path):
     assert (tmp_path / "curves.png").stat().st_size > 0
     saved = plot.load_curve(tmp_path / "curve.csv")
     assert np.allclose(saved["agent_steps"], [600, 1200])
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning", "ignore::DeprecationWarning")
+def test_train_torchrl_counts_live_followers_on_random_size(tmp_path):
+    """On ``random-size`` the budget and ``agent_steps`` count the live followers of each platoon
+    step (the platoons are the run's training seeds; a wide bound: episodes end at the horizon
+    only, so their sizes do not depend on the actions)."""
+    pytest.importorskip("torchrl", reason="torchrl is not installed (see .ci/constraints.txt)")
+    import torch
+    import tyro
+
+    from platoon_env.suite import training_seeds
+    from platoon_env.vector_env import PlatoonVectorEnv
+
+    script = _load("train_torchrl")
+    argv = [
+        *TINY_TORCHRL,
+        "--env.scenario", "random-size",
+        "--env.divergence-bound", "1000",
+        "--num-envs", "4",
+        "--frames-per-batch", "80",
+        "--minibatch-size", "40",
+        "--total-timesteps", "900",
+        "--eval-every", "0",
+        "--seed", "3",
+        "--output-dir", str(tmp_path),
+    ]  # fmt: skip
+    threads = torch.get_num_threads()
+    try:
+        script.main(tyro.cli(script.Args, args=argv))
+    finally:
+        torch.set_num_threads(threads)
+    rows = list(csv.DictReader((tmp_path / "tiny" / "curve.csv").open()))
+    bare = PlatoonVectorEnv(4, "random-size", horizon=1.0, action_repeat=10, divergence_bound=1e3)
+    _, infos = bare.reset(seed=training_seeds(3, 4))
+    live, expected = [], []
+    actions = np.zeros((4, bare.n_agents, 1), dtype=np.float32)
+    for _ in range(len(rows)):
+        for _ in range(20):  # 80 platoon steps per batch = 20 steps of 4 platoons
+            live.append(int(infos["active"].sum()))
+            _, _, _, _, infos = bare.step(actions)
+        expected.append(sum(live))
+    assert [int(r["agent_steps"]) for r in rows] == expected
+    assert expected[-1] >= 900 > expected[-2]  # the budget ends the run
+    assert expected[-1] < len(rows) * 80 * 8  # fewer than the 8 possible followers counted
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")

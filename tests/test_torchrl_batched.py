@@ -31,6 +31,8 @@ from baselines.rl.torchrl_batched import (  # noqa: E402
     OBS,
     REWARD,
     PlatoonTorchRLEnv,
+    follower_episode_returns,
+    live_agent_steps,
     worker_env_fns,
 )
 from baselines.rl.torchrl_env import GROUP  # noqa: E402
@@ -228,3 +230,27 @@ def test_workers_of_the_factory_draw_their_own_platoons(batched) -> None:
         obs.reshape(2 * B, *obs.shape[2:]).numpy(), bare.reset(seed=seeds)[0]
     )
     assert not torch.equal(obs[0], obs[1])
+
+
+def test_live_agent_steps_and_returns_per_live_follower() -> None:
+    """`random-size`: agent-steps count the live followers; an episode's return is the mean over
+    its live followers (not over the 8 possible ones)."""
+    env = TransformedEnv(
+        PlatoonTorchRLEnv(4, seed=training_seeds(1, 4), **task_kwargs("random-size")),
+        RewardSum(in_keys=[REWARD], out_keys=[(GROUP, "episode_reward")]),
+    )
+    td = env.rollout(STEPS, break_when_any_done=False)
+    assert live_agent_steps(td) == sum(int(m.sum()) for m in td[MASK].unbind(0))
+    assert live_agent_steps(td) < td[MASK].numel()
+    expected = []
+    for b in range(4):
+        start = 0
+        for t in range(STEPS):
+            if td["next", "done"][b, t]:
+                live = td[MASK][b, t]
+                episode = td["next", REWARD][b, start : t + 1, :, 0].sum(0)
+                expected.append((b, t, float(episode[live].mean())))
+                start = t + 1
+    got = follower_episode_returns(td)
+    order = sorted(expected, key=lambda e: (e[0], e[1]))  # batch[done]: platoon-major here
+    torch.testing.assert_close(got, torch.tensor([e[2] for e in order]), rtol=1e-5, atol=1e-3)

@@ -81,7 +81,7 @@ from torchrl.data import Composite
 from torchrl.envs import EnvBase
 
 from baselines.rl.env_options import EnvOptions
-from baselines.rl.torchrl_batched import PlatoonTorchRLEnv
+from baselines.rl.torchrl_batched import PlatoonTorchRLEnv, follower_episode_returns
 from baselines.rl.torchrl_env import GROUP
 from platoon_env.config import EnvConfig, integer
 from platoon_env.scenarios import SCENARIOS
@@ -223,13 +223,11 @@ class PlatoonClass(TaskClass):
         mean over the group's agents, which in ``RANDOM_SIZE`` counts the absent followers' zeros
         (the sum over the ``N`` followers divided by 8); here each episode is divided by its
         ``N``. The same number for the fixed-size tasks."""
-        done = batch.get(("next", "done")).squeeze(-1)
-        episode_reward = batch.get(("next", GROUP, "episode_reward"), None)
-        if episode_reward is None or not done.any():
+        if ("next", GROUP, "episode_reward") not in batch.keys(True):
             return {}
-        returns = episode_reward.squeeze(-1)[done]  # (episodes, max_followers)
-        live = batch.get(("next", GROUP, "mask"))[done]  # the followers of the ended episode
-        per_follower = (returns * live).sum(-1) / live.sum(-1)
+        per_follower = follower_episode_returns(batch)
+        if not per_follower.numel():
+            return {}
         return {"collection/platoon/follower_episode_reward_mean": per_follower.mean().item()}
 
 

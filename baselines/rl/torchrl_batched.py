@@ -290,6 +290,24 @@ class PlatoonTorchRLEnv(EnvBase):
         super().close(raise_if_closed=raise_if_closed)
 
 
+def live_agent_steps(batch: TensorDictBase) -> int:
+    """Agent-steps of a collected batch: the live followers of every platoon step (the padding
+    of smaller platoons does not count)."""
+    return int(batch.get(MASK).sum())
+
+
+def follower_episode_returns(
+    batch: TensorDictBase, episode_reward: Any = (GROUP, "episode_reward")
+) -> torch.Tensor:
+    """The return per live follower of every episode that ended in `batch`: the sum of its
+    followers' episode returns (a `RewardSum` at `("next", *episode_reward)`) divided by
+    their number, one value per ended episode (time-major order is not kept)."""
+    done = batch.get(("next", "done")).squeeze(-1)
+    returns = batch.get(("next", *episode_reward)).squeeze(-1)[done]  # (episodes, N)
+    live = batch.get(("next", *MASK))[done]  # the followers of each ended episode
+    return (returns * live).sum(-1) / live.sum(-1)
+
+
 def worker_env_fns(
     n_workers: int,
     num_envs: int,
@@ -318,4 +336,13 @@ def worker_env_fns(
     ]
 
 
-__all__ = ["ACTION", "MASK", "OBS", "REWARD", "PlatoonTorchRLEnv", "worker_env_fns"]
+__all__ = [
+    "ACTION",
+    "MASK",
+    "OBS",
+    "REWARD",
+    "PlatoonTorchRLEnv",
+    "follower_episode_returns",
+    "live_agent_steps",
+    "worker_env_fns",
+]
