@@ -254,3 +254,21 @@ def test_live_agent_steps_and_returns_per_live_follower() -> None:
     got = follower_episode_returns(td)
     order = sorted(expected, key=lambda e: (e[0], e[1]))  # batch[done]: platoon-major here
     torch.testing.assert_close(got, torch.tensor([e[2] for e in order]), rtol=1e-5, atol=1e-3)
+
+
+def test_batched_benchmark_runs() -> None:
+    """`scripts/bench_torchrl.py --batched` (a smoke run): every loop is timed, the fractions
+    are of the bare env's rate."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "bench_torchrl.py"
+    spec = importlib.util.spec_from_file_location("bench_torchrl", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    result = bench.measure_batched(num_envs=8, steps=5, repeats=1)
+    rates = result["agent_steps_per_s_median"]
+    assert set(rates) == {"bare", "torchrl_collector", "torchrl_collector_actor"}
+    assert all(r > 0 for r in rates.values())
+    for name, fraction in result["fraction_of_bare"].items():
+        assert fraction == pytest.approx(rates[name] / rates["bare"])
