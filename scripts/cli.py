@@ -46,7 +46,7 @@ def user_error(err: BaseException) -> str | None:
         return missing_extra_message(err)
     if isinstance(err, FileNotFoundError):
         return str(err)
-    if isinstance(err, (ValueError, TypeError)):
+    if isinstance(err, (ValueError, TypeError, TimeoutError)):
         frames = traceback.extract_tb(err.__traceback__)
         if frames and frames[-1].filename.startswith(_OWN):  # raised by our own checks
             return str(err)

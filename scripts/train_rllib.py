@@ -55,6 +55,7 @@ try:
         multi_agent_setup,
         observation_filter_connector,
         register,
+        training_env_config,
     )
     from baselines.rl.rllib_policy import METADATA_FILE, resolve_checkpoint
 except ModuleNotFoundError as _err:
@@ -77,7 +78,8 @@ class Args:
     output_dir: str = "runs"
     """where runs are written"""
     seed: int = 1
-    """seed of Python, numpy, torch and RLlib (env runner k seeds its env with seed + k)"""
+    """run seed: of Python, numpy, torch and RLlib; env k of env runner w steps the platoon
+    w * num_envs_per_env_runner + k of platoon_env.suite.training_seeds(seed, ...)"""
     policy_mode: Literal["shared", "per-vehicle"] = "shared"
     """one policy shared by all followers (parameter sharing) or one policy per vehicle"""
     total_timesteps: int = 2_000_000
@@ -87,7 +89,16 @@ class Args:
     num_env_runners: int = 2
     """remote sampling actors (0: sample in the driver process)"""
     num_envs_per_env_runner: int = 1
-    """envs vectorized inside each env runner"""
+    """platoons per env runner (RLlib steps them one after the other: its multi-agent runner
+    has only sync vectorization, see docs/rl-libraries.md)"""
+    rollout_fragment_length: int | None = None
+    """env steps per env and sample call of a runner (None: RLlib's "auto", the train batch
+    split over the runners' envs)"""
+    sample_timeout_s: float = 60.0
+    """RLlib's sample_timeout_s: how long a training iteration waits for remote runners"""
+    no_progress_timeout_s: float = 600.0
+    """stop with an error when no env step was sampled for this long (a run whose runners time
+    out would otherwise loop without end)"""
     episodes_to_numpy: bool = False
     """RLlib's episodes_to_numpy (its default True). Ray 2.60 numpy-izes every episode finished
     so far in a sample call again each time one finishes: quadratic in the episodes per call,
@@ -176,11 +187,15 @@ def ppo_config(args: Args, num_env_runners: int | None = None):
             learner_config_dict={REWARD_SCALE_KEY: args.reward_scale},
         )
     return (
-        config.environment(ENV_NAME, env_config=args.env.to_dict())
+        config.environment(
+            ENV_NAME,
+            env_config=training_env_config(args.env, args.seed, args.num_envs_per_env_runner),
+        )
         .env_runners(
             num_env_runners=runners,
             num_envs_per_env_runner=args.num_envs_per_env_runner,
-            rollout_fragment_length="auto",
+            rollout_fragment_length=args.rollout_fragment_length or "auto",
+            sample_timeout_s=args.sample_timeout_s,
             env_to_module_connector=env_to_module,
             episodes_to_numpy=args.episodes_to_numpy,
         )
@@ -226,6 +241,10 @@ def check_args(args: Args) -> None:
         integer(f"--{name.replace('_', '-')}", value, low, 10**12)
     if args.num_iterations is not None:
         integer("--num-iterations", args.num_iterations, 1, 10**9)
+    if args.rollout_fragment_length is not None:
+        integer("--rollout-fragment-length", args.rollout_fragment_length, 1, 10**9)
+    real("--sample-timeout-s", args.sample_timeout_s, 0.0, 1e7, low_open=True)
+    real("--no-progress-timeout-s", args.no_progress_timeout_s, 0.0, 1e9, low_open=True)
     if args.num_cpus is not None:
         integer("--num-cpus", args.num_cpus, 1, 1 << 16)
     check_training_seed(args.seed)
@@ -365,6 +384,27 @@ def save_checkpoint(algo: Any, path: Path, record: dict[str, Any]) -> Path:
 
 
 # -- training --------------------------------------------------------------------------------------
+class NoProgressCheck:
+    """Raises `TimeoutError` when the lifetime env steps have not grown for `timeout_s`."""
+
+    def __init__(self, timeout_s: float, sample_timeout_s: float):
+        self.timeout_s, self.sample_timeout_s = timeout_s, sample_timeout_s
+        self.steps, self.since = -1.0, time.perf_counter()
+
+    def update(self, env_steps: float) -> None:
+        now = time.perf_counter()
+        steps = 0.0 if math.isnan(env_steps) else env_steps
+        if steps > self.steps:
+            self.steps, self.since = steps, now
+        elif now - self.since > self.timeout_s:
+            raise TimeoutError(
+                f"no env step sampled for {now - self.since:.0f} s (--no-progress-timeout-s "
+                f"{self.timeout_s:g}): the env runners returned nothing within "
+                f"--sample-timeout-s {self.sample_timeout_s:g}; raise it, lower "
+                "--rollout-fragment-length, or use fewer --num-env-runners"
+            )
+
+
 def seed_everything(seed: int, torch_threads: int = 1) -> None:
     import torch
 
@@ -415,6 +455,7 @@ def train(args: Args) -> dict[str, Any]:
         metrics: dict[str, float] = {}
         steps = 0
         iteration = 0
+        progress = NoProgressCheck(args.no_progress_timeout_s, args.sample_timeout_s)
         with (run_dir / "progress.jsonl").open("w") as log:
             while steps < args.total_timesteps and (
                 args.num_iterations is None or iteration < args.num_iterations
@@ -423,6 +464,7 @@ def train(args: Args) -> dict[str, Any]:
                 iteration += 1
                 metrics = iteration_metrics(result)
                 steps = int(metrics["agent_steps"])  # lifetime: counts a restored run's too
+                progress.update(metrics["env_steps"])
                 done_iterations = int(metrics["iteration"])
                 if args.eval_every and done_iterations % args.eval_every == 0:
                     path = run_dir / "checkpoints" / f"iter_{done_iterations:06d}"

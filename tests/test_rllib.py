@@ -240,6 +240,9 @@ def test_script_rejects_bad_flags():
         (["--num-env-runners", "-1"], "num-env-runners"),
         (["--train-batch-size", "0"], "train-batch-size"),
         (["--address", "auto", "--num-cpus", "2"], "num-cpus"),
+        (["--sample-timeout-s", "0"], "sample-timeout-s"),
+        (["--no-progress-timeout-s", "-1"], "no-progress-timeout-s"),
+        (["--rollout-fragment-length", "0"], "rollout-fragment-length"),
     ]:
         with pytest.raises(ValueError, match=flag):
             train_rllib.check_args(tyro.cli(train_rllib.Args, args=argv))
@@ -457,3 +460,83 @@ def evaluate_rows(path: Path) -> list[dict[str, str]]:
 
     with path.open() as fh:
         return list(csv.DictReader(fh))
+
+
+# -- runners: their own platoons, sampling that stalls ---------------------------------------------
+@pytest.mark.filterwarnings("ignore:.*Overriding environment rllib-multi-agent-env-v0")
+def test_each_env_of_each_runner_steps_its_own_platoon(local_ray):
+    """2 remote env runners x 2 envs: the envs step the run's training platoons 2..5 (runner w,
+    env k: platoon 2 w + k), four different platoons."""
+    from platoon_env.suite import training_seeds
+
+    args = tyro.cli(
+        train_rllib.Args,
+        args=[
+            *TINY,
+            "--env.scenario", "random",
+            "--num-env-runners", "2",
+            "--num-envs-per-env-runner", "2",
+            "--train-batch-size", "240",
+            "--minibatch-size", "120",
+            "--seed", "6",
+        ],
+    )  # fmt: skip
+    algo = train_rllib.ppo_config(args).build_algo()
+    try:
+        group = algo.env_runner_group
+
+        def platoons(runner):
+            runner.sample(num_timesteps=60)
+            envs = [env.unwrapped for env in runner.env.envs]
+            return [env.platoon_seed for env in envs], [env.par_env.plant.a1 for env in envs]
+
+        seeds, plants = zip(*group.foreach_env_runner(platoons, local_env_runner=False))
+    finally:
+        algo.stop()
+    assert [s for runner in seeds for s in runner] == training_seeds(6, 6)[2:]
+    assert len({tuple(np.ravel(a)) for runner in plants for a in runner}) == 4
+
+
+@pytest.mark.filterwarnings("ignore:.*Overriding environment rllib-multi-agent-env-v0")
+def test_a_run_whose_runners_time_out_stops_with_an_error(local_ray, tmp_path):
+    """Remote runners that cannot return a fragment within --sample-timeout-s: RLlib's
+    iterations sample nothing; the run stops after --no-progress-timeout-s with one error."""
+    args = tyro.cli(
+        train_rllib.Args,
+        args=[
+            *TINY,
+            "--num-env-runners", "2",
+            "--train-batch-size", "12000",
+            "--minibatch-size", "3000",
+            "--rollout-fragment-length", "6000",
+            "--sample-timeout-s", "0.01",
+            "--no-progress-timeout-s", "5",
+            "--no-progress-bar",
+            "--no-tensorboard",
+            "--output-dir", str(tmp_path),
+            "--run-name", "stalled",
+        ],
+    )  # fmt: skip
+    with pytest.raises(TimeoutError, match=r"no env step sampled for \d+ s \(--no-progress"):
+        train_rllib.main(args)
+    assert (tmp_path / "stalled" / "progress.jsonl").read_text().count("\n") >= 1
+
+
+def test_seed_plan_decodes_rllibs_first_reset_seed():
+    """RLlib seeds runner w's env k with run_seed + w + k; the plan maps it to the run's platoon
+    w K + k (K envs per runner); another seed (RLlib's env check uses 42) is used as given."""
+    from baselines.rl.rllib_env import training_env_config
+    from platoon_env.suite import training_seeds
+
+    config = training_env_config(EnvOptions(scenario="random"), run_seed=5, envs_per_runner=3)
+    env = env_creator(EnvContext(config, worker_index=2))
+    env.reset(seed=5 + 2 + 1)
+    assert env.platoon_seed == training_seeds(5, 9)[2 * 3 + 1]
+    bare = EnvOptions(scenario="random").parallel_env()
+    obs, _ = bare.reset(seed=env.platoon_seed)
+    again, _ = env.reset(seed=5 + 2 + 1)
+    assert all(np.array_equal(obs[a], again[a]) for a in obs)
+    env.reset(seed=42)
+    assert env.platoon_seed == 42
+    with pytest.raises(ValueError, match="run seed must be an integer"):
+        training_env_config(EnvOptions(), run_seed=-1, envs_per_runner=1)

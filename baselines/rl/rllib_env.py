@@ -24,6 +24,19 @@ parsed by :meth:`baselines.rl.env_options.EnvOptions.from_dict`, so an unknown k
         .multi_agent(policies=policies, policy_mapping_fn=mapping)
     )
 
+Seeds: RLlib seeds env runner ``w``'s ``k``-th env with ``seed + w + k`` at its first reset
+(``config.debugging(seed=...)``), so with several envs per runner two runners' envs share seeds
+(runner 1's second env and runner 2's first get the same). With
+:func:`training_env_config` the env config names the run seed and the envs per runner instead,
+and env ``k`` of runner ``w`` steps the run's platoon ``w K + k`` of
+``platoon_env.suite.training_seeds(run_seed, ...)``: every env of every runner its own platoon.
+
+Vectorization: RLlib 2.59/2.60's ``MultiAgentEnvRunner`` vectorizes a ``MultiAgentEnv`` only
+by ``num_envs_per_env_runner`` copies stepped one after the other in Python
+(``SyncVectorMultiAgentEnv``, ``gym_env_vectorize_mode="sync"``, the only mode it implements
+for multi-agent envs); it has no hook for an env that steps many platoons in one call. Each copy
+here is one platoon.
+
 Policies: ``"shared"`` maps every follower to one RLModule (:data:`SHARED_POLICY`, parameter
 sharing: every agent has the same observation and action spaces by design, see the env's
 observations in docs/environment.md);
@@ -45,6 +58,8 @@ from ray.rllib.utils.pre_checks.env import check_multiagent_environments
 from ray.tune.registry import register_env
 
 from baselines.rl.env_options import EnvOptions
+from platoon_env.config import integer
+from platoon_env.suite import training_seeds
 
 ENV_NAME = "platoon_v0"
 """Name under which :func:`register` registers the env with ``ray.tune``."""
@@ -54,6 +69,22 @@ SHARED_POLICY = "shared_follower"
 
 PolicyMode = Literal["shared", "per-vehicle"]
 POLICY_MODES: tuple[str, ...] = ("shared", "per-vehicle")
+
+
+SEED_PLAN_KEY = "training_seeds"
+"""Key of the env config that holds the run's seed plan (:func:`training_env_config`)."""
+
+
+def training_env_config(options: EnvOptions, run_seed: int, envs_per_runner: int) -> dict[str, Any]:
+    """RLlib's ``env_config`` for a training run: ``options`` and the seed plan that gives env
+    ``k`` of env runner ``w`` the run's platoon ``w * envs_per_runner + k``. Use it with
+    ``config.debugging(seed=run_seed)``, whose first-reset seeds ``run_seed + w + k`` the env
+    decodes."""
+    integer("run seed", run_seed, 0)
+    training_seeds(run_seed, 1)  # a valid run seed
+    integer("envs_per_runner", envs_per_runner, 1)
+    plan = {"run_seed": int(run_seed), "envs_per_runner": int(envs_per_runner)}
+    return {**options.to_dict(), SEED_PLAN_KEY: plan}
 
 
 def _options(env_config: EnvOptions | dict[str, Any] | None) -> EnvOptions:
@@ -66,7 +97,8 @@ def _options(env_config: EnvOptions | dict[str, Any] | None) -> EnvOptions:
             f"env_config must be a dict of EnvOptions fields (or an EnvOptions), "
             f"got {type(env_config).__name__}"
         )
-    return EnvOptions.from_dict(dict(env_config))  # EnvContext -> plain dict
+    values = {k: v for k, v in dict(env_config).items() if k != SEED_PLAN_KEY}
+    return EnvOptions.from_dict(values)  # EnvContext -> plain dict
 
 
 class PlatoonMultiAgentEnv(MultiAgentEnv):
@@ -84,10 +116,23 @@ class PlatoonMultiAgentEnv(MultiAgentEnv):
         The wrapped env (read its ``plant``, ``graph``, ``known_parameters``, ...).
     options : EnvOptions
         The parsed options.
+    platoon_seed : int or None
+        The seed of the platoon's first reset.
     """
 
     def __init__(self, env_config: EnvOptions | dict[str, Any] | None = None):
         self.options = _options(env_config)
+        plan = env_config.get(SEED_PLAN_KEY) if isinstance(env_config, dict) else None
+        self._seed_plan = None
+        if plan is not None:
+            if not isinstance(plan, dict) or set(plan) != {"run_seed", "envs_per_runner"}:
+                raise ValueError(
+                    f"env_config[{SEED_PLAN_KEY!r}] must be a dict with run_seed and "
+                    "envs_per_runner (training_env_config)"
+                )
+            worker = integer("worker_index", getattr(env_config, "worker_index", 0), 0)
+            self._seed_plan = (plan["run_seed"], plan["envs_per_runner"], worker)
+        self.platoon_seed: int | None = None
         self.par_env = self.options.parallel_env()
         self.possible_agents = list(self.par_env.possible_agents)
         self.agents = []
@@ -104,9 +149,22 @@ class PlatoonMultiAgentEnv(MultiAgentEnv):
         self.render_mode = self.par_env.render_mode
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None and self._seed_plan is not None:
+            seed = self._planned_seed(seed)
+        if seed is not None:
+            self.platoon_seed = int(seed)
         obs, infos = self.par_env.reset(seed=seed, options=options)
         self.agents = list(self.par_env.agents)
         return obs, infos
+
+    def _planned_seed(self, seed: int) -> int:
+        """The run's platoon seed of RLlib's first-reset seed ``run_seed + worker + k``; another
+        seed (RLlib's env check resets with 42) is used as given."""
+        run_seed, per_runner, worker = self._seed_plan
+        k = int(seed) - run_seed - worker
+        if not 0 <= k < per_runner:
+            return int(seed)
+        return training_seeds(run_seed, (worker + 1) * per_runner)[worker * per_runner + k]
 
     def step(self, action_dict: dict[str, Any]):
         obs, rewards, terminations, truncations, infos = self.par_env.step(action_dict)
