@@ -627,11 +627,14 @@ def wrapper_cost(
     }
 
 
-def _timed_sample(runner: Any, n_steps: int) -> tuple[int, float, float]:
-    """``(env steps, CPU s, wall s)`` of one ``sample`` call, measured inside the env runner."""
+def _timed_sample(runner: Any, n_steps: int) -> tuple[int, float, float, int]:
+    """``(env steps, CPU s, wall s, agent steps)`` of one ``sample`` call, measured inside the
+    env runner (agent steps: the live followers' decisions)."""
     cpu, wall = time.process_time(), time.perf_counter()
-    steps = sum(e.env_steps() for e in runner.sample(num_timesteps=n_steps))
-    return int(steps), time.process_time() - cpu, time.perf_counter() - wall
+    episodes = runner.sample(num_timesteps=n_steps)
+    cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
+    steps = sum(e.env_steps() for e in episodes)
+    return int(steps), cpu, wall, int(sum(e.agent_steps() for e in episodes))
 
 
 def sampling_rate(args: Args, num_env_runners: int, n_steps: int) -> dict[str, float]:
@@ -652,7 +655,7 @@ def sampling_rate(args: Args, num_env_runners: int, n_steps: int) -> dict[str, f
         group = algo.env_runner_group
         local = num_env_runners == 0
 
-        def sample(runner: Any) -> tuple[int, float, float]:
+        def sample(runner: Any) -> tuple[int, float, float, int]:
             return _timed_sample(runner, per_call)
 
         group.foreach_env_runner(sample, local_env_runner=local)  # warm-up
@@ -662,10 +665,13 @@ def sampling_rate(args: Args, num_env_runners: int, n_steps: int) -> dict[str, f
     finally:
         algo.stop()
     steps = sum(r[0] for r in per_runner)
+    agent_steps = sum(r[3] for r in per_runner)
     return {
         "env_steps": float(steps),
+        "agent_steps": float(agent_steps),
         "seconds": elapsed,
         "env_steps_per_s": steps / elapsed,
+        "agent_steps_per_s": agent_steps / elapsed,
         "env_steps_per_cpu_s": [r[0] / r[1] for r in per_runner],
         "runner_cpu_share": [r[1] / r[2] for r in per_runner],
     }
@@ -706,7 +712,7 @@ def bench(args: Args) -> dict[str, Any]:
             share = rate["runner_cpu_share"]
             print(
                 f"RLlib sampling, {n} env runner(s): {rate['env_steps_per_s']:8.0f} env steps/s "
-                f"({rate['env_steps_per_s'] * n_agents:8.0f} agent steps/s) wall; per busy "
+                f"({rate['agent_steps_per_s']:8.0f} agent steps/s) wall; per busy "
                 f"core {', '.join(f'{r:.0f}' for r in per_core)} env steps/s "
                 f"(runners got {', '.join(f'{100 * c:.0f}%' for c in share)} of a core)"
             )

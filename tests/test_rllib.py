@@ -266,6 +266,7 @@ def test_sampling_bench_runs(local_ray):
     )
     rate = train_rllib.sampling_rate(args, num_env_runners=0, n_steps=40)
     assert rate["env_steps"] >= 40 and rate["env_steps_per_s"] > 0
+    assert rate["agent_steps"] == 6 * rate["env_steps"] and rate["agent_steps_per_s"] > 0
     assert len(rate["env_steps_per_cpu_s"]) == 1 and rate["env_steps_per_cpu_s"][0] > 0
 
 
