@@ -143,10 +143,9 @@ class PlatoonClass(TaskClass):
         seed: int | None,
         device: DEVICE_TYPING,
     ) -> Callable[[], EnvBase]:
-        """A function that builds one [`PlatoonTorchRLEnv`][baselines.rl.torchrl_batched.
-        PlatoonTorchRLEnv] of `num_envs` platoons: the next `num_envs` platoons of run `seed`'s
-        training seeds (see the module docs), fixed now, so every call of the function builds
-        the same platoons."""
+        """A function that builds one `PlatoonTorchRLEnv` of `num_envs` platoons: the next
+        `num_envs` platoons of run `seed`'s training seeds (see the module docs), fixed now, so
+        every call of the function builds the same platoons."""
         kwargs = self.env_kwargs()  # validated now, not in a worker
         num_envs = integer("num_envs", num_envs, 1)
         platoon_seeds = None
