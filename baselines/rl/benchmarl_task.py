@@ -65,7 +65,7 @@ entropy per platoon.
 
 BenchMARL's hydra entry point (``benchmarl/run.py task=...``) is not wired up: it reads task
 configs from BenchMARL's own package. Needs benchmarl 1.5.2 (torchrl 0.11.x); see
-``.ci/constraints.txt``. Nothing in the project imports this module.
+``.ci/constraints.txt``. Only ``scripts/bench_torchrl.py --benchmarl`` imports this module.
 """
 
 from __future__ import annotations
