@@ -393,7 +393,9 @@ def test_set_gains_and_state_loading_errors():
     policy = MRACPolicy()
     with pytest.raises(ValueError, match="set_gains needs a reset policy"):
         policy.set_gains(k_e=1.0)
-    with pytest.raises(ValueError, match="reset the policy on its env before loading"):
+    with pytest.raises(
+        ValueError, match=r"^reset the policy on its env before loading a state into it$"
+    ):
         policy.load_state_dict({"arrays": {}, "meta": {}})
     policy.reset(env)
     policy.set_gains(index=[1], k_e=2.0)
