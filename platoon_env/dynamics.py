@@ -30,7 +30,7 @@ from typing import ClassVar
 import numpy as np
 
 from platoon_env.parameters import PlantParameters
-from platoon_env.reference import Reference
+from platoon_env.reference import Reference, ReferenceRows
 from platoon_env.uncertainty import Forcing, make_forcing
 
 _INSIDE = 1e-6
@@ -64,8 +64,9 @@ class RK4Integrator:
     ----------
     plant : PlantParameters
         With one batch axis: arrays of shape (B, N+1).
-    reference : Reference
-        ``r(t)``, evaluated at the stage times (a constant is evaluated once).
+    reference : Reference or ReferenceRows
+        ``r(t)``, evaluated at the stage times (a constant is evaluated once); rows of drawn
+        profiles give every platoon its own.
     control_period : float
         Duration [s] an input is held.
     substeps : int
@@ -219,7 +220,24 @@ class RK4Integrator:
             if self._lag_stack is not None:
                 self._lag_coef()
         if self.reference.is_constant:
-            self._leaders(self._drive_held)[index] = self._b1_leader[index] * self.reference.value
+            self._leaders(self._drive_held)[index] = self._b1_leader[index] * self._r_value(index)
+
+    def _r_value(self, index: np.ndarray) -> float | np.ndarray:
+        """The constant `r` of platoons `index`: the signal's value, or the rows' of a drawn
+        constant ([`ConstantRows`][platoon_env.reference.ConstantRows])."""
+        value = self.reference.value
+        return value if np.ndim(value) == 0 else value[index]
+
+    def reference_changed(self, index: np.ndarray) -> None:
+        """Platoons `index` got new reference profiles (drawn references): refresh what a
+        constant `r` keeps (the leaders' held drive, the lagged stacked kernel's leader rows)."""
+        if not self.reference.is_constant:
+            return
+        value = self._r_value(index)
+        self._leaders(self._drive_held)[index] = self._b1_leader[index] * value
+        if self._lag_stack is not None:
+            bn = self._lag_stack[-1]
+            self._lag_stack[0][2, bn:][index] = value
 
     # -- flat layout -----------------------------------------------------------------------------
     def _flat(self, x: np.ndarray) -> np.ndarray:
@@ -732,8 +750,8 @@ class Plant:
     ----------
     plant : PlantParameters
         Initial parameters, arrays of shape (B, N+1).
-    reference : Reference
-        `r(t)` of every leader.
+    reference : Reference or ReferenceRows
+        `r(t)` of every leader (rows: each platoon's own drawn profile).
     control_period : float
     substeps : int
     dtype : numpy dtype
@@ -778,6 +796,10 @@ class Plant:
         self._lead = signals[:, b * (nv - 1) : size]  # p, v, r of the leaders
         self.leader: LeaderTrajectory | None = None
         if share_leader:
+            if isinstance(reference, ReferenceRows):
+                raise ValueError(
+                    "drawn references give every platoon its own leader: share_leader=False"
+                )
             self._new_trajectory()
         if reference.is_constant:
             self._lead[2] = reference.value
@@ -813,6 +835,21 @@ class Plant:
         integ.set_rows(index, *arrays)
         if leader is not None and leader.with_forcing != (integ._forcing is not None):
             self._new_trajectory()  # the table of the other arithmetic (a cache)
+
+    def set_references(self, index: np.ndarray, profiles: list[Reference]) -> None:
+        """New reference profiles of platoons `index` (drawn references: the plant's
+        reference is a [`ReferenceRows`][platoon_env.reference.ReferenceRows])."""
+        rows = self.reference
+        if not isinstance(rows, ReferenceRows):
+            raise ValueError("this plant's reference is fixed; it has no per-platoon profiles")
+        rows.set_rows(index, profiles)
+        self.references_changed(index)
+
+    def references_changed(self, index: np.ndarray | slice) -> None:
+        """Refresh what the plant keeps of the references of platoons `index`."""
+        self.integrator.reference_changed(index)
+        if self.reference.is_constant:
+            self._lead[2, index] = self.reference.value[index]
 
     def reset(self, index: np.ndarray | None = None) -> None:
         """Platoons (all, or `index`) at their initial states and time 0."""

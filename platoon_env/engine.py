@@ -43,6 +43,7 @@ from platoon_env.effects import ActuatorLag, CommLoss
 from platoon_env.graph import CommunicationGraph
 from platoon_env.observations import ObservationLayout, Observer
 from platoon_env.parameters import KnownParameters, PlantParameters
+from platoon_env.reference import Reference, ReferenceRows
 from platoon_env.scenarios import (
     MAX_PARAMETER,
     DrawnGraph,
@@ -84,7 +85,9 @@ class PlatoonEngine:
         Results do not depend on it (tested).
     share_leader : bool or None
         Read the leaders from one trajectory computed once (the platoons of a scenario share
-        their leader) instead of integrating them; `None`: in the chunked form. `False` lets
+        their leader) instead of integrating them; `None`: in the chunked form, unless the
+        scenario draws its leaders' initial states or references (then each platoon's leader
+        is integrated with it; `True` is a `ValueError` there). `False` lets
         [`load_instances`][platoon_env.engine.PlatoonEngine.load_instances] bring platoons of
         different leaders into a large batch.
     """
@@ -115,8 +118,16 @@ class PlatoonEngine:
         # A placeholder platoon in every row until start (a fixed scenario uses no random
         # numbers; a randomized one draws a single throw-away platoon).
         arrays = self.draws.arrays(1)
-        first_n, first_graph = self.draws.draw(np.random.default_rng(0), 0, arrays)
+        first = np.random.default_rng(0)
+        first_n, first_graph = self.draws.draw(first, 0, arrays)
+        first_reference = self.draws.draw_start(first, 0, arrays, first_n)
         arrays = tuple(np.repeat(x, b, axis=0) for x in arrays)
+        # Drawn references: every platoon's own profile, as rows over the batch.
+        reference = scenario.reference
+        if first_reference is not None:
+            reference = scenario.reference.rows(b)
+            reference.set_rows(np.arange(b), [first_reference] * b)
+        self.reference = reference
         params = PlantParameters(*arrays[:4], self.draws.family, arrays[4])
         # (p, v, u) of every vehicle in the plant's order, and the trailing zero entry.
         self.signals = np.zeros((3, size + 1), dtype=dt)
@@ -131,16 +142,23 @@ class PlatoonEngine:
                     f"{int(np.ceil(config.control_period / (2.0 * lag.min_tau)))}"
                 )
         stacked = self.small_batch and self.draws.family.name == "sin_tanh"
+        if share_leader is None:
+            share_leader = not self.small_batch and scenario.shared_leader
+        elif share_leader and not scenario.shared_leader:
+            raise ValueError(
+                f"scenario {scenario.name!r} draws its leaders' initial states or references "
+                "per episode: its platoons cannot share one leader trajectory (share_leader)"
+            )
         self.plant = Plant(
             params,
-            scenario.reference,
+            reference,
             config.control_period,
             config.substeps,
             dt,
             "stacked" if stacked else "chunked",
             self.signals,
             lag=None if lag is None else lag.min_tau,
-            share_leader=not self.small_batch if share_leader is None else bool(share_leader),
+            share_leader=bool(share_leader),
         )
         self.share_leader = self.plant.leader is not None
         self.channel = Channel(
@@ -181,7 +199,7 @@ class PlatoonEngine:
         self.observation_low, self.observation_high = self.layout.bounds(
             state_bound=config.divergence_bound + self.channel.state_margin(),
             input_bound=config.u_max,
-            reference_bound=scenario.reference.bound,
+            reference_bound=reference.bound,
             weight_bound=scenario_weight_bound(scenario),
         )
         self.any_diverged = False
@@ -239,6 +257,7 @@ class PlatoonEngine:
         loss_keys: np.ndarray,
         draws: dict[str, np.ndarray],
         platoons: tuple | None = None,
+        references: list[Reference] | None = None,
     ) -> None:
         """Start new episodes in platoons `index`: at their initial states, inputs zero.
 
@@ -247,7 +266,9 @@ class PlatoonEngine:
         platoon_env.scenarios.PlatoonDraws] writes them (padded, valid: nothing is checked), a
         graph per platoon (or a drawn graph, made on first access of `graphs`), the followers of
         each. `loss_keys` (k,) and `draws` ([`draw_effects`][
-        platoon_env.engine.PlatoonEngine.draw_effects]) are the episodes' draws.
+        platoon_env.engine.PlatoonEngine.draw_effects]) are the episodes' draws; `references`
+        the platoons' drawn reference profiles (scenarios with a drawn reference), as
+        [`draw_start`][platoon_env.scenarios.PlatoonDraws.draw_start] returns them.
         """
         index = np.asarray(index)
         if platoons is not None:
@@ -255,6 +276,8 @@ class PlatoonEngine:
             self.plant.set_rows(index, arrays)
             tables = [self.graph_table(g, k) for g, k in zip(graphs, sizes)]
             self._set_graphs(tables, graphs, index)
+        if references is not None:
+            self.plant.set_references(index, references)
         self._start_rows(index, loss_keys, draws)
 
     def _start_rows(self, index: np.ndarray | None, loss_keys: Any, draws: dict) -> None:
@@ -270,9 +293,12 @@ class PlatoonEngine:
         plants: list[PlantParameters],
         graphs: list,
         loss_keys: np.ndarray | None = None,
+        references: list[Reference] | None = None,
     ) -> None:
         """[`start`][platoon_env.engine.PlatoonEngine.start] from validated plants and graphs
-        (one per platoon in `index`), effects at their first draw's buffers."""
+        (one per platoon in `index`), effects at their first draw's buffers; `references`:
+        profiles of a drawn reference (e.g. [`PlatoonInstance.reference`][
+        platoon_env.scenarios.PlatoonInstance])."""
         sizes = [p.n_followers for p in plants]
         if max(sizes) > self.n_followers:
             raise ValueError(f"platoons of at most {self.n_followers} followers, got {max(sizes)}")
@@ -285,7 +311,7 @@ class PlatoonEngine:
         if loss_keys is None:
             loss_keys = np.zeros(len(plants), dtype=np.uint64)
         draws = self.effect_buffers(len(plants))
-        self.start(index, loss_keys, draws, (arrays, graphs, sizes))
+        self.start(index, loss_keys, draws, (arrays, graphs, sizes), references)
 
     # -- hot path --------------------------------------------------------------------------------
     def advance(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -416,6 +442,13 @@ class PlatoonEngine:
         """Time since reset [s] of every platoon, shape (B,)."""
         return self.plant.time
 
+    def reference_profile(self, b: int) -> Reference:
+        """The `r(t)` platoon `b`'s leader follows in its episode (the scenario's own when it
+        is not drawn)."""
+        if isinstance(self.reference, ReferenceRows):
+            return self.reference.profile(b)
+        return self.reference
+
     def tracking_error(self, rows: np.ndarray | None = None) -> np.ndarray:
         """`x_i - x_0` of every follower (or of `rows`), shape (B, N, 2); zero for the padding
         of smaller platoons."""
@@ -462,6 +495,8 @@ class PlatoonEngine:
             "steps": self.plant.steps,
             **self.channel.state(),
         }
+        if isinstance(self.reference, ReferenceRows):
+            state.update(self.reference.state())
         return {k: np.array(v) for k, v in state.items()}
 
     def load_state_dict(self, state: dict[str, np.ndarray], graph_names: list[str]) -> None:
@@ -508,6 +543,9 @@ class PlatoonEngine:
         ]
         arrays = tuple(state[k] for k in ("a1", "a2", "b1", "x0", "coefficients"))
         index = np.arange(self.batch_size)
+        if isinstance(self.reference, ReferenceRows):
+            self.reference.load_state(state)
+            self.plant.references_changed(index)
         self.start(index, state["loss_keys"], self.effect_buffers(self.batch_size),
                    (arrays, graphs, sizes.tolist()))  # fmt: skip
         self.signals[...] = state["signals"]

@@ -20,6 +20,7 @@ from pettingzoo import ParallelEnv
 from platoon_env.config import EnvConfig
 from platoon_env.graph import CommunicationGraph
 from platoon_env.parameters import KnownParameters, PlantParameters
+from platoon_env.reference import Reference
 from platoon_env.scenarios import ScenarioConfig
 from platoon_env.vector_env import PlatoonVectorEnv, check_max_cycles
 
@@ -377,6 +378,12 @@ class PlatoonParallelEnv(ParallelEnv):
     def graph(self) -> CommunicationGraph:
         """The communication graph of the current episode."""
         return self._core.graphs[0]
+
+    @property
+    def reference(self) -> Reference:
+        """The reference `r(t)` the leader follows in the current episode (the drawn profile
+        of a scenario with a drawn reference, else the scenario's)."""
+        return self._core.references[0]
 
     @property
     def known_parameters(self) -> KnownParameters:

@@ -112,7 +112,7 @@ def leader_trajectory(env: PlatoonParallelEnv, x0: np.ndarray, samples: int = 40
     augmented[0, 1] = 1.0
     augmented[1] = (plant.a1[0], plant.a2[0], plant.b1[0])
     step = scipy.linalg.expm(augmented * h)  # [[Phi, Gamma], [0, 1]]: zero-order hold of r
-    r = env.scenario.reference(h * (np.arange(samples) + 0.5))
+    r = env.reference(h * (np.arange(samples) + 0.5))
     x = np.asarray(x0, dtype=float)
     p = np.empty(samples + 1)
     p[0] = x[0]

@@ -25,6 +25,16 @@ Named scenarios (:func:`make_scenario`):
                      link encoding).
 ``realistic``        ``random`` with 10 % losses, delays of 2..5 periods, noise of std 0.02,
                      and actuator lags drawn in [0.05, 0.2] s.
+``<name>-drawn``     For each of ``paper``, ``paper-estimation``, ``paper-comm-loss``,
+                     ``paper-dag``, ``paper-delay``, ``paper-noise``, ``paper-lag``
+                     (:data:`DRAWN_TWINS`): the same with every vehicle's initial state drawn in
+                     [-1, 1] (:data:`TABLE_I_STATES`) and a constant ``r`` drawn in [0.5, 1.5]
+                     (:data:`DRAWN_R`) per episode.
+``paper-stop-and-go``  Table I, chain, initial states drawn, a drawn stop-and-go reference
+                     (:class:`~platoon_env.reference.StopAndGo`).
+``paper-smooth-drive`` Table I, chain, initial states drawn, a drawn smooth drive profile
+                     (:class:`~platoon_env.reference.SmoothDrive`).
+``random-stop-and-go``, ``random-smooth-drive``  ``random`` with those references.
 ==================== ==========================================================================
 
 Assumptions where the paper is silent
@@ -55,7 +65,16 @@ from platoon_env.effects import (
 )
 from platoon_env.graph import MAX_GRAPH_FOLLOWERS, TOPOLOGIES, CommunicationGraph, random_adjacency
 from platoon_env.parameters import PlantParameters
-from platoon_env.reference import Constant, Reference, make_reference
+from platoon_env.reference import (
+    Constant,
+    DrawnConstant,
+    Reference,
+    ReferenceSpec,
+    SmoothDrive,
+    StopAndGo,
+    is_drawn,
+    make_reference,
+)
 from platoon_env.uncertainty import get_uncertainty_family
 
 E = TypeVar("E", bound=EffectSpec)
@@ -257,11 +276,61 @@ def _topology_fits(name: str, n_range: tuple[int, int], max_in_degree: int) -> b
 
 
 @dataclass(frozen=True)
+class InitialStateRange:
+    """Initial states drawn per episode for a scenario of fixed vehicles (a `VehicleTable`):
+    every follower's position and velocity uniform and independent in `position` and
+    `velocity` (and the leader's too when `leader`), replacing the table's `x0`.
+
+    Drawn from the platoon's generator after every other draw of its episode (the loss key,
+    the effects), followers' positions, then velocities, then the leader's position and
+    velocity: a scenario without it draws what it drew before. Randomized scenarios draw
+    their initial states through `RandomizationConfig.position` and `velocity`.
+
+    Attributes
+    ----------
+    position, velocity : (float, float)
+        Ranges [m, m/s]; default `[-1, 1]`, the range of Table I's initial states.
+    leader : bool
+        Draw the leader's initial state from the same ranges (default True); False keeps the
+        table's.
+    """
+
+    position: tuple[float, float] = (-1.0, 1.0)
+    velocity: tuple[float, float] = (-1.0, 1.0)
+    leader: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("position", "velocity"):
+            value = _check_range(f"InitialStateRange.{name}", getattr(self, name))
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "leader", boolean("InitialStateRange.leader", self.leader))
+
+    @property
+    def bound(self) -> float:
+        """Largest `|p|` or `|v|` a drawn state can have."""
+        return max(abs(c) for c in (*self.position, *self.velocity))
+
+    def draw(self, rng: np.random.Generator, x0: np.ndarray, n: int) -> None:
+        """Draw the states of followers `1..n` (and the leader) into `x0` (N+1, 2), in place."""
+        x0[1 : n + 1, 0] = rng.uniform(*self.position, size=n)
+        x0[1 : n + 1, 1] = rng.uniform(*self.velocity, size=n)
+        if self.leader:
+            x0[0, 0] = rng.uniform(*self.position)
+            x0[0, 1] = rng.uniform(*self.velocity)
+
+
+TABLE_I_STATES = InitialStateRange()
+"""Initial states of every vehicle drawn in `[-1, 1]` (the range of Table I's) per episode."""
+
+
+@dataclass(frozen=True)
 class PlatoonInstance:
-    """One drawn (or fixed) platoon: its true plant and its graph."""
+    """One drawn (or fixed) platoon: its true plant, its graph and its leader's reference (the
+    episode's profile; the scenario's own when it is not drawn)."""
 
     plant: PlantParameters
     graph: CommunicationGraph
+    reference: Reference | None = None
 
 
 @dataclass(frozen=True)
@@ -287,8 +356,10 @@ class ScenarioConfig:
     coefficients : tuple of (c1, c2) or None
         Per-follower coefficients of a fixed scenario (default :data:`PAPER_COEFFICIENTS` for
         six followers, zeros otherwise); drawn for randomized scenarios.
-    reference : Reference
-        The leader's input r(t).
+    reference : Reference or DrawnReference
+        The leader's input r(t): a fixed signal, or a spec drawn per episode
+        ([`platoon_env.reference`][platoon_env.reference]: `drawn_constant`, `stop_and_go`,
+        `smooth_drive`).
     observation_slots : int or None
         Observation slots for follower neighbours; default: the graph's largest follower
         in-degree (or ``randomization.max_in_degree``).
@@ -298,6 +369,9 @@ class ScenarioConfig:
         kind, kept in their fixed order of application; dicts `{"kind": keyword, ...}` are
         accepted. Empty (default): the paper's idealized platoon. `make_scenario` and the envs
         take each by its keyword (`comm_loss_prob=0.3`, `comm_delay=5`, ...).
+    initial_states : InitialStateRange or None
+        Fixed-vehicle scenarios only: initial states drawn per episode (`None`: the table's
+        `x0` in every episode); a dict of its fields is accepted.
     """
 
     name: str = "custom"
@@ -307,9 +381,10 @@ class ScenarioConfig:
     inputs_communicated: bool | None = None
     uncertainty: str = "sin_tanh"
     coefficients: tuple[tuple[float, float], ...] | None = None
-    reference: Reference = field(default_factory=lambda: Constant(1.0))
+    reference: ReferenceSpec = field(default_factory=lambda: Constant(1.0))
     observation_slots: int | None = None
     effects: tuple[EffectSpec, ...] = ()
+    initial_states: InitialStateRange | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str):
@@ -334,6 +409,20 @@ class ScenarioConfig:
                 f"{self.randomization!r}"
             )
         object.__setattr__(self, "reference", make_reference(self.reference))
+        if isinstance(self.initial_states, dict):
+            states = from_dict(InitialStateRange, self.initial_states)
+            object.__setattr__(self, "initial_states", states)
+        if self.initial_states is not None:
+            if not isinstance(self.initial_states, InitialStateRange):
+                raise TypeError(
+                    "initial_states must be an InitialStateRange, a dict of its fields or None, "
+                    f"got {self.initial_states!r}"
+                )
+            if self.randomization is not None:
+                raise ValueError(
+                    "initial_states applies to fixed vehicles; a randomized scenario draws its "
+                    "initial states from randomization.position and randomization.velocity"
+                )
         get_uncertainty_family(self.uncertainty)
         if self.inputs_communicated is not None:
             flag = boolean("inputs_communicated", self.inputs_communicated)
@@ -432,6 +521,25 @@ class ScenarioConfig:
         return self.randomization is not None
 
     @property
+    def reference_drawn(self) -> bool:
+        """Whether every episode draws its own leader reference."""
+        return is_drawn(self.reference)
+
+    @property
+    def draws_start(self) -> bool:
+        """Whether an episode's start draws anything after the platoon and its effects (initial
+        states of fixed vehicles, or the reference):
+        [`PlatoonDraws.draw_start`][platoon_env.scenarios.PlatoonDraws.draw_start]."""
+        return self.initial_states is not None or self.reference_drawn
+
+    @property
+    def shared_leader(self) -> bool:
+        """Whether every episode's leader starts in the same state and follows the same `r`
+        (so that a batch may compute the leader's trajectory once)."""
+        drawn_leader = self.initial_states is not None and self.initial_states.leader
+        return not (drawn_leader or self.reference_drawn)
+
+    @property
     def n_followers_range(self) -> tuple[int, int]:
         if self.vehicles is not None:
             return (self.vehicles.n_followers, self.vehicles.n_followers)
@@ -466,15 +574,18 @@ class ScenarioConfig:
     def sample(self, rng: np.random.Generator) -> PlatoonInstance:
         """The platoon of the next episode (fixed scenarios use no random numbers).
 
-        The draws of :class:`PlatoonDraws`, the path every env draws through, returned as a
-        validated :class:`PlantParameters` and :class:`CommunicationGraph`.
+        The draws of :class:`PlatoonDraws`, the path every env draws through (without the
+        loss key and the effects), returned as a validated :class:`PlantParameters`,
+        :class:`CommunicationGraph` and the episode's reference profile.
         """
         draws = platoon_draws(self)
         arrays = draws.arrays(1)
         n, graph = draws.draw(rng, 0, arrays)
+        reference = draws.draw_start(rng, 0, arrays, n)
         a1, a2, b1, x0, coefficients = (x[0, : n + 1] for x in arrays)
         plant = PlantParameters(a1, a2, b1, x0, draws.family, coefficients)
-        return PlatoonInstance(plant, graph if isinstance(graph, CommunicationGraph) else graph())
+        graph = graph if isinstance(graph, CommunicationGraph) else graph()
+        return PlatoonInstance(plant, graph, self.reference if reference is None else reference)
 
 
 class DrawnGraph:
@@ -584,6 +695,20 @@ class PlatoonDraws:
             return n, DrawnGraph(random_adjacency(rng, n, cfg.max_in_degree), self.communicated)
         return n, _named_graph(topology, n, self.communicated)
 
+    def draw_start(
+        self, rng: np.random.Generator, row: int, arrays: tuple[np.ndarray, ...], n: int
+    ) -> Reference | None:
+        """The episode's start, drawn after every other draw of the platoon (its loss key,
+        plant, graph and effects), so that a scenario without these specs draws exactly what it
+        drew before: the initial states (`initial_states`, into row `row` of the `x0` of
+        `arrays`; `n` followers), then the reference profile (a drawn `reference`), returned
+        (`None` for a fixed reference)."""
+        states = self.scenario.initial_states
+        if states is not None:
+            states.draw(rng, arrays[3][row], n)
+        reference = self.scenario.reference
+        return reference.draw(rng) if is_drawn(reference) else None
+
 
 def platoon_draws(scenario: ScenarioConfig) -> PlatoonDraws:
     """The :class:`PlatoonDraws` of a scenario (made once per scenario)."""
@@ -639,6 +764,57 @@ SCENARIOS: dict[str, ScenarioConfig] = {
         ),
     ),
 }
+
+
+DRAWN_R = DrawnConstant((0.5, 1.5))
+"""The drawn constant reference of the `-drawn` scenarios: `r` uniform in [0.5, 1.5] (the
+paper's `r = 1` in the middle), constant over the episode as Theorem 2 needs."""
+
+#: The scenarios of fixed Table I vehicles that have a `-drawn` twin.
+DRAWN_TWINS = (
+    "paper",
+    "paper-estimation",
+    "paper-comm-loss",
+    "paper-dag",
+    "paper-delay",
+    "paper-noise",
+    "paper-lag",
+)
+
+# Every seed a different episode: the Table I scenarios with the initial states of every vehicle
+# drawn in [-1, 1] and a drawn constant r (the originals keep the paper's x0 and r = 1).
+for _name in DRAWN_TWINS:
+    SCENARIOS[f"{_name}-drawn"] = dataclasses.replace(
+        SCENARIOS[_name], name=f"{_name}-drawn", initial_states=TABLE_I_STATES, reference=DRAWN_R
+    )
+del _name
+
+# Time-varying leaders (Theorem 1: bounded r), on Table I with drawn initial states and on
+# drawn platoons.
+SCENARIOS.update(
+    {
+        "paper-stop-and-go": ScenarioConfig(
+            name="paper-stop-and-go", initial_states=TABLE_I_STATES, reference=StopAndGo()
+        ),
+        "paper-smooth-drive": ScenarioConfig(
+            name="paper-smooth-drive", initial_states=TABLE_I_STATES, reference=SmoothDrive()
+        ),
+        "random-stop-and-go": ScenarioConfig(
+            name="random-stop-and-go",
+            vehicles=None,
+            randomization=RandomizationConfig(),
+            graph="random",
+            reference=StopAndGo(),
+        ),
+        "random-smooth-drive": ScenarioConfig(
+            name="random-smooth-drive",
+            vehicles=None,
+            randomization=RandomizationConfig(),
+            graph="random",
+            reference=SmoothDrive(),
+        ),
+    }
+)
 
 
 def make_scenario(

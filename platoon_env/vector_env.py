@@ -99,6 +99,7 @@ from gymnasium.vector import AutoresetMode
 from platoon_env.config import MAX_STEPS, EnvConfig, from_dict
 from platoon_env.engine import PlatoonEngine, scenario_weight_bound
 from platoon_env.parameters import KnownParameters, PlantParameters
+from platoon_env.reference import Reference
 from platoon_env.scenarios import LEADER, ScenarioConfig, make_scenario
 
 #: Lowest reward of a terminal step: the most negative float32, so that it stays finite in the
@@ -143,7 +144,12 @@ def split_env_kwargs(
 def initial_state_bound(scenario: ScenarioConfig) -> float:
     """Largest ``|p|`` or ``|v|`` an episode of ``scenario`` can start from (leader included)."""
     if scenario.vehicles is not None:
-        return max(abs(c) for x in scenario.vehicles.x0 for c in x)
+        table = max(abs(c) for x in scenario.vehicles.x0 for c in x)
+        states = scenario.initial_states
+        if states is None:
+            return table
+        leader = scenario.vehicles.x0[0]
+        return max([states.bound, *(() if states.leader else map(abs, leader))])
     cfg = scenario.randomization
     assert cfg is not None
     return max(*(abs(c) for c in LEADER[3]), *map(abs, (*cfg.position, *cfg.velocity)))
@@ -509,17 +515,20 @@ class PlatoonVectorEnv:
 
     def _reset_platoons(self, index: np.ndarray) -> None:
         """New episodes for platoons ``index``, drawn from their own generators: the loss key,
-        then (randomized scenarios) the platoon."""
+        then (randomized scenarios) the platoon, the effects, then (scenarios that draw them)
+        the initial states of fixed vehicles and the reference profile."""
         if index.size == 0:
             return
         engine = self._engine
         keys = np.empty(index.size, dtype=np.uint64)
         key = _loss_key_raw if _raw_keys_match() else _loss_key
         draws = engine.effect_buffers(index.size)
-        platoons = None
-        if self.scenario.randomized:
+        platoons = references = None
+        scenario = self.scenario
+        if scenario.randomized or scenario.initial_states is not None:
             arrays = engine.draws.arrays(index.size)
             graphs, sizes = [], []
+            references = [] if scenario.reference_drawn else None
             for j, k in enumerate(index.tolist()):
                 rng = self._rngs[k]
                 keys[j] = key(rng)
@@ -527,13 +536,19 @@ class PlatoonVectorEnv:
                 sizes.append(n)
                 graphs.append(graph)
                 engine.draw_effects(rng, j, draws, n)
+                reference = engine.draws.draw_start(rng, j, arrays, n)
+                if references is not None:
+                    references.append(reference)
             platoons = (arrays, graphs, sizes)
         else:
             n = self.n_agents
+            references = [] if scenario.reference_drawn else None
             for j, k in enumerate(index.tolist()):
                 keys[j] = key(self._rngs[k])
                 engine.draw_effects(self._rngs[k], j, draws, n)
-        engine.start(index, keys, draws, platoons)
+                if references is not None:
+                    references.append(scenario.reference.draw(self._rngs[k]))
+        engine.start(index, keys, draws, platoons, references)
         self._cycles[index] = 0
         self._ended[index] = False
         self._any_ended = bool(self._ended.any())
@@ -835,6 +850,12 @@ class PlatoonVectorEnv:
     def graphs(self) -> list:
         """Communication graph of every platoon's current episode."""
         return list(self._engine.graphs)
+
+    @property
+    def references(self) -> list[Reference]:
+        """The reference `r(t)` every platoon's leader follows in its current episode: its
+        drawn profile (scenarios with a drawn reference), else the scenario's."""
+        return [self._engine.reference_profile(b) for b in range(self.num_envs)]
 
     def tracking_error(self) -> np.ndarray:
         """``x_i - x_0`` of every follower now, shape (B, N, 2), ``dtype`` (new; zero for the
