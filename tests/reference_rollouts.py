@@ -161,6 +161,7 @@ def cases() -> Iterator[tuple[str, Callable[[], _Digest]]]:
     yield "parallel/oracle", lambda: _parallel_case("random", "oracle")
     yield "parallel/nominal", lambda: _parallel_case("paper-dag", "nominal")
     yield from _later_cases()
+    yield from _drawn_cases()
 
 
 #: Scenarios with the realism effects (recorded with the current defaults, not :data:`LEGACY`).
@@ -242,6 +243,40 @@ def _later_cases() -> Iterator[tuple[str, Callable[[], _Digest]]]:
                     s, p, extra=dict(e), batch=LARGE_BATCH
                 ),
             )
+
+
+#: Scenarios that draw initial states and references per episode (every seed its own episode).
+DRAWN_SCENARIOS = (
+    "paper-drawn",
+    "paper-estimation-drawn",
+    "paper-lag-drawn",
+    "paper-stop-and-go",
+    "paper-smooth-drive",
+    "random-stop-and-go",
+    "random-smooth-drive",
+)
+
+
+def _drawn_cases() -> Iterator[tuple[str, Callable[[], _Digest]]]:
+    """The scenarios of drawn initial states and references (current defaults), in the small
+    and the large batch (leaders integrated with their platoons, drawn constants in the lagged
+    kernels)."""
+    for scenario in DRAWN_SCENARIOS:
+        for policy in (None, "mrac"):
+            label = policy or "random"
+            yield (
+                f"parallel/{scenario}/{label}",
+                lambda s=scenario, p=policy: _parallel_case(s, p, {}),
+            )
+            yield (
+                f"vector/{scenario}/{label}",
+                lambda s=scenario, p=policy: _vector_case(s, p, extra={}),
+            )
+    for scenario in ("paper-lag-drawn", "paper-stop-and-go", "random-smooth-drive"):
+        yield (
+            f"vector-{LARGE_BATCH}/{scenario}/mrac",
+            lambda s=scenario: _vector_case(s, "mrac", extra={}, batch=LARGE_BATCH),
+        )
 
 
 def record(only_new: bool = False) -> dict[str, np.ndarray]:
