@@ -104,7 +104,8 @@ class PlatoonParallelEnv(ParallelEnv):
 
     ## Starting State
 
-    The scenario's initial states (Table I for ``paper``; drawn for ``random``), inputs 0.
+    The scenario's initial states (Table I for ``paper``; drawn for ``random`` and the
+    ``-drawn``, stop-and-go and smooth-drive scenarios), inputs 0.
 
     ## Episode End
 

@@ -6,36 +6,38 @@ A scenario is a frozen :class:`ScenarioConfig`. It either fixes the vehicles (``
 
 Named scenarios (:func:`make_scenario`):
 
-==================== ==========================================================================
-``paper``            Table I of the paper, predecessor chain, ``r = 1``, inputs communicated
-                     (Theorem 1).
-``paper-estimation`` The same with no inputs communicated (Theorem 2: input estimation).
-``paper-comm-loss``  ``paper`` where each communicated input is lost with probability 0.3 per
-                     link and control period (the baseline falls back to its estimator).
-``paper-dag``        Table I on the DAG of the assumptions (vehicle 4 has two in-neighbours).
-``random``           Domain randomization (:class:`RandomizationConfig`): a1, a2, b1, initial
-                     states, uncertainty coefficients and topology drawn per episode, N = 6.
-``random-size``      ``random`` with the platoon size drawn too, N in [4, 8]
-                     (``possible_agents`` has 8; an episode has N of them).
-``paper-delay``      ``paper`` with every link 5 control periods (50 ms) late.
-``random-delay``     ``random`` with each link's delay drawn per episode in 0..10 periods.
-``paper-noise``      ``paper`` with measurement noise of std 0.05 m and 0.05 m/s.
-``paper-lag``        ``paper`` with a first-order actuator lag of 0.1 s (Ploeg et al. 2011).
-``paper-quantized``  ``paper`` with received states rounded to 0.1 m and 0.05 m/s (a coarse
-                     link encoding).
-``realistic``        ``random`` with 10 % losses, delays of 2..5 periods, noise of std 0.02,
-                     and actuator lags drawn in [0.05, 0.2] s.
-``<name>-drawn``     For each of ``paper``, ``paper-estimation``, ``paper-comm-loss``,
-                     ``paper-dag``, ``paper-delay``, ``paper-noise``, ``paper-lag``
-                     (:data:`DRAWN_TWINS`): the same with every vehicle's initial state drawn in
-                     [-1, 1] (:data:`TABLE_I_STATES`) and a constant ``r`` drawn in [0.5, 1.5]
-                     (:data:`DRAWN_R`) per episode.
-``paper-stop-and-go``  Table I, chain, initial states drawn, a drawn stop-and-go reference
-                     (:class:`~platoon_env.reference.StopAndGo`).
-``paper-smooth-drive`` Table I, chain, initial states drawn, a drawn smooth drive profile
-                     (:class:`~platoon_env.reference.SmoothDrive`).
-``random-stop-and-go``, ``random-smooth-drive``  ``random`` with those references.
-==================== ==========================================================================
+======================== ======================================================================
+``paper``                Table I of the paper, predecessor chain, ``r = 1``, inputs communicated
+                         (Theorem 1).
+``paper-estimation``     The same with no inputs communicated (Theorem 2: input estimation).
+``paper-comm-loss``      ``paper`` where each communicated input is lost with probability 0.3
+                         per link and control period (the baseline falls back to its
+                         estimator).
+``paper-dag``            Table I on the DAG of the assumptions (vehicle 4 has two in-neighbours).
+``random``               Domain randomization (:class:`RandomizationConfig`): a1, a2, b1, initial
+                         states, uncertainty coefficients and topology drawn per episode, N = 6.
+``random-size``          ``random`` with the platoon size drawn too, N in [4, 8]
+                         (``possible_agents`` has 8; an episode has N of them).
+``paper-delay``          ``paper`` with every link 5 control periods (50 ms) late.
+``random-delay``         ``random`` with each link's delay drawn per episode in 0..10 periods.
+``paper-noise``          ``paper`` with measurement noise of std 0.05 m and 0.05 m/s.
+``paper-lag``            ``paper`` with a first-order actuator lag of 0.1 s (Ploeg et al. 2011).
+``paper-quantized``      ``paper`` with received states rounded to 0.1 m and 0.05 m/s (a coarse
+                         link encoding).
+``realistic``            ``random`` with 10 % losses, delays of 2..5 periods, noise of std 0.02,
+                         and actuator lags drawn in [0.05, 0.2] s.
+``<name>-drawn``         For each of ``paper``, ``paper-estimation``, ``paper-comm-loss``,
+                         ``paper-dag``, ``paper-delay``, ``paper-noise``, ``paper-lag``
+                         (:data:`DRAWN_TWINS`): the same with every vehicle's initial state
+                         drawn in [-1, 1] (:data:`TABLE_I_STATES`) and a constant ``r`` drawn
+                         in [0.5, 1.5] (:data:`DRAWN_R`) per episode.
+``paper-stop-and-go``    Table I, chain, initial states drawn, a drawn stop-and-go reference
+                         (:class:`~platoon_env.reference.StopAndGo`).
+``paper-smooth-drive``   Table I, chain, initial states drawn, a drawn smooth drive profile
+                         (:class:`~platoon_env.reference.SmoothDrive`).
+``random-stop-and-go``   ``random`` with the stop-and-go reference.
+``random-smooth-drive``  ``random`` with the smooth drive reference.
+======================== ======================================================================
 
 Assumptions where the paper is silent
 ([the model](../model.md#assumptions-where-the-paper-is-silent)): the uncertainty is
@@ -572,7 +574,8 @@ class ScenarioConfig:
 
     # -- sampling --------------------------------------------------------------------------------
     def sample(self, rng: np.random.Generator) -> PlatoonInstance:
-        """The platoon of the next episode (fixed scenarios use no random numbers).
+        """The platoon of the next episode (fixed scenarios use no random numbers unless they
+        draw initial states or the reference).
 
         The draws of :class:`PlatoonDraws`, the path every env draws through (without the
         loss key and the effects), returned as a validated :class:`PlantParameters`,
@@ -615,7 +618,8 @@ class PlatoonDraws:
     nothing) and returns its size and its graph. Every env draws through it, and
     :meth:`ScenarioConfig.sample` too, so the same generator state gives the same platoon
     everywhere. Nothing is validated per draw: the ranges were, when the scenario was made.
-    Fixed scenarios use no random numbers.
+    :meth:`draw` uses no random numbers for fixed scenarios; :meth:`draw_start` draws what a
+    scenario draws at the start of an episode (initial states of fixed vehicles, the reference).
     """
 
     def __init__(self, scenario: ScenarioConfig):

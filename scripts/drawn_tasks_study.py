@@ -35,6 +35,7 @@ import numpy as np
 from baselines import make_policy
 from platoon_env.metrics import final_error, tracking_iae
 from platoon_env.recording import record_seeds
+from platoon_env.scenarios import DRAWN_TWINS
 from platoon_env.suite import EVAL_SEED_BASE
 
 WINDOW = 5.0
@@ -46,9 +47,7 @@ class Args:
     """Drawn-task study settings."""
 
     scenarios: tuple[str, ...] = (
-        "paper-drawn",
-        "paper-estimation-drawn",
-        "paper-dag-drawn",
+        *(f"{name}-drawn" for name in DRAWN_TWINS),
         "paper-stop-and-go",
         "paper-smooth-drive",
         "random-stop-and-go",

@@ -215,7 +215,16 @@ class _Row:
 
 
 @pytest.mark.parametrize(
-    "scenario", ["paper-stop-and-go", "paper-smooth-drive", "paper-drawn", "random-stop-and-go"]
+    "scenario",
+    [
+        "paper-stop-and-go",
+        "paper-smooth-drive",
+        "paper-drawn",
+        "paper-lag-drawn",  # drawn constants in the lagged kernels
+        "random-stop-and-go",
+        {"scenario": "paper-delay", "reference": {"kind": "smooth_drive"}},  # r drawn alone
+    ],
+    ids=str,
 )
 @pytest.mark.parametrize("batch", [3, 300])
 def test_parallel_env_and_vector_env_play_the_same_episode(scenario, batch):
