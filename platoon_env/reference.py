@@ -525,6 +525,8 @@ class PiecewiseLinearRows(ReferenceRows):
     def __call__(self, t: np.ndarray) -> np.ndarray:
         times, values = self.arrays["times"], self.arrays["values"]
         t = np.asarray(t, dtype=float)
+        if times.shape[0] == 1:  # one platoon (the ParallelEnv): one call, the same numbers
+            return np.interp(t, times[0], values[0])
         k = times.shape[1]
         segment = np.minimum(np.count_nonzero(times <= t[:, None], axis=1) - 1, k - 2)
         segment = np.maximum(segment, 0)
@@ -556,10 +558,17 @@ class SineRows(ReferenceRows):
             },
         )
 
+        self._omega = np.zeros(shape)  # 2 pi f, as MultiSine forms it
+
     def _write(self, row: int, profile: Reference) -> None:
         for name in ("amplitudes", "frequencies", "phases"):
             self.arrays[name][row] = getattr(profile, name)
         self.arrays["offset"][row] = profile.offset
+        self._omega[row] = 2 * np.pi * self.arrays["frequencies"][row]
+
+    def load_state(self, state: dict[str, np.ndarray]) -> None:
+        super().load_state(state)
+        self._omega[...] = 2 * np.pi * self.arrays["frequencies"]
 
     def profile(self, row: int) -> MultiSine:
         a = self.arrays
@@ -573,10 +582,13 @@ class SineRows(ReferenceRows):
     def __call__(self, t: np.ndarray) -> np.ndarray:
         a = self.arrays
         t = np.asarray(t, dtype=float)
+        terms = np.multiply(self._omega, t[:, None])
+        np.add(terms, a["phases"], out=terms)
+        np.sin(terms, out=terms)
+        np.multiply(a["amplitudes"], terms, out=terms)
         r = a["offset"].copy()
-        amplitudes, frequencies, phases = a["amplitudes"], a["frequencies"], a["phases"]
-        for k in range(amplitudes.shape[1]):  # the components, each over every platoon
-            r = r + amplitudes[:, k] * np.sin(2 * np.pi * frequencies[:, k] * t + phases[:, k])
+        for k in range(terms.shape[1]):  # summed component by component, as MultiSine does
+            r += terms[:, k]
         return r
 
 

@@ -13,8 +13,9 @@ episode of seed `EVAL_SEED_BASE + k`), policy seed 0. Per episode, from the true
 * `tracking_iae`: [`tracking_iae`][platoon_env.metrics.tracking_iae], the benchmark's raw
   tracking metric (mean over followers of `int |x_i - x_0| dt`), of the completed episodes.
 
-Printed and written (`--output`, Markdown): per scenario and controller, the diverged fraction,
-the median and worst final error and the median tracking IAE of the completed episodes.
+Printed and written (`--output`, Markdown): a row per task, a column per controller, each cell
+`diverged fraction · median final error (worst) · median tracking IAE`, the final errors and
+IAEs over the completed episodes.
 Extra rows (`--extra`): `name=scenario:key=value,...` with scenario overrides, e.g.
 `stop-and-go-estimated=paper-stop-and-go:inputs_communicated=False`.
 
@@ -99,33 +100,37 @@ def study(scenario: str, overrides: dict, controller: str, seeds: list[int]) -> 
     }
 
 
+def cell(row: dict) -> str:
+    """`diverged · median final error (worst) · median tracking IAE` of one table cell."""
+    return (
+        f"{row['diverged']:.0%} · {row['median_final']:.2g} ({row['worst_final']:.2g}) · "
+        f"{row['median_iae']:.3g}"
+    )
+
+
 def main(args: Args) -> list[dict]:
     seeds = [EVAL_SEED_BASE + k for k in range(args.n_seeds)]
-    rows_in = [(s, s, {}) for s in args.scenarios] + [parse_extra(e) for e in args.extra]
-    lines = [
-        "| task | controller | diverged | median final error | worst final error | "
-        "median tracking IAE |",
-        "|---|---|---|---|---|---|",
-    ]
+    tasks = [(s, s, {}) for s in args.scenarios] + [parse_extra(e) for e in args.extra]
     print(f"{len(seeds)} seeds from EVAL_SEED_BASE = 2**31, 40 s", flush=True)
-    print(lines[0], flush=True)
     rows = []
-    for name, scenario, overrides in rows_in:
+    lines = [
+        "| task | " + " | ".join(f"`{c}`" for c in args.controllers) + " |",
+        "|---|" + "---|" * len(args.controllers),
+    ]
+    for name, scenario, overrides in tasks:
+        cells = []
         for controller in args.controllers:
             start = time.perf_counter()
-            row = {
-                "task": name,
-                "controller": controller,
-                **study(scenario, overrides, controller, seeds),
-            }
+            row = {"task": name, "controller": controller}
+            row.update(study(scenario, overrides, controller, seeds))
             rows.append(row)
-            lines.append(
-                f"| `{name}` | `{controller}` | {row['diverged']:.0%} | "
-                f"{row['median_final']:.2g} | {row['worst_final']:.2g} | {row['median_iae']:.3g} |"
-            )
-            print(lines[-1], f"({time.perf_counter() - start:.1f} s)", flush=True)
+            cells.append(cell(row))
+            print(f"{name} {controller}: {cells[-1]} ({time.perf_counter() - start:.1f} s)")
+        lines.append(f"| `{name}` | " + " | ".join(cells) + " |")
+    table = "\n".join(lines) + "\n"
+    print(table, flush=True)
     if args.output:
-        Path(args.output).write_text("\n".join(lines) + "\n")
+        Path(args.output).write_text(table)
     return rows
 
 
