@@ -144,12 +144,11 @@ def split_env_kwargs(
 def initial_state_bound(scenario: ScenarioConfig) -> float:
     """Largest ``|p|`` or ``|v|`` an episode of ``scenario`` can start from (leader included)."""
     if scenario.vehicles is not None:
-        table = max(abs(c) for x in scenario.vehicles.x0 for c in x)
         states = scenario.initial_states
         if states is None:
-            return table
-        leader = scenario.vehicles.x0[0]
-        return max([states.bound, *(() if states.leader else map(abs, leader))])
+            return max(abs(c) for x in scenario.vehicles.x0 for c in x)
+        leader = () if states.leader else scenario.vehicles.x0[0]  # the table's, if kept
+        return max([states.bound, *map(abs, leader)])
     cfg = scenario.randomization
     assert cfg is not None
     return max(*(abs(c) for c in LEADER[3]), *map(abs, (*cfg.position, *cfg.velocity)))
