@@ -7,6 +7,9 @@ from __future__ import annotations
 import itertools
 import math
 import pickle
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +19,8 @@ from baselines import make_policy
 from platoon_env import platoon_v0
 from platoon_env.config import EnvConfig
 from platoon_env.engine import PlatoonEngine
+from platoon_env.metrics import final_error, tracking_iae
+from platoon_env.recording import record_seeds
 from platoon_env.reference import (
     Constant,
     DrawnConstant,
@@ -389,3 +394,27 @@ def test_specs_come_from_dicts_and_overrides():
     instance = scenario.sample(np.random.default_rng(7))
     assert isinstance(instance.reference, PiecewiseLinear)
     assert (np.abs(instance.plant.x0[1:, 0]) <= 0.5).all()
+
+
+def test_the_study_script_reports_the_episodes_it_ran(tmp_path):
+    """`scripts/drawn_tasks_study.py` on two seeds: its cell is the episodes' own numbers."""
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "table.md"
+    args = ["--n-seeds", "2", "--scenarios", "paper-stop-and-go", "--controllers", "mrac"]
+    args += ["--extra", "estimated=paper-stop-and-go:inputs_communicated=False"]
+    script = str(root / "scripts" / "drawn_tasks_study.py")
+    proc = subprocess.run(
+        [sys.executable, script, *args, "--output", str(out)],
+        cwd=root, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = out.read_text().splitlines()
+    assert lines[0] == "| task | `mrac` |" and len(lines) == 4
+    seeds = [EVAL_SEED_BASE, EVAL_SEED_BASE + 1]
+    for line, overrides in zip(lines[2:], ({}, {"inputs_communicated": False})):
+        run = record_seeds("paper-stop-and-go", seeds, make_policy("mrac"), 0, **overrides)
+        assert not run.diverged.any()
+        finals = [final_error(run.time, x[:, 1:] - x[:, :1], 5.0).max() for x in run.states]
+        iae = np.median([tracking_iae(run.time, x) for x in run.states])
+        cell = f"0% · {np.median(finals):.2g} ({max(finals):.2g}) · {iae:.3g}"
+        assert line.endswith(f"| {cell} |"), (line, cell)
