@@ -59,7 +59,17 @@ REALISM = [
     "paper-quantized",
     "realistic",
 ]
-CASES = [(name, None, {}) for name in (*FIXED, *REALISM)] + [
+#: Scenarios that draw initial states and references per episode.
+DRAWN = [
+    "paper-drawn",
+    "paper-estimation-drawn",
+    "paper-lag-drawn",
+    "paper-stop-and-go",
+    "paper-smooth-drive",
+    "random-stop-and-go",
+    "random-smooth-drive",
+]
+CASES = [(name, None, {}) for name in (*FIXED, *REALISM, *DRAWN)] + [
     ("random", None, {}),
     ("random", 1, {}),
     ("random", 2, {"uncertainty": "gaussian"}),
@@ -287,7 +297,14 @@ def test_random_seeds_differ():
 
 
 # -- observations in their space ------------------------------------------------------------------
-LONG_ROLLOUTS = ["paper-comm-loss", "paper-estimation", "random", "random-size"]
+LONG_ROLLOUTS = [
+    "paper-comm-loss",
+    "paper-estimation",
+    "random",
+    "random-size",
+    "paper-smooth-drive",
+    "paper-stop-and-go",
+]
 
 
 @pytest.mark.parametrize("scenario", LONG_ROLLOUTS)
