@@ -495,27 +495,47 @@ class ConstantRows(ReferenceRows):
 
 
 class PiecewiseLinearRows(ReferenceRows):
-    """Piecewise-linear profiles of `K` knots: `times`, `values` (B, K) and the slopes of the
-    segments (B, K - 1), evaluated as `numpy.interp` does (bitwise)."""
+    """Piecewise-linear profiles of `K` knots starting at `t = 0`: `times`, `values` (B, K),
+    evaluated as `numpy.interp` does (bitwise): `r = slope_j (t - t_j) + r_j` on segment `j`,
+    the last value from the last knot on.
+
+    Each platoon's segment is kept from one call to the next (time only moves on within an
+    episode) and searched again only where `t` left it (a knot passed, a reset): a call costs a
+    few gathers over the batch, not a search over every knot."""
 
     def __init__(self, spec: StopAndGo, batch_size: int, knots: int):
         times = np.tile(np.arange(knots, dtype=float), (batch_size, 1))
         super().__init__(spec, {"times": times, "values": np.zeros((batch_size, knots))})
-        self._slopes = np.zeros((batch_size, knots - 1))
-        self._rows = np.arange(batch_size)
+        # Segment j of row b at flat index b K + j: its start, end (the last one's is +inf),
+        # slope (the last one's 0) and value at its start.
+        self._knots = knots
+        self._start = np.zeros((batch_size, knots))
+        self._end = np.full((batch_size, knots), np.inf)
+        self._slopes = np.zeros((batch_size, knots))
+        self._segment = np.zeros(batch_size, dtype=np.intp)
+        self._base = np.arange(batch_size, dtype=np.intp) * knots
+        self._tables(slice(None))
 
     def _write(self, row: int, profile: Reference) -> None:
         self.arrays["times"][row] = profile.times
         self.arrays["values"][row] = profile.values
-        self._slope(row)
+        self._tables(row)
 
-    def _slope(self, row: Any) -> None:
+    def _tables(self, row: Any) -> None:
         t, v = self.arrays["times"][row], self.arrays["values"][row]
-        self._slopes[row] = (v[..., 1:] - v[..., :-1]) / (t[..., 1:] - t[..., :-1])
+        self._start[row] = t
+        self._end[row, :-1] = t[..., 1:]
+        self._slopes[row, :-1] = (v[..., 1:] - v[..., :-1]) / (t[..., 1:] - t[..., :-1])
+        self._segment[row] = 0
+
+    def _checked(self, profile: Reference) -> None:
+        super()._checked(profile)
+        if profile.times[0] != 0.0:
+            raise ValueError(f"a drawn profile starts at t = 0, got {profile.times[0]}")
 
     def load_state(self, state: dict[str, np.ndarray]) -> None:
         super().load_state(state)
-        self._slope(slice(None))
+        self._tables(slice(None))
 
     def profile(self, row: int) -> PiecewiseLinear:
         return PiecewiseLinear(
@@ -523,22 +543,20 @@ class PiecewiseLinearRows(ReferenceRows):
         )
 
     def __call__(self, t: np.ndarray) -> np.ndarray:
-        times, values = self.arrays["times"], self.arrays["values"]
         t = np.asarray(t, dtype=float)
-        if times.shape[0] == 1:  # one platoon (the ParallelEnv): one call, the same numbers
-            return np.interp(t, times[0], values[0])
-        k = times.shape[1]
-        segment = np.minimum(np.count_nonzero(times <= t[:, None], axis=1) - 1, k - 2)
-        segment = np.maximum(segment, 0)
-        rows = self._rows
-        start = times[rows, segment]
-        r = self._slopes[rows, segment] * (t - start) + values[rows, segment]
-        after = t >= times[:, -1]
-        if after.any():
-            r[after] = values[after, -1]
-        before = t < times[:, 0]
-        if before.any():
-            r[before] = values[before, 0]
+        if self._segment.size == 1:  # one platoon (the ParallelEnv): one call, the same numbers
+            return np.interp(t, self.arrays["times"][0], self.arrays["values"][0])
+        index = self._base + self._segment
+        start = self._start.take(index)
+        left = (t < start) | (t >= self._end.take(index))
+        if left.any():  # rows whose time left their segment: search their knots again
+            rows = np.flatnonzero(left)
+            passed = np.count_nonzero(self._start[rows] <= t[rows, None], axis=1)
+            self._segment[rows] = np.maximum(passed - 1, 0)
+            index = self._base + self._segment
+            start = self._start.take(index)
+        r = self._slopes.take(index) * (t - start)
+        r += self.arrays["values"].take(index)
         return r
 
 

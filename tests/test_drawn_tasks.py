@@ -296,6 +296,7 @@ def test_state_dict_and_pickle_continue_a_drawn_episode(scenario):
 def test_a_loaded_state_with_a_bad_profile_is_rejected():
     env = PlatoonVectorEnv(2, scenario="paper-stop-and-go")
     env.reset(seed=EVAL_SEED_BASE)
+    before = env.references
     state = env.state_dict()
     state["arrays"]["reference_times"][1, 3] = state["arrays"]["reference_times"][1, 2]
     with pytest.raises(ValueError, match=r"drawn references is invalid.*strictly increasing"):
@@ -304,6 +305,11 @@ def test_a_loaded_state_with_a_bad_profile_is_rejected():
     state["arrays"]["reference_values"][0, 0] = 1e3
     with pytest.raises(ValueError, match="beyond the spec's bound"):
         env.load_state_dict(state)
+    state = env.state_dict()
+    state["arrays"]["reference_times"][0, 0] = -0.5
+    with pytest.raises(ValueError, match="starts at t = 0"):
+        env.load_state_dict(state)
+    assert env.references == before  # the rejected states changed nothing
 
 
 @pytest.mark.parametrize(
