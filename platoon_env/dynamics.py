@@ -836,6 +836,17 @@ class Plant:
         if leader is not None and leader.with_forcing != (integ._forcing is not None):
             self._new_trajectory()  # the table of the other arithmetic (a cache)
 
+    def set_initial_states(self, index: np.ndarray, x0: np.ndarray) -> None:
+        """New initial states `x0` (k, N+1, 2) of platoons `index`, the rest of their plant
+        kept (unchecked, as `set_rows`; a shared leader keeps its state)."""
+        integ = self.integrator
+        if (
+            self.leader is not None
+            and not (np.asarray(x0[:, 0], dtype=integ.dtype) == self.leader.key[3:]).all()
+        ):
+            raise ValueError("every platoon of this batch shares one leader trajectory")
+        integ.plant.x0[index] = np.asarray(x0, dtype=integ.dtype)
+
     def set_references(self, index: np.ndarray, profiles: list[Reference]) -> None:
         """New reference profiles of platoons `index` (drawn references: the plant's
         reference is a [`ReferenceRows`][platoon_env.reference.ReferenceRows])."""

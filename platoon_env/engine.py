@@ -258,6 +258,7 @@ class PlatoonEngine:
         draws: dict[str, np.ndarray],
         platoons: tuple | None = None,
         references: list[Reference] | None = None,
+        initial_states: np.ndarray | None = None,
     ) -> None:
         """Start new episodes in platoons `index`: at their initial states, inputs zero.
 
@@ -268,7 +269,9 @@ class PlatoonEngine:
         each. `loss_keys` (k,) and `draws` ([`draw_effects`][
         platoon_env.engine.PlatoonEngine.draw_effects]) are the episodes' draws; `references`
         the platoons' drawn reference profiles (scenarios with a drawn reference), as
-        [`draw_start`][platoon_env.scenarios.PlatoonDraws.draw_start] returns them.
+        [`draw_start`][platoon_env.scenarios.PlatoonDraws.draw_start] returns them;
+        `initial_states` (k, N+1, 2) new initial states of platoons that keep their vehicles
+        and graph (fixed vehicles with drawn initial states).
         """
         index = np.asarray(index)
         if platoons is not None:
@@ -276,6 +279,8 @@ class PlatoonEngine:
             self.plant.set_rows(index, arrays)
             tables = [self.graph_table(g, k) for g, k in zip(graphs, sizes)]
             self._set_graphs(tables, graphs, index)
+        if initial_states is not None:
+            self.plant.set_initial_states(index, initial_states)
         if references is not None:
             self.plant.set_references(index, references)
         self._start_rows(index, loss_keys, draws)

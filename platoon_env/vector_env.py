@@ -522,7 +522,7 @@ class PlatoonVectorEnv:
         keys = np.empty(index.size, dtype=np.uint64)
         key = _loss_key_raw if _raw_keys_match() else _loss_key
         draws = engine.effect_buffers(index.size)
-        platoons = references = None
+        platoons = references = initial_states = None
         scenario = self.scenario
         if scenario.randomized or scenario.initial_states is not None:
             arrays = engine.draws.arrays(index.size)
@@ -538,7 +538,10 @@ class PlatoonVectorEnv:
                 reference = engine.draws.draw_start(rng, j, arrays, n)
                 if references is not None:
                     references.append(reference)
-            platoons = (arrays, graphs, sizes)
+            if scenario.randomized:
+                platoons = (arrays, graphs, sizes)
+            else:  # fixed vehicles and graph: only the drawn initial states are new
+                initial_states = arrays[3]
         else:
             n = self.n_agents
             references = [] if scenario.reference_drawn else None
@@ -547,7 +550,7 @@ class PlatoonVectorEnv:
                 engine.draw_effects(self._rngs[k], j, draws, n)
                 if references is not None:
                     references.append(scenario.reference.draw(self._rngs[k]))
-        engine.start(index, keys, draws, platoons, references)
+        engine.start(index, keys, draws, platoons, references, initial_states)
         self._cycles[index] = 0
         self._ended[index] = False
         self._any_ended = bool(self._ended.any())
