@@ -148,7 +148,7 @@ def test_drawn_values_lie_in_their_documented_ranges(scenario):
         raise AssertionError(f"unexpected reference {spec!r}")
     # the observed r stays within the bound the observation space takes from the spec
     t = np.linspace(0.0, 60.0, 601)
-    bound = max(abs(float(r(t).max())) for r in references)
+    bound = max(float(np.abs(r(t)).max()) for r in references)
     assert bound <= spec.bound
     assert env.single_agent_observation_space.contains(obs[0, 0])
 
