@@ -787,7 +787,6 @@ DRAWN_R = DrawnConstant((0.5, 1.5))
 """The drawn constant reference of the `-drawn` scenarios: `r` uniform in [0.5, 1.5] (the
 paper's `r = 1` in the middle), constant over the episode as Theorem 2 needs."""
 
-#: The scenarios of fixed Table I vehicles that have a `-drawn` twin.
 DRAWN_TWINS = (
     "paper",
     "paper-estimation",
@@ -797,6 +796,7 @@ DRAWN_TWINS = (
     "paper-noise",
     "paper-lag",
 )
+"""The scenarios of fixed Table I vehicles that have a `-drawn` twin."""
 
 # Every seed a different episode: the Table I scenarios with the initial states of every vehicle
 # drawn in [-1, 1] and a drawn constant r (the originals keep the paper's x0 and r = 1).
