@@ -21,13 +21,18 @@ List and describe the suites::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import sys
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from platoon_env.config import integer
+import numpy as np
+
+from platoon_env.config import EnvConfig, integer
+from platoon_env.graph import CommunicationGraph
 from platoon_env.observations import ObservationLayout
 from platoon_env.scenarios import SCENARIOS, ScenarioConfig
 from platoon_env.vector_env import split_env_kwargs
@@ -35,6 +40,11 @@ from platoon_env.vector_env import split_env_kwargs
 EVAL_SEED_BASE = 2**31
 """Every evaluation seed is at least this; every training seed is below it."""
 
+
+CALIBRATION_SEED_BASE = 2**31 + 2**30
+"""Calibration seeds (the episodes that measure a suite's score constants) are in
+`[CALIBRATION_SEED_BASE, 2^32)`, evaluation seeds in `[EVAL_SEED_BASE, CALIBRATION_SEED_BASE)`:
+the scale of the score is not measured on the episodes it scores."""
 
 TRAINING_BLOCK = 2**20
 """Platoons per training run: run `r` draws its platoons from the seeds `[r 2^20, (r+1) 2^20)`."""
@@ -67,6 +77,15 @@ def check_training_seed(seed: int, n_platoons: int = 1) -> None:
         )
 
 
+TIERS = ("in-distribution", "generalization", "robustness")
+"""The tiers of a suite's tasks (a task's `kind`): aggregates are reported per tier and over all."""
+
+SCORE_RULES = ("mrac-ratio", "log-cost")
+"""`mrac-ratio`: `PlatoonSuite-v0`'s score (the MRAC's IAE over the policy's, per seed);
+`log-cost`: the fixed-scale score of `PlatoonSuite-v1`
+([`platoon_env.scoring`][platoon_env.scoring])."""
+
+
 @dataclass(frozen=True)
 class Task:
     """One task of a suite.
@@ -76,14 +95,15 @@ class Task:
     name : str
         Task name (unique in its suite).
     scenario : str
-        A named scenario of :data:`platoon_env.scenarios.SCENARIOS`.
+        A named scenario of [`SCENARIOS`][platoon_env.scenarios.SCENARIOS].
     overrides : dict
-        Scenario overrides and env settings (``make_scenario`` / ``EnvConfig`` keywords).
+        Scenario overrides and env settings (`make_scenario` / `EnvConfig` keywords).
     kind : str
-        ``in-distribution`` (its platoons are in the support of the training distribution),
-        ``generalization`` (outside it: other sizes) or ``robustness`` (one effect alone, at a
-        level or on a plant the training distribution does not have: it sees delay, noise and
-        lag only together, on drawn plants, in its ``realistic`` share).
+        The tier ([`TIERS`][platoon_env.suite.TIERS]): `in-distribution` (its platoons are in
+        the support of the training distribution), `generalization` (outside it: other sizes)
+        or `robustness` (one effect alone, at a level or on a plant the training distribution
+        does not have: it sees delay, noise and lag only together, on drawn plants, in its
+        `realistic` share).
     description : str
         One line.
     """
@@ -96,16 +116,49 @@ class Task:
 
 
 @dataclass(frozen=True)
+class ScoreConstants:
+    """The fixed scale of a task's score (`log-cost` rule), frozen in the suite definition.
+
+    Attributes
+    ----------
+    floor : float
+        `J_floor`: the cost of an episode that diverges at once (the error held at the
+        divergence bound and the input at `u_max` over the whole horizon); scores 0.
+    reference : float
+        `J_ref`: the median cost of `controller` on the suite's calibration seeds; scores 1.
+    controller : str
+        The registry name of the reference controller: the shipped non-learned controller with
+        the lowest median cost on the calibration seeds.
+    privileged : bool
+        Whether that controller knows what a policy does not (the true plant: `oracle`).
+    """
+
+    floor: float
+    reference: float
+    controller: str
+    privileged: bool
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.floor) and np.isfinite(self.reference)):
+            raise ValueError(f"score constants must be finite, got {self}")
+        if not 0 < self.reference < self.floor:
+            raise ValueError(
+                f"score constants need 0 < reference < floor, got reference {self.reference} "
+                f"and floor {self.floor}"
+            )
+
+
+@dataclass(frozen=True)
 class Suite:
     """A versioned benchmark suite; see the module docs.
 
     Attributes
     ----------
     name : str
-        ``PlatoonSuite-v<k>``.
+        `PlatoonSuite-v<k>`.
     tasks : tuple of Task
     eval_seeds : tuple of int
-        The evaluation seeds of every task (all ``>= EVAL_SEED_BASE``).
+        The evaluation seeds of every task (all `>= EVAL_SEED_BASE`).
     horizon : float
         Episode length [s] of every evaluation.
     observation_slots : int
@@ -113,9 +166,20 @@ class Suite:
     training : tuple of Task
         The training distribution: platoons are drawn from these scenarios in equal shares.
     divergence_bound : float
-        The env's divergence bound in every task (a run beyond it scores 0).
+        The env's divergence bound in every task.
     score_cap : float
-        The largest normalized score of an episode (:mod:`platoon_env.scoring`).
+        The largest normalized score of an episode under the `mrac-ratio` rule (v0).
+    score_rule : str
+        How an episode is scored ([`SCORE_RULES`][platoon_env.suite.SCORE_RULES]).
+    score_constants : dict of str to ScoreConstants
+        Per task, the floor and reference cost of the `log-cost` rule.
+    calibration_seeds : tuple of int
+        The seeds the score constants were measured on (in
+        `[CALIBRATION_SEED_BASE, 2^32)`, disjoint from the evaluation seeds).
+    seeded_runs : int
+        Runs of a seeded controller (one whose policy seed draws its initial network weights,
+        the MRAC's): run `k` resets the policy with seed `seed + (k - 1) 2^32` on episode seed
+        `seed`, so the runs of one controller are as independent as training runs.
     """
 
     name: str
@@ -126,6 +190,10 @@ class Suite:
     training: tuple[Task, ...]
     divergence_bound: float = 50.0
     score_cap: float = 10.0
+    score_rule: str = "mrac-ratio"
+    score_constants: dict[str, ScoreConstants] = field(default_factory=dict)
+    calibration_seeds: tuple[int, ...] = ()
+    seeded_runs: int = 1
 
     def __post_init__(self) -> None:
         names = [t.name for t in self.tasks]
@@ -133,8 +201,51 @@ class Suite:
             raise ValueError(f"suite {self.name}: task names repeat: {names}")
         if min(self.eval_seeds) < EVAL_SEED_BASE:
             raise ValueError(f"suite {self.name}: evaluation seeds must be >= {EVAL_SEED_BASE}")
+        for task in self.tasks:
+            if task.name in ("all", *TIERS):
+                raise ValueError(f"suite {self.name}: a task cannot be named {task.name!r}")
+            if task.kind not in TIERS:
+                raise ValueError(
+                    f"suite {self.name}: task {task.name!r} has kind {task.kind!r}; tiers: "
+                    f"{list(TIERS)}"
+                )
+        if self.score_rule not in SCORE_RULES:
+            raise ValueError(
+                f"suite {self.name}: score_rule must be one of {list(SCORE_RULES)}, got "
+                f"{self.score_rule!r}"
+            )
+        integer("seeded_runs", self.seeded_runs, 1, 1000)
+        if self.score_rule == "log-cost":
+            self._check_log_cost()
         for task in (*self.tasks, *self.training):
             self.scenario(task)  # every task makes a valid scenario
+
+    def _check_log_cost(self) -> None:
+        if max(self.eval_seeds) >= CALIBRATION_SEED_BASE:
+            raise ValueError(
+                f"suite {self.name}: evaluation seeds must be < {CALIBRATION_SEED_BASE} (the "
+                "calibration seeds start there)"
+            )
+        if not self.calibration_seeds or not all(
+            CALIBRATION_SEED_BASE <= s < 2**32 for s in self.calibration_seeds
+        ):
+            raise ValueError(
+                f"suite {self.name}: calibration seeds must be in [{CALIBRATION_SEED_BASE}, "
+                f"2**32), got {self.calibration_seeds[:3]}..."
+            )
+
+    def check_score_constants(self, tasks: list[str] | None = None) -> None:
+        """`ValueError` unless every task of `tasks` (default: all) has its score constants
+        (a `log-cost` suite whose task list changed needs `scripts/score_constants.py --write`
+        before it can score; it still loads, so that the script can run)."""
+        if self.score_rule != "log-cost":
+            return
+        missing = [t for t in (tasks or self.task_names) if t not in self.score_constants]
+        if missing:
+            raise ValueError(
+                f"suite {self.name}: no score constants for tasks {missing}: measure them with "
+                "python scripts/score_constants.py --write"
+            )
 
     def task(self, name: str) -> Task:
         for task in self.tasks:
@@ -146,9 +257,15 @@ class Suite:
     def task_names(self) -> list[str]:
         return [t.name for t in self.tasks]
 
+    def tier_tasks(self, tier: str) -> list[str]:
+        """The names of the tasks of one tier ([`TIERS`][platoon_env.suite.TIERS])."""
+        if tier not in TIERS:
+            raise ValueError(f"unknown tier {tier!r}; tiers: {list(TIERS)}")
+        return [t.name for t in self.tasks if t.kind == tier]
+
     def env_kwargs(self, task: Task | str) -> dict[str, Any]:
         """The env keywords of a task: its scenario and overrides, the suite's horizon and
-        observation layout (``PlatoonVectorEnv(B, **suite.env_kwargs(task))``)."""
+        observation layout (`PlatoonVectorEnv(B, **suite.env_kwargs(task))`)."""
         task = self.task(task) if isinstance(task, str) else task
         return {
             "scenario": task.scenario,
@@ -160,35 +277,125 @@ class Suite:
 
     def scenario(self, task: Task | str) -> ScenarioConfig:
         """The scenario of a task (with the suite's observation layout)."""
+        return self.resolve(task)[0]
+
+    def env_config(self, task: Task | str) -> EnvConfig:
+        """The env settings of a task (horizon, bounds, reward parameters)."""
+        return self.resolve(task)[1]
+
+    def resolve(self, task: Task | str) -> tuple[ScenarioConfig, EnvConfig]:
+        """The fully resolved scenario and env settings of a task."""
         kwargs = self.env_kwargs(task)
-        scenario, _ = split_env_kwargs(kwargs.pop("scenario"), None, kwargs)
-        return scenario
+        return split_env_kwargs(kwargs.pop("scenario"), None, kwargs)
+
+    def policy_seeds(self, run: int, seeds: list[int]) -> list[int]:
+        """The policy seeds of run `run` (from 1) of a policy on episode `seeds`: the episode
+        seeds for run 1, `seed + (run - 1) 2^32` for run `run` (so a seeded controller's runs
+        start from different network weights on the same platoons). `mrac-ratio` suites (v0)
+        keep the episode seeds for every run, as their results were made."""
+        run = integer("run", run, 1, None)
+        if self.score_rule == "mrac-ratio":
+            return [int(s) for s in seeds]
+        return [int(s) + (run - 1) * 2**32 for s in seeds]
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    def definition(self) -> dict[str, Any]:
+        """What [`content_hash`][platoon_env.suite.Suite.content_hash] covers.
+
+        `mrac-ratio` suites (v0): the declared definition as it was pinned (names, overrides,
+        seeds, horizon, layout, bound, cap). `log-cost` suites: the fully resolved definition:
+        every field of the scenario and of the env settings behind every task and training
+        share (effects, reference, randomization, graph, reward parameters), the env
+        defaults, the score constants, the seeds, the tiers.
+        """
+        declared = self.to_dict()
+        if self.score_rule == "mrac-ratio":
+            for name in ("score_rule", "score_constants", "calibration_seeds", "seeded_runs"):
+                declared.pop(name)  # v0 was pinned before these fields existed
+            return declared
+
+        def resolved(task: Task) -> dict[str, Any]:
+            scenario, config = self.resolve(task)
+            return {
+                **asdict(task),
+                "scenario_config": canonical(scenario),
+                "env_config": canonical(config),
+            }
+
+        declared["tasks"] = [resolved(t) for t in self.tasks]
+        declared["training"] = [resolved(t) for t in self.training]
+        declared["score_constants"] = {
+            k: canonical(v) for k, v in sorted(self.score_constants.items())
+        }
+        declared["env_defaults"] = canonical(EnvConfig())
+        return canonical(declared)
+
     def content_hash(self) -> str:
-        """SHA-256 of the suite's definition (canonical JSON): it changes with any task."""
-        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        """SHA-256 of the suite's [`definition`][platoon_env.suite.Suite.definition] (canonical
+        JSON): it changes with any field behind any task."""
+        text = json.dumps(self.definition(), sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()
 
     def describe(self) -> str:
+        if self.score_rule == "log-cost":
+            rule = "score log(J_floor / J) / log(J_floor / J_ref)"
+        else:
+            rule = f"scores capped at {self.score_cap:g}"
         lines = [
             f"{self.name}: {len(self.tasks)} tasks x {len(self.eval_seeds)} evaluation seeds "
             f"({self.eval_seeds[0]}..{self.eval_seeds[-1]}), {self.horizon:g} s episodes, "
             f"{self.observation_slots} neighbour slots (observation size "
             f"{ObservationLayout(self.observation_slots).size}), divergence bound "
-            f"{self.divergence_bound:g}, "
-            f"scores capped at {self.score_cap:g}, sha256 {self.content_hash()[:16]}",
+            f"{self.divergence_bound:g}, {rule}, sha256 {self.content_hash()[:16]}",
             "",
-            f"{'task':22s} {'kind':16s} description",
+            f"{'task':22s} {'tier':16s} description",
         ]
         for task in self.tasks:
             lines.append(f"{task.name:22s} {task.kind:16s} {task.description}")
+        if self.score_constants:
+            lines += ["", f"{'task':22s} {'J_floor':>9s} {'J_ref':>9s} reference controller"]
+            for name, c in self.score_constants.items():
+                note = " (privileged)" if c.privileged else ""
+                lines.append(f"{name:22s} {c.floor:9.1f} {c.reference:9.3f} {c.controller}{note}")
         lines += ["", "training distribution (equal shares of platoons):"]
         for task in self.training:
             lines.append(f"  {task.name:20s} {task.description}")
         return "\n".join(lines)
+
+
+def canonical(value: Any) -> Any:
+    """`value` as plain JSON data, every field spelled out: dataclasses (with their type),
+    graphs, arrays, mappings and sequences; a `TypeError` for anything else, so that no part
+    of a definition can escape the hash."""
+    if value is None or isinstance(value, (bool, int, str)):
+        return value
+    if isinstance(value, float):
+        return value if np.isfinite(value) else repr(value)
+    if isinstance(value, np.generic):
+        return canonical(value.item())
+    if isinstance(value, np.ndarray):
+        return {"dtype": str(value.dtype), "shape": list(value.shape),
+                "values": canonical(value.ravel().tolist())}  # fmt: skip
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        out = {f.name: canonical(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        return {"type": type(value).__qualname__, **out}
+    if isinstance(value, CommunicationGraph):
+        return {
+            "type": "CommunicationGraph",
+            "adjacency": canonical(value.adjacency),
+            "communicated": canonical(value.communicated),
+            "name": value.name,
+        }
+    if isinstance(value, Mapping):
+        return {str(k): canonical(v) for k, v in sorted(value.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(value, (list, tuple)):
+        return [canonical(v) for v in value]
+    raise TypeError(
+        f"cannot put a {type(value).__qualname__} into a suite definition (add it to "
+        "platoon_env.suite.canonical)"
+    )
 
 
 REALISTIC_EFFECTS: dict[str, Any] = SCENARIOS["realistic"].effect_keywords()
@@ -283,8 +490,100 @@ SUITE_V0 = Suite(
     training=_random_training(),
 )
 
-SUITES: dict[str, Suite] = {SUITE_V0.name: SUITE_V0}
-"""Every suite version by name; the newest is :data:`DEFAULT_SUITE`."""
+V1_TASKS: tuple[Task, ...] = SUITE_V0.tasks
+"""The tasks of `PlatoonSuite-v1`, the one place to edit its task list (each task's `kind` is
+its tier). After an edit, `python scripts/score_constants.py --write` measures the score
+constants of the new list and writes them below."""
+
+# score constants: written by `python scripts/score_constants.py --write` (do not edit by hand)
+V1_SCORE_CONSTANTS: dict[str, ScoreConstants] = {
+    "paper": ScoreConstants(
+        floor=2100.0,
+        reference=4.650418691283797,
+        controller="mrac",
+        privileged=False,
+    ),
+    "paper-estimation": ScoreConstants(
+        floor=2100.0,
+        reference=8.708613286430857,
+        controller="mrac-emod",
+        privileged=False,
+    ),
+    "paper-comm-loss": ScoreConstants(
+        floor=2100.0,
+        reference=4.570605578724197,
+        controller="mrac-no-nn",
+        privileged=False,
+    ),
+    "paper-dag": ScoreConstants(
+        floor=2100.0,
+        reference=3.9886975697897475,
+        controller="mrac-no-nn",
+        privileged=False,
+    ),
+    "random": ScoreConstants(
+        floor=2100.0,
+        reference=3.2951958019533,
+        controller="mrac-no-nn",
+        privileged=False,
+    ),
+    "random-size": ScoreConstants(
+        floor=2100.0,
+        reference=2.808693873995608,
+        controller="mrac-no-nn",
+        privileged=False,
+    ),
+    "random-24": ScoreConstants(
+        floor=2100.0,
+        reference=3.9833994534785555,
+        controller="mrac-projection",
+        privileged=False,
+    ),
+    "paper-delay": ScoreConstants(
+        floor=2100.0,
+        reference=5.962409702719184,
+        controller="mrac-no-nn",
+        privileged=False,
+    ),
+    "paper-noise": ScoreConstants(
+        floor=2100.0,
+        reference=9.070549853874864,
+        controller="mrac-sigma",
+        privileged=False,
+    ),
+    "paper-lag": ScoreConstants(
+        floor=2100.0,
+        reference=5.137307360646083,
+        controller="mrac-lag",
+        privileged=False,
+    ),
+    "realistic": ScoreConstants(
+        floor=2100.0,
+        reference=6.775069645441713,
+        controller="mrac-lag-robust",
+        privileged=False,
+    ),
+}
+# end of score constants
+
+SUITE_V1 = Suite(
+    name="PlatoonSuite-v1",
+    tasks=V1_TASKS,
+    eval_seeds=tuple(range(EVAL_SEED_BASE, EVAL_SEED_BASE + 10)),
+    horizon=40.0,
+    observation_slots=2,
+    training=_random_training(),
+    score_rule="log-cost",
+    score_constants={
+        t.name: V1_SCORE_CONSTANTS[t.name] for t in V1_TASKS if t.name in V1_SCORE_CONSTANTS
+    },
+    calibration_seeds=tuple(range(CALIBRATION_SEED_BASE, CALIBRATION_SEED_BASE + 10)),
+    seeded_runs=5,
+)
+
+SUITES: dict[str, Suite] = {SUITE_V0.name: SUITE_V0, SUITE_V1.name: SUITE_V1}
+"""Every suite version by name. The default ([`DEFAULT_SUITE`][platoon_env.suite.DEFAULT_SUITE])
+stays v0 until v1's tasks and reference agents are final."""
 
 DEFAULT_SUITE = SUITE_V0.name
 

@@ -65,7 +65,7 @@ import cli
 import numpy as np
 
 from platoon_env import platoon_v0
-from platoon_env.config import integer, real
+from platoon_env.config import EnvConfig, integer, real
 from platoon_env.effects import MAX_DELAY, MAX_LAG, MAX_NOISE
 from platoon_env.metrics import final_error
 from platoon_env.recording import Trajectory, record_batch
@@ -177,7 +177,7 @@ def episode_rows(
     rows = []
     for k in range(trajectory.states.shape[0]):
         end = int(trajectory.end_step[k])
-        m = episode_metrics(trajectory, k, bound)
+        m = episode_metrics(trajectory, k, EnvConfig(divergence_bound=bound, u_max=u_max))
         cmd = trajectory.commanded if trajectory.commanded is not None else trajectory.inputs
         u = np.abs(cmd[k, :end])
         diverged = bool(trajectory.diverged[k])

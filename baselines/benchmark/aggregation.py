@@ -1,9 +1,11 @@
 """Aggregate scores over runs and tasks with `rliable` (Agarwal et al. 2021).
 
 Per run and task the score is the mean over the seeds; `rliable` aggregates each algorithm's
-`(runs, tasks)` matrix: the IQM (interquartile mean), the mean and the optimality gap (to 1, the
-reference), each with a 95 % stratified-bootstrap confidence interval, the probability of
-improvement over the reference per task and over all tasks. One bootstrap serves the aggregates
+`(runs, tasks)` matrix over all tasks and over each tier's tasks (in-distribution,
+generalization, robustness): the IQM (interquartile mean), the mean, the median and the
+optimality gap (to 1, the reference), each with a 95 % stratified-bootstrap confidence
+interval, and the probability of improvement over the MRAC over all tasks, per tier and per
+task. One bootstrap serves the aggregates
 and per-task IQMs, one the probabilities of improvement. `rliable` is imported when called.
 """
 
@@ -17,8 +19,9 @@ import numpy as np
 
 from baselines.benchmark.results import Results
 from platoon_env.scoring import REFERENCE_POLICY
+from platoon_env.suite import TIERS
 
-AGGREGATES = ("IQM", "Mean", "Optimality Gap")
+AGGREGATES = ("IQM", "Mean", "Median", "Optimality Gap")
 """The aggregate metrics of every algorithm, in table order."""
 
 
@@ -57,24 +60,45 @@ def global_numpy_seed(seed: int) -> Iterator[None]:
         np.random.set_state(state)  # noqa: NPY002
 
 
+def tier_tasks(results: Results) -> dict[str, list[str]]:
+    """`all` and every tier ([`TIERS`][platoon_env.suite.TIERS]) with a task in `results`, to
+    their task names (in task order)."""
+    tiers = {"all": list(results.tasks)}
+    for tier in TIERS:
+        names = [t for t in results.tasks if results.suite.task(t).kind == tier]
+        if names:
+            tiers[tier] = names
+    return tiers
+
+
 def _aggregate(results: Results, reps: int) -> dict[str, Any]:
     from rliable import library as rly
     from rliable import metrics as rlm
 
     scores = {label: results.score_matrix(label) for label in results.groups}
     tasks = results.tasks
+    tiers = tier_tasks(results)
+    columns = {tier: [tasks.index(t) for t in names] for tier, names in tiers.items()}
 
     # One bootstrap per quantity family: every estimate of an algorithm comes from the same
     # resamples (runs resampled within each task: a per-task column's resamples are distributed
-    # as those of a bootstrap of that task alone).
+    # as those of a bootstrap of that task alone, a tier's as those of a bootstrap of its tasks).
     def aggregates(x: np.ndarray) -> np.ndarray:
-        per_task = [rlm.aggregate_iqm(x[:, [j]]) for j in range(len(tasks))]
-        overall = [rlm.aggregate_iqm(x), rlm.aggregate_mean(x), rlm.aggregate_optimality_gap(x)]
-        return np.array(overall + per_task)
+        out = []
+        for cols in columns.values():
+            y = x[:, cols]
+            out += [
+                rlm.aggregate_iqm(y),
+                rlm.aggregate_mean(y),
+                rlm.aggregate_median(y),
+                rlm.aggregate_optimality_gap(y),
+            ]
+        return np.array(out + [rlm.aggregate_iqm(x[:, [j]]) for j in range(len(tasks))])
 
     def improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        per_tier = [rlm.probability_of_improvement(x[:, c], y[:, c]) for c in columns.values()]
         per_task = [rlm.probability_of_improvement(x[:, [j]], y[:, [j]]) for j in range(len(tasks))]
-        return np.array([rlm.probability_of_improvement(x, y), *per_task])
+        return np.array(per_tier + per_task)
 
     point, interval = rly.get_interval_estimates(scores, aggregates, reps=reps)
 
@@ -82,27 +106,36 @@ def _aggregate(results: Results, reps: int) -> dict[str, Any]:
         return float(point[label][k]), interval[label][:, k].tolist()
 
     n = len(AGGREGATES)
+    by_tier = {
+        tier: {
+            label: {name: estimate(label, t * n + i) for i, name in enumerate(AGGREGATES)}
+            for label in scores
+        }
+        for t, tier in enumerate(tiers)
+    }
+    first_task = n * len(tiers)
     per_task = {
-        task: {label: estimate(label, n + j) for label in scores} for j, task in enumerate(tasks)
+        task: {label: estimate(label, first_task + j) for label in scores}
+        for j, task in enumerate(tasks)
     }
     reference = scores[REFERENCE_POLICY]
     pairs = {label: (x, reference) for label, x in scores.items() if label != REFERENCE_POLICY}
     poi_point, poi_interval = (
         rly.get_interval_estimates(pairs, improvement, reps=reps) if pairs else ({}, {})
     )
+    keys = [*tiers, *tasks]  # "all", the tiers, the tasks (no task is named like a tier)
     probability = {
         label: {
             name: (float(poi_point[label][k]), poi_interval[label][:, k].tolist())
-            for k, name in enumerate(["all", *tasks])
+            for k, name in enumerate(keys)
         }
         for label in pairs
     }
     return {
         "scores": scores,
-        "aggregates": {
-            label: {name: estimate(label, i) for i, name in enumerate(AGGREGATES)}
-            for label in scores
-        },
+        "aggregates": by_tier["all"],
+        "tiers": by_tier,
+        "tier_tasks": tiers,
         "per_task_iqm": per_task,
         "probability_of_improvement": probability,
     }

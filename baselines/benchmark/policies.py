@@ -53,6 +53,24 @@ _IDENTIFIER = r"[A-Za-z_]\w*"
 _MODULE_SPEC = re.compile(rf"{_IDENTIFIER}(\.{_IDENTIFIER})*:{_IDENTIFIER}(\.{_IDENTIFIER})*")
 
 
+SEEDED_CONTROLLERS = (
+    "mrac",
+    "mrac-paper",
+    "mrac-sigma",
+    "mrac-emod",
+    "mrac-projection",
+    "mrac-deadzone",
+    "mrac-robust",
+    "mrac-lag",
+    "mrac-lag-robust",
+)
+"""Registry controllers whose policy seed draws their initial network weights (the MRAC and its
+variants with a network): a suite with `seeded_runs = k` runs each of them `k` times, one
+policy seed stream per run ([`Suite.policy_seeds`][platoon_env.suite.Suite]), so that they
+stand in the aggregates like an algorithm with `k` runs. `mrac-no-nn`, `nominal`, `oracle` and
+`zero` are deterministic (one run)."""
+
+
 class PolicyError(ValueError):
     """A policy that cannot be resolved, made or run; the message names it and why."""
 
@@ -292,7 +310,9 @@ def _add(groups: dict[str, Any], label: str, runs: Any) -> None:
 
 
 def resolve_policies(
-    policies: Mapping[str, Any] | Sequence[str], trust_checkpoint: bool = False
+    policies: Mapping[str, Any] | Sequence[str],
+    trust_checkpoint: bool = False,
+    seeded_runs: int = 1,
 ) -> list[PolicyRun]:
     """Every run of every algorithm, the reference first, each resolved (a name found, a file
     loaded) but not yet made.
@@ -305,20 +325,25 @@ def resolve_policies(
         (the runs of one algorithm); or the `--policies` entries of the command line.
     trust_checkpoint
         Let `sb3:` / `rllib:` names load checkpoints with pickles (only files you trust).
+    seeded_runs
+        Runs of a seeded controller ([`SEEDED_CONTROLLERS`][baselines.benchmark.policies])
+        named alone (the reference included); a list of runs is kept as given.
     """
     if isinstance(policies, str):
         raise PolicyError(f"policies must be a mapping or a list of specs, got {policies!r}")
     if not isinstance(policies, Mapping):
         policies = parse_policy_args(list(policies))
-    groups: dict[str, list[Any]] = {REFERENCE_POLICY: [REFERENCE_POLICY]}
+    groups: dict[str, list[Any]] = {REFERENCE_POLICY: [REFERENCE_POLICY] * seeded_runs}
     for label, value in policies.items():
         if not isinstance(label, str) or not label:
             raise PolicyError(f"a policy label is a non-empty string, got {label!r}")
         runs = list(value) if isinstance(value, (list, tuple)) else [value]
         if not runs:
             raise PolicyError(f"policy {label!r} has no runs")
+        if len(runs) == 1 and runs[0] in SEEDED_CONTROLLERS:
+            runs *= seeded_runs
         if label == REFERENCE_POLICY:
-            if runs != [REFERENCE_POLICY]:
+            if any(r != REFERENCE_POLICY for r in runs):
                 raise PolicyError(
                     f"the label {REFERENCE_POLICY!r} is the reference policy (always run): "
                     "give yours another label"

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from baselines.benchmark.policies import PolicyError, PolicyRun
-from platoon_env.scoring import METRICS, REFERENCE_POLICY, seed_scores
+from platoon_env.scoring import METRICS, REFERENCE_POLICY, V0_METRICS, seed_scores
 from platoon_env.suite import Suite, get_suite
 
 RUNS_FILE = "runs.csv"
@@ -37,6 +37,8 @@ FORMAT = "platoon-benchmark/1"
 
 RUN_COLUMNS = ("algorithm", "run", "policy", "task", "seed", "score", *METRICS)
 """The columns of `runs.csv`."""
+V0_RUN_COLUMNS = (*RUN_COLUMNS[:6], *V0_METRICS)
+"""The columns of a `runs.csv` written before the cost and saturation (read: those are NaN)."""
 
 Cell = dict[str, np.ndarray]
 """Metric name to an array over the seeds (NaN where an episode is missing)."""
@@ -86,7 +88,7 @@ class Results:
         scores = np.full(len(self.seeds), np.nan)
         ok = self.present(label, run, task)
         reference = None
-        if label != REFERENCE_POLICY:
+        if label != REFERENCE_POLICY and self.suite.score_rule == "mrac-ratio":
             ok &= self.present(REFERENCE_POLICY, 0, task)
             if ok.any():
                 reference = _select(self.metrics[REFERENCE_POLICY][0][task], ok)
@@ -239,7 +241,7 @@ def read_rows(path: str | Path) -> list[dict[str, str]]:
     reader = csv.DictReader(io.StringIO(text))
     if reader.fieldnames is None:
         return []
-    if tuple(reader.fieldnames) != RUN_COLUMNS:
+    if tuple(reader.fieldnames) not in (RUN_COLUMNS, V0_RUN_COLUMNS):
         raise ValueError(
             f"{path}: columns {reader.fieldnames} are not those of a benchmark runs.csv "
             f"{list(RUN_COLUMNS)}"
@@ -392,7 +394,7 @@ def fill_from_rows(results: Results, rows: list[dict[str, str]]) -> None:
             raise ValueError(f"an episode of {label!r} run {run + 1}, not in {results.groups}")
         if task not in results.tasks or seed not in results.seeds:
             raise ValueError(f"an episode of task {task!r}, seed {seed}, not asked for")
-        cell = {key: np.array([float(row[key])]) for key in METRICS}
+        cell = {key: np.array([float(row.get(key, "nan"))]) for key in METRICS}
         record(results, label, run, task, [seed], cell)
 
 

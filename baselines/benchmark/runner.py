@@ -38,7 +38,7 @@ from baselines.benchmark.results import (
     record,
     write_runs,
 )
-from baselines.benchmark.tables import markdown, marl_eval, table_rows, write_csv
+from baselines.benchmark.tables import markdown, marl_eval_files, table_rows, write_csv
 from baselines.policy import PlatoonPolicy
 from platoon_env.recording import record_batch
 from platoon_env.scoring import METRICS, episode_metrics
@@ -80,13 +80,16 @@ class BenchmarkResult:
     files: list[str] = field(default_factory=list)
 
 
-def evaluate_task(policy: PlatoonPolicy, suite: Suite, task: str, seeds: Sequence[int]) -> Cell:
+def evaluate_task(
+    policy: PlatoonPolicy, suite: Suite, task: str, seeds: Sequence[int], run: int = 1
+) -> Cell:
     """Every metric ([`METRICS`][platoon_env.scoring.METRICS]) of `policy` on every seed of a
-    task, as arrays of shape `(len(seeds),)`: one batch of `len(seeds)` platoons."""
+    task, as arrays of shape `(len(seeds),)`: one batch of `len(seeds)` platoons, the policy
+    reset with run `run`'s policy seeds ([`Suite.policy_seeds`][platoon_env.suite.Suite])."""
     env = PlatoonVectorEnv(len(seeds), autoreset_mode="NextStep", **suite.env_kwargs(task))
-    trajectory = record_batch(env, policy, list(seeds), policy_seed=list(seeds))
-    bound = env.config.divergence_bound
-    rows = [episode_metrics(trajectory, k, bound) for k in range(len(seeds))]
+    policy_seeds = suite.policy_seeds(run, list(seeds))
+    trajectory = record_batch(env, policy, list(seeds), policy_seed=policy_seeds)
+    rows = [episode_metrics(trajectory, k, env.config) for k in range(len(seeds))]
     return {key: np.array([row[key] for row in rows]) for key in METRICS}
 
 
@@ -160,6 +163,7 @@ def _suite_tasks_seeds(
     tasks = list(tasks) if tasks else suite.task_names
     for task in tasks:
         suite.task(task)  # a ValueError naming the valid tasks
+    suite.check_score_constants(tasks)
     if len(set(tasks)) != len(tasks):
         raise ValueError(f"tasks repeat: {tasks}")
     every = list(suite.eval_seeds)
@@ -242,7 +246,7 @@ def run_benchmark(
     check_reps(reps)  # before the episodes, not after them
     if (resume or overwrite) and output_dir is None:
         raise ValueError("resume and overwrite need an output_dir")
-    runs = resolve_policies(policies, trust_checkpoint)
+    runs = resolve_policies(policies, trust_checkpoint, suite.seeded_runs)
     groups: dict[str, list[str]] = {}
     for run in runs:
         groups.setdefault(run.label, []).append(run.name)
@@ -279,7 +283,7 @@ def _evaluate(
             seeds = [results.seeds[i] for i in missing]
             policy = run.make()
             try:
-                cell = evaluate_task(policy, results.suite, task, seeds)
+                cell = evaluate_task(policy, results.suite, task, seeds, run.run)
             except ModuleNotFoundError:
                 raise
             except Exception as err:
@@ -336,9 +340,11 @@ def report(
     write_runs(directory / RUNS_FILE, results)
     (directory / "table.md").write_text(table + "\n")
     write_csv(directory / "table.csv", rows)
-    (directory / "marl_eval.json").write_text(json.dumps(marl_eval(aggregated), indent=1) + "\n")
     out.output_dir = directory
-    out.files = [RUNS_FILE, "table.md", "table.csv", "marl_eval.json"]
+    out.files = [RUNS_FILE, "table.md", "table.csv"]
+    for name, data in marl_eval_files(aggregated).items():
+        (directory / name).write_text(json.dumps(data, indent=1) + "\n")
+        out.files.append(name)
     if plots:
         out.files += plot(aggregated, agg, directory, reps, bootstrap_seed)
     return out
