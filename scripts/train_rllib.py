@@ -60,7 +60,7 @@ try:
 except ModuleNotFoundError as _err:
     cli.missing_dependency(_err, "rllib")
 from platoon_env.config import integer, real
-from platoon_env.suite import check_training_seed
+from platoon_env.suite import training_seeds
 
 
 @dataclass
@@ -77,7 +77,8 @@ class Args:
     output_dir: str = "runs"
     """where runs are written"""
     seed: int = 1
-    """seed of Python, numpy, torch and RLlib (env runner k seeds its env with seed + k)"""
+    """run seed in [0, 2047]: seeds Python, numpy, torch; RLlib gets the first platoon seed of
+    the run's block, seed * 2**20 (env runner k seeds its env with that + k)"""
     policy_mode: Literal["shared", "per-vehicle"] = "shared"
     """one policy shared by all followers (parameter sharing) or one policy per vehicle"""
     total_timesteps: int = 2_000_000
@@ -205,7 +206,7 @@ def ppo_config(args: Args, num_env_runners: int | None = None):
             grad_clip=args.max_grad_norm,
             grad_clip_by="global_norm",
         )
-        .debugging(seed=args.seed)
+        .debugging(seed=training_seeds(args.seed, 1)[0])  # runner k: the run's block + k
     )
 
 
@@ -228,7 +229,7 @@ def check_args(args: Args) -> None:
         integer("--num-iterations", args.num_iterations, 1, 10**9)
     if args.num_cpus is not None:
         integer("--num-cpus", args.num_cpus, 1, 1 << 16)
-    check_training_seed(args.seed)
+    training_seeds(args.seed, max(args.num_env_runners, 1) * args.num_envs_per_env_runner)
     real("--reward-scale", args.reward_scale, 0.0, 1e12, low_open=True)
     real("--eval-horizon", args.eval_horizon, 0.0, 1e7, low_open=True)
     real("--learning-rate", args.learning_rate, 0.0, 1.0, low_open=True)

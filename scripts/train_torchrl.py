@@ -78,7 +78,7 @@ except ModuleNotFoundError as _err:
     cli.missing_dependency(_err, "torchrl")
 from baselines.rl.env_options import EnvOptions
 from platoon_env.config import integer, real
-from platoon_env.suite import check_training_seed
+from platoon_env.suite import check_training_seed, training_seeds
 
 __all__ = ["Args", "TorchRLPolicy", "load_policy", "main", "make_actor", "make_critic", "train"]
 
@@ -96,7 +96,8 @@ class Args:
     output_dir: str = "runs"
     """where runs are written"""
     seed: int = 1
-    """seed of Python, numpy, torch and the env"""
+    """run seed in [0, 2047]: seeds Python, numpy, torch; the env's platoons are the run's
+    block, from seed * 2**20 (platoon_env.suite.training_seeds)"""
     torch_threads: int = 1
     """torch.set_num_threads"""
     total_timesteps: int = 3_000_000
@@ -158,7 +159,7 @@ def check_args(args: Args) -> None:
     integer("--torch-threads", args.torch_threads, 1, 1024)
     integer("--eval-every", args.eval_every, 0)
     integer("--log-every", args.log_every, 1)
-    check_training_seed(args.seed)
+    training_seeds(args.seed, 1)  # run seed in [0, 2047]
     check_training_seed(args.eval_seed)
     real("--learning-rate", args.learning_rate, 0.0, 1.0, low_open=True)
     real("--gamma", args.gamma, 0.0, 1.0)
@@ -191,7 +192,7 @@ def load_policy(run_dir: str | Path) -> TorchRLPolicy:
 
 # -- training --------------------------------------------------------------------------------------
 def make_env(args: Args) -> TransformedEnv:
-    base = make_torchrl_env(seed=args.seed, **args.env.env_kwargs())
+    base = make_torchrl_env(seed=training_seeds(args.seed, 1)[0], **args.env.env_kwargs())
     transforms = [
         RewardSum(in_keys=[base.reward_key], out_keys=[(GROUP, "episode_reward")]),
         RewardScaling(loc=0.0, scale=args.reward_scale, in_keys=[base.reward_key]),

@@ -57,7 +57,9 @@ package: the env's defaults with ``action_repeat = 10`` (a 0.1 s decision period
 * continuous actions only (``Box(-1, 1, (1,))``); no rendering (``has_render`` is False: the env
   would have to record every step for it);
 * seeds: BenchMARL builds all its ``n_envs_per_worker`` collection envs with one env function and
-  one seed; here the ``k``-th env a function builds is seeded ``seed + k``, so that the envs of
+  one seed; here the ``k``-th env a function builds is seeded ``training_seeds(seed, k + 1)[k]``
+  (``seed * 2**20 + k``, run ``seed``'s block of platoon seeds: runs share no platoon), so that
+  the envs of
   ``RANDOM``/``RANDOM_SIZE`` (and the link losses of ``PAPER_COMM_LOSS``) draw different platoons
   instead of the same sequence.
 
@@ -82,6 +84,7 @@ from baselines.rl.env_options import EnvOptions
 from baselines.rl.torchrl_env import GROUP, make_torchrl_env
 from platoon_env.config import EnvConfig
 from platoon_env.scenarios import SCENARIOS
+from platoon_env.suite import training_seeds
 
 ENV_NAME = "platoon"
 """The environment name BenchMARL reports (``experiment.environment_name``, loggers)."""
@@ -141,7 +144,7 @@ class PlatoonClass(PettingZooClass):
         def make_env() -> EnvBase:
             k = next(built)
             return make_torchrl_env(
-                seed=None if seed is None else seed + k,
+                seed=None if seed is None else training_seeds(seed, k + 1)[k],
                 device=device,
                 return_state=self.has_state(),
                 **kwargs,
