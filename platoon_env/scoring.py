@@ -1,13 +1,13 @@
-r"""The benchmark scores and the per-episode metrics they are computed from.
+"""The benchmark scores and the per-episode metrics they are computed from.
 
 Two rules, one per suite version ([`Suite.score_rule`][platoon_env.suite.Suite]):
 
 **`log-cost` (`PlatoonSuite-v1`).** An episode's cost is
 
-$$
-J = \mathrm{IAE}_\text{track} + w_u \frac{1}{N} \sum_{i=1}^N \int_0^T u_i(t)^2 \, dt,
-\qquad \mathrm{IAE}_\text{track} = \frac{1}{N} \sum_{i=1}^N \int_0^T |x_i(t) - x_0(t)| \, dt,
-$$
+```text
+J = IAE_track + w_u (1/N) sum_i int_0^T u_i(t)^2 dt
+IAE_track = (1/N) sum_i int_0^T |x_i(t) - x_0(t)| dt
+```
 
 with `w_u` the env's own effort weight, both completed to the horizon `T` after a divergence
 at `t_end`: the error is held at the divergence bound `b` and the input at `u_max` from
@@ -15,9 +15,9 @@ at `t_end`: the error is held at the divergence bound `b` and the input at `u_ma
 [`completed_effort`][platoon_env.scoring.completed_effort]). An episode that diverges at once
 costs `J_floor = (b + w_u u_max^2) T`. The score of an episode on a task is
 
-$$
-s = \frac{\log(J_\text{floor} / J)}{\log(J_\text{floor} / J_\text{ref})},
-$$
+```text
+s = log(J_floor / J) / log(J_floor / J_ref)
+```
 
 with the task's constants frozen in the suite
 ([`ScoreConstants`][platoon_env.suite.ScoreConstants]): 0 at the floor, 1 at the reference
