@@ -1,21 +1,28 @@
 """The benchmark as a protocol: versioned task suites with fixed evaluation seeds.
 
-A suite (:data:`SUITES`, e.g. ``PlatoonSuite-v0``) is a list of named tasks, each a scenario with
-env settings, a horizon and a fixed list of evaluation seeds, plus the training distribution that
-learned reference agents are trained on, and one observation layout: every task presents the
-same per-agent observation (``observation_slots`` neighbour slots, fixed by the suite, not by the
-graph), so every policy runs on every task.
+A suite ([`SUITES`][platoon_env.suite.SUITES]: `PlatoonSuite-v0`, `PlatoonSuite-v1`) is a list
+of named tasks, each a scenario with env settings, a tier, a horizon and a fixed list of
+evaluation seeds, plus the training distribution that learned reference agents are trained on,
+and one observation layout: every task presents the same per-agent observation
+(`observation_slots` neighbour slots, fixed by the suite, not by the graph), so every policy
+runs on every task. `PlatoonSuite-v1` adds the fixed-scale `log-cost` score with its constants
+per task ([`ScoreConstants`][platoon_env.suite.ScoreConstants], measured on calibration seeds
+by `scripts/score_constants.py`); its task list is [`V1_TASKS`][platoon_env.suite.V1_TASKS].
 
-Seeds: evaluation seeds are ``>= EVAL_SEED_BASE = 2**31``, training seeds (``seed + b`` for the
-platoons of a training run) are ``< 2**31`` (``scripts/train.py`` checks it), and auto-resets
-continue a platoon's generator without drawing a seed: no training code path can draw an
-evaluation seed. Changing a task means a new suite version; the old one stays as it was, and
-:meth:`Suite.content_hash` (tested) pins every version's definition.
+Seeds: evaluation seeds are in `[2^31, 2^31 + 2^30)`, calibration seeds in
+`[2^31 + 2^30, 2^32)`, training seeds below `2^31`: run `r` trains on the block
+[`training_seeds(r, n)`][platoon_env.suite.training_seeds], and auto-resets continue a
+platoon's generator without drawing a seed, so no training code path can draw an evaluation
+seed. Changing a task means a new suite version; the old one stays as it was, and
+[`Suite.content_hash`][platoon_env.suite.Suite.content_hash] (tested) pins every version's
+definition (v1's: every resolved field behind every task).
 
-List and describe the suites::
+List and describe the suites:
 
-    python -m platoon_env.suite
-    python -m platoon_env.suite PlatoonSuite-v0 --json
+```bash
+python -m platoon_env.suite
+python -m platoon_env.suite PlatoonSuite-v1 --json
+```
 """
 
 from __future__ import annotations

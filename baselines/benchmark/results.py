@@ -28,7 +28,7 @@ import numpy as np
 
 from baselines.benchmark.policies import PolicyError, PolicyRun
 from platoon_env.scoring import METRICS, REFERENCE_POLICY, V0_METRICS, seed_scores
-from platoon_env.suite import Suite, get_suite
+from platoon_env.suite import DEFAULT_SUITE, Suite, get_suite
 
 RUNS_FILE = "runs.csv"
 MANIFEST_FILE = "benchmark.json"
@@ -423,7 +423,9 @@ def load_runs(path: str | Path, suite: Suite | str | None = None) -> Results:
         tasks, seeds = recorded["tasks"], [int(s) for s in recorded["seeds"]]
         groups = {label: list(names) for label, names in recorded["policies"].items()}
     else:
-        chosen = get_suite(suite) if isinstance(suite, str) or suite is None else suite
+        if suite is None:
+            suite = DEFAULT_SUITE  # a file without its manifest: the default suite's
+        chosen = get_suite(suite) if isinstance(suite, str) else suite
         tasks = list(dict.fromkeys(r["task"] for r in rows))
         seeds = list(dict.fromkeys(int(r["seed"]) for r in rows))
         groups = {}
