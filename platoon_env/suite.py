@@ -497,77 +497,233 @@ SUITE_V0 = Suite(
     training=_random_training(),
 )
 
-V1_TASKS: tuple[Task, ...] = SUITE_V0.tasks
+DRAWN_REFERENCE: dict[str, Any] = {"kind": "drawn_constant", "value": (0.5, 1.5)}
+"""The reference of v1's drawn-plant tasks and training shares: a constant `r` drawn per episode
+in [0.5, 1.5] (the `-drawn` scenarios' [`DRAWN_R`][platoon_env.scenarios.DRAWN_R])."""
+
+
+def _v1_training() -> tuple[Task, ...]:
+    drawn = {"reference": DRAWN_REFERENCE}
+    return (
+        Task("random", "random", drawn, description="drawn plants, graphs and constant r"),
+        Task(
+            "random-estimation",
+            "random",
+            {**drawn, "inputs_communicated": False},
+            description="drawn plants, graphs and constant r, inputs estimated",
+        ),
+        Task(
+            "random-comm-loss",
+            "random",
+            {**drawn, "comm_loss_prob": 0.3},
+            description="drawn plants, graphs and constant r, 30 % of inputs lost",
+        ),
+        Task(
+            "random-realistic",
+            "random",
+            {**drawn, **REALISTIC_EFFECTS},
+            description="drawn plants, graphs and constant r with losses, delays, noise, lag",
+        ),
+        Task(
+            "random-stop-and-go",
+            "random-stop-and-go",
+            description="drawn plants and graphs, a drawn stop-and-go reference",
+        ),
+        Task(
+            "random-smooth-drive",
+            "random-smooth-drive",
+            description="drawn plants and graphs, a drawn smooth drive profile",
+        ),
+    )
+
+
+V1_TASKS: tuple[Task, ...] = (
+    # in-distribution: Table I vehicles (inside the drawn plants' ranges) or drawn platoons of 6,
+    # with the initial states and the reference drawn per episode
+    Task(
+        "paper-drawn",
+        "paper-drawn",
+        description="Table I, chain, inputs communicated; initial states and constant r drawn",
+    ),
+    Task(
+        "paper-estimation-drawn",
+        "paper-estimation-drawn",
+        description="Table I, chain, inputs estimated (Theorem 2: constant r, drawn)",
+    ),
+    Task(
+        "paper-comm-loss-drawn",
+        "paper-comm-loss-drawn",
+        description="Table I, chain, each input lost with probability 0.3; states and r drawn",
+    ),
+    Task(
+        "paper-dag-drawn",
+        "paper-dag-drawn",
+        description="Table I on the DAG (two in-neighbours); initial states and r drawn",
+    ),
+    Task(
+        "paper-stop-and-go",
+        "paper-stop-and-go",
+        description="Table I, chain, a drawn stop-and-go reference (Theorem 1: bounded r)",
+    ),
+    Task(
+        "paper-smooth-drive",
+        "paper-smooth-drive",
+        description="Table I, chain, a drawn smooth drive profile (Theorem 1: bounded r)",
+    ),
+    Task(
+        "random",
+        "random",
+        {"reference": DRAWN_REFERENCE},
+        description="unseen drawn plants, graphs and constant r, N = 6",
+    ),
+    Task(
+        "random-stop-and-go",
+        "random-stop-and-go",
+        description="unseen drawn plants and graphs, a drawn stop-and-go reference",
+    ),
+    Task(
+        "random-smooth-drive",
+        "random-smooth-drive",
+        description="unseen drawn plants and graphs, a drawn smooth drive profile",
+    ),
+    Task(
+        "realistic",
+        "realistic",
+        {"reference": DRAWN_REFERENCE},
+        description="unseen drawn platoons and r: 10 % losses, 2-5 period delays, noise 0.02, "
+        "lag 0.05-0.2 s",
+    ),
+    # generalization: other platoon sizes
+    Task(
+        "random-size",
+        "random-size",
+        {"reference": DRAWN_REFERENCE},
+        kind="generalization",
+        description="drawn plants, graphs and r, N drawn in 4..8",
+    ),
+    Task(
+        "random-24",
+        "random",
+        {"n_followers": 24, "reference": DRAWN_REFERENCE},
+        kind="generalization",
+        description="a large drawn platoon, N = 24, constant r drawn",
+    ),
+    # robustness: one effect alone on Table I vehicles
+    Task(
+        "paper-delay-drawn",
+        "paper-delay-drawn",
+        kind="robustness",
+        description="Table I, chain, every link 5 periods (50 ms) late; states and r drawn",
+    ),
+    Task(
+        "paper-noise-drawn",
+        "paper-noise-drawn",
+        kind="robustness",
+        description="Table I, chain, measurement noise s_p = s_v = 0.05; states and r drawn",
+    ),
+    Task(
+        "paper-lag-drawn",
+        "paper-lag-drawn",
+        kind="robustness",
+        description="Table I, chain, actuator lag tau = 0.1 s; initial states and r drawn",
+    ),
+)
 """The tasks of `PlatoonSuite-v1`, the one place to edit its task list (each task's `kind` is
-its tier). After an edit, `python scripts/score_constants.py --write` measures the score
-constants of the new list and writes them below."""
+its tier). Every task draws a different episode on every seed (initial states, the reference
+and, on drawn platoons, the plant and graph); two tasks on Table I vehicles and two on drawn
+platoons have time-varying references. After an edit, `python scripts/score_constants.py
+--write` measures the score constants of the new list and writes them below."""
 
 # score constants: written by `python scripts/score_constants.py --write` (do not edit by hand)
 V1_SCORE_CONSTANTS: dict[str, ScoreConstants] = {
-    "paper": ScoreConstants(
+    "paper-drawn": ScoreConstants(
         floor=2100.0,
-        reference=4.650418691283797,
-        controller="mrac",
-        privileged=False,
-    ),
-    "paper-estimation": ScoreConstants(
-        floor=2100.0,
-        reference=8.708613286430857,
-        controller="mrac-emod",
-        privileged=False,
-    ),
-    "paper-comm-loss": ScoreConstants(
-        floor=2100.0,
-        reference=4.570605578724197,
+        reference=5.678992550087964,
         controller="mrac-no-nn",
         privileged=False,
     ),
-    "paper-dag": ScoreConstants(
+    "paper-estimation-drawn": ScoreConstants(
         floor=2100.0,
-        reference=3.9886975697897475,
+        reference=4.283311707563468,
+        controller="mrac-no-nn",
+        privileged=False,
+    ),
+    "paper-comm-loss-drawn": ScoreConstants(
+        floor=2100.0,
+        reference=4.228835223008443,
+        controller="mrac-no-nn",
+        privileged=False,
+    ),
+    "paper-dag-drawn": ScoreConstants(
+        floor=2100.0,
+        reference=3.900575981467371,
+        controller="mrac-no-nn",
+        privileged=False,
+    ),
+    "paper-stop-and-go": ScoreConstants(
+        floor=2100.0,
+        reference=6.504807851068442,
+        controller="mrac-no-nn",
+        privileged=False,
+    ),
+    "paper-smooth-drive": ScoreConstants(
+        floor=2100.0,
+        reference=6.433362271594966,
         controller="mrac-no-nn",
         privileged=False,
     ),
     "random": ScoreConstants(
         floor=2100.0,
-        reference=3.2951958019533,
+        reference=3.3367277157013975,
         controller="mrac-no-nn",
+        privileged=False,
+    ),
+    "random-stop-and-go": ScoreConstants(
+        floor=2100.0,
+        reference=4.946475370347152,
+        controller="mrac-no-nn",
+        privileged=False,
+    ),
+    "random-smooth-drive": ScoreConstants(
+        floor=2100.0,
+        reference=4.093520852685259,
+        controller="mrac-no-nn",
+        privileged=False,
+    ),
+    "realistic": ScoreConstants(
+        floor=2100.0,
+        reference=7.164059867717838,
+        controller="mrac-lag-robust",
         privileged=False,
     ),
     "random-size": ScoreConstants(
         floor=2100.0,
-        reference=2.808693873995608,
+        reference=3.2360143349754615,
         controller="mrac-no-nn",
         privileged=False,
     ),
     "random-24": ScoreConstants(
         floor=2100.0,
-        reference=3.9833994534785555,
-        controller="mrac-projection",
+        reference=3.7826706486689847,
+        controller="mrac",
         privileged=False,
     ),
-    "paper-delay": ScoreConstants(
+    "paper-delay-drawn": ScoreConstants(
         floor=2100.0,
-        reference=5.962409702719184,
+        reference=5.228650942150338,
         controller="mrac-no-nn",
         privileged=False,
     ),
-    "paper-noise": ScoreConstants(
+    "paper-noise-drawn": ScoreConstants(
         floor=2100.0,
-        reference=9.070549853874864,
-        controller="mrac-sigma",
+        reference=10.899964145672612,
+        controller="mrac-robust",
         privileged=False,
     ),
-    "paper-lag": ScoreConstants(
+    "paper-lag-drawn": ScoreConstants(
         floor=2100.0,
-        reference=5.137307360646083,
+        reference=7.707778595473229,
         controller="mrac-lag",
-        privileged=False,
-    ),
-    "realistic": ScoreConstants(
-        floor=2100.0,
-        reference=6.775069645441713,
-        controller="mrac-lag-robust",
         privileged=False,
     ),
 }
@@ -579,7 +735,7 @@ SUITE_V1 = Suite(
     eval_seeds=tuple(range(EVAL_SEED_BASE, EVAL_SEED_BASE + 10)),
     horizon=40.0,
     observation_slots=2,
-    training=_random_training(),
+    training=_v1_training(),
     score_rule="log-cost",
     score_constants={
         t.name: V1_SCORE_CONSTANTS[t.name] for t in V1_TASKS if t.name in V1_SCORE_CONSTANTS

@@ -64,7 +64,7 @@ try:
 except ModuleNotFoundError as _err:
     cli.missing_dependency(_err, "rllib")
 from platoon_env.config import integer, real
-from platoon_env.suite import check_training_seed
+from platoon_env.suite import training_seeds
 
 
 @dataclass
@@ -250,7 +250,7 @@ def check_args(args: Args) -> None:
     real("--no-progress-timeout-s", args.no_progress_timeout_s, 0.0, 1e9, low_open=True)
     if args.num_cpus is not None:
         integer("--num-cpus", args.num_cpus, 1, 1 << 16)
-    check_training_seed(args.seed)
+    training_seeds(args.seed, 1)  # a run seed in [0, 2047]
     real("--reward-scale", args.reward_scale, 0.0, 1e12, low_open=True)
     real("--eval-horizon", args.eval_horizon, 0.0, 1e7, low_open=True)
     real("--learning-rate", args.learning_rate, 0.0, 1.0, low_open=True)

@@ -183,7 +183,7 @@ def check_args(args: Args) -> None:
     integer("--torch-threads", args.torch_threads, 1, 1024)
     integer("--eval-every", args.eval_every, 0)
     integer("--log-every", args.log_every, 1)
-    check_training_seed(args.seed)
+    training_seeds(args.seed, args.num_envs)  # a run seed in [0, 2047], its block
     check_training_seed(args.eval_seed)
     real("--learning-rate", args.learning_rate, 0.0, 1.0, low_open=True)
     real("--gamma", args.gamma, 0.0, 1.0)

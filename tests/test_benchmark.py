@@ -28,7 +28,7 @@ PINNED_HASHES = {
     "PlatoonSuite-v0": "15da73422766f692b39ec3b991950b625050d2aae8cf2ae2e181628e1e3a39b6",
     # v1's hash covers the resolved definition (scenarios, env defaults, score constants); it
     # is a draft until its tasks are final: pin the new hash with the new tasks and constants
-    "PlatoonSuite-v1": "2e7a42939e0b330da18173d519cc3ff059bf01e49a662adf133593777c8495c9",
+    "PlatoonSuite-v1": "6fb76899d67d8f71979028f166fc8ef3425b8ae429235c77e8a8450ee12e3465",
 }
 """A suite version's definition never changes: a changed task is a new version."""
 

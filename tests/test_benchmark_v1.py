@@ -49,21 +49,21 @@ def test_v1_has_constants_for_every_task_and_disjoint_seed_ranges():
 
 def test_frozen_constants_are_what_the_calibration_computes():
     """Every task's reference: the named controller's median cost on the calibration seeds,
-    recomputed; on `paper`, also the choice among every candidate."""
+    recomputed; on `paper-drawn`, also the choice among every candidate."""
     suite = SUITE_V1
     for task in suite.task_names:
         c = suite.score_constants[task]
         median = np.median(controller_costs(suite, task, c.controller, suite.calibration_seeds))
         assert median == pytest.approx(c.reference, rel=1e-9), task
-    constants, medians = score_constants(suite, ["paper"])
-    assert constants["paper"] == suite.score_constants["paper"]
-    assert min(medians["paper"].values()) == suite.score_constants["paper"].reference
+    constants, medians = score_constants(suite, ["paper-drawn"])
+    assert constants["paper-drawn"] == suite.score_constants["paper-drawn"]
+    assert min(medians["paper-drawn"].values()) == suite.score_constants["paper-drawn"].reference
 
 
 def test_a_missing_constant_is_a_clear_error_at_the_start():
     draft = dataclasses.replace(SUITE_V1, score_constants={})
     with pytest.raises(ValueError, match=r"score_constants\.py --write"):
-        run_benchmark({}, draft, tasks=["paper"], seeds=1)
+        run_benchmark({}, draft, tasks=["paper-drawn"], seeds=1)
 
 
 # -- the score -----------------------------------------------------------------------------------
@@ -86,7 +86,7 @@ def test_a_better_tracking_episode_never_scores_lower_on_the_same_task_and_seed(
     suite = SUITE_V1
     seeds = list(suite.eval_seeds[:3])
     policies = {name: make_policy(name) for name in ("mrac", "mrac-no-nn", "nominal", "zero")}
-    for task in ("paper", "random", "paper-lag"):
+    for task in ("paper-drawn", "random", "paper-lag-drawn"):
         cells = [evaluate_task(p, suite, task, seeds) for p in policies.values()]
         costs = np.array([c["cost"] for c in cells])  # (policies, seeds)
         scores = np.array([suite_module_score(suite, task, c) for c in cells])
@@ -106,7 +106,7 @@ def suite_module_score(suite, task, cell):
 def test_a_diverged_episode_costs_the_floor_when_it_diverges_at_once():
     from platoon_env.scoring import completed_effort, completed_tracking_iae
 
-    config = SUITE_V1.env_config("paper")
+    config = SUITE_V1.env_config("paper-drawn")
     t = config.horizon
     iae = completed_tracking_iae(0.0, 0.0, t, config.divergence_bound)
     effort = completed_effort(0.0, 0.0, t, config.u_max, config.effort_weight)
@@ -153,25 +153,25 @@ def test_the_v1_hash_changes_with_every_kind_of_field_behind_a_task(monkeypatch,
     if change == "comm_delay":
         from platoon_env.effects import CommDelay
 
-        _scenario_change(monkeypatch, "paper-delay", effects=(CommDelay(periods=9),))
+        _scenario_change(monkeypatch, "paper-delay-drawn", effects=(CommDelay(periods=9),))
     elif change == "reference":
-        _scenario_change(monkeypatch, "paper", reference=Constant(2.0))
+        _scenario_change(monkeypatch, "paper-drawn", reference=Constant(2.0))
     elif change == "randomization":
         r = SCENARIOS["random"].randomization
         _scenario_change(
             monkeypatch, "random", randomization=dataclasses.replace(r, position=(-2.0, 2.0))
         )
     elif change == "graph":
-        _scenario_change(monkeypatch, "paper-dag", graph="two_predecessor")
+        _scenario_change(monkeypatch, "paper-dag-drawn", graph="two_predecessor")
     elif change == "env_default":
         _changed_env_default(monkeypatch, u_max=40.0)
     elif change == "reward_parameter":
         _changed_env_default(monkeypatch, error_scale=4.0)
     elif change == "score_constant":
-        c = suite.score_constants["paper"]
+        c = suite.score_constants["paper-drawn"]
         constants = {
             **suite.score_constants,
-            "paper": dataclasses.replace(c, reference=c.reference * 1.001),
+            "paper-drawn": dataclasses.replace(c, reference=c.reference * 1.001),
         }
         suite = dataclasses.replace(suite, score_constants=constants)
     elif change == "seed":
@@ -202,10 +202,10 @@ def test_the_hash_refuses_what_it_cannot_spell_out():
 
 def test_seeded_controllers_run_as_several_runs_with_their_own_policy_seeds():
     suite = SUITE_V1
-    result = run_benchmark({"nominal": "nominal"}, suite, tasks=["paper"], seeds=2, reps=50)
+    result = run_benchmark({"nominal": "nominal"}, suite, tasks=["paper-drawn"], seeds=2, reps=50)
     assert result.results.groups["mrac"] == ["mrac"] * suite.seeded_runs
     assert result.results.groups["nominal"] == ["nominal"]
-    costs = np.array([m["paper"]["cost"] for m in result.results.metrics["mrac"]])
+    costs = np.array([m["paper-drawn"]["cost"] for m in result.results.metrics["mrac"]])
     assert len({tuple(c) for c in costs}) == suite.seeded_runs  # other weights, other episodes
     assert suite.policy_seeds(2, [5]) == [5 + 2**32]
     assert SUITE_V0.policy_seeds(2, [5]) == [5]  # v0 as its results were made
@@ -262,41 +262,43 @@ def test_a_bang_bang_controller_does_not_outrank_the_mrac(gaming_run):
 # -- independent training runs -------------------------------------------------------------------
 
 
-def _recorded_seeds(monkeypatch, module, run_seed: int, n: int) -> list[int]:
-    """The seeds BenchMARL's env function gives its first `n` envs for experiment seed
-    `run_seed` (the env builder recorded, not run)."""
-    seen: list[int] = []
-    monkeypatch.setattr(module, "make_torchrl_env", lambda seed=None, **kw: seen.append(seed))
-    task = module.PlatoonTask.RANDOM.get_task()
+def _benchmarl_seeds(run_seed: int, n: int) -> list[int]:
+    """The platoon seeds of the env BenchMARL's env function builds for experiment seed
+    `run_seed` (read from the function, the env not built)."""
+    from baselines.rl.benchmarl_task import PlatoonTask
+
+    task = PlatoonTask.RANDOM.get_task()
     make = task.get_env_fun(num_envs=n, continuous_actions=True, seed=run_seed, device="cpu")
-    for _ in range(n):
-        make()
-    return seen
+    return list(make.keywords["seed"])
 
 
 def test_no_two_training_runs_share_a_platoon_in_any_trainer(monkeypatch):
-    from platoon_env.suite import MAX_TRAINING_RUN, TRAINING_BLOCK, training_seeds
+    from platoon_env.suite import MAX_TRAINING_RUN, training_seeds
 
-    benchmarl_task = pytest.importorskip("baselines.rl.benchmarl_task")
-    runs = [_recorded_seeds(monkeypatch, benchmarl_task, r, 4) for r in (0, 1, 2)]
+    pytest.importorskip("benchmarl")
+    runs = [_benchmarl_seeds(r, 4) for r in (0, 1, 2)]
     assert runs[1] == training_seeds(1, 4)
     for a in range(3):
         for b in range(a + 1, 3):
             assert not set(runs[a]) & set(runs[b])
     assert max(max(r) for r in runs) < EVAL_SEED_BASE
     with pytest.raises(ValueError, match="run seed"):
-        _recorded_seeds(monkeypatch, benchmarl_task, MAX_TRAINING_RUN + 1, 1)
+        _benchmarl_seeds(MAX_TRAINING_RUN + 1, 1)
 
     import train_torchrl
 
-    seen: list[int] = []
-    monkeypatch.setattr(
-        train_torchrl, "make_torchrl_env", lambda seed=None, **kw: seen.append(seed) or 1 / 0
-    )
+    seen: list[list[int]] = []
+
+    def record(num_envs, seed=None, **kwargs):
+        seen.append(list(seed))
+        raise ZeroDivisionError  # recorded: nothing is built
+
+    monkeypatch.setattr(train_torchrl, "PlatoonTorchRLEnv", record)
     for run in (1, 2):
         with pytest.raises(ZeroDivisionError):
             train_torchrl.make_env(train_torchrl.Args(seed=run))
-    assert seen == [TRAINING_BLOCK, 2 * TRAINING_BLOCK]
+    envs = train_torchrl.Args().num_envs
+    assert seen == [training_seeds(1, envs), training_seeds(2, envs)]
     with pytest.raises(ValueError, match="run seed"):
         train_torchrl.check_args(train_torchrl.Args(seed=MAX_TRAINING_RUN + 1))
 
@@ -305,10 +307,11 @@ def test_train_rllib_seeds_its_env_runners_from_the_runs_block():
     pytest.importorskip("ray")
     import train_rllib
 
-    from platoon_env.suite import MAX_TRAINING_RUN, TRAINING_BLOCK
+    from baselines.rl.rllib_env import SEED_PLAN_KEY
+    from platoon_env.suite import MAX_TRAINING_RUN
 
     config = train_rllib.ppo_config(train_rllib.Args(seed=3), num_env_runners=0)
-    assert config.seed == 3 * TRAINING_BLOCK
+    assert config.env_config[SEED_PLAN_KEY]["run_seed"] == 3  # platoons of training_seeds(3, ...)
     with pytest.raises(ValueError, match="run seed"):
         train_rllib.check_args(train_rllib.Args(seed=MAX_TRAINING_RUN + 1))
 

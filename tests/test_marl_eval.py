@@ -28,7 +28,7 @@ from baselines.benchmark import run_benchmark
 from baselines.benchmark.tables import marl_eval
 from platoon_env.suite import SUITE_V1
 
-TASKS = ["paper", "paper-lag"]
+TASKS = ["paper-drawn", "paper-lag-drawn"]
 
 
 @pytest.fixture(scope="module")
@@ -62,8 +62,8 @@ def test_each_file_has_equal_run_counts(benchmark):
         for algorithms in env.values():
             assert len({len(runs) for runs in algorithms.values()}) == 1, path.name
     five = json.loads((out / "marl_eval.json").read_text())[SUITE_V1.name]
-    assert set(five["paper"]) == {"mrac", "mrac-sigma"}
-    assert list(five["paper"]["mrac"]) == [f"run_{k}" for k in range(1, 6)]
+    assert set(five["paper-drawn"]) == {"mrac", "mrac-sigma"}
+    assert list(five["paper-drawn"]["mrac"]) == [f"run_{k}" for k in range(1, 6)]
 
 
 def test_marl_evals_aggregation_matches_the_projects(benchmark):
