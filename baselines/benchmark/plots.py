@@ -17,6 +17,14 @@ LINE_STYLES = ("-", "--", "-.", ":")
 """Algorithms with the same profile (e.g. two that always diverge) stay visible apart."""
 
 
+def score_label(results: Results) -> str:
+    """What the score axis shows, by the suite's rule (v0: the MRAC's IAE over the policy's;
+    v1: the log-cost score, 1 at the task's reference controller)."""
+    if results.suite.score_rule == "log-cost":
+        return "Score (0: diverged at once, 1: reference controller)"
+    return "Normalized score (MRAC = 1)"
+
+
 def styles(labels: list[str]) -> dict[str, dict[str, Any]]:
     """A color and a line style per algorithm (tab10 colors; styles cycle too)."""
     import matplotlib
@@ -60,7 +68,7 @@ def plot_aggregates(results: Results, agg: dict[str, Any], path: Path) -> None:
         pad = max(0.05 * (high - low), 0.02)
         ax.set_xlim(low - pad, high + pad)  # ticks of neighbouring panels keep apart
     axes[0].set_yticks(range(n), labels[::-1], fontsize=9)
-    fig.supxlabel("Normalized score (MRAC = 1)", fontsize=10)
+    fig.supxlabel(score_label(results), fontsize=10)
     fig.savefig(path, dpi=120)
 
 
@@ -86,7 +94,7 @@ def plot_profile(results: Results, agg: dict[str, Any], path: Path, reps: int, s
     ax.axvline(1.0, color="0.5", lw=0.8, ls="--")
     ax.set_xlim(0.0, top)
     ax.set_ylim(-0.02, 1.02)
-    ax.set_xlabel(r"Normalized score $\tau$ (MRAC = 1)")
+    ax.set_xlabel(score_label(results) + r", threshold $\tau$")
     ax.set_ylabel(r"Fraction of (run, task) with score $> \tau$")
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
