@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from baselines.mrac import MRACConfig, MRACPolicy
-from platoon_env.config import from_dict
+from platoon_env.config import config_of, replace
 from platoon_env.observations import ObservationLayout
 from platoon_env.parameters import KnownParameters, PlantParameters
 
@@ -126,15 +126,8 @@ class LagAwareMRACPolicy(MRACPolicy):
     ):
         lag_changes = {k: overrides.pop(k) for k in LAG_FIELDS if k in overrides}
         super().__init__(config, seed=seed, **overrides)
-        if lag is None:
-            lag = LagConfig()
-        elif isinstance(lag, dict):
-            lag = from_dict(LagConfig, lag)
-        elif not isinstance(lag, LagConfig):
-            raise ValueError(f"lag must be a LagConfig, a dict or None, got {type(lag).__name__}")
-        if lag_changes:
-            lag = from_dict(LagConfig, {**dataclasses.asdict(lag), **lag_changes})
-        self.lag = lag
+        lag = config_of(LagConfig, lag, "lag")
+        self.lag = replace(lag, **lag_changes) if lag_changes else lag
 
     def reset_platoons(
         self,

@@ -91,7 +91,6 @@ entry per regressor, and `u_i = (1 / d_i) Theta_lin,i . omega_i - theta_i^T phi_
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -99,7 +98,8 @@ import numpy as np
 from scipy.linalg import solve_continuous_lyapunov
 
 from baselines.policy import PlatoonPolicy
-from platoon_env.config import from_dict
+from platoon_env.config import config_of, from_dict
+from platoon_env.config import replace as replace_fields
 from platoon_env.graph import CommunicationGraph
 from platoon_env.observations import ObservationLayout
 from platoon_env.parameters import KnownParameters, PlantParameters
@@ -343,7 +343,7 @@ class MRACConfig:
 
     def replace(self, **changes: Any) -> MRACConfig:
         """A copy with some fields changed (unknown keys are a `ValueError`)."""
-        return from_dict(MRACConfig, {**dataclasses.asdict(self), **changes})
+        return replace_fields(self, **changes)
 
 
 PAPER_GAINS = MRACConfig(gamma=10.0, max_gamma_dt=None, q=(100.0, 1.0), normalized=False)
@@ -524,12 +524,7 @@ class MRACPolicy(PlatoonPolicy):
     def __init__(
         self, config: MRACConfig | dict | None = None, seed: int | None = 0, **overrides: Any
     ):
-        if config is None:
-            config = MRACConfig()
-        elif isinstance(config, dict):
-            config = from_dict(MRACConfig, config)
-        elif not isinstance(config, MRACConfig):
-            raise ValueError(f"config must be an MRACConfig or a dict, got {type(config).__name__}")
+        config = config_of(MRACConfig, config, "config")
         if overrides:
             config = config.replace(**overrides)
         self.config = config

@@ -36,6 +36,21 @@ def from_dict(cls: type[T], values: dict[str, Any] | None = None, **kwargs: Any)
     return cls(**merged)
 
 
+def config_of(cls: type[T], value: T | dict[str, Any] | None, name: str) -> T:
+    """A `cls` from `value`: itself, `from_dict(cls, value)` for a dict, `cls()` for `None`; a
+    `ValueError` naming `name` for anything else."""
+    if value is None:
+        return cls()
+    if isinstance(value, dict):
+        return from_dict(cls, value)
+    if not isinstance(value, cls):
+        article = "an" if cls.__name__[0] in "AEIOU" else "a"
+        raise ValueError(
+            f"{name} must be {article} {cls.__name__} or a dict, got {type(value).__name__}"
+        )
+    return value
+
+
 def replace(config: T, **changes: Any) -> T:
     """`dataclasses.replace` with unknown keys reported as a `ValueError`."""
     return from_dict(type(config), {**dataclasses.asdict(config), **changes})  # type: ignore[call-overload]

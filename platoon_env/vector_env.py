@@ -98,7 +98,7 @@ from gymnasium.error import ResetNeeded
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode
 
-from platoon_env.config import MAX_STEPS, EnvConfig, from_dict
+from platoon_env.config import MAX_STEPS, EnvConfig, config_of, from_dict
 from platoon_env.engine import PlatoonEngine, scenario_weight_bound
 from platoon_env.parameters import KnownParameters, PlantParameters
 from platoon_env.reference import Reference
@@ -133,12 +133,7 @@ def split_env_kwargs(
         if "unknown scenario key" in str(err):
             raise ValueError(f"{err}; env keys: {sorted(_ENV_KEYS)}") from None
         raise
-    if config is None:
-        config = EnvConfig()
-    elif isinstance(config, dict):
-        config = from_dict(EnvConfig, config)
-    elif not isinstance(config, EnvConfig):
-        raise ValueError(f"config must be an EnvConfig or a dict, got {type(config).__name__}")
+    config = config_of(EnvConfig, config, "config")
     if env_changes:
         config = from_dict(EnvConfig, {**dataclasses.asdict(config), **env_changes})
     return scenario_cfg, config
