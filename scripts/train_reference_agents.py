@@ -37,29 +37,37 @@ from platoon_env.config import integer
 ROOT = Path(__file__).resolve().parents[1]
 
 COMMON = [
-    "--suite", "PlatoonSuite-v0", "--env.action-repeat", "5", "--eval-freq", "500000",
-    "--checkpoint-freq", "0", "--no-progress-bar", "--torch-threads", "1",
+    "--suite", "PlatoonSuite-v1", "--env.action-repeat", "5", "--eval-freq", "0",
+    "--no-progress-bar", "--torch-threads", "1",
 ]  # fmt: skip
-"""Every run: the suite's training mixture, a 0.05 s decision period (5 control periods)."""
+"""Every run: the suite's training mixture, a 0.05 s decision period (5 control periods). The
+learning curves come from the checkpoints (`scripts/learning_curves.py` scores them with the
+suite's rule on training-range seeds), not from an evaluation inside the run."""
+
+CHECKPOINTS = 10
+"""Checkpoints per run, evenly spaced over its budget: the points of its learning curve."""
+
+BUDGETS: dict[str, int] = {
+    "ppo": 6_000_000,
+    "residual-ppo": 3_000_000,
+    "recurrent-ppo": 1_200_000,
+    "sac": 250_000,
+}
+"""Agent-steps per run, sized so that the 20 runs train in about 70 minutes on two CPU cores,
+two at a time (measured throughput on the v1 mixture, two runs at once: PPO 15,000, residual
+PPO 10,000, recurrent PPO 3,200, SAC about 500 agent-steps/s). Whether a group plateaus at its
+budget is measured from its curve, not assumed."""
 
 ALGORITHMS: dict[str, list[str]] = {
-    "ppo": ["--algo", "ppo", "--n-platoons", "32", "--total-timesteps", "3000000"],
+    "ppo": ["--algo", "ppo", "--n-platoons", "32"],
     "residual-ppo": [
         "--algo", "ppo", "--residual", "--residual-base", "mrac", "--residual-u-max", "10",
-        "--n-platoons", "32", "--total-timesteps", "1500000",
+        "--n-platoons", "32",
     ],
-    "recurrent-ppo": [
-        "--algo", "recurrent-ppo", "--n-platoons", "32", "--n-epochs", "5",
-        "--total-timesteps", "500000",
-    ],
-    "sac": [
-        "--algo", "sac", "--n-platoons", "8", "--gradient-steps", "8",
-        "--total-timesteps", "400000",
-    ],
+    "recurrent-ppo": ["--algo", "recurrent-ppo", "--n-platoons", "32", "--n-epochs", "5"],
+    "sac": ["--algo", "sac", "--n-platoons", "8", "--gradient-steps", "8"],
 }  # fmt: skip
-"""Per algorithm, the settings beyond `COMMON` (budgets in agent-steps, sized so that the
-20 runs train in about an hour on two CPU cores, two at a time: a small budget, said so in the
-README)."""
+"""Per algorithm, the settings beyond `COMMON` and the budget (v0's reference settings)."""
 
 
 @dataclass
@@ -72,8 +80,10 @@ class Args:
     """independent runs per algorithm (seeds 1..runs)"""
     jobs: int = 1
     """runs trained at once (one torch thread each)"""
-    output_dir: str = "runs/reference"
-    """where the full runs go (logs, evaluations); the agents go to agents/<algo>-<k>"""
+    output_dir: str = "runs/reference-v1"
+    """where the full runs go (logs, checkpoints)"""
+    agents_dir: str = "agents"
+    """where the final agents go, as `<agents_dir>/<algo>-<k>`"""
     dry_run: bool = False
     """print the commands only"""
     manifest: bool = False
@@ -91,8 +101,10 @@ def commands(args: Args) -> list[tuple[str, list[str]]]:
             name = f"{algo}-{seed}"
             command = [
                 "python", "scripts/train.py", *ALGORITHMS[algo], *COMMON, "--seed", str(seed),
+                "--total-timesteps", str(BUDGETS[algo]),
+                "--checkpoint-freq", str(BUDGETS[algo] // CHECKPOINTS),
                 "--output-dir", args.output_dir, "--run-name", name,
-                "--save-to", f"agents/{name}",
+                "--save-to", f"{args.agents_dir}/{name}",
             ]  # fmt: skip
             out.append((name, command))
     return out

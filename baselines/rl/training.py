@@ -303,17 +303,20 @@ def default_run_name(args: Args) -> str:
 
 
 def training_options(args: Args) -> tuple[EnvOptions, list[dict[str, Any]] | None]:
-    """The env options of training and, with `--suite`, the mixture of its training tasks."""
+    """The env options of training and, with `--suite`, the mixture of its training tasks (the
+    first task's scenario is the base; a task on another scenario names it in its part)."""
     if args.suite is None:
         return args.env, None
     suite = get_suite(args.suite)
-    scenarios = {t.scenario for t in suite.training}
-    if len(scenarios) != 1:
-        raise ValueError(f"suite {suite.name} trains on several base scenarios {scenarios}")
+    base = suite.training[0].scenario
     options = dataclasses.replace(
-        args.env, scenario=scenarios.pop(), observation_slots=suite.observation_slots
+        args.env, scenario=base, observation_slots=suite.observation_slots
     )
-    return options, [dict(t.overrides) for t in suite.training]
+    # a task on another scenario (v1's drawn references) names it in its part of the mixture
+    return options, [
+        {**({} if t.scenario == base else {"scenario": t.scenario}), **t.overrides}
+        for t in suite.training
+    ]
 
 
 def run_episodes(
