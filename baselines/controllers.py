@@ -130,6 +130,7 @@ class OraclePolicy(PlatoonPolicy):
     """
 
     privileged = True
+    platoon_independent = True
 
     def reset_platoons(
         self,

@@ -521,6 +521,8 @@ class MRACPolicy(PlatoonPolicy):
         Fields of [`MRACConfig`][baselines.mrac.MRACConfig], e.g. `MRACPolicy(gamma=2.0)`.
     """
 
+    platoon_independent = True
+
     def __init__(
         self, config: MRACConfig | dict | None = None, seed: int | None = 0, **overrides: Any
     ):

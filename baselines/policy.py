@@ -37,6 +37,11 @@ class PlatoonPolicy:
     privileged: bool = False
     """True for policies that read the true plant (only the oracle)."""
 
+    platoon_independent: bool = False
+    """True when each platoon's actions depend on its own observations and seed only, bitwise,
+    whatever else is in the batch (the vectorized controllers): the benchmark then evaluates the
+    seeded runs of one such policy on a task in one batch."""
+
     def reset(self, env: Any, seed: int | None = None) -> None:
         """Reset for a new episode of `env` (a ParallelEnv or a batched env).
 
@@ -78,6 +83,8 @@ class PlatoonPolicy:
 
 class ZeroPolicy(PlatoonPolicy):
     """`u = 0`: the open-loop plant (every follower is open-loop unstable)."""
+
+    platoon_independent = True
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         return np.zeros((*obs.shape[:-1], 1), dtype=np.float32)

@@ -64,6 +64,8 @@ class Args:
     """write aggregate.png and performance_profile.png"""
     progress: bool = True
     """a progress bar on stderr"""
+    torch_threads: int = 1
+    """torch's intra-op threads while evaluating learned policies (1 is fastest here)"""
     trust_checkpoint: bool = False
     """load SB3-native or RLlib checkpoints (their pickles run code: only files you trust)"""
     from_runs: str | None = None
@@ -95,7 +97,7 @@ def benchmark(args: Args) -> BenchmarkResult:
             output_dir=args.output_dir, resume=args.resume, overwrite=args.overwrite,
             reps=args.reps, bootstrap_seed=args.bootstrap_seed, plots=args.plots,
             progress=args.progress, trust_checkpoint=args.trust_checkpoint,
-            command=command_line(),
+            command=command_line(), torch_threads=args.torch_threads,
         )  # fmt: skip
     except KeyboardInterrupt:
         runs = Path(args.output_dir) / "runs.csv"

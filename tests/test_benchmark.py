@@ -275,3 +275,47 @@ def test_every_shipped_agent_runs_on_every_task():
             for b in range(2):
                 acted = trajectory.inputs[b, : trajectory.end_step[b]][:, active[b]]
                 assert acted.size and np.isfinite(acted).all(), (name, task)
+
+
+@pytest.mark.parametrize(
+    ("controller", "task"),
+    [
+        ("mrac", "paper-drawn"),
+        ("mrac-robust", "random-size"),
+        ("mrac-lag-robust", "paper-lag-drawn"),
+        ("oracle", "paper-comm-loss-drawn"),
+        ("nominal", "random-stop-and-go"),
+        ("zero", "paper-delay-drawn"),
+    ],
+)
+def test_seeded_runs_in_one_batch_equal_one_batch_per_run(controller, task):
+    """The benchmark evaluates a platoon-independent controller's runs side by side in one
+    batch; every metric equals that of one evaluation per run, bitwise."""
+    from baselines.benchmark.runner import evaluate_task, evaluate_task_runs
+    from baselines.registry import make_policy
+
+    suite = get_suite("PlatoonSuite-v1")
+    first, second, third = suite.eval_seeds[:3]
+    seeds = {1: [first, second], 2: [second, third], 4: [first]}
+    policy = make_policy(controller)
+    assert policy.platoon_independent
+    merged = evaluate_task_runs(policy, suite, task, seeds)
+    for run, run_seeds in seeds.items():
+        alone = evaluate_task(make_policy(controller), suite, task, run_seeds, run)
+        for key, values in alone.items():
+            np.testing.assert_array_equal(merged[run][key], values, err_msg=f"run {run} {key}")
+    if controller.startswith("mrac"):  # the same episode under another run's network seed
+        assert merged[1]["cost"][1] != merged[2]["cost"][0]
+
+
+def test_the_runner_batches_the_mrac_runs_and_keeps_each_run_apart():
+    from baselines.benchmark.runner import evaluate_task, run_benchmark
+    from baselines.registry import make_policy
+
+    suite = get_suite("PlatoonSuite-v1")
+    result = run_benchmark(["zero"], suite, tasks=["paper-drawn"], seeds=2, reps=10, plots=False)
+    assert len(result.results.groups["mrac"]) == suite.seeded_runs
+    for run in range(1, suite.seeded_runs + 1):
+        alone = evaluate_task(make_policy("mrac"), suite, "paper-drawn", suite.eval_seeds[:2], run)
+        cell = result.results.metrics["mrac"][run - 1]["paper-drawn"]
+        np.testing.assert_array_equal(cell["cost"], alone["cost"])

@@ -40,6 +40,7 @@ from baselines.benchmark.results import (
 )
 from baselines.benchmark.tables import markdown, marl_eval_files, table_rows, write_csv
 from baselines.policy import PlatoonPolicy
+from platoon_env.config import integer
 from platoon_env.recording import record_batch
 from platoon_env.scoring import METRICS, episode_metrics
 from platoon_env.suite import DEFAULT_SUITE, Suite, get_suite
@@ -91,6 +92,29 @@ def evaluate_task(
     trajectory = record_batch(env, policy, list(seeds), policy_seed=policy_seeds)
     rows = [episode_metrics(trajectory, k, env.config) for k in range(len(seeds))]
     return {key: np.array([row[key] for row in rows]) for key in METRICS}
+
+
+def evaluate_task_runs(
+    policy: PlatoonPolicy, suite: Suite, task: str, seeds: Mapping[int, Sequence[int]]
+) -> dict[int, Cell]:
+    """[`evaluate_task`][baselines.benchmark.runner.evaluate_task] of several runs of one
+    policy in one batch: `seeds` maps each run to its episode seeds, the platoons of every run
+    side by side, each with its run's policy seeds. For a
+    [`platoon_independent`][baselines.policy.PlatoonPolicy.platoon_independent] policy the
+    cells are those of one call per run, bitwise (tested); it takes one batched episode instead
+    of one per run."""
+    runs = list(seeds)
+    episode_seeds = [int(s) for run in runs for s in seeds[run]]
+    policy_seeds = [p for run in runs for p in suite.policy_seeds(run, list(seeds[run]))]
+    env = PlatoonVectorEnv(len(episode_seeds), autoreset_mode="NextStep", **suite.env_kwargs(task))
+    trajectory = record_batch(env, policy, episode_seeds, policy_seed=policy_seeds)
+    rows = [episode_metrics(trajectory, k, env.config) for k in range(len(episode_seeds))]
+    cells, start = {}, 0
+    for run in runs:
+        part = rows[start : start + len(seeds[run])]
+        cells[run] = {key: np.array([row[key] for row in part]) for key in METRICS}
+        start += len(seeds[run])
+    return cells
 
 
 def check_step(policy: PlatoonPolicy, env: PlatoonVectorEnv, seed: int) -> None:
@@ -199,6 +223,7 @@ def run_benchmark(
     progress: bool = False,
     trust_checkpoint: bool = False,
     command: str | None = None,
+    torch_threads: int | None = 1,
 ) -> BenchmarkResult:
     """Evaluate policies on a suite and aggregate their scores.
 
@@ -237,6 +262,12 @@ def run_benchmark(
         Let `sb3:` / `rllib:` names load checkpoints with pickles (only files you trust).
     command
         The command line to record in `benchmark.json`.
+    torch_threads
+        torch's intra-op threads while the episodes run, restored afterwards (`None`: leave
+        them). One is fastest for the benchmark's batches of a few dozen followers, and torch's
+        default (every core) slows a recurrent policy 19x on a machine whose cores are busy
+        (measured: 38 s against 2.0 s for one task of 5 seeds on 2 loaded cores). Only set when a
+        policy has loaded torch.
 
     Returns
     -------
@@ -246,6 +277,8 @@ def run_benchmark(
     require_modules(progress)
     suite, tasks, seeds = _suite_tasks_seeds(suite, tasks, seeds)
     check_reps(reps)  # before the episodes, not after them
+    if torch_threads is not None:
+        integer("torch_threads", torch_threads, 1, 1024)
     if (resume or overwrite) and output_dir is None:
         raise ValueError("resume and overwrite need an output_dir")
     runs = resolve_policies(policies, trust_checkpoint, suite.seeded_runs)
@@ -262,30 +295,71 @@ def run_benchmark(
         check_policies(runs, suite, tasks, seeds[0])
         if runs_file is not None:
             runs_file.start()
-        _evaluate(runs, results, runs_file, progress)
+        with _torch_threads(torch_threads):
+            _evaluate(runs, results, runs_file, progress)
     return report(results, reps, bootstrap_seed, output_dir, plots)
+
+
+@contextlib.contextmanager
+def _torch_threads(threads: int | None):
+    """torch's intra-op threads set to `threads` for the block, if a policy has imported torch."""
+    torch = sys.modules.get("torch")
+    if threads is None or torch is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _batches(runs: Sequence[PolicyRun], results: Results) -> list[tuple[list[PolicyRun], str]]:
+    """The episode batches still to run: `(runs, task)`, the runs of one label batched together
+    when they name the same policy and it is platoon-independent (a seeded controller's runs),
+    else one run per batch."""
+    by_label: dict[str, list[PolicyRun]] = {}
+    for run in runs:
+        by_label.setdefault(run.label, []).append(run)
+    batches = []
+    for label_runs in by_label.values():
+        same = len({r.name for r in label_runs}) == 1 and len(label_runs) > 1
+        groups = [label_runs] if same and _independent(label_runs[0]) else [[r] for r in label_runs]
+        for group in groups:
+            for task in results.tasks:
+                todo = [r for r in group if not results.present(r.label, r.run - 1, task).all()]
+                if todo:
+                    batches.append((todo, task))
+    return batches
+
+
+def _independent(run: PolicyRun) -> bool:
+    return bool(getattr(run.make(), "platoon_independent", False))
 
 
 def _evaluate(
     runs: Sequence[PolicyRun], results: Results, runs_file: RunsFile | None, progress: bool
 ) -> None:
-    todo = [
-        (run, task)
-        for run in runs
-        for task in results.tasks
-        if not results.present(run.label, run.run - 1, task).all()
-    ]
+    todo = _batches(runs, results)
     start = time.perf_counter()
-    bar = _progress_bar(len(todo), progress)
+    bar = _progress_bar(sum(len(group) for group, _ in todo), progress)
     try:
-        for run, task in todo:
+        for group, task in todo:
+            which = ", ".join(str(r.run) for r in group)
             if bar is not None:
-                bar.set_description(f"{run.label} run {run.run} {task}")
-            missing = np.flatnonzero(~results.present(run.label, run.run - 1, task))
-            seeds = [results.seeds[i] for i in missing]
-            policy = run.make()
+                bar.set_description(f"{group[0].label} run {which} {task}")
+            missing = {
+                r.run: np.flatnonzero(~results.present(r.label, r.run - 1, task)) for r in group
+            }
+            seeds = {run: [results.seeds[i] for i in idx] for run, idx in missing.items()}
+            policy = group[0].make()
             try:
-                cell = evaluate_task(policy, results.suite, task, seeds, run.run)
+                if len(group) == 1:
+                    one = group[0].run
+                    cells = {one: evaluate_task(policy, results.suite, task, seeds[one], one)}
+                else:
+                    cells = evaluate_task_runs(policy, results.suite, task, seeds)
             except ModuleNotFoundError:
                 raise
             except Exception as err:
@@ -295,16 +369,19 @@ def _evaluate(
                     if runs_file is not None
                     else ""
                 )
+                title = group[0].title if len(group) == 1 else f"{group[0].label!r} runs {which}"
                 raise PolicyError(
-                    f"policy {run.title} failed on task {task!r}: {type(err).__name__}: {err}"
-                    + kept
+                    f"policy {title} failed on task {task!r}: {type(err).__name__}: {err}" + kept
                 ) from err
-            record(results, run.label, run.run - 1, task, seeds, cell)
-            results.evaluated += len(seeds)
-            if runs_file is not None:
-                runs_file.append(results.task_rows(run.label, run.run - 1, task, only=missing))
-            if bar is not None:
-                bar.update()
+            for run in group:
+                record(results, run.label, run.run - 1, task, seeds[run.run], cells[run.run])
+                results.evaluated += len(seeds[run.run])
+                if runs_file is not None:
+                    runs_file.append(
+                        results.task_rows(run.label, run.run - 1, task, only=missing[run.run])
+                    )
+                if bar is not None:
+                    bar.update()
     finally:
         results.wall_time += time.perf_counter() - start
         if bar is not None:
