@@ -319,3 +319,22 @@ def test_the_runner_batches_the_mrac_runs_and_keeps_each_run_apart():
         alone = evaluate_task(make_policy("mrac"), suite, "paper-drawn", suite.eval_seeds[:2], run)
         cell = result.results.metrics["mrac"][run - 1]["paper-drawn"]
         np.testing.assert_array_equal(cell["cost"], alone["cost"])
+
+
+def test_task_improvement_is_rliables_probability_of_improvement_bitwise():
+    """The counted pairs equal rliable's Mann-Whitney terms and their mean rliable's overall
+    probability, bitwise: on ties, equal columns, unequal run counts."""
+    from rliable import metrics as rlm
+
+    rng = np.random.default_rng(7)
+    for trial in range(400):
+        m, n, t = rng.integers(1, 7, size=3).tolist()
+        x = rng.integers(0, 4, size=(m, t)) / 3 if trial % 2 else rng.normal(size=(m, t))
+        y = rng.integers(0, 4, size=(n, t)) / 3 if trial % 3 else rng.normal(size=(n, t))
+        if trial % 5 == 0 and m == n:
+            y = x.copy()
+            y[:, : t // 2] += 1.0  # some columns equal, some not
+        terms = aggregation.task_improvement(x, y)
+        expected = [rlm.probability_of_improvement(x[:, [j]], y[:, [j]]) for j in range(t)]
+        np.testing.assert_array_equal(terms, expected)
+        assert np.mean(list(terms)) == rlm.probability_of_improvement(x, y)

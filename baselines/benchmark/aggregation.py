@@ -60,6 +60,27 @@ def global_numpy_seed(seed: int) -> Iterator[None]:
         np.random.set_state(state)  # noqa: NPY002
 
 
+def task_improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> np.ndarray:
+    """Per task `m`, `P(X_m > Y_m) + P(X_m = Y_m) / 2` over the runs of `X` and `Y` (shapes
+    `(runs_x, tasks)` and `(runs_y, tasks)`): the terms that `rliable`'s
+    `probability_of_improvement` averages, equal to them bitwise (tested), 0.5 where the two
+    columns are equal as `rliable` has it.
+
+    `rliable` computes each term with a Mann-Whitney U test (`scipy.stats.mannwhitneyu`, about
+    2.7 ms per call here), 85 % of a v1 table's bootstrap; this counts the pairs at once. Both
+    give the count of wins plus half the ties over `runs_x * runs_y`, an exact multiple of 0.5
+    before the one division."""
+    x, y = np.asarray(scores_x, dtype=float), np.asarray(scores_y, dtype=float)
+    wins = (x[:, None, :] > y[None, :, :]).sum(axis=(0, 1))
+    ties = (x[:, None, :] == y[None, :, :]).sum(axis=(0, 1))
+    probability = (wins + 0.5 * ties) / (x.shape[0] * y.shape[0])
+    if x.shape == y.shape:
+        probability[(x == y).all(axis=0)] = 0.5
+    if np.isnan(x).any() or np.isnan(y).any():
+        probability[np.isnan(x).any(axis=0) | np.isnan(y).any(axis=0)] = np.nan
+    return probability
+
+
 def tier_tasks(results: Results) -> dict[str, list[str]]:
     """`all` and every tier ([`TIERS`][platoon_env.suite.TIERS]) with a task in `results`, to
     their task names (in task order)."""
@@ -96,9 +117,9 @@ def _aggregate(results: Results, reps: int) -> dict[str, Any]:
         return np.array(out + [rlm.aggregate_iqm(x[:, [j]]) for j in range(len(tasks))])
 
     def improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        per_tier = [rlm.probability_of_improvement(x[:, c], y[:, c]) for c in columns.values()]
-        per_task = [rlm.probability_of_improvement(x[:, [j]], y[:, [j]]) for j in range(len(tasks))]
-        return np.array(per_tier + per_task)
+        task_probability = task_improvement(x, y)  # rliable's per-task terms, bitwise
+        per_tier = [np.mean(list(task_probability[c])) for c in columns.values()]
+        return np.array(per_tier + list(task_probability))
 
     point, interval = rly.get_interval_estimates(scores, aggregates, reps=reps)
 
