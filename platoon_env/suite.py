@@ -745,10 +745,10 @@ SUITE_V1 = Suite(
 )
 
 SUITES: dict[str, Suite] = {SUITE_V0.name: SUITE_V0, SUITE_V1.name: SUITE_V1}
-"""Every suite version by name. The default ([`DEFAULT_SUITE`][platoon_env.suite.DEFAULT_SUITE])
-stays v0 until v1's tasks and reference agents are final."""
+"""Every suite version by name; the default is [`DEFAULT_SUITE`][platoon_env.suite.DEFAULT_SUITE].
+v0 stays loadable as it was (its results in `docs/benchmark/` are v0's)."""
 
-DEFAULT_SUITE = SUITE_V0.name
+DEFAULT_SUITE = SUITE_V1.name
 """The name of the newest suite, the default of [`get_suite`][platoon_env.suite.get_suite] and of
 the scripts."""
 

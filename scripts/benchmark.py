@@ -10,7 +10,7 @@ the first episode. Episodes stream to `runs.csv` as they finish; `--resume` runs
 missing ones. Examples:
 
     python scripts/benchmark.py                                   # the README table
-    python scripts/benchmark.py --policies pd=~/pd.py:make_policy --tasks paper random --n-seeds 3
+    python scripts/benchmark.py --policies pd=~/pd.py:make_policy --tasks random --n-seeds 3
 
 Output (`--output-dir`): `runs.csv` (one row per run, task and seed, every metric),
 `benchmark.json` (the suite, its hash, the command, the versions), `table.md`, `table.csv`,
@@ -41,7 +41,10 @@ from platoon_env.suite import DEFAULT_SUITE
 class Args:
     """Benchmark settings."""
 
-    policies: tuple[str, ...] = ("mrac", "zero", "nominal", "oracle", "shipped")
+    policies: tuple[str, ...] = (
+        "mrac", "mrac-no-nn", "mrac-robust", "mrac-lag", "mrac-lag-robust", "nominal", "oracle",
+        "zero", "shipped",
+    )  # fmt: skip
     """NAME, path/file.py:factory, package.module:factory, an installed entry point,
     LABEL=SPEC[,SPEC...], LABEL=DIRECTORY/, shipped"""
     suite: str = DEFAULT_SUITE

@@ -4,13 +4,13 @@ With no arguments: the `paper` scenario with the MRAC baseline (`make_policy("mr
 
     python scripts/rollout.py
     python scripts/rollout.py --scenario paper-estimation --policy oracle
-    python scripts/rollout.py --scenario random-24            # a PlatoonSuite-v0 task
+    python scripts/rollout.py --scenario random-24            # a PlatoonSuite-v1 task
     python scripts/rollout.py --scenario random --seed 3 --env control_period=0.005 u_max=100
     python scripts/rollout.py --policy mrac --policy-kwargs gamma=0.3 normalized=true
     python scripts/rollout.py --horizon 10 --video .gif       # an animation beside the plot
 
 `--scenario` takes a named scenario or a task of the benchmark suite (`random-24`, or
-`PlatoonSuite-v0/<task>` for a task named like a scenario), which brings the suite's settings
+`PlatoonSuite-v1/<task>` for a task named like a scenario), which brings the suite's settings
 and its observation layout (`platoon_env.suite.env_kwargs_for`); the first line printed says
 which observation size the run uses. `--policy` takes any registered name
 (`baselines.available_policies()`): the controllers and the shipped agents. `--env` takes

@@ -4,7 +4,7 @@ sb3-contrib's RecurrentPPO): the command line of `baselines.rl.training`.
 Examples:
 
 ```text
-python scripts/train.py --algo ppo --suite PlatoonSuite-v0 --seed 1
+python scripts/train.py --algo ppo --suite PlatoonSuite-v1 --seed 1
 python scripts/train.py --algo sac --env.scenario random --total-timesteps 500000
 python scripts/train.py --algo ppo --residual --env.scenario paper
 python scripts/train.py --resume-from runs/<run>      # after Ctrl-C: continue it

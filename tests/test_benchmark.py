@@ -37,7 +37,7 @@ def test_every_suite_version_is_pinned_by_its_content_hash():
     assert set(SUITES) == set(PINNED_HASHES)
     for name, suite in SUITES.items():
         assert suite.content_hash() == PINNED_HASHES[name], name
-    changed = get_suite().to_dict()
+    changed = get_suite("PlatoonSuite-v0").to_dict()
     changed["tasks"][0]["overrides"] = {"comm_loss_prob": 0.1}
     text = json.dumps(changed, sort_keys=True, separators=(",", ":"))
     import hashlib
@@ -111,7 +111,7 @@ def _fake_results(tasks: list[str], matrices: dict[str, np.ndarray]) -> Results:
              for j, t in enumerate(tasks)}
             for k in range(x.shape[0])
         ]  # fmt: skip
-    return Results(get_suite(), [EVAL_SEED_BASE], tasks, groups, metrics)
+    return Results(get_suite("PlatoonSuite-v0"), [EVAL_SEED_BASE], tasks, groups, metrics)
 
 
 def test_aggregation_is_rliables_on_a_hand_made_score_matrix():
@@ -162,11 +162,13 @@ def test_aggregation_is_rliables_on_a_hand_made_score_matrix():
 
 @pytest.fixture(scope="module")
 def benchmark_run(tmp_path_factory):
-    """The real script on every task, two seeds, the MRAC and the zero input."""
+    """The real script on every task of v0, two seeds, the MRAC and the zero input (v0's rule:
+    the MRAC scores 1 by definition)."""
     out = tmp_path_factory.mktemp("benchmark")
     proc = subprocess.run(
-        [sys.executable, "scripts/benchmark.py", "--policies", "mrac", "zero", "--n-seeds", "2",
-         "--reps", "200", "--output-dir", str(out), "--no-progress"],
+        [sys.executable, "scripts/benchmark.py", "--suite", "PlatoonSuite-v0", "--policies",
+         "mrac", "zero", "--n-seeds", "2", "--reps", "200", "--output-dir", str(out),
+         "--no-progress"],
         cwd=ROOT, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -179,14 +181,14 @@ def test_benchmark_writes_every_output(benchmark_run):
                  "performance_profile.png"):  # fmt: skip
         assert (out / name).stat().st_size > 0, name
     assert "| mrac | 1 | 1.00 [1.00, 1.00]" in stdout
-    assert f"{len(get_suite().tasks) * 2 * 2} episodes in" in stdout
+    assert f"{len(get_suite('PlatoonSuite-v0').tasks) * 2 * 2} episodes in" in stdout
 
 
 def test_mrac_scores_one_and_zero_input_zero_on_every_task(benchmark_run):
     out, _ = benchmark_run
     with (out / "runs.csv").open() as f:
         rows = list(csv.DictReader(f))
-    suite = get_suite()
+    suite = get_suite("PlatoonSuite-v0")
     by = {(r["algorithm"], r["task"], int(r["seed"])): r for r in rows}
     assert len(rows) == 2 * len(suite.tasks) * 2
     for task in suite.task_names:
@@ -215,7 +217,7 @@ def test_runs_csv_reloads_to_the_same_tables(benchmark_run, tmp_path):
 def test_marl_eval_json_has_its_keys_and_loads_back(benchmark_run):
     out, _ = benchmark_run
     data = json.loads((out / "marl_eval.json").read_text())
-    suite = get_suite()
+    suite = get_suite("PlatoonSuite-v0")
     assert list(data) == [suite.name]
     tasks = data[suite.name]
     assert set(tasks) == set(suite.task_names)
@@ -242,7 +244,7 @@ def test_benchmark_rejects_bad_arguments():
     for extra, message in (
         (["--tasks", "nope"], "has no task 'nope'"),
         (["--n-seeds", "0"], "n_seeds must be in"),
-        (["--policies", "no-such-policy", "--tasks", "paper"], "no-such-policy"),
+        (["--policies", "no-such-policy", "--tasks", "random"], "no-such-policy"),
         (["--policies", "x="], "LABEL=SPEC"),
         (["--policies", "x=/nonexistent/"], "no directory"),
     ):

@@ -33,7 +33,8 @@ from platoon_env.suite import get_suite
 from platoon_env.vector_env import PlatoonVectorEnv
 
 ROOT = Path(__file__).resolve().parents[1]
-SUITE = get_suite()
+SUITE = get_suite("PlatoonSuite-v0")  # the API is suite-agnostic; v0 has the `paper` task
+V0 = ("--suite", SUITE.name)
 STEPS = round(SUITE.horizon / 0.01)  # control periods of one evaluation episode
 
 POLICY_FILE = '''
@@ -128,7 +129,7 @@ def test_every_kind_of_policy_gives_the_same_episodes_through_its_adapter():
     result = run_benchmark(
         {"instance": PD(), "class": PD, "function": pd, "factory": lambda: pd,
          "zero": "zero", "group": ["zero", "nominal"]},
-        tasks=["paper"], seeds=2, reps=50, plots=False,
+        suite=SUITE, tasks=["paper"], seeds=2, reps=50, plots=False,
     )  # fmt: skip
     metrics = result.results.metrics
     assert list(result.results.groups) == [
@@ -236,7 +237,9 @@ def test_a_torchrl_module_runs_through_its_adapter():
     np.testing.assert_allclose(actions, torch.tanh(loc).numpy(), rtol=1e-5, atol=1e-6)
     linear = TensorDictModule(torch.nn.Sequential(torch.nn.Linear(19, 1), torch.nn.Tanh()),
                               in_keys=[obs_key], out_keys=[action_key])  # fmt: skip
-    result = run_benchmark({"torchrl": linear}, tasks=["paper"], seeds=1, reps=20, plots=False)
+    result = run_benchmark(
+        {"torchrl": linear}, suite=SUITE, tasks=["paper"], seeds=1, reps=20, plots=False
+    )
     assert np.isfinite(result.results.metrics["torchrl"][0]["paper"]["tracking_iae"]).all()
 
 
@@ -246,7 +249,7 @@ def test_a_torchrl_module_runs_through_its_adapter():
 def test_a_policy_file_outside_the_repository_through_the_api(policy_file):
     result = run_benchmark(
         {"pd": f"{policy_file}:make_policy", "mine": PD()},
-        tasks=["paper"], seeds=2, reps=50, plots=False,
+        suite=SUITE, tasks=["paper"], seeds=2, reps=50, plots=False,
     )  # fmt: skip
     assert result.results.groups["pd"] == [f"{policy_file}:make_policy"]
     ours, theirs = result.results.metrics["pd"][0]["paper"], result.results.metrics["mine"][0]
@@ -290,13 +293,13 @@ def test_an_installed_packages_entry_point_is_a_policy(tmp_path, monkeypatch):
     (info / "RECORD").write_text("")
     monkeypatch.syspath_prepend(str(site))
     assert entry_points()["my-pd"].value == "pd_package:make_policy"
-    result = run_benchmark(["my-pd"], tasks=["paper"], seeds=1, reps=20, plots=False)
+    result = run_benchmark(["my-pd"], suite=SUITE, tasks=["paper"], seeds=1, reps=20, plots=False)
     assert result.results.groups["my-pd"] == ["my-pd"]
     path = os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")])
     proc = benchmark_cli("--policies", "nope", env={"PYTHONPATH": path}, timeout=60)
     assert proc.returncode == 2 and "(my-pd)" in proc.stderr, proc.stderr  # listed as installed
     out = tmp_path / "out"
-    proc = benchmark_cli("--policies", "my-pd", "--tasks", "paper", "--n-seeds", "1", "--reps",
+    proc = benchmark_cli("--policies", "my-pd", *V0, "--tasks", "paper", "--n-seeds", "1", "--reps",
                          "20", "--output-dir", str(out), env={"PYTHONPATH": path})  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-2000:]
     rows = read_runs(out / "runs.csv")
@@ -318,7 +321,7 @@ def test_an_installed_packages_entry_point_is_a_policy(tmp_path, monkeypatch):
 def test_a_bad_policy_fails_in_one_line_before_any_episode(policy_file, tmp_path, spec, message):
     out = tmp_path / "out"
     spec = spec.format(file=policy_file, dir=policy_file.parent)
-    proc = benchmark_cli("--policies", "zero", f"bad={spec}", "--tasks", "paper", "random-24",
+    proc = benchmark_cli("--policies", "zero", f"bad={spec}", *V0, "--tasks", "paper", "random-24",
                          "--output-dir", str(out), timeout=60)  # fmt: skip
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
@@ -341,7 +344,16 @@ runpy.run_path("scripts/benchmark.py", run_name="__main__")
 
 @pytest.mark.parametrize("blocked", [{"rliable", "tqdm"}, {"tqdm"}])
 def test_a_missing_benchmark_dependency_is_one_line_naming_the_install(tmp_path, blocked):
-    argv = ["--policies", "zero", "--tasks", "paper", "--output-dir", str(tmp_path)]
+    argv = [
+        "--policies",
+        "zero",
+        "--suite",
+        "PlatoonSuite-v0",
+        "--tasks",
+        "paper",
+        "--output-dir",
+        str(tmp_path),
+    ]
     code = _WITHOUT.format(blocked=sorted(blocked), argv=argv)
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                           text=True, timeout=60)  # fmt: skip
@@ -362,7 +374,7 @@ def test_a_crash_keeps_the_finished_episodes_and_resume_completes_the_same_table
     """The policy raises in its second task: the MRAC's episodes and those of its first task
     stay in runs.csv; a partial file aggregates and says what is missing; --resume runs the
     rest and writes the files of an uninterrupted run, byte for byte."""
-    argv = ["--policies", f"pd={policy_file}:make_policy", "--tasks", "paper", "random",
+    argv = ["--policies", f"pd={policy_file}:make_policy", *V0, "--tasks", "paper", "random",
             "--n-seeds", "2", "--reps", "100"]  # fmt: skip
     crashed, whole = tmp_path / "crashed", tmp_path / "whole"
     proc = benchmark_cli(*argv, "--output-dir", str(crashed), env={"CRASH_AFTER": str(STEPS + 5)})
@@ -401,7 +413,7 @@ def test_a_crash_keeps_the_finished_episodes_and_resume_completes_the_same_table
 
 def test_ctrl_c_keeps_the_finished_episodes(policy_file, tmp_path):
     out = tmp_path / "out"
-    argv = ["--policies", f"pd={policy_file}:make_policy", "--tasks", "paper", "random",
+    argv = ["--policies", f"pd={policy_file}:make_policy", *V0, "--tasks", "paper", "random",
             "--n-seeds", "2", "--reps", "50", "--output-dir", str(out)]  # fmt: skip
     proc = subprocess.Popen(
         [sys.executable, "scripts/benchmark.py", "--no-progress", "--no-plots", *argv],
@@ -429,18 +441,24 @@ def test_ctrl_c_keeps_the_finished_episodes(policy_file, tmp_path):
 
 def test_resume_refuses_other_policies_and_a_changed_suite(tmp_path):
     out = tmp_path / "out"
-    run_benchmark({"zero": "zero"}, tasks=["paper"], seeds=1, reps=20, output_dir=out,
+    run_benchmark({"zero": "zero"}, suite=SUITE, tasks=["paper"], seeds=1, reps=20, output_dir=out,
                   plots=False)  # fmt: skip
     with pytest.raises(PolicyError, match="'zero' run 1 was 'zero', now 'nominal'"):
-        run_benchmark({"zero": "nominal"}, tasks=["paper"], seeds=1, output_dir=out, resume=True)
+        run_benchmark(
+            {"zero": "nominal"}, suite=SUITE, tasks=["paper"], seeds=1, output_dir=out, resume=True
+        )
     with pytest.raises(ValueError, match="which this benchmark does not ask for"):
-        run_benchmark({"zero": "zero"}, tasks=["random"], seeds=1, output_dir=out, resume=True)
+        run_benchmark(
+            {"zero": "zero"}, suite=SUITE, tasks=["random"], seeds=1, output_dir=out, resume=True
+        )
     manifest = json.loads((out / "benchmark.json").read_text())
     (out / "benchmark.json").write_text(json.dumps({**manifest, "suite_sha256": "0" * 64}))
     with pytest.raises(ValueError, match="resume needs the same suite"):
-        run_benchmark({"zero": "zero"}, tasks=["paper"], seeds=1, output_dir=out, resume=True)
+        run_benchmark(
+            {"zero": "zero"}, suite=SUITE, tasks=["paper"], seeds=1, output_dir=out, resume=True
+        )
     (out / "benchmark.json").write_text(json.dumps(manifest))
     # more seeds than before: only the new ones run, the old rows are read back
-    result = run_benchmark({"zero": "zero"}, tasks=["paper"], seeds=2, reps=20, output_dir=out,
-                           resume=True, plots=False)  # fmt: skip
+    result = run_benchmark({"zero": "zero"}, suite=SUITE, tasks=["paper"], seeds=2, reps=20,
+                           output_dir=out, resume=True, plots=False)  # fmt: skip
     assert result.results.evaluated == 2 and result.results.episodes == 4

@@ -42,19 +42,21 @@ def test_help_lists_scenarios_suite_tasks_and_policies():
     policies = [p.replace("...", "PATH") for p in available_policies()]  # sb3:PATH
     for name in [*SCENARIOS, *get_suite().task_names, *policies]:
         assert any(f" {name}{end}" in text for end in ",.;)"), name
-    assert "PlatoonSuite-v0/TASK" in text
+    assert "PlatoonSuite-v1/TASK" in text
 
 
 def test_env_kwargs_for_scenarios_and_suite_tasks():
     suite = get_suite()
     assert env_kwargs_for("paper") == {"scenario": "paper"}  # a scenario wins over a task
     assert env_kwargs_for("random-24") == suite.env_kwargs("random-24")
-    assert env_kwargs_for("PlatoonSuite-v0/paper") == suite.env_kwargs("paper")
+    assert env_kwargs_for("PlatoonSuite-v1/random") == suite.env_kwargs("random")
+    v0 = get_suite("PlatoonSuite-v0")
+    assert env_kwargs_for("PlatoonSuite-v0/paper") == v0.env_kwargs("paper")
     assert env_kwargs_for("random-24")["observation_slots"] == suite.observation_slots
     with pytest.raises(ValueError, match=r"unknown scenario 'papr'.*random-24"):
         env_kwargs_for("papr")
     with pytest.raises(ValueError, match="no task 'x'"):
-        env_kwargs_for("PlatoonSuite-v0/x")
+        env_kwargs_for("PlatoonSuite-v1/x")
 
 
 def test_a_suite_task_runs_with_the_suites_layout(tmp_path):
@@ -64,7 +66,7 @@ def test_a_suite_task_runs_with_the_suites_layout(tmp_path):
     common = ("--horizon", "0.2", "--output-dir", str(tmp_path), "--no-plot")
     out = rollout("--scenario", "random-24", *common)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "PlatoonSuite-v0 task; observation size 19, 2 neighbour slots" in out.stdout
+    assert "PlatoonSuite-v1 task; observation size 19, 2 neighbour slots" in out.stdout
     res = json.loads((tmp_path / "rollout_random-24_mrac_seed0_horizon=0.2.json").read_text())
     assert res["observation_size"] == 19 and len(res["metrics"]["tracking_iae"]) == 24
     out = rollout("--scenario", "PlatoonSuite-v0/paper", *common)

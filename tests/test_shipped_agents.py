@@ -1,6 +1,6 @@
 """The shipped reference agents (``agents/<algo>-<k>/``): five independent training runs per
 algorithm, complete, small, safe, loadable by name, and reproducing their rows of the benchmark
-table (``docs/benchmark/runs.csv``, written by ``scripts/benchmark.py``).
+table (``docs/benchmark/v1/runs.csv``, written by ``scripts/benchmark.py``).
 
 Re-running an episode must give the recorded numbers up to floating-point noise: the evaluation
 is deterministic (fixed seeds, deterministic actions, policy on CPU), so the only differences
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 ALGORITHMS = ("ppo", "residual-ppo", "recurrent-ppo", "sac")
 RUNS = 5
 EXPECTED = tuple(f"{algo}-{k}" for algo in ALGORITHMS for k in range(1, RUNS + 1))
-BENCHMARK_RUNS = ROOT / "docs" / "benchmark" / "runs.csv"
+BENCHMARK_RUNS = ROOT / "docs" / "benchmark" / "v1" / "runs.csv"
 RTOL = 1e-3
 
 
@@ -47,7 +48,9 @@ def test_agent_files_are_complete_small_and_safe(name):
     assert meta["seed"] == int(k)  # independent runs differ in their seed only
     command = meta["command"]
     assert command.startswith("python scripts/train.py")
-    assert f"--save-to agents/{name}" in command and "--suite PlatoonSuite-v0" in command
+    # saved where the training script was told (`--agents-dir`), then shipped as agents/<name>
+    assert re.search(rf"--save-to \S*/{name}( |$)", command)
+    assert "--suite PlatoonSuite-v1" in command
     assert ("--residual" in command) == (algo == "residual-ppo")
     assert meta["wall_time_s"] > 0 and meta["agent_steps"] >= meta["total_timesteps"] > 0
     assert meta["env"]["observation_slots"] == get_suite().observation_slots
@@ -86,7 +89,7 @@ def test_first_run_reproduces_its_benchmark_rows(algo):
         rows = [r for r in csv.DictReader(f) if r["policy"] == f"{algo}-1"]
     suite = get_suite()
     seed = suite.eval_seeds[0]
-    for task in ("paper", "random"):
+    for task in ("paper-drawn", "random"):
         (old,) = [r for r in rows if r["task"] == task and int(r["seed"]) == seed]
         new = evaluate_task(make_policy(f"{algo}-1"), suite, task, [seed])
         for key in ("tracking_iae", "energy", "return", "diverged"):

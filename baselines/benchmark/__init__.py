@@ -5,7 +5,7 @@ from baselines.benchmark import run_benchmark
 
 result = run_benchmark(
     {"mine": MyPolicy(), "ppo": ["ppo-1", "ppo-2"], "pd": "my_policies.py:make_pd"},
-    tasks=["paper", "random"],
+    tasks=["paper-drawn", "random"],
     seeds=3,
     output_dir="outputs/mine",
 )

@@ -6,7 +6,7 @@ them into flags), one seeding block, a run name, TensorBoard logs under `runs/<r
 progress bar. Every follower of `n_platoons` platoons is one slot of the VecEnv
 ([`baselines.rl.sb3_adapter`][baselines.rl.sb3_adapter]): one policy, shared by all followers,
 trained on all their transitions, on the env's own reward. Observations (and by default
-rewards) are normalized by SB3's `VecNormalize`. `--suite PlatoonSuite-v0` trains on a
+rewards) are normalized by SB3's `VecNormalize`. `--suite PlatoonSuite-v1` trains on a
 suite's training distribution with training seeds that never meet its evaluation seeds.
 Periodically the agent and the MRAC baseline run on fixed evaluation seeds and both scores are
 logged.
