@@ -11,6 +11,8 @@ import re
 import subprocess
 from pathlib import Path
 
+from platoon_env.suite import get_suite
+
 ROOT = Path(__file__).resolve().parents[1]
 PAGE = ROOT / "docs" / "evaluate-your-policy.md"
 BLOCK = re.compile(r'^```(\w+)(?: title="([^"]+)")?\n(.*?)^```$', re.S | re.M)
@@ -52,7 +54,8 @@ def test_the_evaluate_your_policy_example_runs_as_written(tmp_path):
         assert (results / name).stat().st_size > 0, name
     with (results / "runs.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 2 * 2 * 3  # the MRAC and pd, 2 tasks, 3 seeds
+    mrac_runs = get_suite().seeded_runs  # the default suite runs the MRAC with its seeds
+    assert len(rows) == (mrac_runs + 1) * 2 * 3  # the MRAC's runs and pd, 2 tasks, 3 seeds
     assert {r["policy"] for r in rows} == {"mrac", f"{home}/my-policy/pd.py:make_policy"}
     assert all(r["diverged"] == "0.0" for r in rows if r["algorithm"] == "pd")
     assert "| pd | 1 |" in outputs[0]
