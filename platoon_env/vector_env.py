@@ -98,7 +98,7 @@ from gymnasium.error import ResetNeeded
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode
 
-from platoon_env.config import MAX_STEPS, EnvConfig, config_of, from_dict
+from platoon_env.config import MAX_STEPS, EnvConfig, config_of, replace
 from platoon_env.engine import PlatoonEngine, scenario_weight_bound
 from platoon_env.parameters import KnownParameters, PlantParameters
 from platoon_env.reference import Reference
@@ -135,7 +135,7 @@ def split_env_kwargs(
         raise
     config = config_of(EnvConfig, config, "config")
     if env_changes:
-        config = from_dict(EnvConfig, {**dataclasses.asdict(config), **env_changes})
+        config = replace(config, **env_changes)
     return scenario_cfg, config
 
 

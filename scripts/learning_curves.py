@@ -29,6 +29,7 @@ from baselines.benchmark.learning import (
     plateau,
     plot_curves,
     reference_runs,
+    run_card,
     sample_efficiency,
 )
 from platoon_env.config import integer
@@ -103,13 +104,7 @@ def main(args: Args) -> int:
     rows = evaluate_runs(runs, suite, out, jobs=args.jobs, progress=progress)
     curves = curves_from_rows(rows)
     estimates = sample_efficiency(curves, reps=args.reps)
-    budgets = {}
-    for algo, algo_runs in runs.items():
-        from baselines.rl.cards import CARD_FILE, AgentCard
-        from baselines.rl.storage import read_bytes
-
-        path = algo_runs[0][1] / CARD_FILE
-        budgets[algo] = AgentCard.from_bytes(read_bytes(path), str(path)).total_timesteps
+    budgets = {algo: run_card(algo_runs[0][1]).total_timesteps for algo, algo_runs in runs.items()}
     plot_curves(curves, estimates, out_dir / "learning_curves.png")
     text = table(curves, estimates, budgets)
     (out_dir / "learning_curves.md").write_text(

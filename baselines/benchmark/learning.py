@@ -24,14 +24,17 @@ import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from baselines.benchmark.aggregation import check_reps, global_numpy_seed
-from baselines.benchmark.runner import evaluate_task
+from baselines.benchmark.runner import evaluate_task, torch_threads_set
 from platoon_env.scoring import seed_scores
 from platoon_env.suite import MAX_TRAINING_RUN, TRAINING_BLOCK, Suite
+
+if TYPE_CHECKING:
+    from baselines.rl.cards import AgentCard
 
 VALIDATION_SEEDS: tuple[int, ...] = tuple(MAX_TRAINING_RUN * TRAINING_BLOCK + k for k in range(5))
 """The episodes of every curve point on every task: seeds of run block 2047 (below the
@@ -61,19 +64,27 @@ class CurvePoint:
     path: Path
 
 
+def run_card(run_dir: str | Path) -> AgentCard:
+    """The card of a finished run's final agent; `ValueError` if the run has none."""
+    from baselines.rl.cards import CARD_FILE, AgentCard
+    from baselines.rl.storage import read_bytes
+
+    path = Path(run_dir) / CARD_FILE
+    if not path.is_file():
+        raise ValueError(f"{run_dir}: no {CARD_FILE} (not a finished run)")
+    return AgentCard.from_bytes(read_bytes(path), str(path))
+
+
 def run_points(
     run_dir: str | Path, algo: str, run: int, fractions: Sequence[float] = FRACTIONS
 ) -> list[CurvePoint]:
     """The curve points of one run directory: for each fraction of the run's budget, the
     checkpoint nearest to it, and the final agent at 1.0. `ValueError` if the run has no final
     agent card or no checkpoint."""
-    from baselines.rl.cards import CARD_FILE, AgentCard
-    from baselines.rl.storage import read_bytes
+    from baselines.rl.cards import CARD_FILE
 
     run_dir = Path(run_dir)
-    if not (run_dir / CARD_FILE).is_file():
-        raise ValueError(f"{run_dir}: no {CARD_FILE} (not a finished run)")
-    card = AgentCard.from_bytes(read_bytes(run_dir / CARD_FILE), str(run_dir / CARD_FILE))
+    card = run_card(run_dir)
     saved = sorted(
         (int(m.group(1)), d)
         for d in (run_dir / "checkpoints").glob("step_*")
@@ -115,7 +126,8 @@ def evaluate_point(
     policy = make_policy(f"sb3:{point.path}")
     rows = []
     for task in tasks:
-        cell = evaluate_task(policy, suite, task, list(seeds))
+        with torch_threads_set(1):  # as the benchmark plays its agents
+            cell = evaluate_task(policy, suite, task, list(seeds))
         scores = seed_scores(suite, task, cell, None)
         for k, seed in enumerate(seeds):
             rows.append(
@@ -312,19 +324,13 @@ def evaluate_runs(
             if progress:
                 progress(p)
     else:
-        with ProcessPoolExecutor(jobs, initializer=_one_thread) as pool:
+        with ProcessPoolExecutor(jobs) as pool:
             futures = {pool.submit(evaluate_point, p, suite, tasks, seeds): p for p in todo}
             for future in as_completed(futures):
                 append_rows(out, future.result())
                 if progress:
                     progress(futures[future])
     return read_curves(out) if out.is_file() else []
-
-
-def _one_thread() -> None:
-    import torch
-
-    torch.set_num_threads(1)
 
 
 __all__ = [
@@ -343,6 +349,7 @@ __all__ = [
     "plot_curves",
     "read_curves",
     "reference_runs",
+    "run_card",
     "run_points",
     "sample_efficiency",
 ]

@@ -17,7 +17,7 @@ import json
 import shutil
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -87,11 +87,7 @@ def evaluate_task(
     """Every metric ([`METRICS`][platoon_env.scoring.METRICS]) of `policy` on every seed of a
     task, as arrays of shape `(len(seeds),)`: one batch of `len(seeds)` platoons, the policy
     reset with run `run`'s policy seeds ([`Suite.policy_seeds`][platoon_env.suite.Suite])."""
-    env = PlatoonVectorEnv(len(seeds), autoreset_mode="NextStep", **suite.env_kwargs(task))
-    policy_seeds = suite.policy_seeds(run, list(seeds))
-    trajectory = record_batch(env, policy, list(seeds), policy_seed=policy_seeds)
-    rows = [episode_metrics(trajectory, k, env.config) for k in range(len(seeds))]
-    return {key: np.array([row[key] for row in rows]) for key in METRICS}
+    return evaluate_task_runs(policy, suite, task, {run: seeds})[run]
 
 
 def evaluate_task_runs(
@@ -295,13 +291,13 @@ def run_benchmark(
         check_policies(runs, suite, tasks, seeds[0])
         if runs_file is not None:
             runs_file.start()
-        with _torch_threads(torch_threads):
+        with torch_threads_set(torch_threads):
             _evaluate(runs, results, runs_file, progress)
     return report(results, reps, bootstrap_seed, output_dir, plots)
 
 
 @contextlib.contextmanager
-def _torch_threads(threads: int | None):
+def torch_threads_set(threads: int | None) -> Iterator[None]:
     """torch's intra-op threads set to `threads` for the block, if a policy has imported torch."""
     torch = sys.modules.get("torch")
     if threads is None or torch is None:
@@ -355,11 +351,7 @@ def _evaluate(
             seeds = {run: [results.seeds[i] for i in idx] for run, idx in missing.items()}
             policy = group[0].make()
             try:
-                if len(group) == 1:
-                    one = group[0].run
-                    cells = {one: evaluate_task(policy, results.suite, task, seeds[one], one)}
-                else:
-                    cells = evaluate_task_runs(policy, results.suite, task, seeds)
+                cells = evaluate_task_runs(policy, results.suite, task, seeds)
             except ModuleNotFoundError:
                 raise
             except Exception as err:
